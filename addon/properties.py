@@ -1,0 +1,72 @@
+"""Scene settings users see in the HiFi 3D panel: ``scene.hifi3d.<pipeline>.<setting>``.
+
+One PropertyGroup per pipeline, all under ``HIFI3D_PG_settings`` (``bpy.types.Scene.hifi3d``).
+Operators copy these into their own properties in ``invoke()``; script calls pass keywords.
+"""
+import bpy
+from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
+
+SOURCE_ITEMS = (
+    ('SCENE', "Scene Cameras", "Render depth and classes from the scene's cameras first"),
+    ('FOLDER', "Views Folder", "A views folder (views.json) written by Render Views or another tool"),
+    ('COLMAP', "COLMAP Workspace", "A COLMAP dense workspace (sparse/ and stereo/depth_maps/)"),
+)
+
+
+class HIFI3D_PG_views(bpy.types.PropertyGroup):
+    folder: StringProperty(name="Views Folder", subtype='DIR_PATH',
+                           description="Where Render Views writes, and Import Views reads, a views folder")
+    selected_only: BoolProperty(name="Selected Cameras Only", default=False,
+                                description="Render only the selected cameras instead of every camera")
+
+
+class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
+    source: EnumProperty(name="Source", items=SOURCE_ITEMS, default='SCENE')
+    folder: StringProperty(name="Folder", subtype='DIR_PATH',
+                           description="Views folder or COLMAP workspace to fuse")
+    discretisation: EnumProperty(name="Discretisation", default='fem', items=(
+        ('fem', "Adaptive FEM", "P1 finite elements on an adaptive tetrahedral mesh"),
+        ('grid', "Voxel Grid", "Regular voxel grid with finite differences (baseline)")))
+    max_elements: IntProperty(name="Element Budget", default=400_000, min=1000,
+                              description="Upper bound on tetrahedra / voxels")
+    iterations: IntProperty(name="Iterations", default=0, min=0,
+                            description="Primal-dual iteration cap (0 = automatic)")
+
+
+class HIFI3D_PG_completion(bpy.types.PropertyGroup):
+    also_mesh: BoolProperty(name="Also Mesh the Result", default=False,
+                            description="Create a second object: a screened Poisson mesh of the completed cloud")
+
+
+class HIFI3D_PG_texture(bpy.types.PropertyGroup):
+    source: EnumProperty(name="Source", default='SCENE', items=(
+        ('SCENE', "Scene Cameras", "Cameras that carry a background image"),
+        ('FOLDER', "Views Folder", "A views folder whose views have an image")))
+    folder: StringProperty(name="Folder", subtype='DIR_PATH')
+    size: EnumProperty(name="Texture Size", default='2048', items=(
+        ('1024', "1K", ""), ('2048', "2K", ""), ('4096', "4K", ""), ('8192', "8K", "")))
+    method: EnumProperty(name="Method", default='learned', items=(
+        ('learned', "Learned", "Multi-view aggregation with a learned single-image prior"),
+        ('variational', "Variational", "Multi-view super-resolution with a total-variation prior"),
+        ('blend', "Blend", "Weighted average of the photos (no super-resolution)")))
+
+
+class HIFI3D_PG_settings(bpy.types.PropertyGroup):
+    views: PointerProperty(type=HIFI3D_PG_views)
+    fusion: PointerProperty(type=HIFI3D_PG_fusion)
+    completion: PointerProperty(type=HIFI3D_PG_completion)
+    texture: PointerProperty(type=HIFI3D_PG_texture)
+
+
+_classes = (HIFI3D_PG_views, HIFI3D_PG_fusion, HIFI3D_PG_completion, HIFI3D_PG_texture, HIFI3D_PG_settings)
+_register, _unregister = bpy.utils.register_classes_factory(_classes)
+
+
+def register():
+    _register()
+    bpy.types.Scene.hifi3d = PointerProperty(type=HIFI3D_PG_settings)
+
+
+def unregister():
+    del bpy.types.Scene.hifi3d
+    _unregister()

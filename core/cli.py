@@ -1,0 +1,111 @@
+"""Command line: ``python -m hifi3d fuse | complete | texture``.
+
+These subcommands, their options and their file formats are a contract that scripts and the
+independent checks rely on: keep them stable. Bad input exits with code 2 and one line on stderr;
+nothing is written unless the job succeeds (outputs are written atomically).
+"""
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from pathlib import Path
+
+from .errors import Cancelled, InputError
+
+
+class _StderrProgress:
+    """Prints ``[ 42%] message`` lines to stderr when the message or the tenth changes."""
+
+    def __init__(self, quiet: bool):
+        self.quiet = quiet
+        self.last = None
+
+    def __call__(self, fraction: float, message: str) -> None:
+        key = (int(fraction * 10), message)
+        if self.quiet or key == self.last:
+            return
+        self.last = key
+        print(f"[{fraction * 100:3.0f}%] {message}", file=sys.stderr, flush=True)
+
+
+def _cmd_fuse(args, progress) -> None:
+    from . import fusion, io
+
+    viewset = io.read_scene(args.scene_dir)
+    settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
+                                     iterations=args.iterations, device=args.device)
+    mesh = fusion.fuse(viewset, settings, progress)
+    io.write_semantic_mesh(args.output, mesh)
+    io.write_json(Path(args.output).with_suffix(".json"), {"class_names": list(mesh.class_names), **mesh.info})
+
+
+def _cmd_complete(args, progress) -> None:
+    from . import completion, io
+
+    cloud = io.read_point_cloud(args.input)
+    settings = completion.CompletionSettings(device=args.device)
+    points, is_new = completion.complete(cloud.points, settings, progress)
+    io.write_point_cloud(args.output, points, {"is_new": is_new.astype("u1")})
+
+
+def _cmd_texture(args, progress) -> None:
+    from . import io, texture
+
+    mesh = io.read_obj(args.mesh)
+    viewset = io.read_scene(args.scene_dir)
+    settings = texture.TextureSettings(device=args.device)
+    result = texture.super_resolve(mesh, viewset.views, args.size, args.method, settings, progress)
+    io.write_texture_png(args.output, result)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="python -m hifi3d",
+                                description="HiFi 3D: semantic depth fusion, KAPLAN point-cloud completion "
+                                            "and multi-view texture super-resolution.")
+    p.add_argument("--quiet", action="store_true", help="do not print progress to stderr")
+    sub = p.add_subparsers(dest="command", required=True)
+
+    f = sub.add_parser("fuse", help="fuse depth maps (+ class scores) into a watertight semantic mesh")
+    f.add_argument("scene_dir", help="views folder (views.json) or COLMAP dense workspace")
+    f.add_argument("--output", required=True, help="output .ply (face property 'label'); a .json with "
+                                                   "statistics is written beside it")
+    f.add_argument("--discretisation", choices=("fem", "grid"), default="fem")
+    f.add_argument("--max-elements", type=int, default=None, help="element budget (tetrahedra or voxels)")
+    f.add_argument("--iterations", type=int, default=None, help="primal-dual iteration cap")
+    f.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    f.set_defaults(run=_cmd_fuse)
+
+    c = sub.add_parser("complete", help="fill the holes of a point cloud (KAPLAN)")
+    c.add_argument("input", help="input .ply (vertices are the cloud; faces are ignored)")
+    c.add_argument("--output", required=True, help="output .ply: input vertices first, in order, then new "
+                                                   "points; vertex property 'is_new' (uchar)")
+    c.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    c.set_defaults(run=_cmd_complete)
+
+    t = sub.add_parser("texture", help="bake a super-resolved texture from calibrated photos")
+    t.add_argument("mesh", help="input .obj with vt UVs")
+    t.add_argument("scene_dir", help="views folder whose views have 'image'")
+    t.add_argument("--size", type=int, required=True, help="output texture size N (N x N)")
+    t.add_argument("--output", required=True, help="output .png, sRGB, OBJ UV convention")
+    t.add_argument("--method", choices=("learned", "variational", "blend"), default="learned")
+    t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    t.set_defaults(run=_cmd_texture)
+    return p
+
+
+def main(argv=None) -> int:
+    args = build_parser().parse_args(argv)
+    progress = _StderrProgress(args.quiet)
+    start = time.perf_counter()
+    try:
+        args.run(args, progress)
+    except InputError as err:
+        print(f"hifi3d {args.command}: error: {err}", file=sys.stderr)
+        return 2
+    except Cancelled:
+        print(f"hifi3d {args.command}: cancelled", file=sys.stderr)
+        return 130
+    if not args.quiet:
+        print(f"hifi3d {args.command}: done in {time.perf_counter() - start:.1f} s", file=sys.stderr)
+    return 0

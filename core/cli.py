@@ -56,7 +56,7 @@ def _cmd_texture(args, progress) -> None:
     viewset = io.read_scene(args.scene_dir)
     settings = texture.TextureSettings(device=args.device)
     result = texture.super_resolve(mesh, viewset.views, args.size, args.method, settings, progress)
-    io.write_texture_png(args.output, result)
+    io.write_texture_png(args.output, result.texture)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -1,0 +1,106 @@
+"""Add Procedural City: the seeded city block of ``core.synth.city`` plus aerial cameras, as Blender data.
+
+Each object carries its urban class in the ``hifi3d_class`` custom property and a material per
+class, so Render Views can render class maps and the fusion benchmark can score them.
+"""
+import bpy
+from bpy.props import EnumProperty, IntProperty
+
+from ..addon import convert
+from ..addon.jobs import JobOperator
+from ..core.errors import InputError
+from ..core.synth import city
+
+# Linear RGB base colours per class (viewport and render).
+CLASS_COLORS = {
+    "ground": (0.18, 0.20, 0.12),
+    "building": (0.62, 0.55, 0.45),
+    "roof": (0.45, 0.12, 0.08),
+    "vegetation": (0.05, 0.30, 0.06),
+}
+
+
+def class_material(class_name: str):
+    """The shared material of one class (reused when it already exists, so repeated cities share it)."""
+    name = f"HiFi3D {class_name}"
+    material = bpy.data.materials.get(name)
+    if material is not None:
+        return material
+    material = bpy.data.materials.new(name)
+    color = (*CLASS_COLORS[class_name], 1.0)
+    material.diffuse_color = color
+    bsdf = material.node_tree.nodes.get("Principled BSDF") if material.node_tree else None
+    if bsdf is not None:
+        bsdf.inputs["Base Color"].default_value = color
+        bsdf.inputs["Roughness"].default_value = 0.8
+    material["hifi3d_class"] = class_name
+    return material
+
+
+class HIFI3D_OT_add_procedural_city(JobOperator, bpy.types.Operator):
+    """Add a seeded procedural city block (ground, buildings, roofs, trees, with classes) and aerial cameras"""
+    bl_idname = "hifi3d.add_procedural_city"
+    bl_label = "Add Procedural City"
+    bl_options = {'REGISTER', 'UNDO'}
+    job_label = "Add Procedural City"
+
+    seed: IntProperty(name="Seed", default=0, min=0, description="Same seed, same city")
+    size: EnumProperty(name="Size", default='SMALL', items=(
+        ('SMALL', "Small", "2 x 2 lots: a smoke-test scene (4 views are enough)"),
+        ('MEDIUM', "Medium", "3 x 3 lots (about 20 views)"),
+        ('LARGE', "Large", "6 x 5 lots: a city block for about 60 views")))
+    n_views: IntProperty(name="Views", default=8, min=0, max=500,
+                         description="Aerial cameras to add (nadir and oblique); 0 adds none")
+    width: IntProperty(name="Width", default=320, min=16, max=8192, description="Image width of the cameras, pixels")
+    height: IntProperty(name="Height", default=240, min=16, max=8192, description="Image height of the cameras, pixels")
+
+    def gather(self, context):
+        if context.scene is None:
+            raise InputError("Add Procedural City needs a scene to add the city to")
+        return dict(seed=self.seed, size=self.size, n_views=self.n_views, width=self.width, height=self.height)
+
+    @staticmethod
+    def compute(inputs, progress):
+        progress(0.0, "generating the city")
+        block = city.generate_city(inputs["seed"], inputs["size"])
+        progress(0.7, "placing cameras")
+        cameras = (city.aerial_cameras(inputs["n_views"], inputs["width"], inputs["height"], block.bounds,
+                                       seed=inputs["seed"]) if inputs["n_views"] else [])
+        progress(1.0, "done")
+        return block, cameras
+
+    def apply(self, context, result):
+        block, cameras = result
+        scene = context.scene
+        name = f"HiFi3D City {self.size.title()} {self.seed}"
+        collection = bpy.data.collections.new(name)
+        collection["hifi3d_seed"] = self.seed
+        for obj_name, mesh, class_name in block.objects:
+            obj = convert.trimesh_to_object(obj_name, mesh, collection)
+            obj["hifi3d_class"] = class_name
+            obj.data.materials.append(class_material(class_name))
+        if cameras:
+            camera_collection = bpy.data.collections.new(f"{name} Cameras")
+            collection.children.link(camera_collection)
+            camera_objects = self._add_cameras(scene, cameras, camera_collection)
+        scene.collection.children.link(collection)
+        if cameras and scene.camera is None:
+            scene.camera = camera_objects[0]
+        return f"Added '{collection.name}': {len(block.objects)} objects, {len(cameras)} cameras"
+
+    def _add_cameras(self, scene, cameras, collection):
+        """Camera objects for ``cameras``; the scene renders at their size (restored if any fails)."""
+        render = scene.render
+        saved = (render.resolution_x, render.resolution_y, render.resolution_percentage,
+                 render.pixel_aspect_x, render.pixel_aspect_y)
+        convert.match_scene_to_camera(scene, cameras[0])
+        try:
+            return [convert.camera_from_core(cam, f"city_camera_{i:02d}", collection, scene)
+                    for i, cam in enumerate(cameras)]
+        except BaseException:
+            (render.resolution_x, render.resolution_y, render.resolution_percentage,
+             render.pixel_aspect_x, render.pixel_aspect_y) = saved
+            raise
+
+
+classes = (HIFI3D_OT_add_procedural_city,)

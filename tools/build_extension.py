@@ -25,13 +25,15 @@ BUNDLED = ("scipy", "xatlas", "pymeshlab")
 PYTHON_TAG = "311"
 # pip --platform needs exact wheel tags; these cover the tags the pinned releases publish.
 PIP_PLATFORM_TAGS = {
-    "linux-x64": ["manylinux_2_28_x86_64", "manylinux_2_27_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
+    "linux-x64": ["manylinux_2_35_x86_64", "manylinux_2_34_x86_64", "manylinux_2_31_x86_64", "manylinux_2_28_x86_64",
+                  "manylinux_2_27_x86_64", "manylinux_2_17_x86_64", "manylinux2014_x86_64"],
     "linux-arm64": ["manylinux_2_28_aarch64", "manylinux_2_17_aarch64", "manylinux2014_aarch64"],
     "windows-x64": ["win_amd64"],
     "windows-arm64": ["win_arm64"],
     "macos-x64": ["macosx_10_14_x86_64", "macosx_10_15_x86_64", "macosx_11_0_x86_64", "macosx_12_0_x86_64",
                   "macosx_13_0_x86_64", "macosx_14_0_x86_64"],
-    "macos-arm64": ["macosx_11_0_arm64", "macosx_12_0_arm64", "macosx_13_0_arm64", "macosx_14_0_arm64"],
+    "macos-arm64": ["macosx_11_0_arm64", "macosx_12_0_arm64", "macosx_13_0_arm64", "macosx_14_0_arm64",
+                    "macosx_15_0_arm64"],
 }
 _STAGE_IGNORED = (".git", ".venv", "__pycache__", ".pytest_cache", ".hypothesis", "build", "dist", "wheels", "out")
 

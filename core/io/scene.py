@@ -1,0 +1,22 @@
+"""Input scenes by layout: a views folder (``views.json``) or a COLMAP workspace."""
+from __future__ import annotations
+
+from pathlib import Path
+
+from ..errors import InputError
+from ..types import ViewSet
+from .colmap import find_colmap_workspace, read_colmap
+from .views_folder import VIEWS_JSON, read_views_folder
+
+
+def read_scene(path) -> ViewSet:
+    """Read ``path`` as a views folder if it holds ``views.json``, else as a COLMAP workspace."""
+    path = Path(path)
+    if not path.is_dir():
+        raise InputError(f"{path}: scene folder does not exist")
+    if (path / VIEWS_JSON).is_file():
+        return read_views_folder(path)
+    if find_colmap_workspace(path) is not None:
+        return read_colmap(path)
+    raise InputError(f"{path}: neither a views folder (no {VIEWS_JSON}) nor a COLMAP workspace (no sparse model "
+                     "with cameras and images files in sparse/, sparse/0, dense/sparse or dense/<n>/sparse)")

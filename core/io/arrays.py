@@ -5,18 +5,20 @@ or fail with raw ValueErrors; here every problem is an InputError naming the fil
 """
 from __future__ import annotations
 
+import math
 from pathlib import Path
 
 import numpy as np
 
 from ..errors import InputError
 from .atomic import atomic_write
+from .paths import is_file
 
 
 def read_npy_header(path, what: str):
     """(shape, dtype) of a ``.npy`` file, checking that the file holds exactly that much data."""
     path = Path(path)
-    if not path.is_file():
+    if not is_file(path):
         raise InputError(f"{path}: {what} file does not exist")
     try:
         with open(path, "rb") as f:
@@ -34,7 +36,7 @@ def read_npy_header(path, what: str):
         raise InputError(f"{path}: {what} is not a valid .npy file ({err})") from err
     if dtype.hasobject or dtype.fields is not None or dtype.subdtype is not None:
         raise InputError(f"{path}: {what} must hold plain numbers, got dtype {dtype}")
-    expected = int(np.prod(shape, dtype=np.float64)) * dtype.itemsize
+    expected = math.prod(shape) * dtype.itemsize
     actual = path.stat().st_size - data_offset
     if actual != expected:
         raise InputError(f"{path}: {what} is truncated or padded: header says shape {shape} {dtype} "

@@ -16,6 +16,7 @@ from ..errors import InputError
 from ..types import Camera, View, ViewSet
 from .colmap_depth import read_colmap_array, write_colmap_array
 from .colmap_model import ColmapCamera, ColmapImage, has_model, read_model, write_model
+from .paths import is_dir, is_file
 from .images import image_size, read_image, resize_image, write_texture_png
 from .views_folder import check_depth
 
@@ -33,8 +34,8 @@ def find_colmap_workspace(path) -> Optional[Tuple[Path, Path]]:
     path = Path(path)
     dense = path / "dense"
     roots = [path, dense]
-    if dense.is_dir():
-        roots += sorted((p for p in dense.iterdir() if p.is_dir() and p.name.isdigit()), key=lambda p: int(p.name))
+    if is_dir(dense):
+        roots += sorted((p for p in dense.iterdir() if is_dir(p) and p.name.isdigit()), key=lambda p: int(p.name))
     for root in roots:
         for model in (root / "sparse", root / "sparse" / "0"):
             if has_model(model):
@@ -80,7 +81,7 @@ def _rescaled(K: np.ndarray, width: int, height: int, new_width: int, new_height
 def _depth_file(root: Path, name: str) -> Optional[Path]:
     for kind in ("geometric", "photometric"):
         path = root / "stereo" / "depth_maps" / f"{name}.{kind}.bin"
-        if path.is_file():
+        if is_file(path):
             return path
     return None
 
@@ -114,7 +115,7 @@ def read_colmap(path) -> ViewSet:
         K, width, height = _intrinsics(cam, cam_file), cam.width, cam.height
         depth_path, photo_path = _depth_file(root, image.name), root / "images" / image.name
         depth = image_linear = None
-        if photo_path.is_file():
+        if is_file(photo_path):
             w, h = image_size(photo_path, "photo")
             if (w, h) != (width, height):
                 raise InputError(f"{photo_path}: photo is {w}x{h} but camera {cam.id} is {width}x{height}; "

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import InputError
 from .atomic import atomic_write
+from .paths import is_file
 
 # model id -> (name, number of parameters), as COLMAP numbers them.
 CAMERA_MODELS: Dict[int, Tuple[str, int]] = {
@@ -247,14 +248,14 @@ def _checked_image(path, image_id, qvec, tvec, camera_id, name, where="") -> Col
 
 def _model_file(model_dir: Path, stem: str) -> Path:
     for suffix in (".bin", ".txt"):
-        if (model_dir / f"{stem}{suffix}").is_file():
+        if is_file(model_dir / f"{stem}{suffix}"):
             return model_dir / f"{stem}{suffix}"
     raise InputError(f"{model_dir}: no {stem}.bin or {stem}.txt (a COLMAP sparse model)")
 
 
 def has_model(model_dir: Path) -> bool:
     """Whether ``model_dir`` holds cameras and images files (binary or text)."""
-    return all(any((model_dir / f"{s}{x}").is_file() for x in (".bin", ".txt")) for s in ("cameras", "images"))
+    return all(any(is_file(model_dir / f"{s}{x}") for x in (".bin", ".txt")) for s in ("cameras", "images"))
 
 
 def read_model(model_dir: Path):

@@ -13,6 +13,7 @@ from PIL import Image
 
 from ..errors import InputError
 from .atomic import atomic_write
+from .paths import is_file
 
 # Refuse images beyond this many pixels before decoding them (Pillow's own bomb guard, made an error).
 MAX_IMAGE_PIXELS = 1 << 28
@@ -35,7 +36,7 @@ def linear_to_srgb(linear) -> np.ndarray:
 def _open(path, what: str) -> Image.Image:
     """Open and fully decode an image file; any decoder failure becomes an InputError."""
     path = Path(path)
-    if not path.is_file():
+    if not is_file(path):
         raise InputError(f"{path}: {what} file does not exist")
     try:
         with warnings.catch_warnings():
@@ -55,11 +56,14 @@ def _open(path, what: str) -> Image.Image:
 def read_image(path, what: str = "image") -> np.ndarray:
     """Read a photo as linear float32 (H, W, 3); 8- and 16-bit, grey, palette and alpha files accepted."""
     img = _open(path, what)
-    if img.mode in ("I;16", "I;16L", "I;16B", "I"):
-        grey = np.asarray(img, np.float64) / 65535.0
-        srgb = np.repeat(np.clip(grey, 0.0, 1.0)[..., None], 3, axis=2)
-    else:
-        srgb = np.asarray(img.convert("RGB"), np.float64) / 255.0
+    try:
+        if img.mode.startswith("I"):
+            grey = np.asarray(img, np.float64) / 65535.0
+            srgb = np.repeat(np.clip(grey, 0.0, 1.0)[..., None], 3, axis=2)
+        else:
+            srgb = np.asarray(img.convert("RGB"), np.float64) / 255.0
+    except Exception as err:  # Pillow raises ValueError/OSError for modes it cannot convert
+        raise InputError(f"{path}: cannot convert the {what} (mode {img.mode}) to RGB ({err})") from err
     return srgb_to_linear(srgb)
 
 
@@ -74,7 +78,7 @@ def read_label_png(path, what: str = "class labels") -> np.ndarray:
 def image_size(path, what: str = "image"):
     """(width, height) of an image file, read from its header only."""
     path = Path(path)
-    if not path.is_file():
+    if not is_file(path):
         raise InputError(f"{path}: {what} file does not exist")
     try:
         with Image.open(path) as img:

@@ -14,6 +14,7 @@ import numpy as np
 from ..errors import InputError
 from ..types import TriMesh
 from .atomic import atomic_write
+from .paths import is_file
 
 
 def _numbers(path, no: int, tokens, least: int, most: int, what: str):
@@ -34,7 +35,7 @@ def _index(path, no: int, token: str, count: int, what: str) -> int:
         i = int(token)
     except ValueError as err:
         raise InputError(f"{path}: line {no}: face {what} index {token!r} is not an integer") from err
-    if i == 0 or -i > count:
+    if i == 0 or i > count or -i > count:
         raise InputError(f"{path}: line {no}: face {what} index {i} is out of range ({count} defined so far)")
     return i - 1 if i > 0 else count + i
 
@@ -43,7 +44,7 @@ def read_obj(path) -> TriMesh:
     """Read an OBJ: polygons fan-triangulated; ``uv`` per corner (F, 3, 2) from ``vt``, or None when
     the file has no texture coordinates. Normals, groups and materials are ignored."""
     path = Path(path)
-    if not path.is_file():
+    if not is_file(path):
         raise InputError(f"{path}: OBJ file does not exist")
     try:
         text = path.read_bytes().decode("utf-8", errors="replace")

@@ -16,6 +16,7 @@ from plyfile import PlyData, PlyElement
 from ..errors import InputError
 from ..types import PointCloud, SemanticMesh, TriMesh
 from .atomic import atomic_write
+from .paths import is_file
 from .palette import class_colors
 
 _MAX_HEADER = 1 << 20
@@ -27,7 +28,7 @@ _NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 
 def _check_header(path: Path) -> None:
     """The file exists, is a PLY with an ``end_header``, and its element counts fit its size."""
-    if not path.is_file():
+    if not is_file(path):
         raise InputError(f"{path}: PLY file does not exist")
     try:
         size = path.stat().st_size
@@ -187,6 +188,8 @@ def _read_ply_mesh(path):
     if face is None:
         raise InputError(f"{path}: PLY file has no 'face' element (a mesh is needed, not a point cloud)")
     faces, counts = _face_lists(face, path)
+    if len(faces) == 0:
+        raise InputError(f"{path}: PLY file has no faces")
     if faces.size and (faces.min() < 0 or faces.max() >= len(vertices)):
         raise InputError(f"{path}: face vertex indices must lie in 0..{len(vertices) - 1}")
     uv = _corner_uv(face, vertex_props, faces, counts, path)

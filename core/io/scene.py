@@ -5,6 +5,7 @@ from pathlib import Path
 
 from ..errors import InputError
 from ..types import ViewSet
+from .paths import is_dir, is_file
 from .colmap import find_colmap_workspace, read_colmap
 from .views_folder import VIEWS_JSON, read_views_folder
 
@@ -12,9 +13,9 @@ from .views_folder import VIEWS_JSON, read_views_folder
 def read_scene(path) -> ViewSet:
     """Read ``path`` as a views folder if it holds ``views.json``, else as a COLMAP workspace."""
     path = Path(path)
-    if not path.is_dir():
+    if not is_dir(path):
         raise InputError(f"{path}: scene folder does not exist")
-    if (path / VIEWS_JSON).is_file():
+    if is_file(path / VIEWS_JSON):
         return read_views_folder(path)
     if find_colmap_workspace(path) is not None:
         return read_colmap(path)

@@ -19,6 +19,7 @@ from ..errors import InputError
 from ..types import Camera, View, ViewSet
 from .arrays import read_npy, read_npy_header, write_npy
 from .atomic import write_json
+from .paths import is_dir, is_file
 from .images import read_image, read_label_png, write_label_png, write_texture_png
 
 VIEWS_JSON = "views.json"
@@ -94,7 +95,7 @@ def check_image(image: np.ndarray, height: int, width: int, where: str) -> np.nd
 
 
 def _read_json(path: Path):
-    if not path.is_file():
+    if not is_file(path):
         raise InputError(f"{path}: file does not exist (a views folder holds {VIEWS_JSON})")
     try:
         text = path.read_text(encoding="utf-8")
@@ -143,11 +144,7 @@ def _file(folder: Path, entry: dict, key: str, where: str, required: bool) -> Op
     if not isinstance(value, str) or not value.strip() or "\x00" in value:
         raise InputError(f"{where}.{key}: must be a path relative to the views folder, got {value!r}")
     path = folder / value
-    try:
-        exists = path.is_file()
-    except (OSError, ValueError):
-        exists = False
-    if not exists:
+    if not is_file(path):
         raise InputError(f"{where}.{key}: file {value!r} does not exist in {folder}")
     return path
 
@@ -209,7 +206,7 @@ def _read_view(folder: Path, jpath: Path, index: int, entry, class_names) -> Vie
 def read_views_folder(path) -> ViewSet:
     """Read and validate a views folder; raises InputError naming the file and field of any problem."""
     folder = Path(path)
-    if not folder.is_dir():
+    if not is_dir(folder):
         raise InputError(f"{folder}: views folder does not exist")
     jpath = folder / VIEWS_JSON
     doc = _read_json(jpath)

@@ -1,0 +1,195 @@
+"""The per-view image-formation operator ``y_i ≈ A_i t`` as a sparse matrix (spec §2).
+
+``A_i = D_q · W_i``: the view is rasterised on a virtual sensor ``q`` times finer than the camera
+(``K^(q)`` keeps the q×q samples symmetric inside each LR pixel), every sample reads the texture
+bilinearly at its perspective-correct UV (``W_i``), and each LR pixel averages its q² samples
+(``D_q``, pixel-area integration). Only LR pixels whose samples all hit the surface without a
+depth jump, away from silhouettes (eroded by one pixel) and not at grazing angles, get a row;
+their confidence ``c`` is ``|cos θ|^a``. The adjoint is the CSR transpose.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List, Optional
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.ndimage import binary_erosion
+
+from ..types import Camera, TriMesh
+from .raster import rasterize
+
+GRAZING_DEG = 80.0
+WEIGHT_EXPONENT = 1.0
+DEPTH_JUMP = 0.01
+
+
+def texel_coords(uv: np.ndarray, size: int):
+    """UV (…, 2) in [0, 1]² (v up) -> continuous texel coordinates (x, y); row 0 is v = 1."""
+    return uv[..., 0] * size - 0.5, (1.0 - uv[..., 1]) * size - 0.5
+
+
+def bilinear_taps(x: np.ndarray, y: np.ndarray, size: int):
+    """Four (texel index, weight) taps per sample, clamped at the texture border: (N, 4) each."""
+    xf, yf = np.floor(x), np.floor(y)
+    ax, ay = (x - xf).astype(np.float32), (y - yf).astype(np.float32)
+    xi, yi = xf.astype(np.int64), yf.astype(np.int64)
+    cols, weights = [], []
+    for dy, wy in ((0, 1 - ay), (1, ay)):
+        for dx, wx in ((0, 1 - ax), (1, ax)):
+            cx = np.clip(xi + dx, 0, size - 1)
+            cy = np.clip(yi + dy, 0, size - 1)
+            cols.append(cy * size + cx)
+            weights.append(wx * wy)
+    return np.stack(cols, 1), np.stack(weights, 1)
+
+
+def supersampled_camera(camera: Camera, q: int):
+    """K and size of the virtual sensor q times finer than ``camera`` (spec §2.1)."""
+    K = camera.K.copy()
+    K[0, 0] *= q
+    K[1, 1] *= q
+    K[0, 1] *= q
+    K[0, 2] = q * K[0, 2] + (q - 1) / 2
+    K[1, 2] = q * K[1, 2] + (q - 1) / 2
+    return K, camera.height * q, camera.width * q
+
+
+def _depth_jumps(depth: np.ndarray, q: int) -> np.ndarray:
+    """LR pixels containing a jump between neighbouring HR samples of > DEPTH_JUMP · z.
+
+    Tested between neighbouring samples (not over the whole pixel) so that a slanted plane seen
+    at low resolution is not mistaken for an occlusion edge.
+    """
+    jump = np.zeros(depth.shape, bool)
+    with np.errstate(invalid="ignore"):
+        dx = np.abs(np.diff(depth, axis=1)) > DEPTH_JUMP * np.minimum(depth[:, 1:], depth[:, :-1])
+        dy = np.abs(np.diff(depth, axis=0)) > DEPTH_JUMP * np.minimum(depth[1:], depth[:-1])
+    jump[:, 1:] |= dx
+    jump[:, :-1] |= dx
+    jump[1:] |= dy
+    jump[:-1] |= dy
+    H, W = depth.shape[0] // q, depth.shape[1] // q
+    return jump.reshape(H, q, W, q).any(axis=(1, 3))
+
+
+@dataclass
+class ViewOperator:
+    """Rows of ``A`` are the usable LR pixels of one view (``pixels`` = flat index y·W + x)."""
+
+    A: sp.csr_matrix          # (m, size²) float32
+    pixels: np.ndarray        # (m,) int64
+    weight: np.ndarray        # (m,) float32 confidence c
+    shape: tuple              # (H, W) of the view
+    y: Optional[np.ndarray] = None  # (m, 3) observed linear colour
+
+    @property
+    def n_texels(self) -> int:
+        return self.A.shape[1]
+
+
+def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
+                        image: Optional[np.ndarray] = None) -> ViewOperator:
+    """Sparse operator of one view for a ``size``² texture, sampled q×q per LR pixel."""
+    H, W = camera.height, camera.width
+    K, Hq, Wq = supersampled_camera(camera, q)
+    pc = camera.to_camera(mesh.vertices)
+    z = pc[:, 2]
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = (pc @ K.T)[:, :2] / z[:, None]
+    ras = rasterize(xy, z, mesh.faces, Hq, Wq)
+
+    all_hit = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
+    valid = binary_erosion(all_hit & ~_depth_jumps(ras.depth, q), iterations=1, border_value=0)
+
+    # Viewing angle per sample: camera-space face normal against the viewing ray.
+    nf = mesh.face_normals() @ camera.world_from_camera[:3, :3]
+    Y, X = np.mgrid[0:Hq, 0:Wq]
+    rays = np.stack([X, Y, np.ones_like(X)], -1).reshape(-1, 3) @ np.linalg.inv(K).T
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    face = ras.face.reshape(-1)
+    cos = np.zeros(Hq * Wq)
+    h = face >= 0
+    cos[h] = np.abs(np.einsum("ij,ij->i", nf[face[h]], rays[h]))
+    cos_lr = cos.reshape(H, q, W, q).mean(axis=(1, 3))
+    weight = np.where(cos_lr >= np.cos(np.radians(GRAZING_DEG)), cos_lr ** WEIGHT_EXPONENT, 0.0)
+    valid &= weight > 0
+
+    lr_index = np.full((H, W), -1, np.int64)
+    pixels = np.flatnonzero(valid)
+    lr_index.reshape(-1)[pixels] = np.arange(len(pixels))
+    sample_row = np.broadcast_to(lr_index[:, None, :, None], (H, q, W, q)).reshape(-1)
+    use = sample_row >= 0
+    f_use = face[use]
+    b = ras.bary.reshape(-1, 3)[use]
+    uv = np.einsum("ij,ijk->ik", b, mesh.uv[f_use])
+    x, yv = texel_coords(uv, size)
+    cols, wts = bilinear_taps(x, yv, size)
+    rows = np.repeat(sample_row[use], 4)
+    A = sp.csr_matrix((wts.reshape(-1) / (q * q), (rows, cols.reshape(-1))), shape=(len(pixels), size * size),
+                      dtype=np.float32)
+    A.sum_duplicates()
+    y = None if image is None else np.asarray(image, np.float32).reshape(-1, image.shape[-1])[pixels, :3]
+    return ViewOperator(A, pixels, weight.reshape(-1)[pixels].astype(np.float32), (H, W), y)
+
+
+def operator_nnz_estimate(cameras: List[Camera], q: int) -> int:
+    """Upper bound on the non-zeros of all views' operators (4 taps per sample)."""
+    return sum(4 * c.width * c.height * q * q for c in cameras)
+
+
+@dataclass
+class StackedOperator:
+    """All views' rows in one matrix (order-invariant sums over views become one product)."""
+
+    A: sp.csr_matrix
+    weight: np.ndarray
+    y: Optional[np.ndarray]
+    view: np.ndarray          # (m,) view index of each row
+
+    @staticmethod
+    def of(ops: List[ViewOperator]) -> "StackedOperator":
+        A = sp.vstack([o.A for o in ops], format="csr", dtype=np.float32)
+        w = np.concatenate([o.weight for o in ops])
+        y = None if any(o.y is None for o in ops) else np.concatenate([o.y for o in ops])
+        view = np.concatenate([np.full(o.A.shape[0], i) for i, o in enumerate(ops)])
+        return StackedOperator(A, w, y, view)
+
+    def coverage(self) -> np.ndarray:
+        """ω = Σ_i A_iᵀ c_i per texel."""
+        return np.asarray(self.A.T @ self.weight, np.float32)
+
+    def back_project(self, eps_rel: float = 1e-6) -> np.ndarray:
+        """Weighted back-projection t⁰ = Σ Aᵀ C y / ω (the blend), zero where unobserved."""
+        omega = self.coverage()
+        num = self.A.T @ (self.weight[:, None] * self.y)
+        eps = eps_rel * max(float(omega.max()), 1e-12)
+        return (num / (omega[:, None] + eps)).astype(np.float32)
+
+
+def best_footprint(ops: List[ViewOperator]) -> np.ndarray:
+    """f = max_i A_iᵀ 1: LR-pixel area per texel in the best view (1/s² at native scale s)."""
+    out = np.zeros(ops[0].n_texels, np.float32)
+    for o in ops:
+        np.maximum(out, np.asarray(o.A.T @ np.ones(o.A.shape[0], np.float32)), out=out)
+    return out
+
+
+def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int) -> np.ndarray:
+    """Our own renderer (Route A): area-sample a textured mesh q×q per pixel, black background."""
+    H, W = camera.height, camera.width
+    K, Hq, Wq = supersampled_camera(camera, q)
+    pc = camera.to_camera(mesh.vertices)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = (pc @ K.T)[:, :2] / pc[:, 2:3]
+    ras = rasterize(xy, pc[:, 2], mesh.faces, Hq, Wq)
+    face = ras.face.reshape(-1)
+    hit = face >= 0
+    uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3)[hit], mesh.uv[face[hit]])
+    size = texture.shape[0]
+    x, y = texel_coords(uv, size)
+    cols, wts = bilinear_taps(x, y, size)
+    flat = texture.reshape(-1, texture.shape[-1])
+    out = np.zeros((Hq * Wq, texture.shape[-1]), np.float32)
+    out[hit] = np.einsum("ij,ijk->ik", wts, flat[cols])
+    return out.reshape(H, q, W, q, -1).mean(axis=(1, 3))

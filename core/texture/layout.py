@@ -1,0 +1,134 @@
+"""Texture-space layout: charts, the in-chart mask, same-chart neighbours, padding, xatlas unwrap.
+
+Seams (spec §2.6): texels within ``GUTTER`` texels of a chart count as in-chart, because bilinear
+taps of border samples land there; regularisers only couple same-chart neighbours; the result
+is dilated outside the charts (push-pull) so bilinear/mip lookups across a seam never read
+background.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.ndimage import distance_transform_edt
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
+
+from ..errors import InputError
+from ..types import TriMesh
+from .formation import texel_coords
+from .raster import rasterize
+
+GUTTER = 2
+
+
+@dataclass
+class UVLayout:
+    """Per-texel chart id (-1 = background) of a ``size``² texture, gutter included."""
+
+    chart: np.ndarray      # (size, size) int64
+    inside: np.ndarray     # (size, size) bool: covered by a UV triangle (no gutter)
+
+    @property
+    def mask(self) -> np.ndarray:
+        return self.chart >= 0
+
+    def same_chart_right(self) -> np.ndarray:
+        """(size, size) bool: texel and its right neighbour belong to the same chart."""
+        c = self.chart
+        out = np.zeros(c.shape, bool)
+        out[:, :-1] = (c[:, :-1] == c[:, 1:]) & (c[:, :-1] >= 0)
+        return out
+
+    def same_chart_down(self) -> np.ndarray:
+        c = self.chart
+        out = np.zeros(c.shape, bool)
+        out[:-1] = (c[:-1] == c[1:]) & (c[:-1] >= 0)
+        return out
+
+
+def face_charts(mesh: TriMesh) -> np.ndarray:
+    """Chart id per face: faces are joined across an edge when both corners' UVs agree there."""
+    F = len(mesh.faces)
+    key_uv = np.round(mesh.uv.reshape(-1, 2) * 2 ** 20).astype(np.int64)
+    corners = np.concatenate([mesh.faces.reshape(-1, 1), key_uv], 1)      # (3F, 3): vertex, u, v
+    _, corner_id = np.unique(corners, axis=0, return_inverse=True)
+    corner_id = corner_id.reshape(F, 3)
+    a = corner_id[:, [0, 1, 2]].reshape(-1)
+    b = corner_id[:, [1, 2, 0]].reshape(-1)
+    edges = np.sort(np.stack([a, b], 1), axis=1)
+    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+    face_of = np.repeat(np.arange(F), 3)
+    # Faces sharing a UV edge (same corner ids at both ends) are in the same chart.
+    g = coo_matrix((np.ones(3 * F), (face_of, edge_id.reshape(-1))), shape=(F, edge_id.max() + 1)).tocsr()
+    _, labels = connected_components(g @ g.T, directed=False)
+    return labels
+
+
+def uv_layout(mesh: TriMesh, size: int) -> UVLayout:
+    """Rasterise the UV triangles (flat, affine) and grow every chart by the gutter width."""
+    if mesh.uv is None:
+        raise InputError("the mesh has no UV coordinates; unwrap it first")
+    charts = face_charts(mesh)
+    x, y = texel_coords(mesh.uv.reshape(-1, 2), size)
+    faces = np.arange(3 * len(mesh.faces)).reshape(-1, 3)
+    ras = rasterize(np.stack([x, y], 1), np.ones(len(x)), faces, size, size)
+    chart = np.where(ras.hit, charts[np.maximum(ras.face, 0)], -1)
+    # Thin triangles may cover no texel centre: mark the texels their corners fall in.
+    cx = np.clip(np.round(x).astype(np.int64), 0, size - 1)
+    cy = np.clip(np.round(y).astype(np.int64), 0, size - 1)
+    corner_chart = np.repeat(charts, 3)
+    empty = chart[cy, cx] < 0
+    chart[cy[empty], cx[empty]] = corner_chart[empty]
+    inside = chart >= 0
+    dist, (iy, ix) = distance_transform_edt(~inside, return_indices=True)
+    grown = np.where(dist <= GUTTER + 0.5, chart[iy, ix], -1)
+    return UVLayout(grown, inside)
+
+
+def push_pull(texture: np.ndarray, known: np.ndarray) -> np.ndarray:
+    """Fill unknown texels from the known ones by pull (averaging down) and push (upsampling).
+
+    Hand-written: a short image pyramid; scipy/skimage have no masked pyramid fill.
+    """
+    H, W, C = texture.shape
+    if known.all() or not known.any():
+        return texture.copy()
+    w = known.astype(np.float32)
+    levels = [(texture * w[..., None], w)]
+    while min(levels[-1][1].shape) > 1:
+        t, m = levels[-1]
+        h2, w2 = (t.shape[0] + 1) // 2, (t.shape[1] + 1) // 2
+        tp = np.zeros((2 * h2, 2 * w2, C), np.float32)
+        mp = np.zeros((2 * h2, 2 * w2), np.float32)
+        tp[:t.shape[0], :t.shape[1]] = t
+        mp[:m.shape[0], :m.shape[1]] = m
+        levels.append((tp.reshape(h2, 2, w2, 2, C).sum((1, 3)), mp.reshape(h2, 2, w2, 2).sum((1, 3))))
+    t, m = levels[-1]
+    filled = t / np.maximum(m, 1e-12)[..., None]
+    for t, m in reversed(levels[:-1]):
+        up = np.repeat(np.repeat(filled, 2, 0), 2, 1)[:t.shape[0], :t.shape[1]]
+        avg = t / np.maximum(m, 1e-12)[..., None]
+        filled = np.where((m > 0)[..., None], avg, up)
+    return np.where(known[..., None], texture, filled).astype(np.float32)
+
+
+def xatlas_unwrap(mesh: TriMesh, size: int, padding: int) -> TriMesh:
+    """A copy of ``mesh`` with per-corner UVs from xatlas, packed into a square ``size``² atlas."""
+    import xatlas
+
+    atlas = xatlas.Atlas()
+    atlas.add_mesh(mesh.vertices, mesh.faces.astype(np.uint32))
+    pack = xatlas.PackOptions()
+    pack.padding = int(padding)
+    pack.resolution = int(size)
+    pack.bilinear = True
+    atlas.generate(pack_options=pack)
+    _vmap, indices, uvs = atlas.get_mesh(0)
+    if len(indices) != len(mesh.faces):
+        raise InputError(f"xatlas returned {len(indices)} faces for {len(mesh.faces)}; the mesh may have "
+                         "degenerate faces: remove zero-area faces first")
+    # xatlas normalises each axis by the atlas extent; put the atlas into the square texture.
+    scale = np.array([atlas.width / size, atlas.height / size], np.float32)
+    uv = uvs[indices.astype(np.int64)] * scale
+    return TriMesh(mesh.vertices, mesh.faces, uv, dict(mesh.vertex_attributes), dict(mesh.face_attributes))

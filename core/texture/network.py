@@ -1,0 +1,196 @@
+"""Learned multi-view texture SR: single-image prior (SIP-S) + unrolled multi-view aggregation.
+
+Spec §4 (Richard et al. 3DV 2019, design filled in by us): the SIP branch super-resolves the LR
+blend (bicubic + a learned residual); the MVA block then runs K preconditioned gradient steps on
+the multi-view data term through the *given* image-formation operator plus a small learned
+correction. Every view enters only through sums (``Aᵀ C (A t − y)`` and ``Aᵀ c``), so the network
+accepts any number of views in any order; with ω = 0 a texel keeps the prior's value.
+"""
+from __future__ import annotations
+
+import warnings
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def srgb_encode(x: torch.Tensor) -> torch.Tensor:
+    x = x.clamp(0.0, 1.0)
+    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * (x.clamp_min(0.0031308) ** (1 / 2.4)) - 0.055)
+
+
+def srgb_decode(x: torch.Tensor) -> torch.Tensor:
+    return torch.where(x <= 0.04045, x / 12.92, ((x.clamp_min(0.04045) + 0.055) / 1.055) ** 2.4)
+
+
+class ResBlock(nn.Module):
+    def __init__(self, ch: int, scale: float = 0.1):
+        super().__init__()
+        self.c1 = nn.Conv2d(ch, ch, 3, padding=1)
+        self.c2 = nn.Conv2d(ch, ch, 3, padding=1)
+        self.scale = scale
+
+    def forward(self, x):
+        return x + self.scale * self.c2(F.relu(self.c1(x)))
+
+
+class SIP(nn.Module):
+    """SIP-S: 3-level encoder-decoder on the LR texture (sRGB domain), pixel-shuffle head.
+
+    Input (B, 4, h, w): LR colour + chart mask, h and w multiples of 4. Output (B, 3, s·h, s·w)
+    in linear colour: bicubic upsampling plus a learned residual.
+    """
+
+    def __init__(self, scale: int, widths=(32, 48, 64)):
+        super().__init__()
+        w0, w1, w2 = widths
+        self.scale = scale
+        self.head = nn.Conv2d(4, w0, 3, padding=1)
+        self.enc0 = nn.Sequential(ResBlock(w0), ResBlock(w0))
+        self.down1 = nn.Conv2d(w0, w1, 3, stride=2, padding=1)
+        self.enc1 = nn.Sequential(ResBlock(w1), ResBlock(w1))
+        self.down2 = nn.Conv2d(w1, w2, 3, stride=2, padding=1)
+        self.enc2 = nn.Sequential(ResBlock(w2), ResBlock(w2))
+        self.up2 = nn.Conv2d(w2, w1, 3, padding=1)
+        self.up1 = nn.Conv2d(w1, w0, 3, padding=1)
+        self.tail = nn.Conv2d(w0, 3 * scale * scale, 3, padding=1)
+
+    def forward(self, t_lr: torch.Tensor, mask_lr: torch.Tensor) -> torch.Tensor:
+        x = srgb_encode(t_lr)
+        f0 = self.enc0(self.head(torch.cat([x, mask_lr], 1)))
+        f1 = self.enc1(self.down1(f0))
+        f2 = self.enc2(self.down2(f1))
+        u1 = f1 + self.up2(F.interpolate(f2, size=f1.shape[-2:], mode="bilinear", align_corners=False))
+        u0 = f0 + self.up1(F.interpolate(F.relu(u1), size=f0.shape[-2:], mode="bilinear", align_corners=False))
+        residual = F.pixel_shuffle(self.tail(F.relu(u0)), self.scale)
+        base = F.interpolate(x, scale_factor=self.scale, mode="bicubic", align_corners=False)
+        return srgb_decode((base + residual).clamp(0.0, 1.0))
+
+
+class Correction(nn.Module):
+    """h_φ: a learned proximal step from [sRGB t_k, ĝ_k, mask, log coverage]; last layer zero-init."""
+
+    def __init__(self, ch: int = 16):
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(8, ch, 3, padding=1), nn.ReLU(),
+                                 nn.Conv2d(ch, ch, 3, padding=1), nn.ReLU(),
+                                 nn.Conv2d(ch, 3, 3, padding=1))
+        nn.init.zeros_(self.net[-1].weight)
+        nn.init.zeros_(self.net[-1].bias)
+
+    def forward(self, x):
+        return self.net(x)
+
+
+class SparseViews:
+    """The stacked operator of a set of views as torch CSR tensors (A and Aᵀ), weights c, data y.
+
+    ``t`` is a texture batch (B, 3, R, R); the operator acts on its row-major texel vector
+    (B·R·R, 3), so a batch of scenes is a block-diagonal operator.
+    """
+
+    def __init__(self, A, weight, y, shape, device="cpu"):
+        self.shape = shape  # (B, R, R)
+        self.A = _to_torch_csr(A, device)
+        self.At = _to_torch_csr(A.T.tocsr(), device)
+        self.c = torch.as_tensor(weight, device=device).unsqueeze(1)
+        self.y = torch.as_tensor(y, device=device)
+        self.omega = self._image(self.At @ self.c)  # (B, 1, R, R)
+
+    def _image(self, v):
+        B, R, _ = self.shape
+        return v.reshape(B, R, R, -1).permute(0, 3, 1, 2)
+
+    def data_grad(self, t: torch.Tensor) -> torch.Tensor:
+        """g = Σ_i A_iᵀ C_i (A_i t − y_i), same layout as ``t``."""
+        flat = t.permute(0, 2, 3, 1).reshape(-1, 3)
+        residual = self.c * (_SparseMatmul.apply(flat, self.A, self.At) - self.y)
+        return self._image(_SparseMatmul.apply(residual, self.At, self.A))
+
+
+class _SparseMatmul(torch.autograd.Function):
+    """``M @ x`` whose backward uses the precomputed transpose (torch would transpose per call)."""
+
+    @staticmethod
+    def forward(ctx, x, M, Mt):
+        ctx.Mt = Mt
+        return M @ x
+
+    @staticmethod
+    def backward(ctx, grad):
+        return ctx.Mt @ grad, None, None
+
+
+def _to_torch_csr(M, device):
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        return torch.sparse_csr_tensor(torch.as_tensor(M.indptr, dtype=torch.int64),
+                                       torch.as_tensor(M.indices, dtype=torch.int64),
+                                       torch.as_tensor(M.data, dtype=torch.float32), size=M.shape,
+                                       check_invariants=False).to(device)
+
+
+class MVSR(nn.Module):
+    """SIP + K unrolled steps: a learned correction ``z = t + h_φ([t, ĝ, aux])`` followed by a
+    data-consistency step ``t = argmin ½‖C^½(A t − y)‖² + ½ μ_k ‖t − z‖²`` (a few warm-started
+    Jacobi-preconditioned CG iterations, parameter-free physics).
+
+    PROPOSAL, changed from the spec's single gradient step per stage: one preconditioned
+    Landweber step per stage reached only ~40 % of the multi-view gain of 200 steps on our
+    validation patches, a CG solve per stage reaches it with K = 4 (MoDL-style unrolling).
+    """
+
+    def __init__(self, scale: int, steps: int = 4, cg_iterations: int = 6):
+        super().__init__()
+        self.scale = scale
+        self.steps = steps
+        self.cg_iterations = cg_iterations
+        self.sip = SIP(scale)
+        self.correction = Correction()
+        # μ_k in units of one frontal view's coverage (ω ≈ N / s² per texel).
+        self.mu = nn.Parameter(torch.full((steps,), float(np.log(np.expm1(0.1)))))
+
+    def refine(self, t_sip: torch.Tensor, views: SparseViews, mask: torch.Tensor, correct=None):
+        """The MVA block; ``correct`` replaces ``self.correction`` (tiled inference)."""
+        correct = correct or self.correction
+        unit = 1.0 / self.scale ** 2
+        omega = views.omega
+        aux = torch.cat([mask, torch.log1p(omega / unit)], 1)
+        rhs_data = -views.data_grad(torch.zeros_like(t_sip))      # Σ Aᵀ C y
+        t = t_sip
+        for k in range(self.steps):
+            g = (views.data_grad(t)) / (omega + 0.1 * unit)
+            z = t + correct(torch.cat([srgb_encode(t), g, aux], 1))
+            mu = F.softplus(self.mu[k]) * unit
+            t = conjugate_gradient(lambda v: views.data_grad(v) + rhs_data + mu * v, rhs_data + mu * z, z,
+                                   1.0 / (omega + mu), self.cg_iterations) * mask
+        return t
+
+    def forward(self, t_lr, mask_lr, mask, views: SparseViews):
+        t_sip = self.sip(t_lr, mask_lr) * mask
+        return self.refine(t_sip, views, mask), t_sip
+
+
+def conjugate_gradient(H, b, x, m_inv, iterations: int):
+    """Preconditioned CG on H x = b, one independent system per batch item (sums over C, H, W)."""
+    dims = tuple(range(1, b.dim()))
+    r = b - H(x)
+    z = m_inv * r
+    p = z
+    rz = (r * z).sum(dims, keepdim=True)
+    for _ in range(iterations):
+        Hp = H(p)
+        alpha = rz / (p * Hp).sum(dims, keepdim=True).clamp_min(1e-20)
+        x = x + alpha * p
+        r = r - alpha * Hp
+        z = m_inv * r
+        rz_new = (r * z).sum(dims, keepdim=True)
+        p = z + rz_new / rz.clamp_min(1e-20) * p
+        rz = rz_new
+    return x
+
+
+def n_parameters(model: nn.Module) -> int:
+    return sum(p.numel() for p in model.parameters())

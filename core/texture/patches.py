@@ -1,0 +1,92 @@
+"""Route A training scenes: a procedural texture on a generated relief patch, seen by N LR views.
+
+Views are rendered by our own area-sampling renderer (fast, exact; an "inverse crime", which the
+Blender-rendered validation in bench/texture.py checks against). Each scene holds, per view, the
+HR operator (texture size P, q = s) and the LR operator (texture P/s, q = 2) with their data, so
+a training step can pick any view subset.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import List
+
+import numpy as np
+
+from ..synth.textures import linear_to_srgb, procedural_texture, srgb_to_linear
+from ..types import Camera, TriMesh
+from .formation import ViewOperator, build_view_operator, render_view
+
+
+def relief_patch(rng, grid: int = 17, amplitude: float = 0.0) -> TriMesh:
+    """The unit square z = h(x, y) (smooth random bumps), UVs = (x, y) + 0.5, v up."""
+    g = np.linspace(-0.5, 0.5, grid)
+    X, Y = np.meshgrid(g, g)
+    Z = np.zeros_like(X)
+    for _ in range(3):
+        c = rng.uniform(-0.5, 0.5, 2)
+        r = rng.uniform(0.1, 0.4)
+        Z += rng.uniform(-1, 1) * np.exp(-((X - c[0]) ** 2 + (Y - c[1]) ** 2) / (2 * r * r))
+    V = np.stack([X, Y, amplitude * Z], -1).reshape(-1, 3)
+    i = np.arange(grid * grid).reshape(grid, grid)
+    a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
+    faces = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+    uv = (V[:, :2] + 0.5)[faces]
+    return TriMesh(V, faces, uv)
+
+
+def look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
+    """OpenCV world_from_camera looking from ``centre`` at ``target`` (z forward, y down)."""
+    z = target - centre
+    z /= np.linalg.norm(z)
+    up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll), np.sin(roll)
+    x, y = c * x + s * y, -s * x + c * y
+    T = np.eye(4)
+    T[:3, :3] = np.stack([x, y, z], 1)
+    T[:3, 3] = centre
+    return T
+
+
+def patch_cameras(rng, n: int, texels: int, scale: int, max_tilt_deg: float = 55.0) -> List[Camera]:
+    """Views of the unit patch whose LR pixel covers ≈ ``scale`` texels (±20 %), sub-pixel jitter."""
+    cams = []
+    for _ in range(n):
+        tilt = np.radians(rng.uniform(0, max_tilt_deg))
+        phi = rng.uniform(0, 2 * np.pi)
+        d = rng.uniform(1.8, 2.6)
+        centre = d * np.array([np.sin(tilt) * np.cos(phi), np.sin(tilt) * np.sin(phi), np.cos(tilt)])
+        target = np.append(rng.uniform(-0.08, 0.08, 2), 0.0)
+        f = d * texels / scale * rng.uniform(0.8, 1.2)
+        size = int(np.ceil(texels / scale * rng.uniform(0.85, 1.25))) + 4
+        cx, cy = (size - 1) / 2 + rng.uniform(-0.5, 0.5, 2)
+        K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
+        cams.append(Camera(K, look_at(centre, target, rng.uniform(-np.pi, np.pi)), size, size))
+    return cams
+
+
+def add_noise(image: np.ndarray, rng, sigma_srgb: float = 1.0 / 255) -> np.ndarray:
+    """Gaussian noise of ``sigma_srgb`` in display space, as in 8-bit photos."""
+    noisy = linear_to_srgb(image) + rng.normal(0, sigma_srgb, image.shape).astype(np.float32)
+    return srgb_to_linear(noisy)
+
+
+@dataclass
+class PatchScene:
+    texture: np.ndarray                 # (P, P, 3) linear HR ground truth
+    hr: List[ViewOperator]              # texture size P, q = scale
+    lr: List[ViewOperator]              # texture size P / scale, q = 2
+
+
+def make_patch_scene(seed: int, texels: int, scale: int, n_views: int) -> PatchScene:
+    rng = np.random.default_rng(seed)
+    texture = procedural_texture(texels, seed)
+    mesh = relief_patch(rng, amplitude=rng.uniform(0.0, 0.15) if rng.random() < 0.5 else 0.0)
+    hr, lr = [], []
+    for cam in patch_cameras(rng, n_views, texels, scale):
+        image = add_noise(render_view(mesh, cam, texture, q=scale + 2), rng)
+        hr.append(build_view_operator(mesh, cam, texels, scale, image))
+        lr.append(build_view_operator(mesh, cam, texels // scale, 2, image))
+    return PatchScene(texture, hr, lr)

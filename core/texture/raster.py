@@ -1,0 +1,98 @@
+"""Triangle rasteriser: per-pixel triangle id, perspective-correct barycentrics and depth.
+
+Hand-written in vectorised numpy because none of the project's dependencies rasterises offline
+(pyrender / nvdiffrast / moderngl need an OpenGL context or CUDA, Blender's EEVEE lives in
+``addon`` and cannot be used from ``core``). Pixel centres are at integer coordinates (OpenCV);
+a pixel is covered when its centre lies inside the triangle (closed edges; on shared edges the
+depth test picks one of the two triangles).
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+# Candidate (pixel, triangle) pairs processed per chunk: bounds the temporary memory (~60 B each).
+_CHUNK = 2_000_000
+
+
+@dataclass
+class Raster:
+    """Rasterisation of a mesh into an (H, W) grid; ``face`` is -1 where nothing was hit."""
+
+    face: np.ndarray   # (H, W) int64
+    bary: np.ndarray   # (H, W, 3) float32, perspective-correct, sums to 1 on hit pixels
+    depth: np.ndarray  # (H, W) float32, +inf where nothing was hit
+
+    @property
+    def hit(self) -> np.ndarray:
+        return self.face >= 0
+
+
+def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, width: int,
+              progress=None) -> Raster:
+    """Rasterise triangles given per-vertex pixel coordinates ``xy`` (V, 2) and depth ``z`` (V,).
+
+    Faces with a vertex at z <= 0 are skipped (the camera is outside the object in our use).
+    For a flat 2D rasterisation (UV space) pass ``z = 1``: barycentrics are then affine.
+    """
+    xy = np.asarray(xy, np.float64)
+    z = np.asarray(z, np.float64)
+    faces = np.asarray(faces, np.int64)
+    n_pix = height * width
+    best_depth = np.full(n_pix, np.inf)
+    best_face = np.full(n_pix, -1, np.int64)
+    best_l = np.zeros((n_pix, 3), np.float32)
+
+    tri = xy[faces]                                    # (F, 3, 2)
+    tz = z[faces]                                      # (F, 3)
+    x0 = np.maximum(np.ceil(tri[..., 0].min(1)), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(tri[..., 0].max(1)), width - 1).astype(np.int64)
+    y0 = np.maximum(np.ceil(tri[..., 1].min(1)), 0).astype(np.int64)
+    y1 = np.minimum(np.floor(tri[..., 1].max(1)), height - 1).astype(np.int64)
+    nx, ny = x1 - x0 + 1, y1 - y0 + 1
+    e1 = tri[:, 1] - tri[:, 0]
+    e2 = tri[:, 2] - tri[:, 0]
+    area2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
+    keep = (nx > 0) & (ny > 0) & (np.abs(area2) > 1e-12) & np.all(tz > 0, 1) & np.all(np.isfinite(tri), (1, 2))
+    ids = np.nonzero(keep)[0]
+    counts = (nx * ny)[ids]
+    cum = np.cumsum(counts)
+    start = 0
+    while start < len(ids):
+        stop = max(int(np.searchsorted(cum, cum[start] - counts[start] + _CHUNK, side="right")), start + 1)
+        chunk, c = ids[start:stop], counts[start:stop]
+        start = stop
+        f = np.repeat(chunk, c)
+        local = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
+        px = x0[f] + local % nx[f]
+        py = y0[f] + local // nx[f]
+        dx = px - tri[f, 0, 0]
+        dy = py - tri[f, 0, 1]
+        inv = 1.0 / area2[f]
+        l1 = (dx * e2[f, 1] - dy * e2[f, 0]) * inv
+        l2 = (e1[f, 0] * dy - e1[f, 1] * dx) * inv
+        l0 = 1.0 - l1 - l2
+        tol = -1e-9
+        inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
+        f, px, py, l0, l1, l2 = f[inside], px[inside], py[inside], l0[inside], l1[inside], l2[inside]
+        # Perspective correction: screen-space weights divided by depth, renormalised.
+        w = np.stack([l0 / tz[f, 0], l1 / tz[f, 1], l2 / tz[f, 2]], 1)
+        wsum = w.sum(1)
+        depth = 1.0 / wsum
+        pix = py * width + px
+        order = np.lexsort((depth, pix))
+        pix_o = pix[order]
+        first = np.ones(len(order), bool)
+        first[1:] = pix_o[1:] != pix_o[:-1]
+        win = order[first]
+        pw = pix[win]
+        better = depth[win] < best_depth[pw]
+        win, pw = win[better], pw[better]
+        best_depth[pw] = depth[win]
+        best_face[pw] = f[win]
+        best_l[pw] = (w[win] / wsum[win, None]).astype(np.float32)
+        if progress is not None:
+            progress(start / max(len(ids), 1), "rasterising")
+    return Raster(best_face.reshape(height, width), best_l.reshape(height, width, 3),
+                  best_depth.reshape(height, width).astype(np.float32))

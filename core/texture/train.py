@@ -1,0 +1,214 @@
+"""Train the MVSR network on Route A patch scenes and write ``weights/mvsr_x{s}.pt`` + its card.
+
+    python -m hifi3d.core.texture.train --scale 4 --sip-steps 1500 --joint-steps 1500
+
+Stage A trains the single-image prior alone on LR blends (cheap); stage B trains SIP + MVA
+jointly with random view subsets N ∈ {1, 2, 4, 8}. Validation (masked sRGB PSNR on held-out
+seeds ≥ 10000) picks the best checkpoint. Data: procedural textures only (core.synth.textures).
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import scipy.sparse as sp
+import torch
+
+from .layout import push_pull
+from .network import MVSR, SparseViews, n_parameters, srgb_encode
+from .patches import PatchScene, make_patch_scene
+
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+VIEW_COUNTS = (1, 2, 4, 8)
+VAL_SEED = 10000
+
+
+def lr_blend(scene: PatchScene, subset) -> tuple:
+    """Weighted average of the subset's photos at LR texture size, holes push-pull filled."""
+    r = int(round(math.sqrt(scene.lr[0].n_texels)))
+    num = np.zeros((r * r, 3), np.float32)
+    den = np.zeros(r * r, np.float32)
+    for i in subset:
+        o = scene.lr[i]
+        num += o.A.T @ (o.weight[:, None] * o.y)
+        den += o.A.T @ o.weight
+    observed = den > 1e-3 * max(float(np.median(den[den > 0])) if (den > 0).any() else 1.0, 1e-12)
+    t = np.where(observed[:, None], num / np.maximum(den, 1e-12)[:, None], 0).reshape(r, r, 3)
+    return push_pull(t.astype(np.float32), observed.reshape(r, r))
+
+
+def batch_views(scenes, subsets, device="cpu") -> SparseViews:
+    """Block-diagonal operator over a batch of scenes, each restricted to its view subset."""
+    A = sp.block_diag([sp.vstack([s.hr[i].A for i in sub]) for s, sub in zip(scenes, subsets)], format="csr",
+                      dtype=np.float32)
+    w = np.concatenate([s.hr[i].weight for s, sub in zip(scenes, subsets) for i in sub])
+    y = np.concatenate([s.hr[i].y for s, sub in zip(scenes, subsets) for i in sub])
+    P = scenes[0].texture.shape[0]
+    return SparseViews(A, w, y, (len(scenes), P, P), device)
+
+
+def make_batch(scenes, subsets, scale):
+    t_lr = torch.from_numpy(np.stack([lr_blend(s, sub) for s, sub in zip(scenes, subsets)])).permute(0, 3, 1, 2)
+    gt = torch.from_numpy(np.stack([s.texture for s in scenes])).permute(0, 3, 1, 2)
+    views = batch_views(scenes, subsets)
+    B, _, P, _ = gt.shape
+    mask = torch.ones(B, 1, P, P)
+    mask_lr = torch.ones(B, 1, P // scale, P // scale)
+    observed = (views.omega > 1e-3 * views.omega[views.omega > 0].median()).float()
+    loss_mask = observed.clone()
+    m = 2 * scale
+    loss_mask[..., :m, :] = 0
+    loss_mask[..., -m:, :] = 0
+    loss_mask[..., :, :m] = 0
+    loss_mask[..., :, -m:] = 0
+    return t_lr, mask_lr, mask, views, gt, loss_mask
+
+
+def masked_l1(a, b, m):
+    return ((srgb_encode(a) - srgb_encode(b)).abs() * m).sum() / (3 * m.sum().clamp_min(1))
+
+
+def masked_psnr(a, b, m) -> float:
+    err = ((torch.round(srgb_encode(a) * 255) - torch.round(srgb_encode(b) * 255)) ** 2 * m).sum()
+    mse = err / (3 * m.sum().clamp_min(1))
+    return float(10 * torch.log10(255.0 ** 2 / mse.clamp_min(1e-10)))
+
+
+def random_subsets(rng, n, n_views):
+    return [list(rng.permutation(n_views)[:int(rng.choice(VIEW_COUNTS))]) for _ in range(n)]
+
+
+def validate(model, val_scenes, scale, rng_seed=0):
+    """Mean masked PSNR (sRGB) of the full model and of SIP alone over fixed val subsets."""
+    rng = np.random.default_rng(rng_seed)
+    full, sip = [], []
+    with torch.no_grad():
+        for s in val_scenes:
+            for n in (1, 8):
+                sub = [list(rng.permutation(len(s.hr))[:n])]
+                t_lr, mask_lr, mask, views, gt, lm = make_batch([s], sub, scale)
+                out, t_sip = model(t_lr, mask_lr, mask, views)
+                full.append((n, masked_psnr(out, gt, lm)))
+                sip.append((n, masked_psnr(t_sip, gt, lm)))
+    res = {}
+    for name, vals in (("mvsr", full), ("sip", sip)):
+        for n in (1, 8):
+            res[f"{name}_psnr_{n}view"] = float(np.mean([v for k, v in vals if k == n]))
+    return res
+
+
+def cosine_lr(base, step, total, floor=1e-6):
+    return floor + 0.5 * (base - floor) * (1 + math.cos(math.pi * min(step / max(total, 1), 1.0)))
+
+
+def train(args) -> dict:
+    torch.manual_seed(args.seed)
+    torch.set_num_threads(args.threads)
+    rng = np.random.default_rng(args.seed)
+    P = args.texels
+    t0 = time.time()
+    scenes = [make_patch_scene(args.seed * 100000 + i, P, args.scale, 8) for i in range(args.scenes)]
+    val = [make_patch_scene(VAL_SEED + i, P, args.scale, 8) for i in range(args.val_scenes)]
+    print(f"data: {len(scenes)} train / {len(val)} val scenes in {time.time() - t0:.0f} s", flush=True)
+
+    model = MVSR(args.scale)
+    log = []
+    best = (-1.0, None, None)
+    stopped = {}
+
+    def run_stage(name, steps, params, lr, joint):
+        nonlocal best
+        opt = torch.optim.Adam(params, lr=lr)
+        for step in range(steps):
+            if time.time() - t0 > args.max_minutes * 60:
+                print(f"time limit reached in stage {name} at step {step}", flush=True)
+                stopped[name] = step
+                break
+            for g in opt.param_groups:
+                g["lr"] = cosine_lr(g["initial_lr"] if "initial_lr" in g else lr, step, steps)
+            idx = rng.integers(len(scenes), size=args.batch)
+            batch = [scenes[i] for i in idx]
+            t_lr, mask_lr, mask, views, gt, lm = make_batch(batch, random_subsets(rng, args.batch, 8), args.scale)
+            if joint:
+                out, t_sip = model(t_lr, mask_lr, mask, views)
+                loss = masked_l1(out, gt, lm) + 0.2 * masked_l1(t_sip, gt, lm)
+            else:
+                loss = masked_l1(model.sip(t_lr, mask_lr), gt, lm)
+            opt.zero_grad()
+            loss.backward()
+            opt.step()
+            if (step + 1) % args.val_every == 0 or step + 1 == steps or time.time() - t0 > args.max_minutes * 60:
+                metrics = validate(model, val, args.scale)
+                entry = {"stage": name, "step": step + 1, "loss": float(loss), "seconds": time.time() - t0, **metrics}
+                log.append(entry)
+                print(json.dumps(entry), flush=True)
+                score = metrics["mvsr_psnr_8view"] + metrics["mvsr_psnr_1view"]
+                if joint and score > best[0]:
+                    best = (score, {k: v.clone() for k, v in model.state_dict().items()}, entry)
+
+    run_stage("sip", args.sip_steps, model.sip.parameters(), args.lr, joint=False)
+    sip_params = list(model.sip.parameters())
+    other = [p for n, p in model.named_parameters() if not n.startswith("sip.")]
+    params = [{"params": other, "lr": args.lr, "initial_lr": args.lr},
+              {"params": sip_params, "lr": args.lr * 0.1, "initial_lr": args.lr * 0.1}]
+    run_stage("joint", args.joint_steps, params, args.lr, joint=True)
+    model.load_state_dict(best[1])
+    seconds = time.time() - t0
+
+    WEIGHTS_DIR.mkdir(exist_ok=True)
+    name = f"mvsr_x{args.scale}"
+    torch.save({"scale": args.scale, "steps": model.steps, "state_dict": model.state_dict()},
+               WEIGHTS_DIR / f"{name}.pt")
+    card = {
+        "model": f"MVSR (SIP-S + {model.steps}-step MVA), x{args.scale}",
+        "parameters": n_parameters(model),
+        "data": (f"Route A: {args.scenes} training scenes (seeds {args.seed * 100000}..), procedural textures "
+                 f"{P}x{P} (core.synth.textures, all families) on relief patches, 8 views each rendered by our "
+                 f"area-sampling renderer (q={args.scale + 2}) + sRGB noise 1/255; validation: {args.val_scenes} "
+                 f"scenes, seeds {VAL_SEED}.. (held-out seeds)"),
+        "seed": args.seed,
+        "steps": {"sip": stopped.get("sip", args.sip_steps), "joint": stopped.get("joint", args.joint_steps),
+                  "batch": args.batch, "planned": {"sip": args.sip_steps, "joint": args.joint_steps},
+                  "time_limit_minutes": args.max_minutes},
+        "best_checkpoint": best[2],
+        "training_seconds": round(seconds, 1),
+        "device": f"cpu ({platform.processor() or platform.machine()}), torch {torch.__version__}, "
+                  f"{args.threads} thread(s), shared 2-core machine",
+        "validation_route_a": log[-1] if log else None,
+        "validation_log": log,
+        "command": "python -m hifi3d.core.texture.train " + " ".join(sys.argv[1:]),
+    }
+    card_path = WEIGHTS_DIR / f"{name}.json"
+    if card_path.exists():  # keep the Blender-rendered validation written by bench/texture.py
+        old = json.loads(card_path.read_text())
+        if "validation_blender" in old:
+            card["validation_blender"] = old["validation_blender"]
+    card_path.write_text(json.dumps(card, indent=2))
+    return card
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--scale", type=int, choices=(2, 4), default=4)
+    p.add_argument("--texels", type=int, default=128, help="HR patch size P (LR patch P/scale)")
+    p.add_argument("--scenes", type=int, default=240)
+    p.add_argument("--val-scenes", type=int, default=12)
+    p.add_argument("--sip-steps", type=int, default=1500)
+    p.add_argument("--joint-steps", type=int, default=1500)
+    p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--lr", type=float, default=5e-4)
+    p.add_argument("--val-every", type=int, default=250)
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--max-minutes", type=float, default=40.0, help="wall-time cap; the best checkpoint so far is kept")
+    train(p.parse_args(argv))
+
+
+if __name__ == "__main__":
+    main()

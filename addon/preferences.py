@@ -46,15 +46,15 @@ _torch_status: dict = {}
 def refresh_torch_status() -> None:
     """Look torch up again (after an install or a sys.path change); cheap: no import of torch."""
     importlib.invalidate_caches()
-    found = importlib.util.find_spec("torch") is not None
+    spec = importlib.util.find_spec("torch")
     version = None
-    if found:
-        try:
-            version = importlib.metadata.version("torch")
-        except importlib.metadata.PackageNotFoundError:
-            version = "unknown version"
+    if spec is not None:
+        # The version of the torch that `import torch` picks, not of another one further down sys.path.
+        folder = os.path.dirname(next(iter(spec.submodule_search_locations or [spec.origin])))
+        dists = list(importlib.metadata.distributions(name="torch", path=[folder]))
+        version = dists[0].version if dists else "unknown version"
     _torch_status.clear()
-    _torch_status.update(found=found, version=version)
+    _torch_status.update(found=spec is not None, version=version)
 
 
 def torch_available() -> bool:

@@ -1,0 +1,287 @@
+"""Render exact z-depth, per-pixel classes and photos of the scene's cameras with Cycles on the CPU.
+
+Rendering happens on a temporary copy of the user's scene (``Scene.copy()`` links the same objects
+and copies every render setting), so the user's render settings, passes and output format are never
+touched. The only changes to shared data are each object's ``pass_index`` (it carries the class
+label into the Object Index pass), restored in :meth:`ViewRenderer.close` (which also runs on error
+and cancel), and the camera's depth of field, off during its depth render only.
+
+Depth and classes come from a 1-sample render with a 0.01 px pixel filter: Cycles writes the Depth
+and Object Index passes from the first sample, and a wide filter would jitter that sample away from
+the pixel centre (measured: 3e-5 m median error on a slanted plane at 1.5 px, 3e-7 m at 0.01 px).
+Cycles' Depth pass is z-depth along the camera axis (measured: a plane facing the camera reads the
+same depth in every pixel), so no conversion is needed. The photo is a separate render with the
+user's pixel filter and its own sample count, read back as linear Combined.
+"""
+from __future__ import annotations
+
+import os
+import shutil
+import struct
+import tempfile
+from typing import Dict, List, Optional
+
+import bpy
+import numpy as np
+
+from ..core.errors import InputError
+from ..core.memory import check_memory
+from ..core.synth.primitive_views import URBAN_CLASSES
+from ..core.types import View
+from .convert import camera_to_core, render_size
+
+CLASS_PROPERTY = "hifi3d_class"
+UNKNOWN_LABEL = 255  # an object without a class
+BACKGROUND_DEPTH = 1e9  # Cycles writes 1e10 where a ray hits nothing
+_DEPTH_FILTER_WIDTH = 0.01
+
+
+# -- classes -----------------------------------------------------------------------------------
+
+def _class_of(owner) -> Optional[str]:
+    value = owner.get(CLASS_PROPERTY)
+    if value is None:
+        return None
+    if not isinstance(value, str) or not value:
+        kind = "object" if isinstance(owner, bpy.types.Object) else "collection"
+        raise InputError(f"{kind} '{owner.name}': custom property '{CLASS_PROPERTY}' must be a class name "
+                         f"(a non-empty string), got {value!r}")
+    return value
+
+
+def _rendered_objects(scene):
+    """Objects of the scene and of the collections its objects instance (those render too)."""
+    objects, seen = list(scene.objects), set()
+    for obj in objects:
+        coll = obj.instance_collection if obj.instance_type == 'COLLECTION' else None
+        if coll is not None and coll.name not in seen:
+            seen.add(coll.name)
+            objects.extend(o for o in coll.all_objects if o not in objects)
+    return objects
+
+
+def object_classes(scene) -> Dict[str, Optional[str]]:
+    """Class of every object ``scene`` renders: its own ``hifi3d_class``, else the nearest collection's."""
+    parents = {}
+    for coll in [scene.collection, *scene.collection.children_recursive]:
+        for child in coll.children:
+            parents.setdefault(child.name, coll)
+
+    def from_collections(obj):
+        for coll in sorted(obj.users_collection, key=lambda c: c.name):
+            while coll is not None:
+                found = _class_of(coll)
+                if found is not None:
+                    return found
+                coll = parents.get(coll.name)
+        return None
+
+    return {obj.name: _class_of(obj) or from_collections(obj) for obj in _rendered_objects(scene)}
+
+
+def class_names_for(classes) -> Optional[List[str]]:
+    """``["free"]`` + the classes found (the urban list when they all belong to it); None without classes."""
+    found = sorted({c for c in classes if c is not None})
+    if not found:
+        return None
+    if set(found) <= set(URBAN_CLASSES[1:]):
+        return list(URBAN_CLASSES)
+    if "free" in found:
+        found.remove("free")
+    names = ["free", *found]
+    if len(names) >= UNKNOWN_LABEL:
+        raise InputError(f"the scene uses {len(names) - 1} classes in '{CLASS_PROPERTY}'; at most "
+                         f"{UNKNOWN_LABEL - 1} are supported")
+    return names
+
+
+# -- EXR ---------------------------------------------------------------------------------------
+
+_EXR_PIXEL_TYPES = {0: np.uint32, 1: np.float16, 2: np.float32}
+
+
+def _cstring(data: bytes, pos: int):
+    end = data.index(b"\0", pos)
+    return data[pos:end].decode(), end + 1
+
+
+def read_exr_channels(path) -> Dict[str, np.ndarray]:
+    """Every channel of an uncompressed scanline EXR (single- or multi-part) as (H, W) arrays, row 0 on top.
+
+    Hand-written because bpy cannot read the passes of a multilayer EXR back (its pixels are empty,
+    checked in bpy 5.0.1) and Blender's Python ships no EXR library; the renderer writes these files
+    uncompressed, for which the format is a header, an offset table and raw scanlines.
+    """
+    with open(path, "rb") as f:
+        data = f.read()
+    magic, version = struct.unpack_from("<ii", data, 0)
+    if magic != 20000630:
+        raise InputError(f"{path}: not an OpenEXR file")
+    multipart = bool(version & 0x1000)
+    pos, headers = 8, []
+    while True:
+        header = {}
+        while data[pos] != 0:
+            name, pos = _cstring(data, pos)
+            _, pos = _cstring(data, pos)
+            size, = struct.unpack_from("<i", data, pos)
+            header[name] = data[pos + 4:pos + 4 + size]
+            pos += 4 + size
+        pos += 1
+        headers.append(header)
+        if not multipart or data[pos] == 0:
+            break
+    pos += multipart
+    channels = {}
+    for header in headers:
+        if header["compression"][0] != 0:
+            raise InputError(f"{path}: compressed EXR (codec {header['compression'][0]}) cannot be read here")
+        x0, y0, x1, y1 = struct.unpack("<iiii", header["dataWindow"])
+        width, height = x1 - x0 + 1, y1 - y0 + 1
+        chlist, p, layout = header["channels"], 0, []
+        while chlist[p] != 0:
+            name, p = _cstring(chlist, p)
+            pixel_type, = struct.unpack_from("<i", chlist, p)
+            layout.append((name, np.dtype(_EXR_PIXEL_TYPES[pixel_type]).newbyteorder("<")))
+            p += 16
+        offsets = np.frombuffer(data, "<u8", height, pos)
+        pos += 8 * height
+        part = {name: np.empty((height, width), dtype) for name, dtype in layout}
+        for offset in offsets.astype(np.int64):
+            offset += 4 * multipart  # the part number
+            y, _ = struct.unpack_from("<ii", data, offset)
+            offset += 8
+            for name, dtype in layout:
+                part[name][y - y0] = np.frombuffer(data, dtype, width, offset)
+                offset += width * dtype.itemsize
+        channels.update(part)
+    return channels
+
+
+# -- rendering ---------------------------------------------------------------------------------
+
+class _Restorer:
+    """Remembers the first value of every attribute it sets, and puts them all back."""
+
+    def __init__(self):
+        self._saved = []
+
+    def set(self, owner, attr: str, value) -> None:
+        if not any(o == owner and a == attr for o, a, _ in self._saved):
+            self._saved.append((owner, attr, getattr(owner, attr)))
+        setattr(owner, attr, value)
+
+    def restore(self) -> None:
+        for owner, attr, value in reversed(self._saved):
+            setattr(owner, attr, value)
+        self._saved.clear()
+
+
+class ViewRenderer:
+    """Renders one camera at a time into a :class:`View`; use as a context manager (or start/close)."""
+
+    def __init__(self, scene, view_layer, photo_samples: int = 32, photos: bool = True):
+        self.scene, self.view_layer_name = scene, view_layer.name
+        self.photo_samples, self.photos = photo_samples, photos
+        classes = object_classes(scene)
+        self.class_names = class_names_for(classes.values())
+        index = {name: i for i, name in enumerate(self.class_names or [])}
+        self._labels = {name: index[c] if c is not None else UNKNOWN_LABEL for name, c in classes.items()}
+        self._restorer = _Restorer()
+        self._copy = self._folder = None
+        self._had_render_result = "Render Result" in bpy.data.images
+
+    def check_memory(self, n_views: int) -> None:
+        """Refuse before rendering if the views (kept until the folder is written) would not fit."""
+        width, height = render_size(self.scene)
+        per_view = width * height * (4 + 1 + (12 if self.photos else 0))  # depth, labels, photo
+        exr = width * height * 4 * 16  # the largest pass file read back at a time
+        check_memory(n_views * per_view + exr, f"rendering {n_views} views at {width}x{height}",
+                     "render fewer cameras or lower the resolution percentage")
+
+    def start(self) -> None:
+        for name, label in self._labels.items():
+            obj = bpy.data.objects[name]
+            if obj.library is None:  # linked objects cannot be edited
+                self._restorer.set(obj, "pass_index", label)
+        self._folder = tempfile.mkdtemp(prefix="hifi3d-render-")
+        copy = self._copy = self.scene.copy()
+        copy.name = f"{self.scene.name} (HiFi 3D render)"
+        r = copy.render
+        r.engine = 'CYCLES'
+        r.use_compositing = r.use_sequencer = False
+        r.use_border = r.use_motion_blur = r.use_multiview = False
+        r.use_single_layer = False
+        for layer in copy.view_layers:
+            layer.use = layer.name == self.view_layer_name
+        layer = copy.view_layers[self.view_layer_name]
+        layer.use_pass_z = layer.use_pass_object_index = True
+        layer.samples = 0  # no per-layer sample override
+        c = copy.cycles
+        c.device = 'CPU'
+        c.use_denoising = c.use_adaptive_sampling = False
+        c.time_limit = 0.0
+        settings = r.image_settings
+        settings.media_type = 'MULTI_LAYER_IMAGE'
+        settings.color_depth = '32'
+        settings.exr_codec = 'NONE'
+        settings.color_management = 'FOLLOW_SCENE'
+        r.use_file_extension = False
+
+    def close(self) -> None:
+        """Restore every changed setting and remove the scene copy and the temporary files."""
+        self._restorer.restore()
+        if self._copy is not None:
+            bpy.data.scenes.remove(self._copy)
+            self._copy = None
+        if self._folder is not None:
+            shutil.rmtree(self._folder, ignore_errors=True)
+            self._folder = None
+        result = bpy.data.images.get("Render Result")
+        if result is not None and not self._had_render_result:
+            bpy.data.images.remove(result)
+
+    def __enter__(self):
+        self.start()
+        return self
+
+    def __exit__(self, *exc):
+        self.close()
+        return False
+
+    def _render(self, cam_obj, samples: int, filter_width: float) -> Dict[str, np.ndarray]:
+        copy = self._copy
+        copy.camera = cam_obj
+        copy.cycles.samples = samples
+        copy.cycles.filter_width = filter_width
+        path = os.path.join(self._folder, "pass.exr")
+        copy.render.filepath = path
+        result = bpy.ops.render.render(write_still=True, scene=copy.name)
+        if 'FINISHED' not in result or not os.path.isfile(path):
+            raise InputError(f"camera '{cam_obj.name}': Cycles did not render (result {sorted(result)})")
+        prefix = f"{self.view_layer_name}."
+        channels = {name[len(prefix):]: a for name, a in read_exr_channels(path).items() if name.startswith(prefix)}
+        os.remove(path)
+        return channels
+
+    def render(self, cam_obj) -> View:
+        """Depth (0 = nothing hit), uint8 labels (with class names) and linear photo of one camera."""
+        camera = camera_to_core(cam_obj, self.scene)
+        dof = cam_obj.data.dof
+        use_dof, dof.use_dof = dof.use_dof, False  # depth must come from the pixel's central ray
+        try:
+            passes = self._render(cam_obj, 1, _DEPTH_FILTER_WIDTH)
+        finally:
+            dof.use_dof = use_dof
+        depth, index = passes["Depth.Z"], np.rint(passes["Object Index.X"])
+        hit = depth < BACKGROUND_DEPTH
+        depth = np.where(hit, depth, 0.0).astype(np.float32)
+        classes = None
+        if self.class_names is not None:
+            classes = np.where(hit, index, 0).astype(np.uint8)
+        image = None
+        if self.photos:
+            passes = self._render(cam_obj, self.photo_samples, self.scene.cycles.filter_width)
+            image = np.stack([passes[f"Combined.{c}"] for c in "RGB"], axis=2).astype(np.float32)
+            image = np.clip(np.nan_to_num(image), 0.0, None)
+        return View(name=cam_obj.name, camera=camera, depth=depth, classes=classes, image=image)

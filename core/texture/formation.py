@@ -193,3 +193,26 @@ def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int) -> n
     out = np.zeros((Hq * Wq, texture.shape[-1]), np.float32)
     out[hit] = np.einsum("ij,ijk->ik", wts, flat[cols])
     return out.reshape(H, q, W, q, -1).mean(axis=(1, 3))
+
+
+def face_footprints(mesh: TriMesh, camera: Camera, size: int) -> np.ndarray:
+    """Per face: photo pixels per texel of a ``size``² texture in this view (0 where not visible).
+
+    Cheap native-scale probe (one rasterisation at the photo's resolution): projected triangle
+    area over UV triangle area, for the faces that win the depth test somewhere.
+    """
+    pc = camera.to_camera(mesh.vertices)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        xy = (pc @ camera.K.T)[:, :2] / pc[:, 2:3]
+    ras = rasterize(xy, pc[:, 2], mesh.faces, camera.height, camera.width)
+    visible = np.bincount(ras.face[ras.hit], minlength=len(mesh.faces)) > 0
+
+    def area(p):
+        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+        return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+    pix = area(xy[mesh.faces])
+    tex = area(mesh.uv.astype(np.float64) * size)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        out = np.where(visible & (tex > 0) & np.isfinite(pix), pix / tex, 0.0)
+    return out

@@ -194,3 +194,27 @@ def conjugate_gradient(H, b, x, m_inv, iterations: int):
 
 def n_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def tiled(fn, x: torch.Tensor, tile: int, halo: int, scale: int = 1) -> torch.Tensor:
+    """Apply a convolutional ``fn`` (output ``scale``× the input size) tile by tile with a halo.
+
+    Bounds peak memory on 4k-8k textures; the halo covers the receptive field, so the result
+    matches the untiled one. ``tile`` and ``halo`` must keep the network's size constraints.
+    """
+    B, _, H, W = x.shape
+    if H <= tile and W <= tile:
+        return fn(x)
+    out = None
+    for y0 in range(0, H, tile):
+        for x0 in range(0, W, tile):
+            ya, yb = max(y0 - halo, 0), min(y0 + tile + halo, H)
+            xa, xb = max(x0 - halo, 0), min(x0 + tile + halo, W)
+            o = fn(x[..., ya:yb, xa:xb])
+            if out is None:
+                out = x.new_zeros(B, o.shape[1], H * scale, W * scale)
+            h, w = min(tile, H - y0), min(tile, W - x0)
+            oy, ox = (y0 - ya) * scale, (x0 - xa) * scale
+            out[..., y0 * scale:(y0 + h) * scale, x0 * scale:(x0 + w) * scale] = \
+                o[..., oy:oy + h * scale, ox:ox + w * scale]
+    return out

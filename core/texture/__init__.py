@@ -1,0 +1,9 @@
+"""Multi-view texture super-resolution: ``super_resolve(mesh, views, size, method, settings, progress)``.
+
+Methods: ``blend`` (weighted average of the photos at their own resolution, bicubic to ``size``),
+``variational`` (multi-view SR energy with a TV prior, primal-dual) and ``learned`` (MVSR:
+single-image prior + unrolled multi-view aggregation through the image-formation operator).
+"""
+from .pipeline import METHODS, TextureResult, TextureSettings, super_resolve
+
+__all__ = ["METHODS", "TextureResult", "TextureSettings", "super_resolve"]

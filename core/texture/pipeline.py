@@ -1,0 +1,263 @@
+"""The texture pipeline: validate, unwrap if needed, measure the photos' native scale, solve, pad."""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Optional
+
+import numpy as np
+
+from ..errors import InputError
+from ..memory import check_memory
+from ..progress import as_progress
+from ..types import TriMesh, View
+from .formation import StackedOperator, best_footprint, build_view_operator, face_footprints, operator_nnz_estimate
+from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
+
+METHODS = ("learned", "variational", "blend")
+WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
+MIN_SCALE = 1.2
+MAX_SIZE = 8192
+
+
+@dataclass
+class TextureSettings:
+    """Solver settings; the defaults are the benchmarked ones."""
+
+    device: str = "cpu"
+    scale: Optional[int] = None         # 2 or 4: network / virtual-sensor scale; None = from the photos
+    tv_weight: float = 4e-3             # λ relative to the mean coverage of observed texels
+    iterations: int = 300               # variational primal-dual cap
+    tolerance: float = 1e-4
+    weights_dir: Optional[str] = None   # folder with mvsr_x{2,4}.pt (default: the shipped weights)
+    tile: int = 1024                    # texels per tile for the learned branches
+
+
+@dataclass
+class TextureResult:
+    """``texture``: (N, N, 3) float32 linear, row 0 = v 1; ``uv``: the (F, 3, 2) UVs it belongs to."""
+
+    texture: np.ndarray
+    observed: np.ndarray        # (N, N) bool: texels some photo constrains
+    coverage: np.ndarray        # (N, N) float32: ω = Σ Aᵀ c (in LR pixels per texel, at q = 1)
+    footprint: np.ndarray       # (N, N) float32: best view's LR-pixel area per texel
+    uv: np.ndarray
+    unwrapped: bool             # True when the UVs come from xatlas (the mesh had none)
+    scale: float                # effective scale N / N0 (N0: where a texel covers one photo pixel)
+    method: str
+    seconds: float
+
+
+def _check_inputs(mesh: TriMesh, views: List[View], size: int, method: str) -> None:
+    if method not in METHODS:
+        raise InputError(f"texture method '{method}' is unknown; use one of {', '.join(METHODS)}")
+    if not 16 <= int(size) <= MAX_SIZE:
+        raise InputError(f"texture size {size} is out of range; choose 16 to {MAX_SIZE}")
+    if len(mesh.faces) == 0:
+        raise InputError("the mesh has no faces; bake onto a triangle mesh")
+    if float(mesh.face_areas().sum()) <= 1e-20:
+        raise InputError("the mesh has zero surface area (all faces degenerate); nothing can be textured")
+    if not views:
+        raise InputError("no views given: a texture needs at least one calibrated photo")
+    for v in views:
+        if v.image is None:
+            raise InputError(f"view '{v.name}' has no photo ('image'); every view used for baking needs one")
+        h, w = v.image.shape[:2]
+        if (h, w) != (v.camera.height, v.camera.width) or v.image.ndim != 3 or v.image.shape[2] < 3:
+            raise InputError(f"view '{v.name}': photo is {w}x{h} (shape {v.image.shape}) but its camera is "
+                             f"{v.camera.width}x{v.camera.height}; give an RGB photo of the camera's size")
+    if mesh.uv is not None:
+        if not np.all(np.isfinite(mesh.uv)) or mesh.uv.min() < -1e-4 or mesh.uv.max() > 1 + 1e-4:
+            raise InputError("the mesh's UVs leave the [0, 1] square (tiled/UDIM layouts are not supported); "
+                             "pack the UV map into 0-1")
+
+
+def _check_manifold(mesh: TriMesh) -> None:
+    _, counts = mesh.edge_counts()
+    bad = int((counts > 2).sum())
+    if bad:
+        raise InputError(f"the mesh is non-manifold ({bad} edges shared by more than two faces) and has no UV "
+                         "map, so it cannot be unwrapped; clean it up (Mesh > Clean Up) or add a UV map")
+
+
+def _native_scale(mesh, views, size, progress) -> float:
+    """Effective scale N / N0 (spec §1): N0 is where one texel covers one photo pixel in the best view."""
+    best = np.zeros(len(mesh.faces))
+    for i, v in enumerate(views):
+        progress(i / len(views), f"measuring view {i + 1}/{len(views)}")
+        np.maximum(best, face_footprints(mesh, v.camera, size), out=best)
+    seen = best > 0
+    if not seen.any():
+        raise InputError(f"none of the {len(views)} views sees the mesh (check camera poses and that the photos "
+                         "show the object)")
+    # Median over texels, i.e. over faces weighted by their UV area.
+    uv_area = 0.5 * np.abs(np.cross(mesh.uv[:, 1] - mesh.uv[:, 0], mesh.uv[:, 2] - mesh.uv[:, 0]))[seen]
+    f = best[seen]
+    order = np.argsort(f)
+    cum = np.cumsum(uv_area[order])
+    median = f[order][np.searchsorted(cum, 0.5 * cum[-1])]
+    return float(1.0 / np.sqrt(median))
+
+
+def _estimate_bytes(views, size, q, method) -> float:
+    nnz = operator_nnz_estimate([v.camera for v in views], q)
+    ops = nnz * 12 * (2 if method == "blend" else 3)            # CSR values + indices, A and Aᵀ
+    per_texture = size * size * 3 * 4
+    work = {"blend": 4, "variational": 12, "learned": 14}[method] * per_texture
+    conv = 20 * min(size, 1024) ** 2 * 4 * 4                    # a tile's activations
+    return ops + work + conv
+
+
+def _torch_views(ops, size, device):
+    from .network import SparseViews
+
+    st = StackedOperator.of(ops)
+    return SparseViews(st.A, st.weight, st.y, (1, size, size), device)
+
+
+def _to_image(t):
+    return t[0].permute(1, 2, 0).detach().cpu().numpy().astype(np.float32)
+
+
+def _lr_blend(mesh, views, size_lr, progress):
+    ops = [build_view_operator(mesh, v.camera, size_lr, 2, v.image[..., :3]) for v in views]
+    progress(1.0, "blending photos")
+    st = StackedOperator.of(ops)
+    omega = st.coverage()
+    known = (omega > 1e-3 * float(np.median(omega[omega > 0]))).reshape(size_lr, size_lr)
+    return push_pull(st.back_project().reshape(size_lr, size_lr, 3), known)
+
+
+def _bicubic(t_lr: np.ndarray, size: int):
+    """Bicubic upsampling in display space (as the SIP base), texel centres aligned."""
+    import torch
+    import torch.nn.functional as F
+
+    from .network import srgb_decode, srgb_encode
+
+    x = torch.from_numpy(t_lr).permute(2, 0, 1)[None]
+    up = F.interpolate(srgb_encode(x), size=(size, size), mode="bicubic", align_corners=False)
+    return srgb_decode(up.clamp(0, 1))
+
+
+def load_model(scale: int, device, weights_dir: Optional[str] = None):
+    import torch
+
+    from .network import MVSR
+
+    path = Path(weights_dir or WEIGHTS_DIR) / f"mvsr_x{scale}.pt"
+    if not path.exists():
+        raise InputError(f"learned texture weights '{path}' are missing; reinstall the extension or use the "
+                         "'variational' method")
+    ckpt = torch.load(path, map_location=device, weights_only=True)
+    model = MVSR(ckpt["scale"], ckpt["steps"]).to(device)
+    model.load_state_dict(ckpt["state_dict"])
+    model.eval()
+    return model
+
+
+def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
+    """SIP tile by tile on the LR texture, then the MVA block (correction convolutions tiled)."""
+    import torch
+    import torch.nn.functional as F
+
+    from .network import tiled
+
+    s = model.scale
+    h = t_lr.shape[-1]
+    pad = (-h) % 4
+    x = F.pad(torch.cat([t_lr, mask_lr], 1), (0, pad, 0, pad), mode="replicate")
+    lr_tile = max(64, (tile // s) // 4 * 4)
+    with torch.no_grad():
+        t_sip = tiled(lambda z: model.sip(z[:, :3], z[:, 3:]), x, lr_tile, 32, s)
+        t_sip = t_sip[..., :h * s, :h * s]
+        if t_sip.shape[-1] != mask.shape[-1]:
+            t_sip = F.interpolate(t_sip, size=mask.shape[-2:], mode="bilinear", align_corners=False)
+        t_sip = t_sip * mask
+        if sip_only:
+            return t_sip
+        return model.refine(t_sip, views, mask, correct=lambda z: tiled(model.correction, z, tile, 8))
+
+
+def _variational(ops_hr, size, layout: UVLayout, settings, device, progress):
+    import torch
+
+    from .variational import ChartGradient, solve_tv
+
+    st = StackedOperator.of(ops_hr)
+    omega = st.coverage()
+    known = (omega > 1e-3 * float(np.median(omega[omega > 0]))).reshape(size, size)
+    t0 = push_pull(st.back_project().reshape(size, size, 3), known)
+    views = _torch_views(ops_hr, size, device)
+    D = ChartGradient(torch.from_numpy(layout.same_chart_right())[None, None].to(device),
+                      torch.from_numpy(layout.same_chart_down())[None, None].to(device))
+    lam = settings.tv_weight * float(omega[known.reshape(-1)].mean())
+    t = torch.from_numpy(t0).permute(2, 0, 1)[None].to(device)
+    return solve_tv(views, t, D, lam, settings.iterations, settings.tolerance, progress)
+
+
+def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "learned",
+                  settings: Optional[TextureSettings] = None, progress=None, sip_only: bool = False) -> TextureResult:
+    """Bake an ``size``² texture of ``mesh`` from calibrated ``views`` (photos in linear RGB).
+
+    ``sip_only`` (learned method): skip the multi-view block (the single-image prior alone; an
+    ablation for benchmarks).
+    """
+    start = time.perf_counter()
+    settings = settings or TextureSettings()
+    progress = as_progress(progress)
+    views = list(views)
+    size = int(size)
+    _check_inputs(mesh, views, size, method)
+    from ..device import torch_device
+
+    device = torch_device(settings.device)
+
+    unwrapped = mesh.uv is None
+    if unwrapped:
+        _check_manifold(mesh)
+        progress(0.0, "unwrapping UVs (xatlas)")
+        mesh = xatlas_unwrap(mesh, size, padding=max(8, size // 256))
+    layout = uv_layout(mesh, size)
+    eff = _native_scale(mesh, views, size, progress.sub(0.02, 0.1))
+    if eff < MIN_SCALE:
+        raise InputError(f"the photos already resolve a {size}x{size} texture (effective scale x{eff:.2f} < "
+                         f"x{MIN_SCALE}); choose a larger texture size (about {int(size * 2 / eff)}) or use "
+                         "lower-resolution photos")
+    scale = settings.scale or (4 if eff >= 3.0 else 2)
+    if scale not in (2, 4):
+        raise InputError(f"texture scale {scale} is not supported; use 2 or 4")
+    check_memory(_estimate_bytes(views, size, scale, method), f"a {size}x{size} {method} texture from "
+                 f"{len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
+
+    size_lr = max(4, int(round(size / scale)))
+    t_lr = _lr_blend(mesh, views, size_lr, progress.sub(0.1, 0.25))
+    ops_hr = []
+    sub = progress.sub(0.25, 0.5)
+    for i, v in enumerate(views):
+        sub(i / len(views), f"building the image-formation operator of view {i + 1}/{len(views)}")
+        ops_hr.append(build_view_operator(mesh, v.camera, size, scale, v.image[..., :3]))
+    footprint = best_footprint(ops_hr)
+    omega = StackedOperator.of(ops_hr).coverage()
+    observed = omega > 1e-3 * float(np.median(omega[omega > 0])) if (omega > 0).any() else omega > 0
+    if method == "blend":
+        texture = _to_image(_bicubic(t_lr, size))
+    elif method == "variational":
+        texture = _to_image(_variational(ops_hr, size, layout, settings, device, progress.sub(0.5, 0.98)))
+    else:
+        import torch
+
+        progress(0.5, "learned super-resolution")
+        model = load_model(scale, device, settings.weights_dir)
+        tv = _torch_views(ops_hr, size, device)
+        mask = torch.from_numpy(layout.mask.astype(np.float32))[None, None].to(device)
+        mask_lr = torch.from_numpy(uv_layout(mesh, size_lr).mask.astype(np.float32))[None, None].to(device)
+        x_lr = torch.from_numpy(t_lr).permute(2, 0, 1)[None].to(device)
+        texture = _to_image(_learned(model, x_lr, mask_lr, mask, tv, settings.tile, sip_only))
+    progress(0.98, "padding charts")
+    texture = push_pull(np.where(layout.mask[..., None], np.clip(texture, 0, 1), 0), layout.mask)
+    return TextureResult(texture=texture.astype(np.float32), observed=(observed.reshape(size, size) & layout.mask),
+                         coverage=omega.reshape(size, size), footprint=footprint.reshape(size, size),
+                         uv=mesh.uv, unwrapped=unwrapped, scale=eff, method=method,
+                         seconds=time.perf_counter() - start)

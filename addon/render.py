@@ -26,7 +26,6 @@ import numpy as np
 
 from ..core.errors import InputError
 from ..core.memory import check_memory
-from ..core.synth.primitive_views import URBAN_CLASSES
 from ..core.types import View
 from .convert import camera_to_core, render_size
 
@@ -60,7 +59,7 @@ def _rendered_objects(scene):
     return objects
 
 
-def object_classes(scene) -> Dict[str, Optional[str]]:
+def object_classes(scene) -> Dict["bpy.types.Object", Optional[str]]:
     """Class of every object ``scene`` renders: its own ``hifi3d_class``, else the nearest collection's."""
     parents = {}
     for coll in [scene.collection, *scene.collection.children_recursive]:
@@ -76,16 +75,18 @@ def object_classes(scene) -> Dict[str, Optional[str]]:
                 coll = parents.get(coll.name)
         return None
 
-    return {obj.name: _class_of(obj) or from_collections(obj) for obj in _rendered_objects(scene)}
+    return {obj: _class_of(obj) or from_collections(obj) for obj in _rendered_objects(scene)}
 
 
 def class_names_for(classes) -> Optional[List[str]]:
     """``["free"]`` + the classes found (the urban list when they all belong to it); None without classes."""
+    from ..core.synth.city import CITY_CLASS_NAMES  # the urban list; lazy: it pulls in scipy
+
     found = sorted({c for c in classes if c is not None})
     if not found:
         return None
-    if set(found) <= set(URBAN_CLASSES[1:]):
-        return list(URBAN_CLASSES)
+    if set(found) <= set(CITY_CLASS_NAMES[1:]):
+        return list(CITY_CLASS_NAMES)
     if "free" in found:
         found.remove("free")
     names = ["free", *found]
@@ -160,25 +161,8 @@ def read_exr_channels(path) -> Dict[str, np.ndarray]:
 
 # -- rendering ---------------------------------------------------------------------------------
 
-class _Restorer:
-    """Remembers the first value of every attribute it sets, and puts them all back."""
-
-    def __init__(self):
-        self._saved = []
-
-    def set(self, owner, attr: str, value) -> None:
-        if not any(o == owner and a == attr for o, a, _ in self._saved):
-            self._saved.append((owner, attr, getattr(owner, attr)))
-        setattr(owner, attr, value)
-
-    def restore(self) -> None:
-        for owner, attr, value in reversed(self._saved):
-            setattr(owner, attr, value)
-        self._saved.clear()
-
-
 class ViewRenderer:
-    """Renders one camera at a time into a :class:`View`; use as a context manager (or start/close)."""
+    """Renders one camera at a time into a :class:`View`, between :meth:`start` and :meth:`close`."""
 
     def __init__(self, scene, view_layer, photo_samples: int = 32, photos: bool = True):
         self.scene, self.view_layer_name = scene, view_layer.name
@@ -186,12 +170,12 @@ class ViewRenderer:
         classes = object_classes(scene)
         self.class_names = class_names_for(classes.values())
         index = {name: i for i, name in enumerate(self.class_names or [])}
-        self._labels = {name: index[c] if c is not None else UNKNOWN_LABEL for name, c in classes.items()}
-        self._restorer = _Restorer()
+        self._labels = {obj: index[c] if c is not None else UNKNOWN_LABEL for obj, c in classes.items()}
+        self._saved_pass_index = {}
         self._copy = self._folder = None
         self._had_render_result = "Render Result" in bpy.data.images
 
-    def check_memory(self, n_views: int) -> None:
+    def check_memory_for(self, n_views: int) -> None:
         """Refuse before rendering if the views (kept until the folder is written) would not fit."""
         width, height = render_size(self.scene)
         per_view = width * height * (4 + 1 + (12 if self.photos else 0))  # depth, labels, photo
@@ -200,10 +184,10 @@ class ViewRenderer:
                      "render fewer cameras or lower the resolution percentage")
 
     def start(self) -> None:
-        for name, label in self._labels.items():
-            obj = bpy.data.objects[name]
+        for obj, label in self._labels.items():
             if obj.library is None:  # linked objects cannot be edited
-                self._restorer.set(obj, "pass_index", label)
+                self._saved_pass_index[obj] = obj.pass_index
+                obj.pass_index = label
         self._folder = tempfile.mkdtemp(prefix="hifi3d-render-")
         copy = self._copy = self.scene.copy()
         copy.name = f"{self.scene.name} (HiFi 3D render)"
@@ -229,8 +213,10 @@ class ViewRenderer:
         r.use_file_extension = False
 
     def close(self) -> None:
-        """Restore every changed setting and remove the scene copy and the temporary files."""
-        self._restorer.restore()
+        """Restore the objects' pass indices and remove the scene copy and the temporary files."""
+        for obj, pass_index in self._saved_pass_index.items():
+            obj.pass_index = pass_index
+        self._saved_pass_index.clear()
         if self._copy is not None:
             bpy.data.scenes.remove(self._copy)
             self._copy = None
@@ -241,14 +227,6 @@ class ViewRenderer:
         if result is not None and not self._had_render_result:
             bpy.data.images.remove(result)
 
-    def __enter__(self):
-        self.start()
-        return self
-
-    def __exit__(self, *exc):
-        self.close()
-        return False
-
     def _render(self, cam_obj, samples: int, filter_width: float) -> Dict[str, np.ndarray]:
         copy = self._copy
         copy.camera = cam_obj
@@ -258,7 +236,7 @@ class ViewRenderer:
         copy.render.filepath = path
         result = bpy.ops.render.render(write_still=True, scene=copy.name)
         if 'FINISHED' not in result or not os.path.isfile(path):
-            raise InputError(f"camera '{cam_obj.name}': Cycles did not render (result {sorted(result)})")
+            raise RuntimeError(f"camera '{cam_obj.name}': Cycles did not render (result {sorted(result)})")
         prefix = f"{self.view_layer_name}."
         channels = {name[len(prefix):]: a for name, a in read_exr_channels(path).items() if name.startswith(prefix)}
         os.remove(path)

@@ -15,7 +15,6 @@ from ..addon import convert
 from ..addon.jobs import JobOperator
 from ..addon.render import ViewRenderer
 from ..core.errors import InputError
-from ..core.io import read_scene, write_views_folder
 from ..core.types import ViewSet
 
 
@@ -49,7 +48,7 @@ class _RenderRun:
         for cam in self.cameras:
             convert.camera_to_core(cam, context.scene)  # reject unsupported cameras before rendering
         self.renderer = ViewRenderer(context.scene, context.view_layer, photo_samples, photos)
-        self.renderer.check_memory(len(self.cameras))
+        self.renderer.check_memory_for(len(self.cameras))
         self.views = []
 
     @property
@@ -60,6 +59,8 @@ class _RenderRun:
         self.views.append(self.renderer.render(self.cameras[len(self.views)]))
 
     def write(self) -> str:
+        from ..core.io import write_views_folder  # lazy: core.io pulls in scipy
+
         write_views_folder(self.folder, ViewSet(self.views, self.renderer.class_names))
         classes = f", classes {self.renderer.class_names[1:]}" if self.renderer.class_names else ""
         return f"Rendered {len(self.views)} views into '{self.folder}'{classes}"
@@ -92,7 +93,11 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
         except InputError as err:
             self.report({'ERROR'}, str(err))
             return None
-        run.renderer.start()
+        try:
+            run.renderer.start()
+        except BaseException:
+            run.renderer.close()
+            raise
         return run
 
     def _finish(self, run, error=None):
@@ -156,7 +161,7 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
             self.report({'WARNING'}, "Render Views cancelled; nothing was written")
             return {'CANCELLED'}
         if event.type != 'TIMER':
-            return {'PASS_THROUGH'}
+            return {'RUNNING_MODAL'}  # no edits (or undo) while the renderer holds the scene's objects
         try:
             run.step()
         except Exception as err:  # reported; the scene is restored either way
@@ -195,6 +200,8 @@ class HIFI3D_OT_import_views(JobOperator, bpy.types.Operator):
 
     @staticmethod
     def compute(folder, progress):
+        from ..core.io import read_scene  # lazy: core.io pulls in scipy
+
         progress(0.0, "reading views")
         viewset = read_scene(folder)
         progress(1.0, f"read {len(viewset)} views")

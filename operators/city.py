@@ -64,7 +64,7 @@ class HIFI3D_OT_add_procedural_city(JobOperator, bpy.types.Operator):
         progress(0.0, "generating the city")
         block = city.generate_city(inputs["seed"], inputs["size"])
         progress(0.7, "placing cameras")
-        cameras = (city.aerial_cameras(inputs["n_views"], inputs["width"], inputs["height"], block.bounds,
+        cameras = (city.aerial_cameras(inputs["n_views"], inputs["width"], inputs["height"], block.focus_bounds,
                                        seed=inputs["seed"]) if inputs["n_views"] else [])
         progress(1.0, "done")
         return block, cameras

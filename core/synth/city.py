@@ -36,7 +36,8 @@ CITY_SIZES = {
     "LARGE": CitySize(lots=(6, 5), lot_size=12.0, street_width=7.0, max_height=24.0, recommended_views=60),
 }
 
-_MARGIN = 4.0             # terrain beyond the outer lots, metres
+_STREET_TREE_OFFSET = 2.0  # street trees stand this far outside the outer lots, metres
+_TERRAIN_MARGIN = 0.3      # terrain beyond the outer lots, as a fraction of the block's larger side
 _GROUND_THICKNESS = 1.0
 _TERRAIN_RELIEF = 0.25    # peak height of the terrain undulation, metres
 _FOUNDATION = 0.5         # walls start this far below the terrain so no gap shows on slopes
@@ -50,9 +51,11 @@ class CityObject(NamedTuple):
 
 @dataclass
 class City:
-    """The generated block: objects plus the axis-aligned bounds of all of them."""
+    """The generated block: objects, the bounds of all of them, and the bounds of what cameras should
+    frame (everything but the outer terrain, which only fills the images' edges)."""
     objects: List[CityObject]
     bounds: np.ndarray          # (2, 3): min and max corner
+    focus_bounds: np.ndarray    # (2, 3)
     size: CitySize
 
     @property
@@ -180,7 +183,8 @@ def generate_city(seed: int = 0, size: str = "SMALL") -> City:
     nx, ny = spec.lots
     pitch = spec.lot_size + spec.street_width
     block = np.array([nx * pitch - spec.street_width, ny * pitch - spec.street_width])
-    lo, hi = -block / 2 - _MARGIN, block / 2 + _MARGIN
+    margin = max(_TERRAIN_MARGIN * block.max(), 2 * _STREET_TREE_OFFSET)
+    lo, hi = -block / 2 - margin, block / 2 + margin
     phases = rng.uniform(0, 2 * np.pi, 3)
 
     objects = [CityObject("ground", terrain_mesh(lo, hi, 4 * max(nx, ny), phases), "ground")]
@@ -202,15 +206,18 @@ def generate_city(seed: int = 0, size: str = "SMALL") -> City:
     for _ in range(nx + ny):  # street trees along the outer edge of the block
         side = rng.integers(4)
         t = rng.uniform(-0.45, 0.45)
-        edge = block / 2 + _MARGIN / 2
+        edge = block / 2 + _STREET_TREE_OFFSET
         pos = [np.array([t * block[0], -edge[1]]), np.array([edge[0], t * block[1]]),
                np.array([t * block[0], edge[1]]), np.array([-edge[0], t * block[1]])][side]
         objects.append(_random_tree(rng, pos, 0.0, phases, lo, hi, n_trees))
         n_trees += 1
 
-    all_vertices = np.vstack([o.mesh.vertices for o in objects])
-    bounds = np.stack([all_vertices.min(0), all_vertices.max(0)]).astype(np.float64)
-    return City(objects, bounds, spec)
+    everything = np.vstack([o.mesh.vertices for o in objects])
+    above_ground = np.vstack([o.mesh.vertices for o in objects[1:]])
+    bounds = np.stack([everything.min(0), everything.max(0)]).astype(np.float64)
+    focus = np.stack([above_ground.min(0), above_ground.max(0)]).astype(np.float64)
+    focus[0, 2] = objects[0].mesh.vertices[:, 2].min() + _GROUND_THICKNESS  # lowest street level, not foundations
+    return City(objects, bounds, focus, spec)
 
 
 def _ground_z(xy, phases, lo, hi) -> float:
@@ -255,38 +262,64 @@ def look_at(center, target) -> np.ndarray:
     return pose
 
 
+def _frames(K, width, height, pose, corners, margin) -> bool:
+    """Whether the camera ``pose`` sees every corner, ``margin`` (a fraction of the image) inside the frame."""
+    local = (corners - pose[:3, 3]) @ pose[:3, :3]  # camera coordinates
+    if (local[:, 2] <= 0).any():
+        return False
+    uv = (local @ K.T)[:, :2] / local[:, 2:3]
+    size = np.array([width, height])
+    return bool((uv >= margin * size - 0.5).all() and (uv <= (1 - margin) * size - 0.5).all())
+
+
+def _closest_framing(K, width, height, target, direction, corners, margin) -> np.ndarray:
+    """The pose on the ray ``target + t * direction`` closest to the target that still frames every
+    corner (bisection on t: a camera looking at the target frames more the farther it stands)."""
+    def frames(t):
+        return _frames(K, width, height, look_at(target + t * direction, target), corners, margin)
+
+    near, far = 0.0, 1.0
+    while not frames(far):
+        near, far = far, 2 * far
+    for _ in range(30):
+        mid = 0.5 * (near + far)
+        near, far = (near, mid) if frames(mid) else (mid, far)
+    return look_at(target + far * direction, target)
+
+
 def aerial_cameras(n_views: int, width: int, height: int, bounds, seed: int = 0,
-                   horizontal_fov_deg: float = 60.0) -> List[Camera]:
+                   horizontal_fov_deg: float = 60.0, margin: float = 0.03) -> List[Camera]:
     """Aerial photogrammetry-style views of the block: nadir shots plus oblique rings around it.
 
-    About a fifth of the views look straight down (slightly offset), the rest are obliques at two
-    elevations with evenly spread, jittered headings; every camera aims near the block centre and
-    stands far enough away that the whole block fits in the frame.
+    About a fifth of the views look (nearly) straight down, the rest are obliques at two elevations
+    with evenly spread, jittered headings; every camera aims near the block centre and stands as
+    close as it can while the whole block (its bounding box) stays inside the frame, ``margin`` (a
+    fraction of the image size) from the edges.
     """
     if n_views < 1:
         raise InputError(f"n_views must be at least 1, got {n_views}")
     bounds = np.asarray(bounds, np.float64).reshape(2, 3)
     rng = np.random.default_rng(seed)
     centre = bounds.mean(axis=0)
-    radius = 0.5 * np.linalg.norm(bounds[1] - bounds[0])
+    extent = bounds[1] - bounds[0]
+    corners = np.array([[x, y, z] for x in bounds[:, 0] for y in bounds[:, 1] for z in bounds[:, 2]])
     fx = 0.5 * width / np.tan(np.radians(horizontal_fov_deg) / 2)
     K = np.array([[fx, 0, (width - 1) / 2], [0, fx, (height - 1) / 2], [0, 0, 1]])
-    half_fov = np.arctan(0.5 * min(width, height) / fx)
-    distance = 1.1 * radius / np.sin(half_fov)
 
-    n_nadir = max(1, round(n_views / 5)) if n_views > 1 else 1
+    n_nadir = max(1, round(n_views / 5))
+    n_oblique = n_views - n_nadir
     cameras = []
     for k in range(n_views):
-        target = centre + np.append(rng.normal(0, 0.03 * radius, 2), 0)
+        target = centre + np.append(rng.normal(0, 0.02, 2) * extent[:2], 0)
         if k < n_nadir:
-            offset = np.append(rng.normal(0, 0.1 * radius, 2), distance)
-            position = target + offset
+            tilt = np.append(rng.normal(0, 0.03, 2), 1.0)  # a few degrees off vertical
+            direction = tilt / np.linalg.norm(tilt)
         else:
             m = k - n_nadir
             elevation = np.radians(55 if m % 2 == 0 else 35) + rng.normal(0, np.radians(3))
-            heading = 2 * np.pi * m / max(1, n_views - n_nadir) + rng.normal(0, np.radians(5))
+            heading = 2 * np.pi * m / n_oblique + rng.normal(0, np.radians(5))
             direction = np.array([np.cos(elevation) * np.cos(heading), np.cos(elevation) * np.sin(heading),
                                   np.sin(elevation)])
-            position = target + distance * rng.uniform(0.95, 1.1) * direction
-        cameras.append(Camera(K, look_at(position, target), width, height))
+        cameras.append(Camera(K, _closest_framing(K, width, height, target, direction, corners, margin),
+                              width, height))
     return cameras

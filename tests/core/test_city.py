@@ -19,6 +19,7 @@ def test_same_seed_same_city_other_seed_differs():
         np.testing.assert_array_equal(oa.mesh.vertices, ob.mesh.vertices)
         np.testing.assert_array_equal(oa.mesh.faces, ob.mesh.faces)
     np.testing.assert_array_equal(a.bounds, b.bounds)
+    np.testing.assert_array_equal(a.focus_bounds, b.focus_bounds)
     assert not np.array_equal(a.objects[1].mesh.vertices, c.objects[1].mesh.vertices)
 
 
@@ -33,6 +34,9 @@ def test_meshes_are_closed_outward_and_every_class_is_present(size):
     all_vertices = np.vstack([o.mesh.vertices for o in city.objects])
     np.testing.assert_allclose(all_vertices.min(0), lo, atol=1e-5)
     np.testing.assert_allclose(all_vertices.max(0), hi, atol=1e-5)
+    focus = city.focus_bounds
+    # The terrain reaches beyond what the cameras frame.
+    assert (focus[0, :2] > lo[:2] + 2).all() and (focus[1, :2] < hi[:2] - 2).all() and focus[1, 2] == hi[2]
     buildings = [o for o in city.objects if o.class_name == "building"]
     assert len(buildings) >= 3 and hi[2] <= CITY_SIZES[size].max_height + 8.0
 
@@ -74,22 +78,24 @@ def test_semantic_mesh_labels_follow_object_classes():
 def test_aerial_cameras_see_the_whole_block(size):
     city = generate_city(2, size)
     n = CITY_SIZES[size].recommended_views
-    cameras = aerial_cameras(n, 320, 240, city.bounds, seed=5)
+    cameras = aerial_cameras(n, 320, 240, city.focus_bounds, seed=5)
     assert len(cameras) == n
-    lo, hi = city.bounds
+    lo, hi = city.focus_bounds
     corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1]) for z in (lo[2], hi[2])])
     nadir = 0
     for cam in cameras:
-        uv, z = cam.project(city.center[None])
+        uv, z = cam.project(city.focus_bounds.mean(0)[None])
         assert z[0] > 0
         assert abs(uv[0, 0] - 159.5) < 32 and abs(uv[0, 1] - 119.5) < 24  # centre near the image centre
         uv, z = cam.project(corners)
         assert (z > 0).all() and (uv >= 0).all() and (uv[:, 0] <= 319).all() and (uv[:, 1] <= 239).all()
+        gap = np.minimum(uv + 0.5, [320, 240] - (uv + 0.5)) / [320, 240]
+        assert gap.min() == pytest.approx(0.03, abs=1e-3)  # as close as framing allows (3 % margin)
         assert cam.center[2] > hi[2]  # above the rooftops
         nadir += cam.forward[2] < -0.99
     assert 1 <= nadir <= max(1, round(n / 5))
     assert nadir < n or n == 1
-    again = aerial_cameras(n, 320, 240, city.bounds, seed=5)
+    again = aerial_cameras(n, 320, 240, city.focus_bounds, seed=5)
     np.testing.assert_array_equal(again[-1].world_from_camera, cameras[-1].world_from_camera)
     with pytest.raises(InputError, match="n_views"):
         aerial_cameras(0, 320, 240, city.bounds)

@@ -107,55 +107,43 @@ def _cstring(data: bytes, pos: int):
 
 
 def read_exr_channels(path) -> Dict[str, np.ndarray]:
-    """Every channel of an uncompressed scanline EXR (single- or multi-part) as (H, W) arrays, row 0 on top.
+    """Every channel of an uncompressed single-part scanline EXR as (H, W) arrays, row 0 on top.
 
     Hand-written because bpy cannot read the passes of a multilayer EXR back (its pixels are empty,
     checked in bpy 5.0.1) and Blender's Python ships no EXR library; the renderer writes these files
-    uncompressed, for which the format is a header, an offset table and raw scanlines.
+    uncompressed and interleaved (single-part), for which the format is a header, an offset table
+    and raw scanlines.
     """
     with open(path, "rb") as f:
         data = f.read()
     magic, version = struct.unpack_from("<ii", data, 0)
-    if magic != 20000630:
-        raise InputError(f"{path}: not an OpenEXR file")
-    multipart = bool(version & 0x1000)
-    pos, headers = 8, []
-    while True:
-        header = {}
-        while data[pos] != 0:
-            name, pos = _cstring(data, pos)
-            _, pos = _cstring(data, pos)
-            size, = struct.unpack_from("<i", data, pos)
-            header[name] = data[pos + 4:pos + 4 + size]
-            pos += 4 + size
-        pos += 1
-        headers.append(header)
-        if not multipart or data[pos] == 0:
-            break
-    pos += multipart
-    channels = {}
-    for header in headers:
-        if header["compression"][0] != 0:
-            raise InputError(f"{path}: compressed EXR (codec {header['compression'][0]}) cannot be read here")
-        x0, y0, x1, y1 = struct.unpack("<iiii", header["dataWindow"])
-        width, height = x1 - x0 + 1, y1 - y0 + 1
-        chlist, p, layout = header["channels"], 0, []
-        while chlist[p] != 0:
-            name, p = _cstring(chlist, p)
-            pixel_type, = struct.unpack_from("<i", chlist, p)
-            layout.append((name, np.dtype(_EXR_PIXEL_TYPES[pixel_type]).newbyteorder("<")))
-            p += 16
-        offsets = np.frombuffer(data, "<u8", height, pos)
-        pos += 8 * height
-        part = {name: np.empty((height, width), dtype) for name, dtype in layout}
-        for offset in offsets.astype(np.int64):
-            offset += 4 * multipart  # the part number
-            y, _ = struct.unpack_from("<ii", data, offset)
-            offset += 8
-            for name, dtype in layout:
-                part[name][y - y0] = np.frombuffer(data, dtype, width, offset)
-                offset += width * dtype.itemsize
-        channels.update(part)
+    if magic != 20000630 or version & 0x1A00:  # tiled, deep or multi-part
+        raise InputError(f"{path}: not a single-part scanline OpenEXR file")
+    pos, header = 8, {}
+    while data[pos] != 0:
+        name, pos = _cstring(data, pos)
+        _, pos = _cstring(data, pos)
+        size, = struct.unpack_from("<i", data, pos)
+        header[name] = data[pos + 4:pos + 4 + size]
+        pos += 4 + size
+    pos += 1
+    if header["compression"][0] != 0:
+        raise InputError(f"{path}: compressed EXR (codec {header['compression'][0]}) cannot be read here")
+    x0, y0, x1, y1 = struct.unpack("<iiii", header["dataWindow"])
+    width, height = x1 - x0 + 1, y1 - y0 + 1
+    chlist, p, layout = header["channels"], 0, []
+    while chlist[p] != 0:
+        name, p = _cstring(chlist, p)
+        pixel_type, = struct.unpack_from("<i", chlist, p)
+        layout.append((name, np.dtype(_EXR_PIXEL_TYPES[pixel_type]).newbyteorder("<")))
+        p += 16
+    channels = {name: np.empty((height, width), dtype) for name, dtype in layout}
+    for offset in np.frombuffer(data, "<u8", height, pos).astype(np.int64):  # one scanline per chunk
+        y, _ = struct.unpack_from("<ii", data, offset)
+        offset += 8
+        for name, dtype in layout:
+            channels[name][y - y0] = np.frombuffer(data, dtype, width, offset)
+            offset += width * dtype.itemsize
     return channels
 
 
@@ -209,6 +197,7 @@ class ViewRenderer:
         settings.media_type = 'MULTI_LAYER_IMAGE'
         settings.color_depth = '32'
         settings.exr_codec = 'NONE'
+        settings.use_exr_interleave = True  # multi-part EXRs fail to write with pixel aspect != 1 (bpy 5.0.1)
         settings.color_management = 'FOLLOW_SCENE'
         r.use_file_extension = False
 

@@ -31,7 +31,8 @@ def _add_camera(scene, name, location, rotation):
 def box_scene(scene):
     """Ground plane (class on the object), a box (class on its collection), an unclassified sphere, two cameras."""
     r = scene.render
-    r.resolution_x, r.resolution_y, r.resolution_percentage = 64, 48, 100
+    r.resolution_x, r.resolution_y, r.resolution_percentage = 128, 96, 50  # renders 64 x 48
+    r.pixel_aspect_x = 1.25  # with the shift below: the intrinsics must match what Cycles renders
     bpy.ops.mesh.primitive_plane_add(size=20.0)
     bpy.context.object.name = "Ground"
     bpy.context.object["hifi3d_class"] = "ground"
@@ -47,7 +48,8 @@ def box_scene(scene):
     bpy.context.object.name = "Ball"
     bpy.ops.object.light_add(type='SUN', rotation=(0.3, 0.2, 0.0))
     _add_camera(scene, "Nadir", (0.1, 0.05, 1.0), (0.0, 0.0, 0.0))  # the ground is 1 m away
-    _add_camera(scene, "Oblique", (0.3, -2.2, 0.9), (math.radians(76), 0.0, math.radians(8)))  # sees the sky
+    oblique = _add_camera(scene, "Oblique", (0.3, -2.2, 0.9), (math.radians(76), 0.0, math.radians(8)))  # sees sky
+    oblique.data.shift_x, oblique.data.shift_y = 0.05, -0.03
     bpy.context.view_layer.update()
     return scene
 
@@ -199,3 +201,18 @@ def test_import_views_bad_inputs(scene, tmp_path):
     with pytest.raises(RuntimeError, match="neither a views folder"):
         bpy.ops.hifi3d.import_views(directory=str(tmp_path))
     assert not bpy.data.objects and not bpy.data.collections
+
+
+def test_import_views_of_different_sizes_keeps_the_field_of_view(scene, convert, tmp_path):
+    from hifi3d.core.io import write_views_folder
+    from hifi3d.core.types import Camera, View
+
+    big = Camera([[70.0, 0, 32.5], [0, 70.0, 23.0], [0, 0, 1]], np.eye(4), 64, 48)
+    small = big.scaled(0.5)
+    views = [View(name, cam, depth=np.ones((cam.height, cam.width), np.float32))
+             for name, cam in (("big", big), ("small", small))]
+    write_views_folder(tmp_path, ViewSet(views))
+    assert bpy.ops.hifi3d.import_views(directory=str(tmp_path)) == {'FINISHED'}
+    assert (scene.render.resolution_x, scene.render.resolution_y) == (64, 48)
+    for name in ("big", "small"):  # the scene renders both at 64 x 48, so both become the big camera
+        assert np.allclose(convert.camera_to_core(bpy.data.objects[name], scene).K, big.K, atol=1e-4)

@@ -6,6 +6,7 @@ or fail with raw ValueErrors; here every problem is an InputError naming the fil
 from __future__ import annotations
 
 import math
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -21,7 +22,8 @@ def read_npy_header(path, what: str):
     if not is_file(path):
         raise InputError(f"{path}: {what} file does not exist")
     try:
-        with open(path, "rb") as f:
+        with open(path, "rb") as f, warnings.catch_warnings():
+            warnings.simplefilter("ignore", UserWarning)  # numpy's note on Python 2 headers
             version = np.lib.format.read_magic(f)
             if version == (1, 0):
                 shape, fortran, dtype = np.lib.format.read_array_header_1_0(f)

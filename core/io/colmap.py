@@ -18,7 +18,7 @@ from .colmap_depth import read_colmap_array, write_colmap_array
 from .colmap_model import ColmapCamera, ColmapImage, has_model, read_model, write_model
 from .paths import is_dir, is_file
 from .images import image_size, read_image, resize_image, write_texture_png
-from .views_folder import check_depth
+from .views_folder import check_depth, check_image
 
 # The parameters that must be zero for each accepted model (fusion needs undistorted images).
 _DISTORTION = {"SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (3,), "OPENCV": (4, 5, 6, 7)}
@@ -145,19 +145,21 @@ def write_colmap(path, viewset: ViewSet, binary: bool = True) -> None:
     root = Path(path)
     cameras, images = [], []
     for i, view in enumerate(viewset.views, 1):
-        K = view.camera.K
-        if K[0, 1] != 0:
-            raise InputError(f"view {view.name!r}: COLMAP cameras cannot hold a skewed K (K[0][1] = {K[0, 1]})")
+        cam, where = view.camera, f"view {view.name!r}"
+        if cam.K[0, 1] != 0:
+            raise InputError(f"{where}: COLMAP cameras cannot hold a skewed K (K[0][1] = {cam.K[0, 1]})")
         image_name = f"{view.name}.png"
         if Path(image_name).is_absolute() or ".." in Path(image_name).parts:
-            raise InputError(f"view {view.name!r}: the name must be a relative file name for COLMAP")
-        params = np.array([K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5])
-        cameras.append(ColmapCamera(i, "PINHOLE", view.camera.width, view.camera.height, params))
-        R = view.camera.camera_from_world
-        x, y, z, w = Rotation.from_matrix(R[:3, :3]).as_quat()
-        images.append(ColmapImage(i, np.array([w, x, y, z]), R[:3, 3].copy(), i, image_name))
+            raise InputError(f"{where}: the name must be a relative file name for COLMAP")
+        params = np.array([cam.K[0, 0], cam.K[1, 1], cam.K[0, 2] + 0.5, cam.K[1, 2] + 0.5])
+        cameras.append(ColmapCamera(i, "PINHOLE", cam.width, cam.height, params))
+        T = cam.camera_from_world
+        x, y, z, w = Rotation.from_matrix(T[:3, :3]).as_quat()
+        images.append(ColmapImage(i, np.array([w, x, y, z]), T[:3, 3].copy(), i, image_name))
         if view.depth is not None:
-            write_colmap_array(root / "stereo" / "depth_maps" / f"{image_name}.geometric.bin", view.depth)
+            depth = check_depth(np.asarray(view.depth), cam.height, cam.width, where)
+            write_colmap_array(root / "stereo" / "depth_maps" / f"{image_name}.geometric.bin", depth)
         if view.image is not None:
+            check_image(np.asarray(view.image), cam.height, cam.width, where)
             write_texture_png(root / "images" / image_name, view.image)
     write_model(root / "sparse", cameras, images, binary)

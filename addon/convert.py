@@ -86,34 +86,44 @@ def camera_to_core(cam_obj, scene) -> Camera:
     return Camera(K, world_from_camera, width, height)
 
 
+def _pixel_aspect_for(camera: Camera) -> tuple:
+    """(pixel_aspect_x, pixel_aspect_y) giving ``camera``'s fy / fx (Blender's fy / fx = x / y, both >= 1)."""
+    fx, fy = camera.K[0, 0], camera.K[1, 1]
+    return (fy / fx, 1.0) if fy >= fx else (1.0, fx / fy)
+
+
 def match_scene_to_camera(scene, camera: Camera) -> None:
     """Set the render size (100 %) and pixel aspect so the scene renders ``camera``'s image exactly.
 
     Only called when the user asked for it (Import Views); nothing else changes scene settings.
     """
-    fx, fy = camera.K[0, 0], camera.K[1, 1]
     r = scene.render
     r.resolution_x, r.resolution_y, r.resolution_percentage = camera.width, camera.height, 100
-    # Blender's fy / fx equals pixel_aspect_x / pixel_aspect_y; both must stay >= 1.
-    r.pixel_aspect_x, r.pixel_aspect_y = (fy / fx, 1.0) if fy >= fx else (1.0, fx / fy)
+    r.pixel_aspect_x, r.pixel_aspect_y = _pixel_aspect_for(camera)
 
 
-def camera_from_core(camera: Camera, name: str, collection, scene):
+def camera_from_core(camera: Camera, name: str, collection, scene, frame: Optional[Camera] = None):
     """A new camera object in ``collection`` that renders ``camera`` with the scene's render settings.
 
-    The horizontal field of view and principal point are reproduced exactly; ``fy`` follows from the
-    scene's pixel aspect (use :func:`match_scene_to_camera` for an exact ``K``). If the scene renders
-    at another size the camera is scaled to it, keeping the normalised image frame.
+    ``frame``: build for the settings ``match_scene_to_camera(scene, frame)`` will set instead (so
+    a caller can create everything first and change the scene last). The horizontal field of view
+    and principal point are reproduced exactly; ``fy`` follows from the pixel aspect. Rendered at
+    another size, the camera is scaled to it, keeping the normalised image frame.
     """
     K = camera.K
     if abs(K[0, 1]) > 1e-9 * K[0, 0]:
         raise InputError(f"camera '{name}' has a skewed K (K[0,1] = {K[0, 1]:g}); Blender cameras cannot be skewed")
-    width, height = render_size(scene)
+    if frame is None:
+        width, height = render_size(scene)
+        aspect_x, aspect_y = scene.render.pixel_aspect_x, scene.render.pixel_aspect_y
+    else:
+        width, height = frame.width, frame.height
+        aspect_x, aspect_y = _pixel_aspect_for(frame)
     sx, sy = width / camera.width, height / camera.height
     fx = K[0, 0] * sx
     cx = (K[0, 2] + 0.5) * sx - 0.5
     cy = (K[1, 2] + 0.5) * sy - 0.5
-    ycor = scene.render.pixel_aspect_y / scene.render.pixel_aspect_x
+    ycor = aspect_y / aspect_x
     data = bpy.data.cameras.new(name)
     data.sensor_fit = 'HORIZONTAL'
     data.sensor_width = 36.0
@@ -283,8 +293,9 @@ def _convert_to_pointcloud(obj, scene) -> bool:
     it needs the object in the view layer and Object Mode.
     """
     scene.collection.objects.link(obj)
+    view_layer = bpy.context.view_layer if scene == bpy.context.scene else scene.view_layers[0]
     try:
-        with bpy.context.temp_override(scene=scene, view_layer=scene.view_layers[0], active_object=obj, object=obj,
+        with bpy.context.temp_override(scene=scene, view_layer=view_layer, active_object=obj, object=obj,
                                        selected_objects=[obj], selected_editable_objects=[obj]):
             if not bpy.ops.object.convert.poll():
                 return False

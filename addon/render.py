@@ -26,7 +26,8 @@ import numpy as np
 
 from ..core.errors import InputError
 from ..core.memory import check_memory
-from ..core.types import View
+from ..core.progress import as_progress
+from ..core.types import View, ViewSet
 from .convert import camera_to_core, render_size
 
 CLASS_PROPERTY = "hifi3d_class"
@@ -149,12 +150,34 @@ def read_exr_channels(path) -> Dict[str, np.ndarray]:
 
 # -- rendering ---------------------------------------------------------------------------------
 
-class ViewRenderer:
-    """Renders one camera at a time into a :class:`View`, between :meth:`start` and :meth:`close`."""
+def scene_cameras(scene, view_layer, selected_only: bool = False) -> list:
+    """The scene's cameras (or those selected in ``view_layer``), by name; InputError if there are none."""
+    cameras = [o for o in scene.objects if o.type == 'CAMERA']
+    if selected_only:
+        cameras = [o for o in cameras if o.select_get(view_layer=view_layer)]
+    if not cameras:
+        which = "selected cameras" if selected_only else "cameras"
+        raise InputError(f"scene '{scene.name}' has no {which}; add a camera (Add > Camera)"
+                         + (" or turn off Selected Cameras Only" if selected_only else ""))
+    return sorted(cameras, key=lambda o: o.name)
 
-    def __init__(self, scene, view_layer, photo_samples: int = 32, photos: bool = True):
+
+class ViewRenderer:
+    """Renders ``cameras`` one at a time into views, between :meth:`start` and :meth:`close`.
+
+    One camera per :meth:`render_next` call lets a modal operator keep the UI alive between cameras.
+    """
+
+    def __init__(self, scene, view_layer, cameras, photo_samples: int = 32, photos: bool = True):
         self.scene, self.view_layer_name = scene, view_layer.name
+        self.cameras = list(cameras)
         self.photo_samples, self.photos = photo_samples, photos
+        self._cores = [camera_to_core(cam, scene) for cam in self.cameras]  # rejects unsupported cameras now
+        width, height = render_size(scene)
+        per_view = width * height * (4 + 1 + (12 if photos else 0))  # depth, labels, photo (kept until written)
+        exr = width * height * 4 * 16  # the largest pass file read back at a time
+        check_memory(len(self.cameras) * per_view + exr, f"rendering {len(self.cameras)} views at {width}x{height}",
+                     "render fewer cameras or lower the resolution percentage")
         classes = object_classes(scene)
         self.class_names = class_names_for(classes.values())
         index = {name: i for i, name in enumerate(self.class_names or [])}
@@ -162,14 +185,14 @@ class ViewRenderer:
         self._saved_pass_index = {}
         self._copy = self._folder = None
         self._had_render_result = "Render Result" in bpy.data.images
+        self.views: List[View] = []
 
-    def check_memory_for(self, n_views: int) -> None:
-        """Refuse before rendering if the views (kept until the folder is written) would not fit."""
-        width, height = render_size(self.scene)
-        per_view = width * height * (4 + 1 + (12 if self.photos else 0))  # depth, labels, photo
-        exr = width * height * 4 * 16  # the largest pass file read back at a time
-        check_memory(n_views * per_view + exr, f"rendering {n_views} views at {width}x{height}",
-                     "render fewer cameras or lower the resolution percentage")
+    @property
+    def done(self) -> bool:
+        return len(self.views) == len(self.cameras)
+
+    def viewset(self) -> ViewSet:
+        return ViewSet(self.views, self.class_names)
 
     def start(self) -> None:
         for obj, label in self._labels.items():
@@ -231,9 +254,9 @@ class ViewRenderer:
         os.remove(path)
         return channels
 
-    def render(self, cam_obj) -> View:
-        """Depth (0 = nothing hit), uint8 labels (with class names) and linear photo of one camera."""
-        camera = camera_to_core(cam_obj, self.scene)
+    def render_next(self) -> View:
+        """Depth (0 = nothing hit), uint8 labels (with class names) and linear photo of the next camera."""
+        cam_obj, camera = self.cameras[len(self.views)], self._cores[len(self.views)]
         dof = cam_obj.data.dof
         use_dof, dof.use_dof = dof.use_dof, False  # depth must come from the pixel's central ray
         try:
@@ -251,4 +274,22 @@ class ViewRenderer:
             passes = self._render(cam_obj, self.photo_samples, self.scene.cycles.filter_width)
             image = np.stack([passes[f"Combined.{c}"] for c in "RGB"], axis=2).astype(np.float32)
             image = np.clip(np.nan_to_num(image), 0.0, None)
-        return View(name=cam_obj.name, camera=camera, depth=depth, classes=classes, image=image)
+        self.views.append(View(name=cam_obj.name, camera=camera, depth=depth, classes=classes, image=image))
+        return self.views[-1]
+
+
+def render_viewset(scene, view_layer, cameras, photo_samples: int = 32, photos: bool = True,
+                   progress=None) -> ViewSet:
+    """Render every camera synchronously (scripts, background, other operators); ``progress`` may cancel."""
+    progress = as_progress(progress)
+    renderer = ViewRenderer(scene, view_layer, cameras, photo_samples, photos)
+    try:
+        renderer.start()
+        while not renderer.done:
+            progress(len(renderer.views) / len(renderer.cameras),
+                     f"rendering '{renderer.cameras[len(renderer.views)].name}'")
+            renderer.render_next()
+    finally:
+        renderer.close()
+    progress(1.0, f"rendered {len(renderer.views)} views")
+    return renderer.viewset()

@@ -11,11 +11,9 @@ from pathlib import Path
 import bpy
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
-from ..addon import convert
+from ..addon import convert, render
 from ..addon.jobs import JobOperator
-from ..addon.render import ViewRenderer
 from ..core.errors import InputError
-from ..core.types import ViewSet
 
 
 def _folder(directory: str, what: str) -> Path:
@@ -24,46 +22,12 @@ def _folder(directory: str, what: str) -> Path:
     return Path(bpy.path.abspath(directory))
 
 
-def scene_cameras(context, selected_only: bool):
-    """The scene's cameras (or the selected ones), by name; InputError if there are none."""
-    scene = context.scene
-    cameras = [o for o in scene.objects if o.type == 'CAMERA']
-    if selected_only:
-        cameras = [o for o in cameras if o.select_get(view_layer=context.view_layer)]
-    if not cameras:
-        which = "selected cameras" if selected_only else "cameras"
-        raise InputError(f"scene '{scene.name}' has no {which}; add a camera (Add > Camera)"
-                         + (" or turn off Selected Cameras Only" if selected_only else ""))
-    return sorted(cameras, key=lambda o: o.name)
+def _write(folder: Path, viewset) -> str:
+    from ..core.io import write_views_folder  # lazy: core.io pulls in scipy
 
-
-class _RenderRun:
-    """One Render Views run: the cameras, the renderer and the views rendered so far."""
-
-    def __init__(self, context, directory: str, selected_only: bool, photo_samples: int, photos: bool):
-        self.folder = _folder(directory, "Render Views")
-        if self.folder.exists() and not self.folder.is_dir():
-            raise InputError(f"Render Views: '{self.folder}' is a file; choose a folder")
-        self.cameras = scene_cameras(context, selected_only)
-        for cam in self.cameras:
-            convert.camera_to_core(cam, context.scene)  # reject unsupported cameras before rendering
-        self.renderer = ViewRenderer(context.scene, context.view_layer, photo_samples, photos)
-        self.renderer.check_memory_for(len(self.cameras))
-        self.views = []
-
-    @property
-    def done(self) -> bool:
-        return len(self.views) == len(self.cameras)
-
-    def step(self) -> None:
-        self.views.append(self.renderer.render(self.cameras[len(self.views)]))
-
-    def write(self) -> str:
-        from ..core.io import write_views_folder  # lazy: core.io pulls in scipy
-
-        write_views_folder(self.folder, ViewSet(self.views, self.renderer.class_names))
-        classes = f", classes {self.renderer.class_names[1:]}" if self.renderer.class_names else ""
-        return f"Rendered {len(self.views)} views into '{self.folder}'{classes}"
+    write_views_folder(folder, viewset)
+    classes = f", classes {viewset.class_names[1:]}" if viewset.class_names else ""
+    return f"Rendered {len(viewset)} views into '{folder}'{classes}"
 
 
 class HIFI3D_OT_render_views(bpy.types.Operator):
@@ -87,47 +51,31 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
             return False
         return True
 
-    def _start(self, context):
-        try:
-            run = _RenderRun(context, self.directory, self.selected_only, self.photo_samples, self.photos)
-        except InputError as err:
-            self.report({'ERROR'}, str(err))
-            return None
-        try:
-            run.renderer.start()
-        except BaseException:
-            run.renderer.close()
-            raise
-        return run
+    def _prepare(self, context):
+        """(output folder, cameras); InputError for anything the user must fix first."""
+        folder = _folder(self.directory, "Render Views")
+        if folder.exists() and not folder.is_dir():
+            raise InputError(f"Render Views: '{folder}' is a file; choose a folder")
+        return folder, render.scene_cameras(context.scene, context.view_layer, self.selected_only)
 
-    def _finish(self, run, error=None):
-        """Restore the scene, then write the folder (or report why not); the operator's result."""
-        run.renderer.close()
-        if error is None:
-            try:
-                self.report({'INFO'}, run.write())
-                return {'FINISHED'}
-            except InputError as err:
-                error = err
-        self.report({'ERROR'}, str(error) if isinstance(error, InputError)
-                    else f"Render Views failed: {type(error).__name__}: {error}")
+    def _failed(self, err):
+        self.report({'ERROR'}, str(err) if isinstance(err, InputError)
+                    else f"Render Views failed: {type(err).__name__}: {err}")
         return {'CANCELLED'}
 
     def execute(self, context):
-        run = self._start(context)
-        if run is None:
-            return {'CANCELLED'}
         wm = context.window_manager
-        wm.progress_begin(0, len(run.cameras))
+        wm.progress_begin(0, 100)
         try:
-            while not run.done:
-                wm.progress_update(len(run.views))
-                run.step()
-        except Exception as err:  # reported; the scene is restored either way
-            return self._finish(run, err)
+            folder, cameras = self._prepare(context)
+            viewset = render.render_viewset(context.scene, context.view_layer, cameras, self.photo_samples,
+                                            self.photos, lambda f, m: wm.progress_update(100 * f))
+            self.report({'INFO'}, _write(folder, viewset))
+        except Exception as err:  # reported; the renderer has restored the scene
+            return self._failed(err)
         finally:
             wm.progress_end()
-        return self._finish(run)
+        return {'FINISHED'}
 
     def invoke(self, context, event):
         settings = context.scene.hifi3d.views
@@ -137,16 +85,23 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
             self.selected_only = settings.selected_only
         if bpy.app.background or context.window is None:
             return self.execute(context)
-        self._run = self._start(context)
-        if self._run is None:
-            return {'CANCELLED'}
+        try:
+            self._folder, cameras = self._prepare(context)
+            self._renderer = render.ViewRenderer(context.scene, context.view_layer, cameras, self.photo_samples,
+                                                 self.photos)
+            self._renderer.start()
+        except Exception as err:
+            if hasattr(self, "_renderer"):
+                self._renderer.close()
+            return self._failed(err)
         wm = context.window_manager
         self._timer = wm.event_timer_add(0.05, window=context.window)
         wm.modal_handler_add(self)
-        wm.progress_begin(0, len(self._run.cameras))
+        wm.progress_begin(0, len(cameras))
         return {'RUNNING_MODAL'}
 
     def _end_modal(self, context):
+        self._renderer.close()
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
         wm.progress_end()
@@ -154,27 +109,30 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
             context.workspace.status_text_set(None)
 
     def modal(self, context, event):
-        run = self._run
+        renderer = self._renderer
         if event.type in {'ESC', 'RIGHTMOUSE'} and event.value == 'PRESS':
             self._end_modal(context)
-            run.renderer.close()
             self.report({'WARNING'}, "Render Views cancelled; nothing was written")
             return {'CANCELLED'}
         if event.type != 'TIMER':
             return {'RUNNING_MODAL'}  # no edits (or undo) while the renderer holds the scene's objects
         try:
-            run.step()
+            renderer.render_next()
         except Exception as err:  # reported; the scene is restored either way
             self._end_modal(context)
-            return self._finish(run, err)
-        context.window_manager.progress_update(len(run.views))
-        if context.workspace is not None:
-            context.workspace.status_text_set(
-                f"Render Views: {len(run.views)}/{len(run.cameras)} cameras - Esc to cancel")
-        if not run.done:
+            return self._failed(err)
+        if not renderer.done:
+            context.window_manager.progress_update(len(renderer.views))
+            if context.workspace is not None:
+                context.workspace.status_text_set(
+                    f"Render Views: {len(renderer.views)}/{len(renderer.cameras)} cameras - Esc to cancel")
             return {'RUNNING_MODAL'}
         self._end_modal(context)
-        return self._finish(run)
+        try:
+            self.report({'INFO'}, _write(self._folder, renderer.viewset()))
+        except InputError as err:
+            return self._failed(err)
+        return {'FINISHED'}
 
 
 class HIFI3D_OT_import_views(JobOperator, bpy.types.Operator):
@@ -213,27 +171,20 @@ class HIFI3D_OT_import_views(JobOperator, bpy.types.Operator):
         sizes = {(v.camera.width, v.camera.height) for v in viewset}
         first = viewset[0].camera
         collection = bpy.data.collections.new(folder.name or "Views")
-        # The scene must render at the views' size before the cameras are built for it.
-        render = scene.render
-        saved = (render.resolution_x, render.resolution_y, render.resolution_percentage,
-                 render.pixel_aspect_x, render.pixel_aspect_y)
+        objects = []
+        for view in viewset:  # built for the first view's size; the scene is changed last, once all exist
+            obj = convert.camera_from_core(view.camera, view.name, collection, scene, frame=first)
+            if view.image is not None:
+                background = obj.data.background_images.new()
+                background.image = convert.linear_to_image(view.name, view.image, float_buffer=False)
+                obj.data.show_background_images = True
+            objects.append(obj)
         convert.match_scene_to_camera(scene, first)
-        approximated = []
-        try:
-            for view in viewset:
-                obj = convert.camera_from_core(view.camera, view.name, collection, scene)
-                if view.camera.width == first.width and view.camera.height == first.height:
-                    fy = convert.camera_to_core(obj, scene).K[1, 1]
-                    if abs(fy - view.camera.K[1, 1]) > 1e-3 * view.camera.K[1, 1]:
-                        approximated.append(view.name)
-                if view.image is not None:
-                    background = obj.data.background_images.new()
-                    background.image = convert.linear_to_image(view.name, view.image, float_buffer=False)
-                    obj.data.show_background_images = True
-        except BaseException:
-            (render.resolution_x, render.resolution_y, render.resolution_percentage,
-             render.pixel_aspect_x, render.pixel_aspect_y) = saved
-            raise
+        # Blender has one pixel aspect per scene: views with another fy / fx than the first get an approximate fy.
+        approximated = [view.name for view, obj in zip(viewset, objects)
+                        if (view.camera.width, view.camera.height) == (first.width, first.height)
+                        and abs(convert.camera_to_core(obj, scene).K[1, 1] - view.camera.K[1, 1])
+                        > 1e-3 * view.camera.K[1, 1]]
         scene.collection.children.link(collection)
         if scene.camera is None:
             scene.camera = collection.objects[0]
@@ -242,7 +193,7 @@ class HIFI3D_OT_import_views(JobOperator, bpy.types.Operator):
                                      f"{first.width}x{first.height} and the other cameras keep their field of view")
         if approximated:
             self.report({'WARNING'}, f"{len(approximated)} cameras (e.g. '{approximated[0]}') have another fy/fx ratio "
-                                     "than the first; Blender shares one pixel aspect per scene, so their fy is off")
+                                     "than the first; their fy is approximate")
         return f"Imported {len(viewset)} cameras into '{collection.name}' ({first.width}x{first.height})"
 
 

@@ -75,8 +75,9 @@ def test_match_scene_to_camera_reproduces_anisotropic_K(scene, convert, rng):
     world_from_camera = np.eye(4)
     world_from_camera[:3, 3] = (0.3, -2.0, 1.0)
     cam = Camera(K, world_from_camera, 640, 400)
+    obj = convert.camera_from_core(cam, "c", scene.collection, scene, frame=cam)  # for the settings set next
     convert.match_scene_to_camera(scene, cam)
-    obj = convert.camera_from_core(cam, "c", scene.collection, scene)
+    assert (scene.render.pixel_aspect_x, scene.render.pixel_aspect_y) == pytest.approx((530 / 500, 1.0))
     bpy.context.view_layer.update()
     assert np.allclose(convert.camera_to_core(obj, scene).K, K, atol=1e-4)
     points = _points_in_view(cam, rng)

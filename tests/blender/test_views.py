@@ -216,3 +216,21 @@ def test_import_views_of_different_sizes_keeps_the_field_of_view(scene, convert,
     assert (scene.render.resolution_x, scene.render.resolution_y) == (64, 48)
     for name in ("big", "small"):  # the scene renders both at 64 x 48, so both become the big camera
         assert np.allclose(convert.camera_to_core(bpy.data.objects[name], scene).K, big.K, atol=1e-4)
+
+
+def test_cancelled_render_leaves_the_scene_as_it_was(box_scene, hifi3d_addon):
+    render = importlib.import_module(f"{hifi3d_addon.__name__}.addon.render")
+    errors = importlib.import_module(f"{hifi3d_addon.__name__}.core.errors")
+    before = _settings_snapshot(box_scene)
+    messages = []
+
+    def progress(fraction, message):
+        messages.append(message)
+        if len(messages) == 2:  # after the first camera
+            raise errors.Cancelled(message)
+
+    cameras = render.scene_cameras(box_scene, bpy.context.view_layer)
+    with pytest.raises(errors.Cancelled, match="Oblique"):
+        render.render_viewset(box_scene, bpy.context.view_layer, cameras, photos=False, progress=progress)
+    assert messages == ["rendering 'Nadir'", "rendering 'Oblique'"]
+    assert _settings_snapshot(box_scene) == before

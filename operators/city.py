@@ -18,6 +18,7 @@ CLASS_COLORS = {
     "roof": (0.45, 0.12, 0.08),
     "vegetation": (0.05, 0.30, 0.06),
 }
+SKY_COLOR = (0.35, 0.45, 0.60)
 
 
 def class_material(class_name: str):
@@ -35,6 +36,27 @@ def class_material(class_name: str):
         bsdf.inputs["Roughness"].default_value = 0.8
     material["hifi3d_class"] = class_name
     return material
+
+
+def _sun():
+    """A sun from the south-east, low enough that walls and roofs get different shading."""
+    light = bpy.data.lights.new("HiFi3D Sun", 'SUN')
+    light.energy = 4.0
+    light.angle = 0.05
+    sun = bpy.data.objects.new("HiFi3D Sun", light)
+    sun.rotation_euler = (0.75, 0.0, 2.3)
+    return sun
+
+
+def _sky():
+    """A plain sky colour for scenes without a world (photos would otherwise be black where the sun is not)."""
+    world = bpy.data.worlds.new("HiFi3D Sky")
+    world.color = SKY_COLOR
+    background = world.node_tree.nodes.get("Background") if world.node_tree else None
+    if background is not None:
+        background.inputs["Color"].default_value = (*SKY_COLOR, 1.0)
+        background.inputs["Strength"].default_value = 1.0
+    return world
 
 
 class HIFI3D_OT_add_procedural_city(JobOperator, bpy.types.Operator):
@@ -83,7 +105,11 @@ class HIFI3D_OT_add_procedural_city(JobOperator, bpy.types.Operator):
             camera_collection = bpy.data.collections.new(f"{name} Cameras")
             collection.children.link(camera_collection)
             camera_objects = self._add_cameras(scene, cameras, camera_collection)
+        collection.objects.link(_sun())
+        # Last, once nothing can fail: the only changes to existing data.
         scene.collection.children.link(collection)
+        if scene.world is None:
+            scene.world = _sky()
         if cameras and scene.camera is None:
             scene.camera = camera_objects[0]
         return f"Added '{collection.name}': {len(block.objects)} objects, {len(cameras)} cameras"

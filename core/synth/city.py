@@ -249,10 +249,11 @@ def _random_tree(rng, center, spread, phases, lo, hi, index) -> CityObject:
 # -- cameras ----------------------------------------------------------------------------------------
 def look_at(center, target) -> np.ndarray:
     """OpenCV ``world_from_camera`` at ``center`` looking at ``target``, image up towards world +z
-    (towards +y for a camera looking straight down)."""
+    (towards +y for a camera looking nearly straight down)."""
     forward = np.asarray(target, np.float64) - center
     forward /= np.linalg.norm(forward)
-    up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.999 else np.array([0.0, 1.0, 0.0])
+    # Near-vertical views keep north up (world +z would give them an arbitrary roll).
+    up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
     right = np.cross(forward, up)
     right /= np.linalg.norm(right)
     down = np.cross(forward, right)

@@ -92,7 +92,9 @@ def test_aerial_cameras_see_the_whole_block(size):
         gap = np.minimum(uv + 0.5, [320, 240] - (uv + 0.5)) / [320, 240]
         assert gap.min() == pytest.approx(0.03, abs=1e-3)  # as close as framing allows (3 % margin)
         assert cam.center[2] > hi[2]  # above the rooftops
-        nadir += cam.forward[2] < -0.99
+        if cam.forward[2] < -0.99:
+            nadir += 1
+            assert cam.world_from_camera[:3, 0] @ [1, 0, 0] > 0.99  # north up: image x is world x
     assert 1 <= nadir <= max(1, round(n / 5))
     assert nadir < n or n == 1
     again = aerial_cameras(n, 320, 240, city.focus_bounds, seed=5)

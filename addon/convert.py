@@ -52,16 +52,18 @@ def _view_factor(cam, scene):
     return sensor, view_pixels, ycor
 
 
-def _rotation_translation(matrix_world) -> np.ndarray:
-    """A 4x4 rigid transform: ``matrix_world`` without scale or shear (Blender renders it that way)."""
-    M = np.array(matrix_world, dtype=np.float64)
-    U, _, Vt = np.linalg.svd(M[:3, :3])
-    R = U @ Vt
-    if np.linalg.det(R) < 0:  # a mirrored camera still renders as the unmirrored rotation
-        U[:, -1] *= -1
-        R = U @ Vt
+def _rigid_world_matrix(cam_obj) -> np.ndarray:
+    """``matrix_world`` with its scale removed, as Blender renders it (columns normalised)."""
+    M = np.array(cam_obj.matrix_world, dtype=np.float64)
+    R = M[:3, :3] / np.linalg.norm(M[:3, :3], axis=0)
+    if np.linalg.det(R) < 0:
+        raise InputError(f"camera '{cam_obj.name}' is mirrored (negative scale); clear its scale (Alt+S)")
+    if not np.allclose(R.T @ R, np.eye(3), atol=1e-4):
+        raise InputError(f"camera '{cam_obj.name}' is sheared (non-uniform scale under a rotated parent); "
+                         "clear the scale of the camera and its parents")
+    U, _, Vt = np.linalg.svd(R)  # the nearest exact rotation: float32 matrices are orthonormal to ~1e-7 only
     out = np.eye(4)
-    out[:3, :3] = R
+    out[:3, :3] = U @ Vt
     out[:3, 3] = M[:3, 3]
     return out
 
@@ -82,7 +84,7 @@ def camera_to_core(cam_obj, scene) -> Camera:
     cx = width / 2 - 0.5 - cam.shift_x * view_pixels
     cy = height / 2 - 0.5 + cam.shift_y * view_pixels / ycor
     K = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]])
-    world_from_camera = _rotation_translation(cam_obj.matrix_world) @ _BLENDER_FROM_OPENCV
+    world_from_camera = _rigid_world_matrix(cam_obj) @ _BLENDER_FROM_OPENCV
     return Camera(K, world_from_camera, width, height)
 
 

@@ -84,11 +84,17 @@ def test_match_scene_to_camera_reproduces_anisotropic_K(scene, convert, rng):
     assert np.abs(_blender_pixels(scene, obj, points)[0] - cam.project(points)[0]).max() < 1e-3
 
 
-def test_non_perspective_camera_is_rejected_by_name(scene, convert):
+def test_unsupported_cameras_are_rejected_by_name(scene, convert):
     data = bpy.data.cameras.new("ortho")
     data.type = 'ORTHO'
     obj = bpy.data.objects.new("Ortho Cam", data)
     with pytest.raises(convert.InputError, match="Ortho Cam.*perspective"):
+        convert.camera_to_core(obj, scene)
+    data.type = 'PERSP'
+    scene.collection.objects.link(obj)
+    obj.scale = (1.0, -1.0, 1.0)
+    bpy.context.view_layer.update()
+    with pytest.raises(convert.InputError, match="Ortho Cam.*mirrored"):
         convert.camera_to_core(obj, scene)
 
 

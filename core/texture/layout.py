@@ -74,12 +74,11 @@ def uv_layout(mesh: TriMesh, size: int) -> UVLayout:
     faces = np.arange(3 * len(mesh.faces)).reshape(-1, 3)
     ras = rasterize(np.stack([x, y], 1), np.ones(len(x)), faces, size, size)
     chart = np.where(ras.hit, charts[np.maximum(ras.face, 0)], -1)
-    # Thin triangles may cover no texel centre: mark the texels their corners fall in.
-    cx = np.clip(np.round(x).astype(np.int64), 0, size - 1)
-    cy = np.clip(np.round(y).astype(np.int64), 0, size - 1)
-    corner_chart = np.repeat(charts, 3)
+    # Thin triangles may cover no texel centre: mark the texel their centroid falls in.
+    cx = np.clip(np.round(x.reshape(-1, 3).mean(1)).astype(np.int64), 0, size - 1)
+    cy = np.clip(np.round(y.reshape(-1, 3).mean(1)).astype(np.int64), 0, size - 1)
     empty = chart[cy, cx] < 0
-    chart[cy[empty], cx[empty]] = corner_chart[empty]
+    chart[cy[empty], cx[empty]] = charts[empty]
     inside = chart >= 0
     dist, (iy, ix) = distance_transform_edt(~inside, return_indices=True)
     grown = np.where(dist <= GUTTER + 0.5, chart[iy, ix], -1)
@@ -113,22 +112,34 @@ def push_pull(texture: np.ndarray, known: np.ndarray) -> np.ndarray:
     return np.where(known[..., None], texture, filled).astype(np.float32)
 
 
-def xatlas_unwrap(mesh: TriMesh, size: int, padding: int) -> TriMesh:
-    """A copy of ``mesh`` with per-corner UVs from xatlas, packed into a square ``size``² atlas."""
+def xatlas_unwrap(mesh: TriMesh, size: int, padding: int, passes: int = 3) -> TriMesh:
+    """A copy of ``mesh`` with per-corner UVs from xatlas, in a square ``size``² texture.
+
+    xatlas packs at a given texel density (texels per unit length) into an atlas of whatever size
+    that needs and normalises UVs per axis. We start from the density that fills half the texture
+    and shrink it (up to ``passes`` packs) until the atlas fits ``size``; the longer side is then
+    mapped to [0, 1] (the padding shrinks with it when the last pack was still too large).
+    """
     import xatlas
 
-    atlas = xatlas.Atlas()
-    atlas.add_mesh(mesh.vertices, mesh.faces.astype(np.uint32))
-    pack = xatlas.PackOptions()
-    pack.padding = int(padding)
-    pack.resolution = int(size)
-    pack.bilinear = True
-    atlas.generate(pack_options=pack)
+    area = float(mesh.face_areas().sum())
+    density = float(np.sqrt(0.5 * size * size / max(area, 1e-30)))
+    for _ in range(passes):
+        atlas = xatlas.Atlas()
+        atlas.add_mesh(mesh.vertices, mesh.faces.astype(np.uint32))
+        pack = xatlas.PackOptions()
+        pack.padding = int(padding)
+        pack.bilinear = True
+        pack.texels_per_unit = density
+        atlas.generate(pack_options=pack)
+        side = max(atlas.width, atlas.height)
+        if side <= size:
+            break
+        density *= size / side
     _vmap, indices, uvs = atlas.get_mesh(0)
-    if len(indices) != len(mesh.faces):
-        raise InputError(f"xatlas returned {len(indices)} faces for {len(mesh.faces)}; the mesh may have "
-                         "degenerate faces: remove zero-area faces first")
-    # xatlas normalises each axis by the atlas extent; put the atlas into the square texture.
-    scale = np.array([atlas.width / size, atlas.height / size], np.float32)
+    if len(indices) != len(mesh.faces) or atlas.atlas_count != 1:
+        raise InputError(f"xatlas returned {len(indices)} faces in {atlas.atlas_count} atlases for "
+                         f"{len(mesh.faces)} faces; remove degenerate faces (Mesh > Clean Up) or add a UV map")
+    scale = np.array([atlas.width, atlas.height], np.float32) / max(side, size)
     uv = uvs[indices.astype(np.int64)] * scale
     return TriMesh(mesh.vertices, mesh.faces, uv, dict(mesh.vertex_attributes), dict(mesh.face_attributes))

@@ -1,0 +1,200 @@
+"""Bake Super-Resolved Texture: photos (camera background images or a views folder) -> a new image.
+
+gather: the active mesh (triangulated, world space), its UVs (or an xatlas unwrap when it has
+none: the per-loop UVs are fixed here so the texture matches what Blender will show), and the
+calibrated photos. compute: ``core.texture.super_resolve``. apply: a packed float image
+``<object>_hifi3d``, a new material that reads it on the UV map, the new UV map ``hifi3d_uv`` (only
+if the mesh had none) and the material in object-linked slots, so the user's materials, images
+and mesh material assignments stay untouched.
+"""
+from dataclasses import dataclass
+from pathlib import Path
+from typing import List, Optional
+
+import bpy
+import numpy as np
+from bpy.props import EnumProperty, StringProperty
+
+from ..addon import convert
+from ..addon.jobs import JobOperator
+from ..addon.preferences import compute_device, poll_requires_torch
+from ..addon.properties import HIFI3D_PG_texture
+from ..core.errors import InputError
+from ..core.types import TriMesh, View
+
+UV_NAME = "hifi3d_uv"
+_PG = HIFI3D_PG_texture.__annotations__
+
+
+@dataclass
+class BakeInputs:
+    object_name: str
+    mesh: TriMesh
+    loops: Optional[np.ndarray]     # (F, 3) loop index of each triangle corner when UVs are new
+    uv_name: str
+    views: List[View]
+    size: int
+    method: str
+    device: str
+
+
+def camera_photo_views(context) -> List[View]:
+    """Scene cameras that carry a background image, as calibrated views with linear photos."""
+    scene = context.scene
+    cameras = sorted((o for o in scene.objects if o.type == 'CAMERA'), key=lambda o: o.name)
+    if not cameras:
+        raise InputError(f"scene '{scene.name}' has no cameras; add cameras with the photos as background "
+                         "images, or bake from a views folder")
+    width, height = convert.render_size(scene)
+    views = []
+    for cam in cameras:
+        images = [b.image for b in cam.data.background_images if b.source == 'IMAGE' and b.image is not None]
+        if not images:
+            continue
+        photo = convert.image_to_linear(images[0])
+        if photo.shape[:2] != (height, width):
+            raise InputError(f"camera '{cam.name}': its background image '{images[0].name}' is "
+                             f"{photo.shape[1]}x{photo.shape[0]} but the scene renders {width}x{height}; set "
+                             "Output Properties > Resolution to the photo size (at 100 %)")
+        views.append(View(cam.name, convert.camera_to_core(cam, scene), image=photo))
+    if not views:
+        raise InputError(f"none of the {len(cameras)} cameras in scene '{scene.name}' has a photo; add one as the "
+                         "camera's background image (Camera > Background Images)")
+    return views
+
+
+def folder_views(folder: str) -> List[View]:
+    from ..core import io
+
+    if not folder:
+        raise InputError("Bake Texture: no views folder given; set Folder to a views folder with images")
+    views = io.read_scene(Path(bpy.path.abspath(folder))).views
+    missing = [v.name for v in views if v.image is None]
+    if missing:
+        raise InputError(f"views folder '{folder}': views {', '.join(missing[:5])} have no 'image'; every view "
+                         "used for baking needs a photo")
+    return views
+
+
+def _unwrap(obj, mesh: TriMesh, size: int):
+    """xatlas UVs made per loop (Blender stores one UV per face corner of a polygon)."""
+    from ..core.texture.layout import xatlas_unwrap
+
+    me = obj.data
+    me.calc_loop_triangles()
+    if len(me.loop_triangles) != len(mesh.faces):
+        raise InputError(f"mesh '{obj.name}' has no UV map and modifiers change its topology; apply the modifiers "
+                         "or add a UV map first")
+    loops = np.empty(len(me.loop_triangles) * 3, np.int32)
+    me.loop_triangles.foreach_get("loops", loops)
+    loops = loops.reshape(-1, 3)
+    corner_uv = xatlas_unwrap(mesh, size, padding=max(8, size // 256)).uv
+    per_loop = np.zeros((len(me.loops), 2), np.float32)
+    per_loop[loops.reshape(-1)] = corner_uv.reshape(-1, 2)  # an n-gon's shared corners take one UV
+    return TriMesh(mesh.vertices, mesh.faces, per_loop[loops]), loops
+
+
+def _check_mesh(obj, mesh: TriMesh) -> None:
+    if len(mesh.faces) == 0 or float(mesh.face_areas().sum()) <= 1e-20:
+        raise InputError(f"mesh '{obj.name}' has no faces with area; bake onto a mesh with surface")
+    if mesh.uv is None:
+        _, counts = mesh.edge_counts()
+        if (counts > 2).any():
+            raise InputError(f"mesh '{obj.name}' is non-manifold ({int((counts > 2).sum())} edges shared by more "
+                             "than two faces) and has no UV map; clean it up (Mesh > Clean Up) or add a UV map")
+
+
+def _material(name: str, image, uv_name: str):
+    mat = bpy.data.materials.new(name)
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    bsdf = next((n for n in nodes if n.type == 'BSDF_PRINCIPLED'), None) or nodes.new("ShaderNodeBsdfPrincipled")
+    if not bsdf.outputs[0].links:
+        out = next((n for n in nodes if n.type == 'OUTPUT_MATERIAL'), None) or nodes.new("ShaderNodeOutputMaterial")
+        links.new(bsdf.outputs[0], out.inputs["Surface"])
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image, tex.interpolation, tex.extension = image, 'Linear', 'EXTEND'
+    tex.location = (bsdf.location.x - 320, bsdf.location.y)
+    uvmap = nodes.new("ShaderNodeUVMap")
+    uvmap.uv_map = uv_name
+    uvmap.location = (tex.location.x - 220, tex.location.y)
+    links.new(uvmap.outputs["UV"], tex.inputs["Vector"])
+    links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    return mat
+
+
+class HIFI3D_OT_bake_texture(JobOperator, bpy.types.Operator):
+    """Bake a super-resolved texture onto the active mesh from calibrated photos"""
+
+    bl_idname = "hifi3d.bake_texture"
+    bl_label = "Bake Super-Resolved Texture"
+    bl_options = {'REGISTER', 'UNDO'}
+    job_label = "Bake Texture"
+
+    source: EnumProperty(name="Source", items=_PG["source"].keywords["items"], default='SCENE')
+    folder: StringProperty(name="Folder", subtype='DIR_PATH')
+    size: EnumProperty(name="Texture Size", items=_PG["size"].keywords["items"], default='2048')
+    method: EnumProperty(name="Method", items=_PG["method"].keywords["items"], default='learned')
+
+    @classmethod
+    def poll(cls, context):
+        if not poll_requires_torch(cls):
+            return False
+        obj = context.active_object
+        if obj is None or obj.type != 'MESH':
+            cls.poll_message_set("select a mesh object to bake onto")
+            return False
+        return True
+
+    def invoke(self, context, event):
+        pg = context.scene.hifi3d.texture
+        self.source, self.folder, self.size, self.method = pg.source, pg.folder, pg.size, pg.method
+        return super().invoke(context, event)
+
+    def gather(self, context) -> BakeInputs:
+        obj = context.active_object
+        if obj is None or obj.type != 'MESH':
+            raise InputError("Bake Texture: the active object must be a mesh")
+        size = int(self.size)
+        mesh = convert.mesh_to_trimesh(obj, context.evaluated_depsgraph_get(), world=True, uv=True)
+        _check_mesh(obj, mesh)
+        views = camera_photo_views(context) if self.source == 'SCENE' else folder_views(self.folder)
+        loops, uv_name = None, UV_NAME
+        if mesh.uv is None:
+            mesh, loops = _unwrap(obj, mesh, size)
+        else:
+            uv_name = obj.data.uv_layers.active.name
+        return BakeInputs(obj.name, mesh, loops, uv_name, views, size, self.method, compute_device(context))
+
+    @staticmethod
+    def compute(inputs: BakeInputs, progress):
+        from ..core import texture
+
+        settings = texture.TextureSettings(device=inputs.device)
+        return inputs, texture.super_resolve(inputs.mesh, inputs.views, inputs.size, inputs.method, settings, progress)
+
+    def apply(self, context, result):
+        inputs, res = result
+        obj = bpy.data.objects.get(inputs.object_name)
+        if obj is None:
+            raise InputError(f"object '{inputs.object_name}' was removed while baking")
+        name = f"{obj.name}_hifi3d"
+        image = convert.linear_to_image(name, res.texture, float_buffer=True)
+        mat = _material(name, image, inputs.uv_name)
+        # Changes to existing data last, once nothing can fail any more.
+        me = obj.data
+        if inputs.loops is not None:
+            per_loop = np.zeros((len(me.loops), 2), np.float32)
+            per_loop[inputs.loops.reshape(-1)] = inputs.mesh.uv.reshape(-1, 2)
+            layer = me.uv_layers.new(name=UV_NAME)
+            layer.uv.foreach_set("vector", per_loop.reshape(-1))
+        if len(obj.material_slots) == 0:
+            me.materials.append(mat)
+        else:
+            for slot in obj.material_slots:
+                slot.link = 'OBJECT'
+                slot.material = mat
+        return (f"baked a {inputs.size}x{inputs.size} texture ({res.method}, x{res.scale:.1f}, "
+                f"{res.observed.mean():.0%} observed) into image '{image.name}'")
+
+
+classes = (HIFI3D_OT_bake_texture,)

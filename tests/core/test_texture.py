@@ -1,0 +1,142 @@
+"""Texture SR core: rasteriser, operator adjoint, UV layout, super-resolution of a shifted-view quad."""
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from hifi3d.core.errors import InputError  # noqa: E402
+from hifi3d.core.synth.textures import linear_to_srgb, procedural_texture  # noqa: E402
+from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
+from hifi3d.core.texture.formation import build_view_operator, render_view  # noqa: E402
+from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
+from hifi3d.core.texture.patches import look_at  # noqa: E402
+from hifi3d.core.texture.raster import rasterize  # noqa: E402
+from hifi3d.core.types import Camera, TriMesh, View  # noqa: E402
+
+
+def quad(uv=True) -> TriMesh:
+    v = np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float32)
+    f = np.array([[0, 1, 2], [0, 2, 3]])
+    return TriMesh(v, f, (v[:, :2] + 0.5)[f] if uv else None)
+
+
+def frontal_camera(texels: int, scale: int, dx=0.0, dy=0.0) -> Camera:
+    """Looks at the unit quad from z = 2; one pixel covers ``scale`` texels of a ``texels``² texture."""
+    w = texels // scale + 4
+    f = 2.0 * texels / scale
+    return Camera(np.array([[f, 0, (w - 1) / 2 + dx], [0, f, (w - 1) / 2 + dy], [0, 0, 1]]),
+                  look_at(np.array([0, 0, 2.0]), np.zeros(3), 0.0), w, w)
+
+
+def psnr(a, b, mask):
+    err = ((np.round(linear_to_srgb(a) * 255) - np.round(linear_to_srgb(b) * 255)) ** 2)[mask].mean()
+    return 10 * np.log10(255 ** 2 / err)
+
+
+def test_rasteriser_depth_test_and_perspective_barycentrics():
+    # Two overlapping triangles: the nearer one wins; barycentrics interpolate 1/z correctly.
+    xy = np.array([[0, 0], [20, 0], [0, 20], [0, 0], [20, 0], [0, 20]], float)
+    z = np.array([1, 1, 1, 2, 2, 2], float)
+    ras = rasterize(xy, z, np.array([[3, 4, 5], [0, 1, 2]]), 24, 24)
+    assert ras.face[5, 5] == 1 and ras.depth[5, 5] == pytest.approx(1.0)
+    assert not ras.hit[20, 20]
+    # A single triangle with depths 1 and 3: at the screen midpoint of the edge, depth = 1.5.
+    ras = rasterize(np.array([[0, 0], [20, 0], [0, 20]], float), np.array([1.0, 3.0, 1.0]),
+                    np.array([[0, 1, 2]]), 24, 24)
+    assert ras.depth[0, 10] == pytest.approx(1.5, rel=1e-5)
+    assert ras.bary[0, 10] == pytest.approx([0.75, 0.25, 0.0], abs=1e-6)
+
+
+def test_operator_orientation_and_adjoint(rng):
+    mesh, size = quad(), 32
+    cam = frontal_camera(size, 2)
+    op = build_view_operator(mesh, cam, size, 2)
+    tex = np.zeros((size, size), np.float32)
+    tex[:size // 2] = 1.0                           # top half of the image = v > 0.5 = world +y
+    img = np.zeros(cam.height * cam.width, np.float32)
+    img[op.pixels] = op.A @ tex.reshape(-1)
+    img = img.reshape(cam.height, cam.width)
+    assert img[5, cam.width // 2] == pytest.approx(1.0) and img[-6, cam.width // 2] == pytest.approx(0.0)
+    assert np.allclose(op.A.sum(1), 1.0, atol=1e-5)          # each LR pixel averages texels
+    x = rng.random(size * size).astype(np.float32)
+    y = rng.random(op.A.shape[0]).astype(np.float32)
+    lhs, rhs = float((op.A @ x) @ y), float(x @ (op.A.T @ y))
+    assert abs(lhs - rhs) <= 1e-5 * np.linalg.norm(op.A @ x) * np.linalg.norm(y)
+
+
+def test_uv_layout_gutter_and_push_pull():
+    mesh = quad()
+    mesh.uv = mesh.uv * 0.5 + 0.25                   # one chart in the middle of the texture
+    lay = uv_layout(mesh, 32)
+    assert lay.inside.sum() == 16 * 16
+    assert lay.mask.sum() > lay.inside.sum()         # gutter texels around the chart
+    tex = np.zeros((32, 32, 3), np.float32)
+    tex[lay.inside] = 0.7
+    filled = push_pull(tex, lay.inside)
+    assert np.allclose(filled, 0.7, atol=1e-6)       # nothing outside reads background
+
+
+def test_xatlas_unwrap_keeps_face_order():
+    from scipy.spatial import ConvexHull
+
+    k = np.arange(300) + 0.5          # dense near one pole: face areas vary by two orders of magnitude
+    phi, theta = np.arccos(1 - 2 * (k / 300) ** 2), np.pi * (1 + 5 ** 0.5) * k
+    pts = np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+    mesh = TriMesh(pts, ConvexHull(pts).simplices)
+    out = xatlas_unwrap(mesh, 512, 4)
+    assert out.uv.shape == (len(mesh.faces), 3, 2)
+    assert out.uv.min() >= 0 and out.uv.max() <= 1
+    # UV triangle areas are proportional to the 3D areas (same face order, roughly uniform texel density).
+    uv_area = 0.5 * np.abs(np.cross(out.uv[:, 1] - out.uv[:, 0], out.uv[:, 2] - out.uv[:, 0]))
+    assert np.corrcoef(uv_area, mesh.face_areas())[0, 1] > 0.7
+    lay = uv_layout(out, 512)
+    assert 0.2 < lay.inside.mean() < 0.9
+
+
+def _shifted_views(gt, size, scale):
+    mesh = quad()
+    shifts = [(0, 0), (0.5, 0), (0, 0.5), (0.5, 0.5)]
+    return mesh, [View(str(i), c, image=render_view(mesh, c, gt, 8))
+                  for i, c in enumerate(frontal_camera(size, scale, dx, dy) for dx, dy in shifts)]
+
+
+def test_shifted_views_super_resolve_above_bicubic():
+    torch.set_num_threads(1)
+    size, scale = 64, 4
+    gt = procedural_texture(size, 3, "text")
+    mesh, views = _shifted_views(gt, size, scale)
+    mask = np.zeros((size, size), bool)
+    mask[2 * scale:-2 * scale, 2 * scale:-2 * scale] = True
+    blend = super_resolve(mesh, views, size, "blend")
+    assert blend.scale == pytest.approx(4.0, rel=0.05)
+    assert blend.observed[mask].all()
+    tv = super_resolve(mesh, views, size, "variational")
+    # Four half-pixel-shifted views at x4: the TV solution gains ≥ 0.8 dB over blend + bicubic.
+    assert psnr(tv.texture, gt, mask) > psnr(blend.texture, gt, mask) + 0.8
+    learned = super_resolve(mesh, views, size, "learned")
+    assert psnr(learned.texture, gt, mask) > psnr(blend.texture, gt, mask) + 0.8
+
+
+def test_bad_input_raises_input_error():
+    size, scale = 64, 4
+    gt = procedural_texture(size, 1)
+    mesh, views = _shifted_views(gt, size, scale)
+    with pytest.raises(InputError, match="method 'magic'"):
+        super_resolve(mesh, views, size, "magic")
+    with pytest.raises(InputError, match="no photo"):
+        super_resolve(mesh, [View("a", views[0].camera)], size, "blend")
+    with pytest.raises(InputError, match="camera is"):
+        super_resolve(mesh, [View("a", views[0].camera, image=np.zeros((3, 3, 3), np.float32))], size, "blend")
+    with pytest.raises(InputError, match="already resolve"):
+        super_resolve(mesh, views, 16, "blend")
+    flat = TriMesh(np.zeros((3, 3)), np.array([[0, 1, 2]]))
+    with pytest.raises(InputError, match="zero surface area"):
+        super_resolve(flat, views, size, "blend")
+    fan = TriMesh(np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, -1, 0], [0, 0, 1]], np.float32),
+                  np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]]))
+    with pytest.raises(InputError, match="non-manifold"):
+        super_resolve(fan, views, size, "blend")
+    away = View("away", Camera(views[0].camera.K, look_at(np.array([0, 0, 2.0]), np.array([0, 0, 4.0]), 0.0),
+                               views[0].camera.width, views[0].camera.height), image=views[0].image)
+    with pytest.raises(InputError, match="none of the 1 views sees"):
+        super_resolve(mesh, [away], size, "blend")

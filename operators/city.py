@@ -104,29 +104,19 @@ class HIFI3D_OT_add_procedural_city(JobOperator, bpy.types.Operator):
         if cameras:
             camera_collection = bpy.data.collections.new(f"{name} Cameras")
             collection.children.link(camera_collection)
-            camera_objects = self._add_cameras(scene, cameras, camera_collection)
+            # Built for the render size set below, so the scene itself changes only at the end.
+            camera_objects = [convert.camera_from_core(cam, f"city_camera_{i:02d}", camera_collection, scene,
+                                                       frame=cameras[0]) for i, cam in enumerate(cameras)]
         collection.objects.link(_sun())
         # Last, once nothing can fail: the only changes to existing data.
         scene.collection.children.link(collection)
         if scene.world is None:
             scene.world = _sky()
+        if cameras:
+            convert.match_scene_to_camera(scene, cameras[0])
         if cameras and scene.camera is None:
             scene.camera = camera_objects[0]
         return f"Added '{collection.name}': {len(block.objects)} objects, {len(cameras)} cameras"
-
-    def _add_cameras(self, scene, cameras, collection):
-        """Camera objects for ``cameras``; the scene renders at their size (restored if any fails)."""
-        render = scene.render
-        saved = (render.resolution_x, render.resolution_y, render.resolution_percentage,
-                 render.pixel_aspect_x, render.pixel_aspect_y)
-        convert.match_scene_to_camera(scene, cameras[0])
-        try:
-            return [convert.camera_from_core(cam, f"city_camera_{i:02d}", collection, scene)
-                    for i, cam in enumerate(cameras)]
-        except BaseException:
-            (render.resolution_x, render.resolution_y, render.resolution_percentage,
-             render.pixel_aspect_x, render.pixel_aspect_y) = saved
-            raise
 
 
 classes = (HIFI3D_OT_add_procedural_city,)

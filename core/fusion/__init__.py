@@ -1,0 +1,84 @@
+"""Semantic depth-map fusion: convex multi-label volumetric fusion on a grid or on adaptive P1 elements.
+
+``fuse(viewset, settings, progress)`` turns calibrated depth maps (plus optional class maps) into a
+watertight mesh of the free/occupied interface whose faces carry the class of their occupied
+side. Pipeline: domain from the observed points -> data term (data_term.py) on voxel centres or
+tet quadrature points -> primal-dual solve (solver.py) with Wulff-shape class-pair priors
+(wulff.py) -> for FEM, adaptive refinement and re-solve (fem.py) -> marching tetrahedra
+(extraction.py).
+"""
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Dict, Optional, Tuple
+
+from ..errors import InputError
+from ..progress import as_progress
+from ..types import SemanticMesh, ViewSet
+from .data_term import DataTermParameters
+from .wulff import URBAN_PRIORS, WulffShape, ball, cylinder
+
+__all__ = ["FusionSettings", "fuse", "DataTermParameters", "WulffShape", "ball", "cylinder", "URBAN_PRIORS"]
+
+DISCRETISATIONS = ("fem", "grid")
+
+
+@dataclass
+class FusionSettings:
+    """Everything ``fuse`` needs besides the views.
+
+    ``resolution``: number of finest cells the domain is divided into (sets the cell size unless
+    ``voxel_size`` is given); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
+    ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
+    of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
+    class pair, by class name.
+    """
+    discretisation: str = "fem"
+    max_elements: Optional[int] = None
+    iterations: Optional[int] = None
+    device: str = "cpu"
+    resolution: int = 100_000
+    voxel_size: Optional[float] = None
+    bounds: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
+    regularisation: float = 0.3
+    priors: Dict[Tuple[str, str], WulffShape] = field(default_factory=lambda: dict(URBAN_PRIORS))
+    data: DataTermParameters = field(default_factory=DataTermParameters)
+    boundary_bias: float = 0.3
+    margin_cells: float = 4.0
+    fem_coarse_level: int = 3
+    fem_fine_level: int = 1
+    fem_refinements: int = 2
+    tol_gap: float = 1e-3
+    tol_energy: float = 2e-4
+    seed: int = 0
+
+    def validate(self):
+        if self.discretisation not in DISCRETISATIONS:
+            raise InputError(f"discretisation must be one of {DISCRETISATIONS}, got '{self.discretisation}'")
+        if self.max_elements is not None and self.max_elements < 1000:
+            raise InputError(f"max_elements must be at least 1000, got {self.max_elements}")
+        if self.iterations is not None and self.iterations < 1:
+            raise InputError(f"iterations must be positive, got {self.iterations}")
+        if self.voxel_size is not None and not self.voxel_size > 0:
+            raise InputError(f"voxel_size must be positive, got {self.voxel_size}")
+
+
+def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=None) -> SemanticMesh:
+    """Fuse the views' depth (and class) maps into a watertight, labelled, outward-oriented mesh."""
+    from ..device import torch_device
+    from .pipeline import FusionProblem
+
+    settings = settings or FusionSettings()
+    settings.validate()
+    progress = as_progress(progress)
+    device = torch_device(settings.device)
+    start = time.perf_counter()
+    problem = FusionProblem(viewset, settings, device)
+    if settings.discretisation == "grid":
+        mesh = problem.solve_grid(progress)
+    else:
+        mesh = problem.solve_fem(progress)
+    mesh.info["seconds"] = round(time.perf_counter() - start, 3)
+    progress(1.0, "fusion done")
+    return mesh

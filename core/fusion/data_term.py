@@ -1,0 +1,96 @@
+"""Per-sample label costs rho (N, L) from depth maps and class maps (label 0 = free space).
+
+Each sample point is projected into every view (nearest pixel) and compared with the observed
+z-depth there (§3 of the design): occupied labels get cheaper just behind the surface and dearer
+just in front of it, free space gets a weak vote along the visible part of the ray, and the class
+maps decide between the occupied labels in the band behind the surface. Sky pixels vote free for
+the whole ray. All of it is vectorised over samples; the only loops are over views and chunks.
+
+Deviation from the design: class evidence is centred (-log p_i minus its mean over the occupied
+classes) and leaves free space untouched, so class maps never push towards or away from "occupied".
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from ..progress import as_progress
+from ..types import ViewSet
+
+_CHUNK = 1 << 18
+
+
+@dataclass
+class DataTermParameters:
+    """Weights of §3: occupancy vote ``beta``, free-ray vote ``eta`` (relative to beta), class weight
+    ``gamma``, sky weight ``kappa``; band half-width max(``band_cells`` * h, ``band_relative`` * depth)."""
+    beta: float = 1.0
+    eta: float = 0.2
+    gamma: float = 1.0
+    kappa: float = 1.0
+    band_cells: float = 2.0
+    band_relative: float = 0.015
+    min_probability: float = 1e-3
+
+
+def _class_costs(view, n_classes: int, min_p: float):
+    """Centred -log p over the occupied classes (H, W, C), or None when the view carries no classes."""
+    if view.classes is None or n_classes < 2:
+        return None
+    p = view.class_probabilities(n_classes)
+    has = p.sum(2) > 0
+    nll = -np.log(np.clip(p, min_p, 1.0))
+    nll -= nll.mean(2, keepdims=True)
+    nll[~has] = 0.0
+    return nll.astype(np.float32)
+
+
+def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: float,
+                 params: DataTermParameters, progress=None):
+    """Costs (N, n_labels) float64 of the samples ``points`` (N, 3), normalised by the median number of
+    views that observe a sample, and that per-sample view count (N,)."""
+    progress = as_progress(progress)
+    n = len(points)
+    n_classes = n_labels - 1
+    rho = np.zeros((n, n_labels), np.float64)
+    count = np.zeros(n, np.int32)
+    for k, view in enumerate(viewset.views):
+        cam = view.camera
+        depth = np.where(view.valid_depth(), view.depth, 0).astype(np.float32)
+        cls = _class_costs(view, n_classes, params.min_probability)
+        sky = view.sky_mask()
+        for s in range(0, n, _CHUNK):
+            P = points[s:s + _CHUNK]
+            uv, z = cam.project(P)
+            col = np.rint(uv[:, 0])
+            row = np.rint(uv[:, 1])
+            inside = (z > 0) & (col >= 0) & (col < cam.width) & (row >= 0) & (row < cam.height)
+            sel = np.nonzero(inside)[0]
+            if len(sel) == 0:
+                continue
+            r, c = row[sel].astype(np.int64), col[sel].astype(np.int64)
+            d = depth[r, c].astype(np.float64)
+            off = P[sel] - cam.center
+            w = np.linalg.norm(off, axis=1) / np.abs(off).max(1).clip(1e-12)
+            dist = z[sel] - d
+            eps = np.maximum(params.band_cells * cell, params.band_relative * d)
+            valid = d > 0
+            front = valid & (dist >= -eps) & (dist < 0)
+            behind = valid & (dist >= 0) & (dist < eps)
+            ray = valid & (dist < -eps)
+            block = rho[s:s + _CHUNK]
+            occ = params.beta * w * (front.astype(np.float64) - behind)
+            block[sel, 1:] += occ[:, None]
+            free = -params.beta * params.eta * w * ray
+            if sky.any():
+                free -= params.gamma * params.kappa * w * sky[r, c]
+            block[sel, 0] += free
+            if cls is not None:
+                b = sel[behind]
+                block[b, 1:] += params.gamma * cls[r[behind], c[behind]]
+            count[s + sel] += valid & (dist < eps)
+        progress((k + 1) / len(viewset.views), f"data term: view {k + 1}/{len(viewset.views)}")
+    seen = count[count > 0]
+    scale = float(np.median(seen)) if len(seen) else 1.0
+    return rho / scale, count

@@ -1,0 +1,75 @@
+"""The free/occupied interface of a P1 solution as a labelled, oriented, watertight triangle mesh.
+
+Marching tetrahedra on the occupancy o = 1 - x^free at level 1/2: one triangle per tet with one or
+three occupied vertices, a quad (two triangles) with two. Edge points are welded by their edge's
+vertex pair, so a conforming tet mesh whose outer boundary is free yields a closed surface. Each
+triangle is turned so that its normal opposes grad o (points into free space) and is labelled with
+the strongest occupied class over the tet's occupied vertices. The grid runs the same code on the
+Kuhn split of its voxel-centre lattice. Hand-written because no library does vectorised marching
+tetrahedra with per-face labels.
+"""
+from __future__ import annotations
+
+import numpy as np
+
+from ..types import SemanticMesh
+
+_EDGES = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
+
+
+def _case_table():
+    """For each of the 16 inside-masks: up to two triangles as triples of tet-edge ids (-1 = none)."""
+    edge_id = {tuple(e): k for k, e in enumerate(_EDGES.tolist())}
+    eid = lambda a, b: edge_id[(min(a, b), max(a, b))]
+    table = -np.ones((16, 2, 3), np.int64)
+    for mask in range(1, 15):
+        ins = [v for v in range(4) if mask >> v & 1]
+        out = [v for v in range(4) if not mask >> v & 1]
+        if len(ins) in (1, 3):
+            lone, rest = (ins[0], out) if len(ins) == 1 else (out[0], ins)
+            table[mask, 0] = [eid(lone, r) for r in rest]
+        else:
+            (a, b), (c, d) = ins, out
+            table[mask, 0] = [eid(a, c), eid(a, d), eid(b, d)]
+            table[mask, 1] = [eid(a, c), eid(b, d), eid(b, c)]
+    return table
+
+
+_TABLE = _case_table()
+
+
+def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.ndarray, class_scores: np.ndarray,
+                        class_names, scale: float = 1.0, offset=np.zeros(3)) -> SemanticMesh:
+    """Surface of {occupancy > 1/2}. ``class_scores`` (V, C) over the occupied classes; face labels are
+    1 + argmax. Output vertices are ``vertices * scale + offset``."""
+    occ = occupancy.astype(np.float64)
+    inside = occ > 0.5
+    mask = (inside[tets] * (1 << np.arange(4))).sum(1)
+    keep = (mask > 0) & (mask < 15)
+    tets, mask = tets[keep], mask[keep]
+    if len(tets) == 0:
+        return SemanticMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), face_labels=np.zeros(0, np.int32),
+                            class_names=class_names)
+    tri_edges = _TABLE[mask]                                   # (T, 2, 3) local edge ids
+    has = tri_edges[:, :, 0] >= 0
+    tet_of = np.broadcast_to(np.arange(len(tets))[:, None], has.shape)[has]
+    local = tri_edges[has]                                     # (F, 3)
+    ends = tets[tet_of[:, None, None], _EDGES[local]]          # (F, 3, 2) global vertex ids
+    lo, hi = ends.min(2), ends.max(2)
+    keys, inverse = np.unique(lo * np.int64(len(vertices)) + hi, return_inverse=True)
+    ea, eb = keys // len(vertices), keys % len(vertices)
+    t = np.clip((0.5 - occ[ea]) / (occ[eb] - occ[ea]), 0.0, 1.0)[:, None]
+    points = vertices[ea] * (1 - t) + vertices[eb] * t
+    faces = inverse.reshape(-1, 3)
+    # Orientation: normal against the occupancy gradient of the tet (towards free space).
+    X = vertices[tets].astype(np.float64)
+    E = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)              # columns a_k - a_0
+    dodx = np.linalg.solve(E.transpose(0, 2, 1), (occ[tets[:, 1:]] - occ[tets[:, :1]]))  # E^T grad = diffs
+    tri = points[faces]
+    normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+    flip = (normal * dodx[tet_of]).sum(1) > 0
+    faces[flip] = faces[flip][:, ::-1]
+    # Label: strongest occupied class over the tet's occupied vertices.
+    w = inside[tets][:, :, None] * class_scores[tets]
+    labels = 1 + w.sum(1).argmax(1)
+    return SemanticMesh(points * scale + offset, faces, face_labels=labels[tet_of], class_names=class_names)

@@ -1,0 +1,150 @@
+"""P1 Lagrange elements on an adaptive tetrahedral mesh built from the data (§4b, §4d).
+
+Coordinates are normalised (finest cell = 1). The vertex set is a coarse lattice (spacing
+2^levels) over the domain plus finer lattice points near the observed surface points; scipy's
+Delaunay triangulates it (a small seeded jitter puts the lattice in general position, so no
+zero-volume tets). Refinement adds the midpoints of the edges of every tet that carries an
+interface or an undecided solution (plus its one-ring), re-triangulates, interpolates the P1
+solution onto the new vertices (exact: nested linear interpolation) and carries the element
+duals over by locating the new tets' centroids in the old mesh.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from scipy.spatial import Delaunay, cKDTree
+
+from .solver import Elements, SolverState
+
+_JITTER = 0.02
+_MAX_SAMPLES_PER_TET = 8
+
+
+@dataclass
+class TetMesh:
+    vertices: np.ndarray     # (V, 3) float64, normalised units
+    tets: np.ndarray         # (T, 4) int64
+    delaunay: Delaunay
+    vol: np.ndarray          # (T,)
+    grad: np.ndarray         # (T, 4, 3) barycentric gradients
+
+    @property
+    def boundary_vertices(self) -> np.ndarray:
+        return np.unique(self.delaunay.convex_hull)
+
+    def elements(self, device) -> Elements:
+        return Elements(torch.as_tensor(self.tets, device=device),
+                        torch.as_tensor(self.grad, dtype=torch.float32, device=device),
+                        torch.as_tensor(self.vol, dtype=torch.float32, device=device), len(self.vertices))
+
+
+def _lattice(size: np.ndarray, spacing: float) -> np.ndarray:
+    axes = [np.arange(0.0, s + 1e-9, spacing) if s > 0 else np.zeros(1) for s in size]
+    for k, s in enumerate(size):
+        if axes[k][-1] < s - 1e-9:
+            axes[k] = np.append(axes[k], s)
+    return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+
+
+def adaptive_vertices(size: np.ndarray, surface: np.ndarray, coarse_level: int, fine_level: int) -> np.ndarray:
+    """Lattice points: spacing 2^coarse_level everywhere, 2^k (k down to fine_level) within about one
+    cell of an observed surface point."""
+    pts = [_lattice(size, 2.0 ** coarse_level)]
+    tree = cKDTree(surface) if len(surface) else None
+    for level in range(coarse_level - 1, fine_level - 1, -1):
+        s = 2.0 ** level
+        cand = _lattice(size, s)
+        if tree is None:
+            break
+        d, _ = tree.query(cand, distance_upper_bound=1.5 * s)
+        pts.append(cand[np.isfinite(d)])
+    return np.unique(np.round(np.concatenate(pts), 6), axis=0)
+
+
+def triangulate(points: np.ndarray, rng: np.random.Generator, jitter_scale: np.ndarray) -> TetMesh:
+    """Delaunay tets of ``points`` after a small seeded jitter (per-point scale)."""
+    pts = points + rng.uniform(-1, 1, points.shape) * (_JITTER * jitter_scale)[:, None]
+    tri = Delaunay(pts)
+    tets = tri.simplices.astype(np.int64)
+    X = pts[tets]
+    R = X[:, 1:] - X[:, :1]                     # rows a_k - a_0
+    det = np.linalg.det(R)
+    ok = np.abs(det) > 1e-12
+    Rinv = np.zeros_like(R)
+    Rinv[ok] = np.linalg.inv(R[ok])
+    g = np.empty((len(tets), 4, 3))
+    g[:, 1:] = Rinv.transpose(0, 2, 1)          # grad beta_k = column k of R^-1
+    g[:, 0] = -g[:, 1:].sum(1)
+    return TetMesh(pts, tets, tri, np.abs(det) / 6.0, g)
+
+
+def quadrature(mesh: TetMesh, rng: np.random.Generator):
+    """Sample points standing for the tets' volume: about one per unit cell (at least one, at most
+    8 per tet), random barycentric coordinates. Returns points (S, 3), tet ids, barycentrics (S, 4),
+    weights (S,) summing to each tet's volume."""
+    m = np.clip(np.rint(mesh.vol), 1, _MAX_SAMPLES_PER_TET).astype(np.int64)
+    tet_id = np.repeat(np.arange(len(mesh.tets)), m)
+    bary = rng.exponential(1.0, (len(tet_id), 4))
+    bary /= bary.sum(1, keepdims=True)
+    points = np.einsum("sa,sac->sc", bary, mesh.vertices[mesh.tets[tet_id]])
+    weights = (mesh.vol / m)[tet_id]
+    return points, tet_id, bary, weights
+
+
+def splat(mesh: TetMesh, tet_id, bary, weights, costs: np.ndarray) -> np.ndarray:
+    """rho_v = sum_k w_k phi_v(s_k) c_k: each sample's cost onto its tet's 4 vertices."""
+    rho = np.zeros((len(mesh.vertices), costs.shape[1]))
+    vids = mesh.tets[tet_id].reshape(-1)
+    contrib = (weights[:, None] * bary)[:, :, None] * costs[:, None, :]
+    np.add.at(rho, vids, contrib.reshape(-1, costs.shape[1]))
+    return rho
+
+
+def mark(mesh: TetMesh, x: np.ndarray, min_edge: float, undecided: float = 0.2) -> np.ndarray:
+    """Tets to split: those carrying the free/occupied interface or an undecided free value, dilated
+    by one ring (so the surface can move and the class interfaces next to it sharpen), restricted
+    to tets whose longest edge exceeds ``min_edge``."""
+    free = x[:, 0]
+    is_free = (free > 0.5)[mesh.tets]
+    unsure = (np.minimum(free, 1 - free) > undecided)[mesh.tets].any(1)
+    marked = (is_free != is_free[:, :1]).any(1) | unsure
+    touched = np.zeros(len(mesh.vertices), bool)
+    touched[mesh.tets[marked].reshape(-1)] = True
+    ring = touched[mesh.tets].any(1)
+    X = mesh.vertices[mesh.tets]
+    longest = np.max([np.linalg.norm(X[:, a] - X[:, b], axis=1) for a in range(4) for b in range(a + 1, 4)], 0)
+    return ring & (longest > min_edge)
+
+
+def refine(mesh: TetMesh, marked: np.ndarray, rng: np.random.Generator, min_edge: float):
+    """New mesh with the midpoints of the marked tets' edges (longer than ``min_edge / 2``) inserted,
+    and the ids of the new vertices."""
+    e = mesh.tets[marked][:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2)
+    e = np.unique(np.sort(e, 1), axis=0)
+    length = np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1)
+    e, length = e[length > min_edge / 2], length[length > min_edge / 2]
+    mid = 0.5 * (mesh.vertices[e[:, 0]] + mesh.vertices[e[:, 1]])
+    pts = np.concatenate([mesh.vertices, mid])
+    scale = np.concatenate([np.zeros(len(mesh.vertices)), 0.5 * length])
+    new = triangulate(pts, rng, scale)
+    return new, np.arange(len(mesh.vertices), len(pts))
+
+
+def transfer(old: TetMesh, new: TetMesh, state: SolverState, device) -> SolverState:
+    """Warm start on ``new``: P1 interpolation of x at the vertices, element duals by centroid lookup."""
+    x_old = state.x.cpu().numpy().astype(np.float64)
+    simplex = old.delaunay.find_simplex(new.vertices)
+    simplex = np.where(simplex < 0, old.delaunay.find_simplex(new.vertices, bruteforce=True), simplex)
+    simplex = np.maximum(simplex, 0)
+    T = old.delaunay.transform[simplex]
+    b = np.einsum("sij,sj->si", T[:, :3], new.vertices - T[:, 3])
+    bary = np.clip(np.c_[b, 1 - b.sum(1)], 0, None)
+    bary /= bary.sum(1, keepdims=True)
+    x = np.einsum("sa,sal->sl", bary, x_old[old.delaunay.simplices[simplex]])
+    centroid = new.vertices[new.tets].mean(1)
+    parent = torch.as_tensor(np.maximum(old.delaunay.find_simplex(centroid), 0), device=device)
+    return SolverState(torch.as_tensor(x, dtype=torch.float32, device=device),
+                       state.y[:, :, parent].clone(), state.lam[:, :, parent].clone(),
+                       state.p[:, :, parent].clone())

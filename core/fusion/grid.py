@@ -1,0 +1,73 @@
+"""Regular voxel grid (§4a): forward-difference elements for the shared solver, and extraction.
+
+Unknowns live at voxel centres; voxel s is also the element whose stencil is (s, s+e_x, s+e_y,
+s+e_z) with g = (-1,-1,-1), e_x, e_y, e_z (normalised units, cell size 1). At the upper border the
+missing difference is dropped (Neumann). Extraction Kuhn-splits the cubes between voxel centres
+(padded by one free layer so the surface closes) and runs the shared marching tetrahedra.
+"""
+from __future__ import annotations
+
+from itertools import permutations
+
+import numpy as np
+import torch
+
+from .extraction import marching_tetrahedra
+from .solver import Elements
+
+
+def grid_elements(shape, device) -> Elements:
+    nx, ny, nz = shape
+    ids = torch.arange(nx * ny * nz, device=device).reshape(nx, ny, nz)
+    idx = ids.reshape(-1, 1).repeat(1, 4)
+    g = torch.zeros(nx * ny * nz, 4, 3, device=device)
+    for axis in range(3):
+        has = torch.ones(shape, dtype=torch.bool, device=device)
+        has.narrow(axis, shape[axis] - 1, 1).fill_(False)
+        nb = torch.roll(ids, -1, dims=axis)
+        idx[:, axis + 1] = torch.where(has, nb, ids).reshape(-1)
+        hasf = has.reshape(-1).float()
+        g[:, 0, axis] = -hasf
+        g[:, axis + 1, axis] = hasf
+    vol = torch.ones(nx * ny * nz, device=device)
+    return Elements(idx, g, vol, nx * ny * nz)
+
+
+def _kuhn_offsets():
+    """The 6 Kuhn tetrahedra of the unit cube as corner offsets (6, 4, 3)."""
+    out = []
+    for perm in permutations(range(3)):
+        corner = np.zeros(3, np.int64)
+        tet = [corner.copy()]
+        for axis in perm:
+            corner[axis] = 1
+            tet.append(corner.copy())
+        out.append(tet)
+    return np.array(out)
+
+
+_KUHN = _kuhn_offsets()
+
+
+def extract_grid(x: np.ndarray, shape, class_names, h: float, origin: np.ndarray):
+    """Interface mesh of a grid solution x (V, L) whose voxel centres are origin + (i + 1/2) h."""
+    L = x.shape[1]
+    vol = x.reshape(*shape, L)
+    padded = np.zeros((shape[0] + 2, shape[1] + 2, shape[2] + 2, L), np.float32)
+    padded[..., 0] = 1.0
+    padded[1:-1, 1:-1, 1:-1] = vol
+    occ = 1.0 - padded[..., 0]
+    inside = occ > 0.5
+    ps = padded.shape[:3]
+    corners = np.stack([inside[i:ps[0] - 1 + i, j:ps[1] - 1 + j, k:ps[2] - 1 + k]
+                        for i in (0, 1) for j in (0, 1) for k in (0, 1)], -1)
+    mixed = np.argwhere(corners.any(-1) & ~corners.all(-1))          # cube origins (M, 3)
+    pts = mixed[:, None, None, :] + _KUHN[None]                       # (M, 6, 4, 3)
+    flat = np.ravel_multi_index(pts.reshape(-1, 3).T, ps).reshape(-1, 4)
+    used, tets = np.unique(flat, return_inverse=True)
+    tets = tets.reshape(-1, 4)
+    coords = np.stack(np.unravel_index(used, ps), -1).astype(np.float64)
+    flat_occ = occ.reshape(-1)[used]
+    scores = padded.reshape(-1, L)[used, 1:]
+    return marching_tetrahedra(coords, tets, flat_occ, scores, class_names, scale=h,
+                               offset=origin - 0.5 * h)

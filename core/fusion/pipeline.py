@@ -1,0 +1,190 @@
+"""One fusion job: input checks, the domain, and the grid and FEM drivers around the shared solver."""
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from ..errors import InputError
+from ..memory import check_memory
+from ..types import SemanticMesh, ViewSet
+from . import fem
+from .data_term import sample_costs
+from .extraction import marching_tetrahedra
+from .grid import extract_grid, grid_elements
+from .solver import solve, state_bytes
+from .wulff import ShapeBank, pair_shapes
+
+_MAX_SURFACE_POINTS = 200_000
+_GRID_ITERATIONS = 800
+_FEM_ITERATIONS = 400
+
+
+def check_viewset(viewset: ViewSet):
+    """Raise InputError for an empty or inconsistent view set; returns the label names."""
+    if viewset is None or len(viewset) == 0:
+        raise InputError("the view set is empty: give a views folder, COLMAP workspace or cameras with depth maps")
+    labels = viewset.labels
+    n_classes = len(labels) - 1
+    if labels[0] != "free":
+        raise InputError(f"class_names must start with 'free' (index 0 = free space), got {labels}")
+    if not any(v.valid_depth().any() for v in viewset.views):
+        raise InputError("no view has a valid depth measurement (all depth maps are missing, zero or NaN)")
+    for v in viewset.views:
+        shape = (v.camera.height, v.camera.width)
+        if v.depth is not None and v.depth.shape != shape:
+            raise InputError(f"view '{v.name}': depth has shape {v.depth.shape} but the camera is "
+                             f"{v.camera.width}x{v.camera.height}")
+        if v.classes is None:
+            continue
+        if v.classes.shape[:2] != shape:
+            raise InputError(f"view '{v.name}': classes have shape {v.classes.shape} but the camera is "
+                             f"{v.camera.width}x{v.camera.height}")
+        if v.classes.ndim == 3 and v.classes.shape[2] != n_classes:
+            raise InputError(f"view '{v.name}': classes have {v.classes.shape[2]} channels but class_names "
+                             f"lists {n_classes} occupied classes {labels[1:]}")
+        if v.classes.ndim == 2:
+            bad = (v.classes > n_classes) & (v.classes != 255)
+            if bad.any():
+                raise InputError(f"view '{v.name}': class labels up to {int(v.classes[bad].max())} but "
+                                 f"class_names has only {len(labels)} entries")
+    return labels
+
+
+def surface_points(viewset: ViewSet, limit: int = _MAX_SURFACE_POINTS) -> np.ndarray:
+    """Observed 3D points (a regular subsample of every view's valid pixels)."""
+    total = sum(int(v.valid_depth().sum()) for v in viewset.views)
+    stride = max(1, int(np.ceil(total / limit)))
+    out = []
+    for v in viewset.views:
+        valid = v.valid_depth()
+        pix = v.camera.pixel_grid()[valid][::stride]
+        out.append(v.camera.unproject(pix, v.depth[valid][::stride]))
+    return np.concatenate(out)
+
+
+class FusionProblem:
+    def __init__(self, viewset: ViewSet, settings, device):
+        self.viewset, self.settings, self.device = viewset, settings, device
+        self.labels = check_viewset(viewset)
+        self.L = len(self.labels)
+        self.P = self.L * (self.L - 1) // 2
+        self.surface = surface_points(viewset)
+        if settings.bounds is not None:
+            lo, hi = (np.asarray(b, float) for b in settings.bounds)
+            if not np.all(hi > lo):
+                raise InputError(f"bounds must have min < max on every axis, got {settings.bounds}")
+        else:
+            lo, hi = np.percentile(self.surface, 0.5, 0), np.percentile(self.surface, 99.5, 0)
+        extent = np.maximum(hi - lo, 1e-6)
+        h = settings.voxel_size or float(np.cbrt(np.prod(extent) / settings.resolution))
+        if settings.discretisation == "grid" and settings.max_elements:
+            cells = np.prod(np.ceil(extent / h + 2 * settings.margin_cells))
+            h *= max(1.0, float(np.cbrt(cells / settings.max_elements)))
+        self.h = h
+        self.origin = lo - settings.margin_cells * h
+        self.size = np.ceil((hi + settings.margin_cells * h - self.origin) / h)
+        self.shapes = ShapeBank(pair_shapes(self.labels, settings.priors, settings.regularisation), device)
+        self.bottom_label = self.labels.index("ground") if "ground" in self.labels else 1
+        self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
+                     "domain_min": self.origin.round(4).tolist(),
+                     "domain_max": (self.origin + self.size * h).round(4).tolist()}
+
+    # -- shared pieces --------------------------------------------------------------------------
+    def _costs(self, points_normalised, progress):
+        rho, _ = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L, self.h,
+                                  self.settings.data, progress)
+        return rho
+
+    def _boundary_bias(self, rho, points, mass):
+        """Weak prior where nothing is seen: free at the top of the domain, ground at the bottom."""
+        b = self.settings.boundary_bias * mass
+        top = points[:, 2] > self.size[2] - 1.5
+        bottom = points[:, 2] < 1.5
+        rho[top, 0] -= b[top]
+        rho[bottom, self.bottom_label] -= b[bottom]
+        return rho
+
+    def _check_memory(self, n_vertices, n_elements):
+        est = state_bytes(n_vertices, n_elements, self.L, self.P)
+        check_memory(est, f"semantic fusion ({n_elements:,} elements, {self.L} labels)",
+                     "lower --max-elements, the resolution, or use a larger voxel size")
+        return est
+
+    def _solve(self, el, rho, state, cap, progress):
+        return solve(el, torch.as_tensor(rho, dtype=torch.float32, device=self.device), self.shapes, cap, state,
+                     self.settings.tol_gap, self.settings.tol_energy, progress=progress)
+
+    def _unknowns(self, n_vertices, n_elements):
+        return int(n_vertices * self.L + n_elements * 3 * (self.L + 2 * self.P))
+
+    def _finish(self, mesh: SemanticMesh, x, n_vertices, n_elements, iterations, result, est):
+        undecided = float((x.max(1) < 0.9).mean())
+        self.info.update(elements=int(n_elements), vertices=int(n_vertices),
+                         unknowns=self._unknowns(n_vertices, n_elements), iterations=int(iterations),
+                         gap=float(result.gap), energy=float(result.energy), undecided_fraction=round(undecided, 5),
+                         peak_memory_mb=round(est / 2**20, 2), watertight=bool(mesh.is_watertight()))
+        if self.device.type == "cuda":
+            self.info["peak_memory_mb"] = round(torch.cuda.max_memory_allocated(self.device) / 2**20, 2)
+        mesh.info = self.info
+        return mesh
+
+    # -- voxel grid -----------------------------------------------------------------------------
+    def solve_grid(self, progress):
+        shape = tuple(int(s) for s in self.size)
+        n = int(np.prod(shape))
+        est = self._check_memory(n, n)
+        centres = np.stack(np.meshgrid(*[np.arange(s) + 0.5 for s in shape], indexing="ij"), -1).reshape(-1, 3)
+        rho = self._costs(centres, progress.sub(0.0, 0.2))
+        rho = self._boundary_bias(rho, centres, np.ones(n))
+        el = grid_elements(shape, self.device)
+        cap = self.settings.iterations or _GRID_ITERATIONS
+        result = self._solve(el, rho, None, cap, progress.sub(0.2, 0.95))
+        x = result.state.x.cpu().numpy()
+        mesh = extract_grid(x, shape, self.labels, self.h, self.origin)
+        self.info["levels"] = 1
+        return self._finish(mesh, x, n, n, result.iterations, result, est)
+
+    # -- adaptive FEM ---------------------------------------------------------------------------
+    def solve_fem(self, progress):
+        s = self.settings
+        rng = np.random.default_rng(s.seed)
+        surf = (self.surface - self.origin) / self.h
+        verts = fem.adaptive_vertices(self.size, surf, s.fem_coarse_level, s.fem_fine_level)
+        mesh = fem.triangulate(verts, rng, np.ones(len(verts)))
+        cap = s.iterations or _FEM_ITERATIONS
+        state, total_it, est, history = None, 0, 0, []
+        levels = s.fem_refinements + 1
+        for level in range(levels):
+            if s.max_elements and len(mesh.tets) > s.max_elements:
+                raise InputError(f"the initial tetrahedral mesh has {len(mesh.tets):,} elements, over the budget "
+                                 f"of {s.max_elements:,}; raise max_elements or lower the resolution")
+            est = max(est, self._check_memory(len(mesh.vertices), len(mesh.tets)))
+            stage = progress.sub(level / levels, (level + 1) / levels)
+            points, tet_id, bary, weights = fem.quadrature(mesh, rng)
+            costs = self._costs(points, stage.sub(0.0, 0.3))
+            rho = fem.splat(mesh, tet_id, bary, weights, costs)
+            mass = np.bincount(mesh.tets.reshape(-1), np.repeat(mesh.vol / 4, 4), len(mesh.vertices))
+            rho = self._boundary_bias(rho, mesh.vertices, mass)
+            el = mesh.elements(self.device)
+            result = self._solve(el, rho, state, cap, stage.sub(0.3, 1.0))
+            state, total_it = result.state, total_it + result.iterations
+            history.append({"elements": len(mesh.tets), "vertices": len(mesh.vertices),
+                            "iterations": result.iterations, "gap": round(result.gap, 6)})
+            if level == levels - 1:
+                break
+            x = state.x.cpu().numpy()
+            marked = fem.mark(mesh, x, min_edge=1.9)
+            if not marked.any():
+                break
+            new, _ = fem.refine(mesh, marked, rng, min_edge=1.9)
+            if s.max_elements and len(new.tets) > s.max_elements:
+                self.info["budget_reached"] = True
+                break
+            state = fem.transfer(mesh, new, state, self.device)
+            mesh = new
+        x = state.x.cpu().numpy()
+        occ = 1.0 - x[:, 0]
+        occ[mesh.boundary_vertices] = 0.0
+        out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin)
+        self.info["levels"] = history
+        return self._finish(out, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)

@@ -1,0 +1,176 @@
+"""Preconditioned primal-dual (Chambolle-Pock) solver for the lifted multi-label energy (§5.1).
+
+The discretisation enters only through :class:`Elements`: every element has 4 vertices, a
+constant gradient ``grad x = sum_a x[idx[a]] g[a]`` and a volume. P1 tetrahedra fill it with the
+barycentric gradients; the voxel grid fills it with forward-difference stencils (a voxel, its
++x, +y, +z neighbours, g = (-1,-1,-1), e_x, e_y, e_z; zero rows at the border = Neumann). So grid
+and FEM run this one function.
+
+Unknowns: x (V, L) on the simplex, jump fields y (P, 3, E); duals lambda (L, 3, E) for the
+constraint grad x^i = (A y)^i, p (P, 3, E) in the Wulff shapes. Stops when the relative
+primal-dual gap or the relative energy change per check falls under its tolerance.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Optional
+
+import torch
+
+from ..progress import as_progress
+from .wulff import ShapeBank
+
+
+@dataclass
+class Elements:
+    idx: torch.Tensor      # (E, 4) int64 vertex ids
+    g: torch.Tensor        # (E, 4, 3) gradient coefficients
+    vol: torch.Tensor      # (E,) element volume (normalised units, finest cell = 1)
+    n_vertices: int
+
+    @property
+    def n(self) -> int:
+        return self.idx.shape[0]
+
+
+@dataclass
+class SolverState:
+    x: torch.Tensor
+    y: torch.Tensor
+    lam: torch.Tensor
+    p: torch.Tensor
+
+
+@dataclass
+class SolverResult:
+    state: SolverState
+    iterations: int
+    gap: float
+    energy: float
+    history: list = field(default_factory=list)
+
+
+def state_bytes(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -> int:
+    """Bytes the solver holds (float32 state, its extrapolations and temporaries, plus the elements)."""
+    per_vertex = 4 * n_labels * 6
+    per_element = 4 * (n_labels * 3 * 3 + n_pairs * 3 * 5 + 12 + 1 + 3) + 8 * 4 + 4 * 4 * n_labels
+    return n_vertices * per_vertex + n_elements * per_element
+
+
+def incidence(n_labels: int, order, device) -> torch.Tensor:
+    """M (L, P): (A y)^l = sum_p M[l, p] y^p, +1 for the pair's second label, -1 for its first;
+    columns follow the pair ``order`` of the Wulff shape bank."""
+    pairs = [(i, j) for i in range(n_labels) for j in range(i + 1, n_labels)]
+    M = torch.zeros(n_labels, len(pairs), device=device)
+    for k, pair in enumerate(order):
+        i, j = pairs[pair]
+        M[i, k], M[j, k] = -1.0, 1.0
+    return M
+
+
+def project_simplex(v: torch.Tensor) -> torch.Tensor:
+    """Euclidean projection of each column (labels along dim 0) onto the probability simplex."""
+    u, _ = torch.sort(v, dim=0, descending=True)
+    css = u.cumsum(0) - 1
+    k = torch.arange(1, v.shape[0] + 1, device=v.device, dtype=v.dtype)[:, None]
+    r = ((u - css / k) > 0).sum(0, keepdim=True).clamp_min(1)
+    theta = css.gather(0, r - 1) / r.to(v.dtype)
+    return (v - theta).clamp_min(0)
+
+
+def initial_state(n_vertices, n_elements, n_labels, n_pairs, device) -> SolverState:
+    x = torch.full((n_vertices, n_labels), 1.0 / n_labels, device=device)
+    z = lambda *s: torch.zeros(*s, device=device)
+    return SolverState(x, z(n_pairs, 3, n_elements), z(n_labels, 3, n_elements), z(n_pairs, 3, n_elements))
+
+
+class _Operators:
+    """grad and its adjoint on label-major fields: x (L, V), gradients (L, 3, E)."""
+
+    def __init__(self, el: Elements, M: torch.Tensor):
+        self.el, self.M = el, M
+        self.L, self.P = M.shape
+        self.cols = [el.idx[:, a].contiguous() for a in range(4)]
+        self.g = [el.g[:, a].T.contiguous() for a in range(4)]
+
+    def grad(self, x):
+        out = x[:, None, self.cols[0]] * self.g[0]
+        for a in range(1, 4):
+            out.addcmul_(x[:, None, self.cols[a]], self.g[a])
+        return out
+
+    def grad_adjoint(self, lam, weight):
+        out = torch.zeros(self.L, self.el.n_vertices, device=lam.device, dtype=lam.dtype)
+        for a in range(4):
+            out.index_add_(1, self.cols[a], (lam * self.g[a]).sum(1) * weight)
+        return out
+
+    def jumps(self, y):
+        """(A y): (P, 3, E) -> (L, 3, E)."""
+        return (self.M @ y.reshape(self.P, -1)).reshape(self.L, 3, -1)
+
+    def jumps_adjoint(self, lam):
+        """A^T lambda = lambda^j - lambda^i per pair: (L, 3, E) -> (P, 3, E)."""
+        return (self.M.T @ lam.reshape(self.L, -1)).reshape(self.P, 3, -1)
+
+
+def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: int, state: Optional[SolverState] = None,
+          tol_gap: float = 1e-3, tol_energy: float = 2e-4, check_every: int = 25, progress=None) -> SolverResult:
+    """Run at most ``max_iterations`` preconditioned primal-dual steps on data ``rho`` (V, L)."""
+    progress = as_progress(progress)
+    dev = rho.device
+    V, L = rho.shape
+    ops = _Operators(el, incidence(L, shapes.order, dev))
+    if state is None:
+        state = initial_state(V, el.n, L, ops.P, dev)
+    rho_t = rho.T.contiguous()
+    x, y, lam, p = state.x.T.contiguous(), state.y, state.lam, state.p
+    # Diagonal preconditioning (Pock-Chambolle, alpha = 1); the element volumes cancel in the dual steps.
+    sigma = (1.0 / (el.g.abs().sum(1) + (L - 1))).T[None].contiguous()
+    tau_acc = torch.zeros(V, device=dev)
+    tau_acc.index_add_(0, el.idx.reshape(-1), (el.vol[:, None] * el.g.abs().sum(2)).reshape(-1))
+    tau = 1.0 / tau_acc.clamp_min(1e-12)
+    tau_y = 1.0 / 3.0
+    vol = el.vol
+    x_bar, y_bar = x.clone(), y.clone()
+    history = []
+    gap, energy, prev_energy = float("inf"), float("inf"), None
+    it = 0
+    while it < max_iterations:
+        lam.addcmul_(sigma, ops.grad(x_bar) - ops.jumps(y_bar))
+        p.add_(y_bar)
+        shapes.project_(p)
+        x_new = project_simplex(x - tau * (rho_t + ops.grad_adjoint(lam, vol)))
+        y_new = y - tau_y * (p - ops.jumps_adjoint(lam))
+        torch.sub(2 * x_new, x, out=x_bar)
+        torch.sub(2 * y_new, y, out=y_bar)
+        x, y = x_new, y_new
+        it += 1
+        if it % check_every == 0 or it == max_iterations:
+            energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol)
+            gap = (energy - dual) / max(abs(energy), abs(dual), 1e-9)
+            history.append((it, energy, gap))
+            progress(it / max_iterations, f"primal-dual iteration {it}, gap {gap:.2e}")
+            converged = gap < tol_gap
+            if prev_energy is not None:
+                converged |= abs(energy - prev_energy) < tol_energy * max(abs(energy), 1e-9)
+            prev_energy = energy
+            if converged:
+                break
+    return SolverResult(SolverState(x.T.contiguous(), y, lam, p), it, float(gap), float(energy), history)
+
+
+def _bounds(ops, rho, shapes, x, y, lam, vol):
+    """A feasible primal energy and a dual lower bound.
+
+    Primal: y is corrected by the least-norm fix A^T r / L of the residual r = grad x - A y (A A^T
+    is the complete-graph Laplacian and r sums to zero over labels), so (x, y') is feasible.
+    Dual: lambda is scaled per element into the Wulff constraints (they contain 0), which makes
+    sum_v min_l (rho + G* lambda)_v a valid lower bound.
+    """
+    r = ops.grad(x) - ops.jumps(y)
+    y_feasible = y + ops.jumps_adjoint(r) / ops.L
+    energy = (rho * x).sum() + (vol * shapes.support(y_feasible)).sum()
+    scale = 1.0 / shapes.gauge(ops.jumps_adjoint(lam)).clamp_min(1.0)
+    dual = (rho + ops.grad_adjoint(lam, vol * scale)).min(0).values.sum()
+    return float(energy), float(dual)

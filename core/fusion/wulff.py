@@ -1,0 +1,159 @@
+"""Wulff shapes: the convex sets whose support functions are the class-pair surface costs.
+
+phi(n) = max_{p in W} <p, n> is a direction-dependent area cost (n points from the first class of
+the pair into the second). Two parametric families cover the urban priors: a ball c + B(r)
+(isotropic, shifted for "which side is up") and a vertical cylinder c + {|q_xy| <= a, |q_z| <= b}
+(a > b favours horizontal interfaces, a < b vertical ones). The solver only needs, per family,
+the projection onto W, phi, and the gauge (to scale dual iterates back into W for the dual bound);
+all three are vectorised over elements and over pairs of the same family.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Dict, List, Sequence, Tuple
+
+import torch
+
+from ..errors import InputError
+
+
+@dataclass(frozen=True)
+class WulffShape:
+    """``kind`` 'ball' (radius ``a``) or 'cylinder' (horizontal radius ``a``, half height ``b``), centre ``c``."""
+    kind: str
+    a: float
+    b: float = 0.0
+    c: Tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+    def __post_init__(self):
+        if self.kind not in ("ball", "cylinder"):
+            raise InputError(f"Wulff shape kind must be 'ball' or 'cylinder', got '{self.kind}'")
+        cx, cy, cz = self.c
+        inside = ((cx * cx + cy * cy + cz * cz) ** 0.5 < self.a if self.kind == "ball"
+                  else (cx * cx + cy * cy) ** 0.5 < self.a and abs(cz) < self.b)
+        if not inside:
+            raise InputError(f"Wulff shape {self} must contain the origin strictly (costs must stay positive)")
+
+    def flipped(self) -> "WulffShape":
+        """The shape of the reversed pair: phi_ji(n) = phi_ij(-n), i.e. W_ji = -W_ij."""
+        return WulffShape(self.kind, self.a, self.b, tuple(-v for v in self.c))
+
+    def scaled(self, s: float) -> "WulffShape":
+        return WulffShape(self.kind, self.a * s, self.b * s, tuple(v * s for v in self.c))
+
+
+def ball(r: float, c=(0.0, 0.0, 0.0)) -> WulffShape:
+    return WulffShape("ball", r, 0.0, tuple(c))
+
+
+def cylinder(a: float, b: float, c=(0.0, 0.0, 0.0)) -> WulffShape:
+    return WulffShape("cylinder", a, b, tuple(c))
+
+
+# Urban defaults, keyed (from, to): the normal points from the first class into the second.
+URBAN_PRIORS: Dict[Tuple[str, str], WulffShape] = {
+    ("ground", "free"): cylinder(1.0, 0.3, (0, 0, -0.25)),      # flat, facing up
+    ("building", "free"): cylinder(0.3, 1.0),                  # vertical walls
+    ("roof", "free"): ball(0.6, (0, 0, -0.3)),                 # facing up
+    ("ground", "building"): cylinder(1.0, 0.3, (0, 0, -0.25)),  # building stands on the ground
+    ("building", "roof"): ball(0.5, (0, 0, -0.2)),             # roof above the walls
+    ("ground", "roof"): ball(2.0),                            # discouraged
+    ("vegetation", "free"): ball(0.5),
+    ("ground", "vegetation"): ball(0.5),
+    ("building", "vegetation"): ball(0.5),
+    ("roof", "vegetation"): ball(0.5),
+}
+DEFAULT_SHAPE = ball(1.0)
+
+
+def pair_shapes(labels: Sequence[str], priors: Dict[Tuple[str, str], WulffShape], strength: float
+                ) -> List[WulffShape]:
+    """Shapes for the stored pairs (i < j) in order, normal from label i into label j.
+
+    phi(n) = <c, n> + a |n_xy| + b |n_z| for a cylinder, so a centre ``c = -c0 e_z`` for
+    (ground, free) makes the upward normal cheap: phi(e_z) = b - c0 < phi(-e_z) = b + c0.
+    """
+    out = []
+    n = len(labels)
+    for i in range(n):
+        for j in range(i + 1, n):
+            a, b = labels[i], labels[j]
+            if (a, b) in priors:
+                shape = priors[(a, b)]
+            elif (b, a) in priors:
+                shape = priors[(b, a)].flipped()
+            else:
+                shape = DEFAULT_SHAPE
+            out.append(shape.scaled(strength))
+    return out
+
+
+class ShapeBank:
+    """The pair shapes as tensors, grouped by family so every operation is one batched call.
+
+    Dual and jump fields are laid out (P, 3, E) (component-major, so the per-vector reductions are
+    adds of contiguous rows) with the pairs reordered by family (``order``
+    lists the stored pair ids in bank order), so each family is a contiguous slice, updated in place.
+    """
+
+    def __init__(self, shapes: Sequence[WulffShape], device, dtype=torch.float32):
+        kinds = ("ball", "cylinder")
+        self.order = [k for kind in kinds for k, s in enumerate(shapes) if s.kind == kind]
+        self.groups = []
+        start = 0
+        for kind in kinds:
+            members = [shapes[k] for k in self.order if shapes[k].kind == kind]
+            if not members:
+                continue
+            t = lambda v: torch.tensor(v, device=device, dtype=dtype)
+            stop = start + len(members)
+            self.groups.append((kind, slice(start, stop), t([m.a for m in members])[:, None, None],
+                                t([m.b for m in members])[:, None], t([m.c for m in members])[:, :, None]))
+            start = stop
+
+    def project_(self, q: torch.Tensor) -> None:
+        """Project q (P, 3, E) onto the pair shapes, in place."""
+        for kind, sl, a, b, c in self.groups:
+            d = q[sl]
+            d.sub_(c)
+            if kind == "ball":
+                d.mul_(torch.clamp(a * torch.rsqrt((d * d).sum(1, keepdim=True).clamp_min(1e-24)), max=1.0))
+            else:
+                xy = d[:, :2]
+                xy.mul_(torch.clamp(a * torch.rsqrt((xy * xy).sum(1, keepdim=True).clamp_min(1e-24)), max=1.0))
+                d[:, 2].clamp_(-b, b)
+            d.add_(c)
+
+    def support(self, y: torch.Tensor) -> torch.Tensor:
+        """phi(y) summed over pairs: (P, 3, E) -> (E,)."""
+        total = torch.zeros(y.shape[2], device=y.device, dtype=y.dtype)
+        for kind, sl, a, b, c in self.groups:
+            v = y[sl]
+            lin = (v * c).sum(1)
+            if kind == "ball":
+                total += (a[:, 0] * v.norm(dim=1) + lin).sum(0)
+            else:
+                total += (a[:, 0] * v[:, :2].norm(dim=1) + b * v[:, 2].abs() + lin).sum(0)
+        return total
+
+    def gauge(self, q: torch.Tensor) -> torch.Tensor:
+        """max over pairs of the gauge of q (P, 3, E): q / gauge lies on the boundary of W."""
+        out = torch.zeros(q.shape[2], device=q.device, dtype=q.dtype)
+        for kind, sl, a, b, c in self.groups:
+            v = q[sl]
+            if kind == "ball":
+                g = _disc_gauge(v, c, a[:, 0])
+            else:
+                g = _disc_gauge(v[:, :2], c[:, :2], a[:, 0])
+                gz = torch.where(v[:, 2] > 0, v[:, 2] / (b + c[:, 2]), -v[:, 2] / (b - c[:, 2]))
+                g = torch.maximum(g, gz)
+            out = torch.maximum(out, g.max(0).values)
+        return out
+
+
+def _disc_gauge(v, c, r):
+    """Smallest t >= 0 with |v - t c| <= t r (origin strictly inside c + B(r))."""
+    k = r * r - (c * c).sum(1)
+    vc = (v * c).sum(1)
+    vv = (v * v).sum(1)
+    return (torch.sqrt(vc * vc + k * vv) - vc) / k

@@ -31,7 +31,8 @@ from ..core.progress import Progress
 log = logging.getLogger(__name__)
 
 # bpy.data collections whose new members a failed apply() must remove again.
-_TRACKED = ("objects", "meshes", "pointclouds", "materials", "images", "collections", "cameras", "node_groups")
+_TRACKED = ("objects", "meshes", "pointclouds", "materials", "images", "collections", "cameras", "node_groups",
+            "lights", "worlds")
 
 
 @dataclass

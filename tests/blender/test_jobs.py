@@ -13,7 +13,7 @@ def addon_module(name):
     """A module of the enabled extension. Its jobs.py catches the exceptions of *its* core, which are
     other classes than those of the editable ``hifi3d`` install."""
     return sys.modules[f"{ADDON}.{name}"]
-DIGESTED = ("objects", "meshes", "materials", "images", "pointclouds", "collections", "cameras")
+DIGESTED = ("objects", "meshes", "materials", "images", "pointclouds", "collections", "cameras", "lights", "worlds")
 
 
 def digest():
@@ -22,6 +22,7 @@ def digest():
     scene = bpy.context.scene
     out["scene_objects"] = sorted(o.name for o in scene.collection.objects)
     out["scene_children"] = sorted(c.name for c in scene.collection.children)
+    out["scene_world"] = scene.world.name if scene.world else None
     return out
 
 
@@ -69,6 +70,8 @@ def probe(hifi3d_addon):
             bpy.data.pointclouds.new("Probe Points")
             cam = bpy.data.objects.new("Probe Camera", bpy.data.cameras.new("Probe Camera"))
             collection.objects.link(cam)
+            collection.objects.link(bpy.data.objects.new("Probe Sun", bpy.data.lights.new("Probe Sun", 'SUN')))
+            context.scene.world = bpy.data.worlds.new("Probe Sky")
             if self.mode == 'APPLY_CRASH':
                 raise KeyError("attribute 'missing' in apply")
             if self.mode == 'APPLY_INPUT':
@@ -95,7 +98,8 @@ def test_success_applies_the_result(probe, populated, capfd):
     assert probe(mode='OK') == {'FINISHED'}
     after = digest()
     assert "Probe added 5 points" in capfd.readouterr().out
-    assert set(after["objects"]) - set(before["objects"]) == {"Probe Object", "Probe Empty", "Probe Camera"}
+    assert set(after["objects"]) - set(before["objects"]) == {"Probe Object", "Probe Empty", "Probe Camera",
+                                                              "Probe Sun"}
     assert set(after["scene_children"]) - set(before["scene_children"]) == {"Probe Collection"}
     mesh = bpy.data.objects["Probe Object"].data
     co = np.empty(len(mesh.vertices) * 3, np.float32)

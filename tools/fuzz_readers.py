@@ -215,6 +215,7 @@ class Stats:
     input_errors: int = 0
     accepted: int = 0
     slowest_s: float = 0.0
+    slowest_file: str = ""
     total_s: float = 0.0
 
 
@@ -245,7 +246,8 @@ def fuzz_test(target: Target, stats: Stats, examples: int):
             elapsed = time.perf_counter() - start
             path.write_bytes(original)
             stats.examples += 1
-            stats.slowest_s = max(stats.slowest_s, elapsed)
+            if elapsed > stats.slowest_s:
+                stats.slowest_s, stats.slowest_file = elapsed, path.name
             stats.total_s += elapsed
     return run
 
@@ -263,7 +265,7 @@ def main(argv=None) -> int:
     p.add_argument("--readers", nargs="+", choices=sorted(TARGETS), default=["views", "colmap", "ply"])
     args = p.parse_args(argv)
     failed = []
-    print(f"{'reader':<8} {'examples':>8} {'InputError':>10} {'accepted':>8} {'mean ms':>8} {'slowest s':>9}  result")
+    print(f"{'reader':<8} {'examples':>8} {'InputError':>10} {'accepted':>8} {'mean ms':>8} {'slowest s':>9} {'(file)':<22} result")
     with tempfile.TemporaryDirectory(prefix="hifi3d-fuzz-") as tmp:
         for name in args.readers:
             stats, result = Stats(), "ok"
@@ -274,7 +276,7 @@ def main(argv=None) -> int:
                 failed.append((name, traceback.format_exc()))
             mean_ms = 1000 * stats.total_s / max(stats.examples, 1)
             print(f"{name:<8} {stats.examples:>8} {stats.input_errors:>10} {stats.accepted:>8} {mean_ms:>8.2f} "
-                  f"{stats.slowest_s:>9.3f}  {result}", flush=True)
+                  f"{stats.slowest_s:>9.3f} {stats.slowest_file:<22} {result}", flush=True)
     for name, tb in failed:
         print(f"\n--- {name} ---\n{tb}", file=sys.stderr)
     return 1 if failed else 0

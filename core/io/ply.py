@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import re
+import warnings
 from pathlib import Path
 from typing import Dict, List, Optional
 
@@ -49,15 +50,17 @@ def _check_header(path: Path) -> None:
 def _read_ply(path) -> PlyData:
     path = Path(path)
     _check_header(path)
-    try:
-        # Fast path: memory-map binary elements, triangles as fixed-length lists.
-        return PlyData.read(str(path), mmap="c", known_list_len={"face": {n: 3 for n in _FACE_LISTS}})
-    except Exception:  # polygons, ASCII or a corrupt file: the general reader says which
-        pass
-    try:
-        return PlyData.read(str(path), mmap=False)
-    except Exception as err:  # plyfile raises PlyParseError, ValueError, TypeError, MemoryError, ...
-        raise InputError(f"{path}: cannot read the PLY file ({type(err).__name__}: {err})") from err
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # numpy's notes on empty ASCII lists; errors still raise
+        try:
+            # Fast path: memory-map binary elements, triangles as fixed-length lists.
+            return PlyData.read(str(path), mmap="c", known_list_len={"face": {n: 3 for n in _FACE_LISTS}})
+        except Exception:  # polygons, ASCII or a corrupt file: the general reader says which
+            pass
+        try:
+            return PlyData.read(str(path), mmap=False)
+        except Exception as err:  # plyfile raises PlyParseError, ValueError, TypeError, MemoryError, ...
+            raise InputError(f"{path}: cannot read the PLY file ({type(err).__name__}: {err})") from err
 
 
 def _element(ply: PlyData, name: str) -> Optional[PlyElement]:

@@ -1,12 +1,13 @@
 """Validate and build the HiFi 3D extension zips with the extension CLI that ships in the bpy wheel.
 
-    .venv/bin/python tools/build_extension.py [--output-dir dist] [--wheels] [--platform linux-x64 ...]
+    .venv/bin/python tools/build_extension.py [--output-dir dist] [--wheels [--find-links DIR]]
+                                              [--platform linux-x64 ...]
 
 The build runs on a staging copy of the source tree (the files git tracks or would track, so caches
 and virtual environments never leak in). With ``--wheels`` the pinned scipy, xatlas and pymeshlab
 wheels (cp311, one set per manifest platform) are downloaded into ./wheels/ and listed in the
 staging copy's manifest only: the committed manifest never references wheels that are not in the
-repository. numpy is not bundled (Blender ships it) and torch is installed on demand from the
+repository (``--find-links DIR`` takes them from a local folder instead of the index). numpy is not bundled (Blender ships it) and torch is installed on demand from the
 preferences. Exits non-zero if validation or the build fails.
 """
 from __future__ import annotations
@@ -101,8 +102,9 @@ def pinned(package: str) -> str:
     sys.exit(f"{package} is not pinned in requirements.txt")
 
 
-def download_wheels(platforms, wheel_dir: pathlib.Path) -> list:
-    """pip-download the bundled packages (no dependencies: numpy comes with Blender) per platform."""
+def download_wheels(platforms, wheel_dir: pathlib.Path, find_links=None) -> list:
+    """pip-download the bundled packages (no dependencies: numpy comes with Blender) per platform,
+    from the configured index or, offline, from the ``find_links`` folder only."""
     wheel_dir.mkdir(exist_ok=True)
     names = set()
     for platform in platforms:
@@ -113,6 +115,8 @@ def download_wheels(platforms, wheel_dir: pathlib.Path) -> list:
                    "--dest", str(wheel_dir), "--disable-pip-version-check"]
         for tag in PIP_PLATFORM_TAGS[platform]:
             command += ["--platform", tag]
+        if find_links is not None:
+            command += ["--no-index", "--find-links", str(find_links)]
         command += [pinned(p) for p in BUNDLED]
         print("$", " ".join(command), flush=True)
         if subprocess.run(command).returncode != 0:
@@ -128,8 +132,9 @@ def _wheel_matches(filename: str, platform: str) -> bool:
             and bool(set(parts[-1].split(".")) & set(PIP_PLATFORM_TAGS[platform])))
 
 
-def build(output_dir: pathlib.Path, with_wheels: bool, platforms=None) -> list:
-    """Stage, validate and build; returns the zip paths."""
+def build(output_dir: pathlib.Path, with_wheels: bool, platforms=None, find_links=None,
+          wheel_dir: pathlib.Path = REPO_ROOT / "wheels") -> list:
+    """Stage, validate and build; returns the zip paths. Wheels are downloaded into ``wheel_dir``."""
     output_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="hifi3d-build-") as tmp:
         stage = pathlib.Path(tmp) / "hifi3d"
@@ -143,10 +148,10 @@ def build(output_dir: pathlib.Path, with_wheels: bool, platforms=None) -> list:
         if chosen != manifest_platforms:
             manifest = set_manifest_list(manifest, "platforms", chosen)
         if with_wheels:
-            wheels = download_wheels(chosen, REPO_ROOT / "wheels")
+            wheels = download_wheels(chosen, wheel_dir, find_links)
             (stage / "wheels").mkdir()
             for name in wheels:
-                shutil.copy2(REPO_ROOT / "wheels" / name, stage / "wheels" / name)
+                shutil.copy2(wheel_dir / name, stage / "wheels" / name)
             manifest = set_manifest_list(manifest, "wheels", [f"./wheels/{name}" for name in wheels])
         manifest_path.write_text(manifest)
         run_cli("validate", stage)
@@ -163,10 +168,12 @@ def main(argv=None) -> int:
     parser.add_argument("--output-dir", type=pathlib.Path, default=REPO_ROOT / "dist")
     parser.add_argument("--wheels", action="store_true",
                         help="bundle scipy, xatlas and pymeshlab wheels (downloaded into ./wheels/)")
+    parser.add_argument("--find-links", type=pathlib.Path, default=None,
+                        help="with --wheels: take the wheels from this folder only (offline builds)")
     parser.add_argument("--platform", action="append", dest="platforms",
                         help="build only these manifest platforms (repeatable); default: all of them")
     args = parser.parse_args(argv)
-    for path in build(args.output_dir, args.wheels, args.platforms):
+    for path in build(args.output_dir, args.wheels, args.platforms, args.find_links):
         print(f"built {path} ({path.stat().st_size / 2**20:.1f} MiB)")
     return 0
 

@@ -11,6 +11,7 @@ import zipfile
 import pytest
 
 import build_extension  # tools/ (on sys.path via conftest)
+from dummy_wheels import make_wheel
 
 PLATFORM = "linux-x64"
 
@@ -166,3 +167,29 @@ def test_root_package_imports_without_blender(built_zip, tmp_path):
     proc = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.strip() == "[]"
+
+
+def test_wheels_are_bundled_per_platform_without_touching_the_manifest(tmp_path, monkeypatch):
+    """--wheels with a local folder of (dummy) wheels: each platform zip ships its own wheels."""
+    for key in [k for k in os.environ if k.startswith("PIP_")]:
+        monkeypatch.delenv(key)
+    monkeypatch.setenv("PIP_CONFIG_FILE", os.devnull)
+    links = tmp_path / "links"
+    links.mkdir()
+    tags = {"linux-x64": "manylinux_2_17_x86_64", "windows-x64": "win_amd64"}
+    for package in build_extension.BUNDLED:
+        version = build_extension.pinned(package).split("==")[1]
+        for tag in tags.values():
+            make_wheel(links, package, version, tag=f"cp311-cp311-{tag}")
+    manifest_before = (build_extension.REPO_ROOT / "blender_manifest.toml").read_text()
+    zips = build_extension.build(tmp_path / "dist", with_wheels=True, platforms=list(tags), find_links=links,
+                                 wheel_dir=tmp_path / "wheels")
+    assert (build_extension.REPO_ROOT / "blender_manifest.toml").read_text() == manifest_before
+    assert build_extension.manifest_list(manifest_before, "wheels") == []
+    for zip_path, tag in zip(zips, tags.values()):
+        archive = zipfile.ZipFile(zip_path)
+        shipped = sorted(n for n in archive.namelist() if n.endswith(".whl"))
+        assert [n.split("/")[1].split("-")[0] for n in shipped] == sorted(build_extension.BUNDLED)
+        assert all(n.endswith(f"-{tag}.whl") for n in shipped), shipped
+        manifest = archive.read("blender_manifest.toml").decode()
+        assert all(f'"./{n}"' in manifest for n in shipped)

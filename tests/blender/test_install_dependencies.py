@@ -3,8 +3,6 @@
 A fresh bpy process runs without site-packages' own torch (its sys.path is a copy of site-packages
 without torch), so it starts where a user starts: PyTorch missing, torch operators disabled.
 """
-import base64
-import hashlib
 import json
 import os
 import pathlib
@@ -12,7 +10,8 @@ import subprocess
 import sys
 import sysconfig
 import textwrap
-import zipfile
+
+from dummy_wheels import make_wheel
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[2]
 DUMMY_VERSION = "2.13.0"
@@ -66,27 +65,6 @@ _CHILD = textwrap.dedent(r'''
 ''')
 
 
-def dummy_torch_wheel(folder: pathlib.Path) -> pathlib.Path:
-    """A minimal valid wheel named torch (pure Python, no dependencies)."""
-    files = {
-        "torch/__init__.py": f'__version__ = "{DUMMY_VERSION}"\nHIFI3D_DUMMY = True\n',
-        f"torch-{DUMMY_VERSION}.dist-info/METADATA": f"Metadata-Version: 2.1\nName: torch\nVersion: {DUMMY_VERSION}\n",
-        f"torch-{DUMMY_VERSION}.dist-info/WHEEL": "Wheel-Version: 1.0\nGenerator: hifi3d-test\nRoot-Is-Purelib: true\n"
-                                                   "Tag: py3-none-any\n",
-    }
-    record = f"torch-{DUMMY_VERSION}.dist-info/RECORD"
-    lines = []
-    for name, text in files.items():
-        digest = base64.urlsafe_b64encode(hashlib.sha256(text.encode()).digest()).rstrip(b"=").decode()
-        lines.append(f"{name},sha256={digest},{len(text.encode())}")
-    files[record] = "\n".join(lines + [f"{record},,"]) + "\n"
-    path = folder / f"torch-{DUMMY_VERSION}-py3-none-any.whl"
-    with zipfile.ZipFile(path, "w") as zf:
-        for name, text in files.items():
-            zf.writestr(name, text)
-    return path
-
-
 def site_packages_without_torch(folder: pathlib.Path) -> pathlib.Path:
     """Links to everything in this venv's site-packages except torch and its metadata."""
     site = pathlib.Path(sysconfig.get_paths()["purelib"])
@@ -100,7 +78,8 @@ def site_packages_without_torch(folder: pathlib.Path) -> pathlib.Path:
 def test_installs_from_a_local_wheel_folder_and_poll_turns_true(tmp_path):
     (tmp_path / "wheels").mkdir()
     (tmp_path / "empty").mkdir()
-    dummy_torch_wheel(tmp_path / "wheels")
+    make_wheel(tmp_path / "wheels", "torch", DUMMY_VERSION,
+               files={"torch/__init__.py": f'__version__ = "{DUMMY_VERSION}"\nHIFI3D_DUMMY = True\n'})
     site = site_packages_without_torch(tmp_path / "site")
     script = tmp_path / "child.py"
     script.write_text(_CHILD)

@@ -1,5 +1,5 @@
 #!/usr/bin/env python
-"""Fuzz the views-folder, COLMAP and PLY readers: no exception but InputError, and no hang.
+"""Fuzz the views-folder, COLMAP, PLY and OBJ readers: no exception but InputError, and no hang.
 
 Each reader gets valid seed files (written by our own writers from a synthetic scene); every
 example mutates one of them -- random byte edits, insertions, truncations and "interesting"
@@ -30,7 +30,7 @@ import numpy as np
 from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 
-from hifi3d.core import InputError, SemanticMesh
+from hifi3d.core import InputError, SemanticMesh, TriMesh
 from hifi3d.core import io
 from hifi3d.core.io import srgb_to_linear
 from hifi3d.core.synth.primitive_views import box_on_ground
@@ -114,7 +114,16 @@ def ply_target(root: Path) -> Target:
                   [io.read_point_cloud, io.read_mesh, io.read_semantic_mesh])
 
 
-TARGETS = {"views": views_target, "colmap": colmap_target, "ply": ply_target}
+def obj_target(root: Path) -> Target:
+    rng = np.random.default_rng(0)
+    io.write_obj(root / "uv.obj", TriMesh(rng.normal(size=(5, 3)), rng.integers(0, 5, (4, 3)),
+                                          rng.integers(0, 3, (4, 3, 2)) / 2))
+    (root / "forms.obj").write_text("v 0 0 0\nv 1 0 0\nv 1 1 0\nv 0 1 0 1 1 1\nvn 0 0 1\n"
+                                    "f 1//1 2//1 3//1 4//1\nf -1 -2 -3\n")
+    return Target("OBJ", [root / "uv.obj", root / "forms.obj"], [io.read_obj, io.read_mesh])
+
+
+TARGETS = {"views": views_target, "colmap": colmap_target, "ply": ply_target, "obj": obj_target}
 
 
 # ------------------------------------------------------------------------------------ mutations
@@ -230,7 +239,7 @@ def fuzz_test(target: Target, stats: Stats, examples: int):
         reader = data.draw(st.sampled_from(target.readers), label="reader")
         original = target.originals[path]
         strategies = [mutated_bytes(original)]
-        if path.suffix in (".txt", ".json") or original.startswith(b"ply\nformat ascii"):
+        if path.suffix in (".txt", ".json", ".obj") or original.startswith(b"ply\nformat ascii"):
             strategies.append(mutated_tokens(original))
         if path.suffix == ".json":
             strategies.append(mutated_json(original))
@@ -262,7 +271,7 @@ def fuzz(name: str, examples: int, workdir: Path, stats: Stats) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--examples", type=int, default=10_000, help="generated inputs per reader (default 10000)")
-    p.add_argument("--readers", nargs="+", choices=sorted(TARGETS), default=["views", "colmap", "ply"])
+    p.add_argument("--readers", nargs="+", choices=sorted(TARGETS), default=["views", "colmap", "ply", "obj"])
     args = p.parse_args(argv)
     failed = []
     print(f"{'reader':<8} {'examples':>8} {'InputError':>10} {'accepted':>8} {'mean ms':>8} {'slowest s':>9} {'(file)':<22} result")

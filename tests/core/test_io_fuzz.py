@@ -1,4 +1,4 @@
-"""Short fuzzing run of the views-folder, COLMAP and PLY readers (tools/fuzz_readers.py runs the long one)."""
+"""Short fuzzing run of the views-folder, COLMAP, PLY and OBJ readers (tools/fuzz_readers.py runs the long one)."""
 import importlib.util
 import pathlib
 import struct
@@ -17,7 +17,7 @@ _SPEC.loader.exec_module(fuzz_readers)
 EXAMPLES = 250
 
 
-@pytest.mark.parametrize("reader", ["views", "colmap", "ply"])
+@pytest.mark.parametrize("reader", ["views", "colmap", "ply", "obj"])
 def test_readers_raise_only_input_errors(tmp_path, reader):
     stats = fuzz_readers.Stats()
     fuzz_readers.fuzz(reader, EXAMPLES, tmp_path, stats)

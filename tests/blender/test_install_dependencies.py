@@ -59,6 +59,13 @@ _CHILD = textwrap.dedent(r'''
     import torch
     out["imported"] = [torch.__version__, torch.__file__.startswith(out["target"])]
     out["cuda_command"] = prefs_mod.pip_command("T", "CUDA", "", "c.txt")
+    # The UI path: a worker thread runs the command, a timer callback (called by hand here: timers
+    # never fire in the bpy module) streams its output and finishes on the main thread.
+    import time
+    prefs_mod._installer.start([sys.executable, "-c", "print('streamed line')"], dict(os.environ))
+    while prefs_mod._poll_installer() is not None:
+        time.sleep(0.05)
+    out["ui_log"] = list(prefs_mod._installer.lines)
     bpy.utils.unregister_class(HIFI3D_TEST_OT_needs_torch)
     disable()
     print("RESULT " + json.dumps(out))
@@ -111,3 +118,4 @@ def test_installs_from_a_local_wheel_folder_and_poll_turns_true(tmp_path):
     assert out["poll_after"] == ["FINISHED"]  # no restart needed
     assert out["imported"] == [DUMMY_VERSION, True]
     assert "https://download.pytorch.org/whl/cu126" in out["cuda_command"]
+    assert "streamed line" in out["ui_log"] and out["ui_log"][-1].startswith(f"PyTorch {DUMMY_VERSION} installed into ")

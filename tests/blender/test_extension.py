@@ -2,7 +2,6 @@
 in a fresh bpy process, and its root package imports without Blender."""
 import json
 import os
-import pathlib
 import subprocess
 import sys
 import textwrap

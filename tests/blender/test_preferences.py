@@ -14,7 +14,7 @@ def prefs_module(scene):
 
 def test_compute_device_follows_the_preference(prefs_module):
     prefs = prefs_module.get_preferences(bpy.context)
-    assert prefs is bpy.context.preferences.addons[ADDON].preferences
+    assert prefs == bpy.context.preferences.addons[ADDON].preferences
     assert prefs_module.compute_device(bpy.context) == "cpu"
     prefs.device = 'CUDA'
     try:

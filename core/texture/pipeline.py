@@ -81,15 +81,16 @@ def _check_manifold(mesh: TriMesh) -> None:
                          "map, so it cannot be unwrapped; clean it up (Mesh > Clean Up) or add a UV map")
 
 
-def _native_scale(mesh, views, size, progress) -> float:
+def native_scale(mesh: TriMesh, cameras, size: int, progress=None) -> float:
     """Effective scale N / N0 (spec §1): N0 is where one texel covers one photo pixel in the best view."""
+    progress = as_progress(progress)
     best = np.zeros(len(mesh.faces))
-    for i, v in enumerate(views):
-        progress(i / len(views), f"measuring view {i + 1}/{len(views)}")
-        np.maximum(best, face_footprints(mesh, v.camera, size), out=best)
+    for i, cam in enumerate(cameras):
+        progress(i / len(cameras), f"measuring view {i + 1}/{len(cameras)}")
+        np.maximum(best, face_footprints(mesh, cam, size), out=best)
     seen = best > 0
     if not seen.any():
-        raise InputError(f"none of the {len(views)} views sees the mesh (check camera poses and that the photos "
+        raise InputError(f"none of the {len(cameras)} views sees the mesh (check camera poses and that the photos "
                          "show the object)")
     # Median over texels, i.e. over faces weighted by their UV area.
     uv_area = 0.5 * np.abs(np.cross(mesh.uv[:, 1] - mesh.uv[:, 0], mesh.uv[:, 2] - mesh.uv[:, 0]))[seen]
@@ -220,7 +221,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
         progress(0.0, "unwrapping UVs (xatlas)")
         mesh = xatlas_unwrap(mesh, size, padding=max(8, size // 256))
     layout = uv_layout(mesh, size)
-    eff = _native_scale(mesh, views, size, progress.sub(0.02, 0.1))
+    eff = native_scale(mesh, [v.camera for v in views], size, progress.sub(0.02, 0.1))
     if eff < MIN_SCALE:
         raise InputError(f"the photos already resolve a {size}x{size} texture (effective scale x{eff:.2f} < "
                          f"x{MIN_SCALE}); choose a larger texture size (about {int(size * 2 / eff)}) or use "

@@ -1,0 +1,323 @@
+"""Texture super-resolution benchmark: views rendered by Blender (Cycles, emission shader), one table.
+
+    python bench/texture.py                 # quality table (bunny, Suzanne, sphere; x2, x4; 1/8/16 views)
+    python bench/texture.py --timing        # seconds vs texture size and number of views
+    python bench/texture.py --validate      # Blender-rendered validation on generated content -> weight cards
+
+Evaluation data only: pymeshlab's bunny10k_textured.obj + TextureDouble_A.png (own UVs), Blender's
+Suzanne and UV sphere unwrapped by xatlas with textures cut from Blender's studio-light HDRIs.
+Views: Cycles CPU, emission shader on the ground-truth texture, black world, Standard view
+transform, 1 px box filter (pixel-area sampling), no denoising, linear EXR. PSNR / SSIM on 8-bit
+sRGB over observed in-chart texels (an s-texel band at chart borders removed).
+"""
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import json
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import bpy  # noqa: F401  (must precede anything that loads pymeshlab)
+import numpy as np
+
+from hifi3d.addon import convert  # noqa: E402
+from hifi3d.core.io import read_image, read_obj  # noqa: E402
+from hifi3d.core.synth.textures import linear_to_srgb, procedural_texture  # noqa: E402
+from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
+from hifi3d.core.texture.formation import render_view  # noqa: E402
+from hifi3d.core.texture.layout import uv_layout, xatlas_unwrap  # noqa: E402
+from hifi3d.core.texture.patches import look_at, relief_patch  # noqa: E402
+from hifi3d.core.texture.pipeline import WEIGHTS_DIR, native_scale  # noqa: E402
+from hifi3d.core.types import Camera, TriMesh, View  # noqa: E402
+
+METHODS = (("blend+bicubic", "blend", False), ("variational", "variational", False),
+           ("learned", "learned", False), ("SIP only", "learned", True))
+TEXELS = 512
+
+
+# -- evaluation data ---------------------------------------------------------------------------
+
+def _pymeshlab_samples() -> Path:
+    spec = importlib.util.find_spec("pymeshlab")
+    return Path(spec.submodule_search_locations[0]) / "tests" / "sample_meshes"
+
+
+def _hdr_crop(name: str, size: int, seed: int) -> np.ndarray:
+    """A square crop of one of Blender's studio-light HDRIs, exposure-normalised into [0, 1]."""
+    folder = Path(bpy.utils.system_resource('DATAFILES')) / "studiolights" / "world"
+    img = bpy.data.images.load(str(folder / name))
+    hdr = convert.image_to_linear(img)
+    bpy.data.images.remove(img)
+    rng = np.random.default_rng(seed)
+    side = min(hdr.shape[:2]) // 2
+    idx = (np.arange(size) * side / size).astype(int)   # nearest resize; the crop is larger than size
+    best, best_detail = None, -1.0
+    for _ in range(8):  # the most detailed of 8 random crops (skies and walls test nothing)
+        y0 = int(rng.integers(0, hdr.shape[0] - side + 1))
+        x0 = int(rng.integers(0, hdr.shape[1] - side + 1))
+        crop = hdr[y0:y0 + side, x0:x0 + side][idx][:, idx]
+        crop = np.clip(crop / max(np.percentile(crop, 98), 1e-6), 0, 1)
+        detail = float(np.abs(np.diff(linear_to_srgb(crop), axis=1)).mean())
+        if detail > best_detail:
+            best, best_detail = crop, detail
+    crop = best
+    return crop.astype(np.float32)
+
+
+def _blender_primitive(kind: str) -> TriMesh:
+    bpy.ops.wm.read_homefile(use_empty=True)
+    if kind == "suzanne":
+        bpy.ops.mesh.primitive_monkey_add(size=1.0)
+    else:
+        bpy.ops.mesh.primitive_uv_sphere_add(radius=0.5, segments=48, ring_count=24)
+    obj = bpy.context.active_object
+    mesh = convert.mesh_to_trimesh(obj, bpy.context.evaluated_depsgraph_get(), uv=False)
+    return TriMesh(mesh.vertices, mesh.faces)
+
+
+def evaluation_cases():
+    samples = _pymeshlab_samples()
+    bunny = read_obj(samples / "bunny10k_textured.obj")
+    tex = read_image(samples / "TextureDouble_A.png")
+    yield "bunny", bunny, tex
+    for kind, hdr, seed in (("suzanne", "forest.exr", 1), ("sphere", "courtyard.exr", 2)):
+        mesh = xatlas_unwrap(_blender_primitive(kind), TEXELS, padding=8)
+        yield kind, mesh, _hdr_crop(hdr, TEXELS, seed)
+
+
+# -- cameras and Blender rendering --------------------------------------------------------------
+
+def orbit_cameras(mesh: TriMesh, n: int, width: int, seed: int, hemisphere=False):
+    """``n`` cameras on a Fibonacci sphere around the mesh (random order), bounding sphere in view."""
+    lo, hi = mesh.bounds()
+    centre = (lo + hi) / 2
+    radius = float(np.linalg.norm(mesh.vertices - centre, axis=1).max())
+    k = np.arange(n) + 0.5
+    z = 1 - (k / n if hemisphere else 2 * k / n)
+    phi = np.pi * (1 + 5 ** 0.5) * k
+    dirs = np.stack([np.sqrt(1 - z * z) * np.cos(phi), np.sqrt(1 - z * z) * np.sin(phi), z], 1)
+    rng = np.random.default_rng(seed)
+    dirs = dirs[rng.permutation(n)]
+    d = 2.4 * radius
+    f = (width / 2) / np.tan(np.arcsin(radius / d) * 1.05)
+    cams = []
+    for v in dirs:
+        K = np.array([[f, 0, (width - 1) / 2 + rng.uniform(-.5, .5)], [0, f, (width - 1) / 2 + rng.uniform(-.5, .5)],
+                      [0, 0, 1]])
+        cams.append(Camera(K, look_at(centre + d * v, centre, rng.uniform(-np.pi, np.pi)), width, width))
+    return cams
+
+
+def cameras_at_scale(mesh, n, size, scale, seed, hemisphere=False):
+    """Cameras whose photos resolve the texture ``scale`` times coarser than ``size`` (median)."""
+    probe = orbit_cameras(mesh, n, 128, seed, hemisphere)
+    eff = native_scale(mesh, probe, size)
+    width = max(16, int(round(128 * eff / scale)))
+    return orbit_cameras(mesh, n, width, seed, hemisphere)
+
+
+def blender_render(mesh: TriMesh, texture: np.ndarray, cameras, samples: int = 32):
+    """Cycles renders of the textured mesh (emission, no lighting) as linear (H, W, 3) arrays."""
+    bpy.ops.wm.read_homefile(use_empty=True)
+    scene = bpy.context.scene
+    obj = convert.trimesh_to_object("Model", mesh, scene.collection)
+    img = convert.linear_to_image("ground_truth", texture)
+    mat = bpy.data.materials.new("emission")
+    nodes, links = mat.node_tree.nodes, mat.node_tree.links
+    nodes.clear()
+    out = nodes.new("ShaderNodeOutputMaterial")
+    emit = nodes.new("ShaderNodeEmission")
+    tex = nodes.new("ShaderNodeTexImage")
+    tex.image, tex.interpolation, tex.extension = img, 'Linear', 'EXTEND'
+    uvn = nodes.new("ShaderNodeUVMap")
+    uvn.uv_map = "UVMap"
+    links.new(uvn.outputs["UV"], tex.inputs["Vector"])
+    links.new(tex.outputs["Color"], emit.inputs["Color"])
+    links.new(emit.outputs["Emission"], out.inputs["Surface"])
+    obj.data.materials.append(mat)
+    world = bpy.data.worlds.new("black")
+    world.color = (0, 0, 0)
+    scene.world = world
+    if world.node_tree is not None:
+        for n in world.node_tree.nodes:
+            if n.type == 'BACKGROUND':
+                n.inputs["Strength"].default_value = 0.0
+    scene.render.engine = 'CYCLES'
+    scene.cycles.device = 'CPU'
+    scene.cycles.samples = samples
+    scene.cycles.use_denoising = False
+    scene.cycles.max_bounces = 0
+    scene.cycles.pixel_filter_type = 'BOX'
+    scene.render.filter_size = 1.0
+    scene.cycles.seed = 0
+    scene.view_settings.view_transform = 'Standard'
+    scene.view_settings.look = 'None'
+    scene.render.image_settings.file_format = 'OPEN_EXR'
+    scene.render.image_settings.color_depth = '32'
+    tmp = tempfile.mkdtemp(prefix="hifi3d-bench-")
+    images = []
+    for i, cam in enumerate(cameras):
+        convert.match_scene_to_camera(scene, cam)
+        cam_obj = convert.camera_from_core(cam, f"cam{i}", scene.collection, scene)
+        scene.camera = cam_obj
+        scene.render.filepath = os.path.join(tmp, f"{i}.exr")
+        bpy.ops.render.render(write_still=True)
+        im = bpy.data.images.load(scene.render.filepath)
+        images.append(convert.image_to_linear(im))
+        bpy.data.images.remove(im)
+        os.remove(scene.render.filepath)
+    return images
+
+
+# -- metrics -----------------------------------------------------------------------------------
+
+def region(result, mesh, scale):
+    """Observed in-chart texels with an s-texel band at chart borders removed."""
+    from scipy.ndimage import binary_erosion
+
+    inside = uv_layout(mesh, result.texture.shape[0]).inside
+    return result.observed & binary_erosion(inside, iterations=scale)
+
+
+def psnr_ssim(texture, gt, mask):
+    from skimage.metrics import structural_similarity
+
+    a = np.round(linear_to_srgb(texture) * 255)
+    b = np.round(linear_to_srgb(gt) * 255)
+    mse = ((a - b) ** 2)[mask].mean()
+    _, smap = structural_similarity(b, a, channel_axis=2, data_range=255, gaussian_weights=True, sigma=1.5,
+                                    use_sample_covariance=False, full=True)
+    return 10 * np.log10(255 ** 2 / max(mse, 1e-10)), float(smap[mask].mean())
+
+
+def evaluate(mesh, gt, views, scale, methods=METHODS):
+    out = {}
+    for label, method, sip_only in methods:
+        t = time.perf_counter()
+        res = super_resolve(mesh, views, gt.shape[0], method, TextureSettings(scale=scale), sip_only=sip_only)
+        seconds = time.perf_counter() - t
+        mask = region(res, mesh, scale)
+        p, s = psnr_ssim(res.texture, gt, mask)
+        out[label] = (p, s, seconds)
+    return out
+
+
+# -- the three reports -------------------------------------------------------------------------
+
+def quality(view_counts=(1, 8, 16), scales=(2, 4)):
+    rows = []
+    for name, mesh, gt in evaluation_cases():
+        for scale in scales:
+            cams = cameras_at_scale(mesh, max(view_counts), gt.shape[0], scale, seed=7)
+            images = blender_render(mesh, gt, cams)
+            views = [View(str(i), c, image=im) for i, (c, im) in enumerate(zip(cams, images))]
+            for n in view_counts:
+                res = evaluate(mesh, gt, views[:n], scale)
+                rows.append((name, scale, n, cams[0].width, res))
+                print(_row(rows[-1]), flush=True)
+    print_table(rows)
+    return rows
+
+
+def _row(r):
+    name, scale, n, width, res = r
+    cells = " | ".join(f"{res[m][0]:5.2f} / {res[m][1]:.3f}" for m, _, _ in METHODS)
+    secs = " / ".join(f"{res[m][2]:.1f}" for m, _, _ in METHODS)
+    return f"| {name} | x{scale} | {n} | {width}² | {cells} | {secs} |"
+
+
+def print_table(rows):
+    print(f"\nTexture SR, {TEXELS}² ground truth, Blender-rendered views; PSNR dB / SSIM over observed texels; "
+          "seconds per method in the last column")
+    print("| case | scale | views | photo | " + " | ".join(m for m, _, _ in METHODS) + " | seconds (same order) |")
+    print("|---|---|---|---|" + "---|" * (len(METHODS) + 1))
+    for r in rows:
+        print(_row(r))
+    for scale in sorted({r[1] for r in rows}):
+        for n in sorted({r[2] for r in rows}):
+            sel = [r[4] for r in rows if r[1] == scale and r[2] == n]
+            mean = {m: tuple(np.mean([s[m][k] for s in sel]) for k in range(3)) for m, _, _ in METHODS}
+            print(_row(("**mean**", scale, n, "-", mean)))
+
+
+def timing(sizes=(512, 1024, 2048), view_counts=(1, 8, 16)):
+    """Seconds of each method vs texture size (8 views of 512²) and vs number of views (2048²)."""
+    sphere = xatlas_unwrap(_blender_primitive("sphere"), 2048, padding=8)
+    gt = procedural_texture(2048, 12345)
+    cams = orbit_cameras(sphere, max(view_counts), 512, seed=3)
+    views = [View(str(i), c, image=render_view(sphere, c, gt, 2)) for i, c in enumerate(cams)]
+    print("| texture | views | photo | " + " | ".join(m for m, _, _ in METHODS[:3]) + " |")
+    print("|---|---|---|---|---|---|")
+    cases = [(s, 8) for s in sizes] + [(2048, n) for n in view_counts if n != 8]
+    for size, n in cases:
+        secs = []
+        for label, method, sip_only in METHODS[:3]:
+            t = time.perf_counter()
+            super_resolve(sphere, views[:n], size, method, TextureSettings(scale=4), sip_only=sip_only)
+            secs.append(time.perf_counter() - t)
+        print(f"| {size}² | {n} | 512² | " + " | ".join(f"{s:.1f} s" for s in secs) + " |", flush=True)
+
+
+def validate(seeds=(10100, 10101, 10102), n_views=8):
+    """Learned vs baselines on generated content rendered by Blender (held-out seeds); into the cards."""
+    from scipy.spatial import ConvexHull
+
+    for scale in (2, 4):
+        results = []
+        for seed in seeds:
+            rng = np.random.default_rng(seed)
+            if seed % 2 == 0:
+                mesh = relief_patch(rng, amplitude=0.1)
+                hemi = True
+            else:
+                k = np.arange(400) + 0.5
+                phi, theta = np.arccos(1 - 2 * k / 400), np.pi * (1 + 5 ** 0.5) * k
+                pts = 0.5 * np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
+                pts *= 1 + 0.15 * rng.random((1, 3))
+                mesh = xatlas_unwrap(TriMesh(pts, ConvexHull(pts).simplices), TEXELS, padding=8)
+                hemi = False
+            gt = procedural_texture(TEXELS, seed)
+            cams = cameras_at_scale(mesh, n_views, TEXELS, scale, seed, hemisphere=hemi)
+            images = blender_render(mesh, gt, cams)
+            views = [View(str(i), c, image=im) for i, (c, im) in enumerate(zip(cams, images))]
+            for n in (1, n_views):
+                res = evaluate(mesh, gt, views[:n], scale, [m for m in METHODS if m[0] != "variational"])
+                results.append({"seed": seed, "views": n, **{k: round(v[0], 2) for k, v in res.items()}})
+                print(scale, results[-1], flush=True)
+        card_path = WEIGHTS_DIR / f"mvsr_x{scale}.json"
+        card = json.loads(card_path.read_text())
+        card["validation_blender"] = {
+            "what": (f"generated content, held-out seeds {list(seeds)} (procedural textures on a relief patch and "
+                     f"a convex blob unwrapped by xatlas), {TEXELS}² texture, views rendered by Blender Cycles "
+                     "(emission, box filter 1 px, 32 samples); PSNR dB over observed texels"),
+            "results": results,
+            "command": "python bench/texture.py --validate",
+        }
+        card_path.write_text(json.dumps(card, indent=2))
+
+
+def main():
+    import torch
+
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--timing", action="store_true")
+    p.add_argument("--validate", action="store_true")
+    p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])
+    p.add_argument("--scales", type=int, nargs="+", default=[2, 4])
+    args = p.parse_args()
+    torch.set_num_threads(args.threads)
+    if args.validate:
+        validate()
+    elif args.timing:
+        timing()
+    else:
+        quality(tuple(args.views), tuple(args.scales))
+
+
+if __name__ == "__main__":
+    main()

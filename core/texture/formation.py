@@ -31,8 +31,9 @@ def texel_coords(uv: np.ndarray, size: int):
 
 def bilinear_taps(x: np.ndarray, y: np.ndarray, size: int):
     """Four (texel index, weight) taps per sample, clamped at the texture border: (N, 4) each."""
+    x, y = x.astype(np.float32), y.astype(np.float32)
     xf, yf = np.floor(x), np.floor(y)
-    ax, ay = (x - xf).astype(np.float32), (y - yf).astype(np.float32)
+    ax, ay = x - xf, y - yf
     xi, yi = xf.astype(np.int64), yf.astype(np.int64)
     cols, weights = [], []
     for dy, wy in ((0, 1 - ay), (1, ay)):
@@ -102,16 +103,14 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
     all_hit = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
     valid = binary_erosion(all_hit & ~_depth_jumps(ras.depth, q), iterations=1, border_value=0)
 
-    # Viewing angle per sample: camera-space face normal against the viewing ray.
-    nf = mesh.face_normals() @ camera.world_from_camera[:3, :3]
-    Y, X = np.mgrid[0:Hq, 0:Wq]
-    rays = np.stack([X, Y, np.ones_like(X)], -1).reshape(-1, 3) @ np.linalg.inv(K).T
-    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    # Viewing angle per face (normal against the ray to its centroid; faces are small next to
+    # their distance), averaged over each LR pixel's samples.
+    nf = mesh.face_normals()
+    rays = mesh.vertices.astype(np.float64)[mesh.faces].mean(1) - camera.center
+    rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-30)
+    face_cos = np.append(np.abs(np.einsum("ij,ij->i", nf, rays)), 0.0).astype(np.float32)
     face = ras.face.reshape(-1)
-    cos = np.zeros(Hq * Wq)
-    h = face >= 0
-    cos[h] = np.abs(np.einsum("ij,ij->i", nf[face[h]], rays[h]))
-    cos_lr = cos.reshape(H, q, W, q).mean(axis=(1, 3))
+    cos_lr = face_cos[face].reshape(H, q, W, q).mean(axis=(1, 3))   # face −1 reads the appended 0
     weight = np.where(cos_lr >= np.cos(np.radians(GRAZING_DEG)), cos_lr ** WEIGHT_EXPONENT, 0.0)
     valid &= weight > 0
 

@@ -40,7 +40,7 @@ def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, wid
     z = np.asarray(z, np.float64)
     faces = np.asarray(faces, np.int64)
     n_pix = height * width
-    best_depth = np.full(n_pix, np.inf)
+    best_depth = np.full(n_pix, np.inf, np.float32)
     best_face = np.full(n_pix, -1, np.int64)
     best_l = np.zeros((n_pix, 3), np.float32)
 
@@ -55,6 +55,13 @@ def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, wid
     e2 = tri[:, 2] - tri[:, 0]
     area2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
     keep = (nx > 0) & (ny > 0) & (np.abs(area2) > 1e-12) & np.all(tz > 0, 1) & np.all(np.isfinite(tri), (1, 2))
+    # Per-face constants of the edge functions, in float32 (the heavy per-candidate part).
+    with np.errstate(divide="ignore"):
+        inv = np.where(keep, 1.0 / np.where(keep, area2, 1.0), 0.0)
+    ax, ay = tri[:, 0, 0].astype(np.float32), tri[:, 0, 1].astype(np.float32)
+    k1 = np.stack([e2[:, 1] * inv, -e2[:, 0] * inv], 1).astype(np.float32)   # l1 = k1 · (p − a)
+    k2 = np.stack([-e1[:, 1] * inv, e1[:, 0] * inv], 1).astype(np.float32)   # l2 = k2 · (p − a)
+    iz = (1.0 / np.where(keep[:, None], tz, 1.0)).astype(np.float32)
     ids = np.nonzero(keep)[0]
     counts = (nx * ny)[ids]
     cum = np.cumsum(counts)
@@ -67,32 +74,26 @@ def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, wid
         local = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
         px = x0[f] + local % nx[f]
         py = y0[f] + local // nx[f]
-        dx = px - tri[f, 0, 0]
-        dy = py - tri[f, 0, 1]
-        inv = 1.0 / area2[f]
-        l1 = (dx * e2[f, 1] - dy * e2[f, 0]) * inv
-        l2 = (e1[f, 0] * dy - e1[f, 1] * dx) * inv
+        dx = px.astype(np.float32) - ax[f]
+        dy = py.astype(np.float32) - ay[f]
+        l1 = k1[f, 0] * dx + k1[f, 1] * dy
+        l2 = k2[f, 0] * dx + k2[f, 1] * dy
         l0 = 1.0 - l1 - l2
-        tol = -1e-9
+        tol = np.float32(-1e-6)
         inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
         f, px, py, l0, l1, l2 = f[inside], px[inside], py[inside], l0[inside], l1[inside], l2[inside]
         # Perspective correction: screen-space weights divided by depth, renormalised.
-        w = np.stack([l0 / tz[f, 0], l1 / tz[f, 1], l2 / tz[f, 2]], 1)
+        w = np.stack([l0 * iz[f, 0], l1 * iz[f, 1], l2 * iz[f, 2]], 1)
         wsum = w.sum(1)
         depth = 1.0 / wsum
         pix = py * width + px
-        order = np.lexsort((depth, pix))
-        pix_o = pix[order]
-        first = np.ones(len(order), bool)
-        first[1:] = pix_o[1:] != pix_o[:-1]
-        win = order[first]
+        np.minimum.at(best_depth, pix, depth)
+        win = depth <= best_depth[pix]
         pw = pix[win]
-        better = depth[win] < best_depth[pw]
-        win, pw = win[better], pw[better]
-        best_depth[pw] = depth[win]
         best_face[pw] = f[win]
-        best_l[pw] = (w[win] / wsum[win, None]).astype(np.float32)
+        best_l[pw] = w[win] / wsum[win, None]
         if progress is not None:
             progress(start / max(len(ids), 1), "rasterising")
+    best_depth[best_face < 0] = np.inf
     return Raster(best_face.reshape(height, width), best_l.reshape(height, width, 3),
-                  best_depth.reshape(height, width).astype(np.float32))
+                  best_depth.reshape(height, width))

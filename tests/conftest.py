@@ -9,6 +9,7 @@ import sys
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO_ROOT / "tools"))
+sys.path.insert(0, str(REPO_ROOT / "tests" / "blender"))  # shared test helpers (dummy_wheels)
 
 import blender_dev  # noqa: E402
 

@@ -16,7 +16,6 @@ import argparse
 import importlib.util
 import json
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -245,21 +244,27 @@ def print_table(rows):
 
 
 def timing(sizes=(512, 1024, 2048), view_counts=(1, 8, 16)):
-    """Seconds of each method vs texture size (8 views of 512²) and vs number of views (2048²)."""
+    """Seconds vs texture size (8 views of 512²) and vs number of views (2048²); photos by our renderer.
+
+    The variational solver is timed up to 1024² only (300 primal-dual iterations at 2048² take minutes).
+    """
     sphere = xatlas_unwrap(_blender_primitive("sphere"), 2048, padding=8)
     gt = procedural_texture(2048, 12345)
     cams = orbit_cameras(sphere, max(view_counts), 512, seed=3)
     views = [View(str(i), c, image=render_view(sphere, c, gt, 2)) for i, c in enumerate(cams)]
-    print("| texture | views | photo | " + " | ".join(m for m, _, _ in METHODS[:3]) + " |")
+    print("| texture | views | photo | blend | variational | learned |")
     print("|---|---|---|---|---|---|")
     cases = [(s, 8) for s in sizes] + [(2048, n) for n in view_counts if n != 8]
     for size, n in cases:
-        secs = []
-        for label, method, sip_only in METHODS[:3]:
+        cells = []
+        for method in ("blend", "variational", "learned"):
+            if method == "variational" and size > 1024:
+                cells.append("-")
+                continue
             t = time.perf_counter()
-            super_resolve(sphere, views[:n], size, method, TextureSettings(scale=4), sip_only=sip_only)
-            secs.append(time.perf_counter() - t)
-        print(f"| {size}² | {n} | 512² | " + " | ".join(f"{s:.1f} s" for s in secs) + " |", flush=True)
+            super_resolve(sphere, views[:n], size, method, TextureSettings(scale=4))
+            cells.append(f"{time.perf_counter() - t:.1f} s")
+        print(f"| {size}² | {n} | 512² | " + " | ".join(cells) + " |", flush=True)
 
 
 def validate(seeds=(10100, 10101, 10102), n_views=8):

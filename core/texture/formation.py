@@ -144,15 +144,13 @@ class StackedOperator:
     A: sp.csr_matrix
     weight: np.ndarray
     y: Optional[np.ndarray]
-    view: np.ndarray          # (m,) view index of each row
 
     @staticmethod
     def of(ops: List[ViewOperator]) -> "StackedOperator":
         A = sp.vstack([o.A for o in ops], format="csr", dtype=np.float32)
         w = np.concatenate([o.weight for o in ops])
         y = None if any(o.y is None for o in ops) else np.concatenate([o.y for o in ops])
-        view = np.concatenate([np.full(o.A.shape[0], i) for i, o in enumerate(ops)])
-        return StackedOperator(A, w, y, view)
+        return StackedOperator(A, w, y)
 
     def coverage(self) -> np.ndarray:
         """ω = Σ_i A_iᵀ c_i per texel."""

@@ -32,6 +32,7 @@ class TextureSettings:
     tolerance: float = 1e-4
     weights_dir: Optional[str] = None   # folder with mvsr_x{2,4}.pt (default: the shipped weights)
     tile: int = 1024                    # texels per tile for the learned branches
+    cg_iterations: Optional[int] = None  # CG iterations per MVA step (None: as trained)
 
 
 @dataclass
@@ -251,6 +252,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
 
         progress(0.5, "learned super-resolution")
         model = load_model(scale, device, settings.weights_dir)
+        model.cg_iterations = settings.cg_iterations or model.cg_iterations
         tv = _torch_views(ops_hr, size, device)
         mask = torch.from_numpy(layout.mask.astype(np.float32))[None, None].to(device)
         mask_lr = torch.from_numpy(uv_layout(mesh, size_lr).mask.astype(np.float32))[None, None].to(device)

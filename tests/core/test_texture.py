@@ -6,7 +6,7 @@ torch = pytest.importorskip("torch")
 
 from hifi3d.core.errors import InputError  # noqa: E402
 from hifi3d.core.synth.textures import linear_to_srgb, procedural_texture  # noqa: E402
-from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
+from hifi3d.core.texture import super_resolve  # noqa: E402
 from hifi3d.core.texture.formation import build_view_operator, render_view  # noqa: E402
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
 from hifi3d.core.texture.patches import look_at  # noqa: E402

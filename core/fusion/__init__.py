@@ -32,7 +32,8 @@ class FusionSettings:
     ``voxel_size`` is given); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
     ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
     of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
-    class pair, by class name.
+    class pair, by class name; ``smoothing_steps``: label-preserving Taubin smoothing of the output
+    (pymeshlab; 0 = raw marching tetrahedra).
     """
     discretisation: str = "fem"
     max_elements: Optional[int] = None
@@ -51,6 +52,7 @@ class FusionSettings:
     fem_refinements: int = 2
     tol_gap: float = 1e-3
     tol_energy: float = 2e-4
+    smoothing_steps: int = 10
     seed: int = 0
 
     def validate(self):
@@ -60,6 +62,8 @@ class FusionSettings:
             raise InputError(f"max_elements must be at least 1000, got {self.max_elements}")
         if self.iterations is not None and self.iterations < 1:
             raise InputError(f"iterations must be positive, got {self.iterations}")
+        if self.smoothing_steps < 0:
+            raise InputError(f"smoothing_steps must be >= 0, got {self.smoothing_steps}")
         if self.voxel_size is not None and not self.voxel_size > 0:
             raise InputError(f"voxel_size must be positive, got {self.voxel_size}")
 

@@ -73,3 +73,21 @@ def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.nd
     w = inside[tets][:, :, None] * class_scores[tets]
     labels = 1 + w.sum(1).argmax(1)
     return SemanticMesh(points * scale + offset, faces, face_labels=labels[tet_of], class_names=class_names)
+
+
+def smooth(mesh: SemanticMesh, steps: int) -> SemanticMesh:
+    """Taubin smoothing (pymeshlab) of the vertex positions only: faces, their order, labels and
+    orientation stay, so labels and watertightness are preserved while the marching-tetrahedra
+    facets of irregular elements are evened out without shrinking."""
+    if steps <= 0 or len(mesh.faces) == 0:
+        return mesh
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(mesh.vertices.astype(np.float64), mesh.faces.astype(np.int32)))
+    ms.apply_coord_taubin_smoothing(stepsmoothnum=int(steps))
+    vertices = ms.current_mesh().vertex_matrix()
+    if vertices.shape != mesh.vertices.shape:
+        raise RuntimeError("pymeshlab changed the vertex count while smoothing")
+    return SemanticMesh(vertices, mesh.faces, face_labels=mesh.face_labels, class_names=mesh.class_names,
+                        info=mesh.info)

@@ -136,15 +136,19 @@ def transfer(old: TetMesh, new: TetMesh, state: SolverState, device) -> SolverSt
     """Warm start on ``new``: P1 interpolation of x at the vertices, element duals by centroid lookup."""
     x_old = state.x.cpu().numpy().astype(np.float64)
     simplex = old.delaunay.find_simplex(new.vertices)
-    simplex = np.where(simplex < 0, old.delaunay.find_simplex(new.vertices, bruteforce=True), simplex)
-    simplex = np.maximum(simplex, 0)
+    outside = simplex < 0       # jittered boundary points just outside the old hull: nearest tet, clipped
+    if outside.any():
+        _, simplex[outside] = cKDTree(old.vertices[old.tets].mean(1)).query(new.vertices[outside])
     T = old.delaunay.transform[simplex]
     b = np.einsum("sij,sj->si", T[:, :3], new.vertices - T[:, 3])
     bary = np.clip(np.c_[b, 1 - b.sum(1)], 0, None)
     bary /= bary.sum(1, keepdims=True)
     x = np.einsum("sa,sal->sl", bary, x_old[old.delaunay.simplices[simplex]])
     centroid = new.vertices[new.tets].mean(1)
-    parent = torch.as_tensor(np.maximum(old.delaunay.find_simplex(centroid), 0), device=device)
+    parent = old.delaunay.find_simplex(centroid)
+    if (parent < 0).any():
+        _, parent[parent < 0] = cKDTree(old.vertices[old.tets].mean(1)).query(centroid[parent < 0])
+    parent = torch.as_tensor(parent, device=device)
     return SolverState(torch.as_tensor(x, dtype=torch.float32, device=device),
                        state.y[:, :, parent].clone(), state.lam[:, :, parent].clone(),
                        state.p[:, :, parent].clone())

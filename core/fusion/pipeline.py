@@ -9,7 +9,7 @@ from ..memory import check_memory
 from ..types import SemanticMesh, ViewSet
 from . import fem
 from .data_term import sample_costs
-from .extraction import marching_tetrahedra
+from .extraction import marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
 from .solver import solve, state_bytes
 from .wulff import ShapeBank, pair_shapes
@@ -84,7 +84,7 @@ class FusionProblem:
         self.origin = lo - settings.margin_cells * h
         self.size = np.ceil((hi + settings.margin_cells * h - self.origin) / h)
         self.shapes = ShapeBank(pair_shapes(self.labels, settings.priors, settings.regularisation), device)
-        self.bottom_label = self.labels.index("ground") if "ground" in self.labels else 1
+        self.ground = self.labels.index("ground") if "ground" in self.labels else None
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
                      "domain_min": self.origin.round(4).tolist(),
                      "domain_max": (self.origin + self.size * h).round(4).tolist()}
@@ -96,12 +96,13 @@ class FusionProblem:
         return rho
 
     def _boundary_bias(self, rho, points, mass):
-        """Weak prior where nothing is seen: free at the top of the domain, ground at the bottom."""
+        """Weak prior where nothing is seen: free at the top of the domain, ground (if a class) at the bottom."""
         b = self.settings.boundary_bias * mass
         top = points[:, 2] > self.size[2] - 1.5
-        bottom = points[:, 2] < 1.5
         rho[top, 0] -= b[top]
-        rho[bottom, self.bottom_label] -= b[bottom]
+        if self.ground is not None:
+            bottom = points[:, 2] < 1.5
+            rho[bottom, self.ground] -= b[bottom]
         return rho
 
     def _check_memory(self, n_vertices, n_elements):
@@ -118,6 +119,7 @@ class FusionProblem:
         return int(n_vertices * self.L + n_elements * 3 * (self.L + 2 * self.P))
 
     def _finish(self, mesh: SemanticMesh, x, n_vertices, n_elements, iterations, result, est):
+        mesh = smooth(mesh, self.settings.smoothing_steps)
         undecided = float((x.max(1) < 0.9).mean())
         self.info.update(elements=int(n_elements), vertices=int(n_vertices),
                          unknowns=self._unknowns(n_vertices, n_elements), iterations=int(iterations),

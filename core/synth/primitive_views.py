@@ -169,17 +169,39 @@ def primitive_viewset(primitives, cameras: Sequence[Camera], class_names: Option
     return ViewSet(views, list(class_names) if class_names is not None else None)
 
 
+BOX_ON_GROUND = (GroundPlane(0.0, 1), Box((-1.0, -1.0, 0.0), (1.0, 1.0, 1.5), 2, 3))
+SPHERE = (Sphere((0.0, 0.0, 0.0), 1.0, 1),)
+
+
 def box_on_ground(n_views: int = 8, width: int = 64, height: int = 48, **kwargs) -> ViewSet:
     """A 2 x 2 x 1.5 m building (roof on top) on a ground plane, seen from ``n_views`` orbiting cameras."""
-    prims = [GroundPlane(0.0, 1), Box((-1.0, -1.0, 0.0), (1.0, 1.0, 1.5), 2, 3)]
+    prims = BOX_ON_GROUND
     cams = orbit_cameras(n_views, (0, 0, 0.5), 5.0, 3.5, width, height, fov_deg=55.0, phase=0.3)
     return primitive_viewset(prims, cams, URBAN_CLASSES, **kwargs)
 
 
 def floating_sphere(n_views: int = 8, width: int = 64, height: int = 48, **kwargs) -> ViewSet:
     """A geometry-only unit sphere, seen from cameras above and below it."""
-    prims = [Sphere((0.0, 0.0, 0.0), 1.0, 1)]
+    prims = SPHERE
     half = n_views // 2
     cams = (orbit_cameras(half, (0, 0, 0), 3.5, 1.5, width, height, 50.0)
             + orbit_cameras(n_views - half, (0, 0, 0), 3.5, -1.5, width, height, 50.0, phase=0.5))
     return primitive_viewset(prims, cams, None, **kwargs)
+
+
+def distance_to_surface(points: np.ndarray, primitives) -> np.ndarray:
+    """Unsigned distance (N,) from each point to the nearest primitive surface (box faces, sphere, plane)."""
+    p = np.asarray(points, float)
+    best = np.full(len(p), np.inf)
+    for prim in primitives:
+        if isinstance(prim, GroundPlane):
+            d = np.abs(p[:, 2] - prim.height)
+        elif isinstance(prim, Sphere):
+            d = np.abs(np.linalg.norm(p - np.asarray(prim.center), axis=1) - prim.radius)
+        else:
+            lo, hi = np.asarray(prim.lo, float), np.asarray(prim.hi, float)
+            q = np.abs(p - (lo + hi) / 2) - (hi - lo) / 2
+            outside = np.linalg.norm(np.maximum(q, 0), axis=1)
+            d = np.where(outside > 0, outside, -q.max(1))
+        best = np.minimum(best, d)
+    return best

@@ -1,0 +1,111 @@
+"""End-to-end semantic fusion on analytic scenes: a box on a ground plane and a geometry-only sphere."""
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from hifi3d.core import InputError, View, ViewSet  # noqa: E402
+from hifi3d.core.fusion import FusionSettings, fuse  # noqa: E402
+from hifi3d.core.synth.primitive_views import (BOX_ON_GROUND, SPHERE, box_on_ground,  # noqa: E402
+                                               distance_to_surface, floating_sphere)
+
+BOX_BOUNDS = ((-2.2, -2.2, -0.5), (2.2, 2.2, 2.0))
+SMALL = dict(resolution=4000, bounds=BOX_BOUNDS, iterations=200, fem_refinements=1)
+
+
+@pytest.fixture(scope="module")
+def box_views():
+    return box_on_ground(8, 64, 48, depth_noise=0.005, wrong_class_fraction=0.1, seed=1)
+
+
+@pytest.fixture(scope="module")
+def box_meshes(box_views):
+    torch.set_num_threads(1)
+    return {d: fuse(box_views, FusionSettings(discretisation=d, **SMALL)) for d in ("grid", "fem")}
+
+
+def _regions(mesh):
+    c = mesh.vertices[mesh.faces].mean(1)
+    roof = (c[:, 2] > 1.3) & (np.abs(c[:, :2]).max(1) < 0.8)
+    wall = (c[:, 2] > 0.3) & (c[:, 2] < 1.2) & (np.abs(c[:, :2]).max(1) < 1.3)
+    ground = (np.abs(c[:, 2]) < 0.3) & (np.abs(c[:, :2]).max(1) > 1.4)
+    return c, roof, wall, ground
+
+
+@pytest.mark.parametrize("disc", ["grid", "fem"])
+def test_box_on_ground_is_watertight_labelled_and_close(box_meshes, disc):
+    mesh = box_meshes[disc]
+    assert mesh.is_watertight()
+    assert list(mesh.class_names) == ["free", "ground", "building", "roof", "vegetation"]
+    assert mesh.face_labels.min() >= 1
+    c, roof, wall, ground = _regions(mesh)
+    n = mesh.face_normals() * mesh.face_areas()[:, None]
+    n /= np.linalg.norm(n, axis=1).mean()
+    assert roof.sum() > 50 and wall.sum() > 100 and ground.sum() > 200
+    assert (mesh.face_labels[roof] == 3).mean() > 0.95
+    assert (mesh.face_labels[wall] == 2).mean() > 0.95
+    assert (mesh.face_labels[ground] == 1).mean() > 0.95
+    # Normals point into free space: up on the roof and on the ground, outwards on the walls.
+    assert n[roof, 2].sum() > 0.7 * np.linalg.norm(n[roof], axis=1).sum()   # MT on tets is faceted
+    assert n[ground, 2].sum() > 0.7 * np.linalg.norm(n[ground], axis=1).sum()
+    outward = (n[wall, :2] * c[wall, :2]).sum(1) > 0
+    assert outward.mean() > 0.9
+    h = mesh.info["cell_size"]
+    observed = c[:, 2] > -0.3
+    d = distance_to_surface(c[observed], BOX_ON_GROUND)
+    assert np.median(d) < 0.6 * h and np.percentile(d, 95) < 2 * h
+    for key in ("elements", "unknowns", "iterations", "gap", "seconds", "peak_memory_mb"):
+        assert key in mesh.info
+    assert 0 < mesh.info["iterations"] and mesh.info["gap"] < 0.05
+
+
+def test_fem_and_grid_agree(box_meshes):
+    from scipy.spatial import cKDTree
+
+    grid, fem = box_meshes["grid"], box_meshes["fem"]
+    cg, cf = grid.vertices[grid.faces].mean(1), fem.vertices[fem.faces].mean(1)
+    dist, nearest = cKDTree(cg).query(cf)
+    h = grid.info["cell_size"]
+    assert np.median(dist) < 0.75 * h and np.percentile(dist, 95) < 2 * h
+    top = cf[:, 2] > -0.3
+    assert (fem.face_labels[top] == grid.face_labels[nearest[top]]).mean() > 0.9
+    assert abs(grid.face_areas()[cg[:, 2] > -0.3].sum() / fem.face_areas()[top].sum() - 1) < 0.25
+
+
+def test_fem_refines_near_the_surface_only(box_meshes):
+    levels = box_meshes["fem"].info["levels"]
+    assert len(levels) == 2 and levels[1]["vertices"] > 2 * levels[0]["vertices"]
+
+
+def test_geometry_only_sphere():
+    torch.set_num_threads(1)
+    views = floating_sphere(8, 48, 40, depth_noise=0.003, seed=2)
+    assert views.labels == ["free", "occupied"]
+    mesh = fuse(views, FusionSettings(discretisation="fem", resolution=4000, iterations=200, fem_refinements=1,
+                                      bounds=((-1.4, -1.4, -1.4), (1.4, 1.4, 1.4))))
+    assert mesh.is_watertight()
+    assert set(np.unique(mesh.face_labels)) == {1}
+    c = mesh.vertices[mesh.faces].mean(1)
+    assert np.percentile(distance_to_surface(c, SPHERE), 90) < mesh.info["cell_size"]
+    outward = (mesh.face_normals() * c).sum(1) > 0
+    assert mesh.face_areas()[outward].sum() > 0.95 * mesh.face_areas().sum()
+    volume = (np.einsum("ij,ij->i", mesh.vertices[mesh.faces[:, 0]],
+                        np.cross(mesh.vertices[mesh.faces[:, 1]], mesh.vertices[mesh.faces[:, 2]]))).sum() / 6
+    assert abs(volume / (4 / 3 * np.pi) - 1) < 0.1
+
+
+def test_malformed_sources_are_input_errors(box_views):
+    with pytest.raises(InputError, match="empty"):
+        fuse(ViewSet([]), FusionSettings(**SMALL))
+    blind = ViewSet([View(v.name, v.camera, depth=np.zeros_like(v.depth)) for v in box_views.views[:2]])
+    with pytest.raises(InputError, match="valid depth"):
+        fuse(blind, FusionSettings(**SMALL))
+    v = box_views.views[0]
+    wrong = ViewSet([View(v.name, v.camera, depth=v.depth, classes=np.full(v.depth.shape + (2,), 0.5, np.float32))],
+                    box_views.class_names)
+    with pytest.raises(InputError, match="2 channels"):
+        fuse(wrong, FusionSettings(**SMALL))
+    with pytest.raises(InputError, match="discretisation"):
+        fuse(box_views, FusionSettings(discretisation="octree"))
+    with pytest.raises(InputError, match="MiB"):
+        fuse(box_views, FusionSettings(discretisation="grid", voxel_size=1e-3, bounds=BOX_BOUNDS))

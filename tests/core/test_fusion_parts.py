@@ -1,0 +1,137 @@
+"""Unit tests of the fusion building blocks: projections, Wulff shapes, solver, extraction, data term."""
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+
+from hifi3d.core.fusion import fem  # noqa: E402
+from hifi3d.core.fusion.data_term import DataTermParameters, sample_costs  # noqa: E402
+from hifi3d.core.fusion.extraction import marching_tetrahedra  # noqa: E402
+from hifi3d.core.fusion.grid import grid_elements  # noqa: E402
+from hifi3d.core.fusion.solver import project_simplex, solve  # noqa: E402
+from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, ball, cylinder, pair_shapes  # noqa: E402
+from hifi3d.core.synth.primitive_views import box_on_ground  # noqa: E402
+
+
+def test_simplex_projection_matches_a_brute_force_minimiser(rng):
+    v = torch.tensor(rng.normal(0, 2, (5, 300)), dtype=torch.float64)
+    x = project_simplex(v)
+    assert torch.allclose(x.sum(0), torch.ones(300, dtype=torch.float64)) and (x >= 0).all()
+    # Optimality: no feasible random point is closer.
+    cand = torch.tensor(rng.dirichlet(np.ones(5), (2000,)).T, dtype=torch.float64)
+    for k in range(0, 300, 37):
+        best = ((cand - v[:, k:k + 1]) ** 2).sum(0).min()
+        assert ((x[:, k] - v[:, k]) ** 2).sum() <= best + 1e-12
+
+
+def test_wulff_projection_support_and_gauge_are_consistent(rng):
+    shapes = [ball(0.6, (0, 0, -0.3)), cylinder(1.0, 0.3, (0, 0, -0.25)), cylinder(0.3, 1.0), ball(1.0)]
+    bank = ShapeBank(shapes, "cpu", torch.float64)
+    q = torch.tensor(rng.normal(0, 2, (len(shapes), 3, 500)))
+    p = q.clone()
+    bank.project_(p)
+    # Projected points lie in W: their gauge is <= 1, and projecting again changes nothing.
+    p2 = p.clone()
+    bank.project_(p2)
+    assert torch.allclose(p, p2)
+    for k in range(len(shapes)):
+        single = ShapeBank([shapes[bank.order[k]]], "cpu", torch.float64)
+        assert (single.gauge(p[k:k + 1]) <= 1 + 1e-9).all()
+        scaled = q[k:k + 1] / single.gauge(q[k:k + 1])
+        assert torch.allclose(single.gauge(scaled), torch.ones(500, dtype=torch.float64))
+        # phi(n) = max_{p in W} <p, n> bounds <p, n> for every p in W, with equality somewhere.
+        n = torch.tensor(rng.normal(0, 1, (1, 3, 1)))
+        phi = single.support(n)
+        assert ((p[k:k + 1] * n).sum(1) <= phi + 1e-9).all()
+    # Upward ground normals are cheap, downward ones dear: phi(e_z) = 0.3 - 0.25, phi(-e_z) = 0.3 + 0.25.
+    g = ShapeBank([URBAN_PRIORS[("ground", "free")]], "cpu", torch.float64)
+    up, down = torch.tensor([[[0.0], [0.0], [1.0]]], dtype=torch.float64), torch.tensor([[[0.0], [0.0], [-1.0]]],
+                                                                                         dtype=torch.float64)
+    assert g.support(up).item() == pytest.approx(0.05) and g.support(down).item() == pytest.approx(0.55)
+
+
+def test_pair_shapes_flip_reversed_pairs():
+    shapes = pair_shapes(["free", "ground"], URBAN_PRIORS, 1.0)
+    assert shapes[0].c == (0.0, 0.0, 0.25)          # stored (free, ground) = -(ground, free)
+
+
+def _layered_problem(n_up, prior_strength=0.3):
+    """A 2-label column of voxels: data says ground below z = n_up, free above (with noise)."""
+    shape = (6, 6, 12)
+    el = grid_elements(shape, "cpu")
+    z = np.indices(shape)[2].reshape(-1)
+    rho = np.zeros((el.n_vertices, 2))
+    rho[:, 1] = np.where(z < n_up, -1.0, 1.0)
+    return el, torch.tensor(rho, dtype=torch.float32), ShapeBank(
+        pair_shapes(["free", "ground"], URBAN_PRIORS, prior_strength), "cpu")
+
+
+def test_solver_converges_with_a_small_gap_and_the_right_layer():
+    el, rho, bank = _layered_problem(5)
+    res = solve(el, rho, bank, 2000, tol_gap=1e-4, tol_energy=0)
+    assert res.gap < 1e-3 and res.iterations < 2000
+    x = res.state.x.numpy().reshape(6, 6, 12, 2)
+    assert (x[..., :5, 1] > 0.99).all() and (x[..., 5:, 0] > 0.99).all()
+    # The gap history decreases overall.
+    assert res.history[-1][2] < res.history[0][2]
+
+
+def test_orientation_prior_prefers_ground_below_free():
+    """Same data magnitude, but an upside-down layer (free below ground) pays the dear side of the prior."""
+    el, rho, bank = _layered_problem(5, prior_strength=1.0)
+    up = solve(el, rho, bank, 1500, tol_gap=1e-5, tol_energy=0).energy
+    down = solve(el, torch.flip(rho.reshape(6, 6, 12, 2), [2]).reshape(-1, 2), bank, 1500,
+                 tol_gap=1e-5, tol_energy=0).energy
+    area = 36
+    assert down - up == pytest.approx(area * (0.55 - 0.05), rel=0.05)
+
+
+def test_marching_tetrahedra_closes_and_orients_a_sphere():
+    rng = np.random.default_rng(0)
+    pts = np.stack(np.meshgrid(*[np.linspace(-1, 1, 13)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    mesh = fem.triangulate(pts, rng, np.full(len(pts), 1 / 6))
+    r = np.linalg.norm(mesh.vertices, axis=1)
+    occ = np.clip(0.5 + (0.7 - r) * 3, 0, 1)
+    occ[mesh.boundary_vertices] = 0
+    scores = np.c_[occ, 1 - occ]
+    out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, scores, ["free", "a", "b"])
+    assert out.is_watertight()                           # closed and consistently oriented
+    c = out.vertices[out.faces].mean(1)
+    outward = (out.face_normals() * c).sum(1) > 0         # slivers may tilt tiny faces
+    assert out.face_areas()[outward].sum() > 0.99 * out.face_areas().sum()
+    assert np.abs(np.linalg.norm(out.vertices, axis=1) - 0.7).max() < 0.05
+    assert set(np.unique(out.face_labels)) == {1}
+
+
+def test_fem_transfer_is_exact_for_linear_fields():
+    rng = np.random.default_rng(3)
+    pts = np.stack(np.meshgrid(*[np.arange(0, 9.0, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+    mesh = fem.triangulate(pts, rng, np.ones(len(pts)))
+    lin = lambda p: np.c_[0.1 + 0.05 * p[:, 0], 0.9 - 0.05 * p[:, 0]]
+    from hifi3d.core.fusion.solver import initial_state
+
+    state = initial_state(len(mesh.vertices), len(mesh.tets), 2, 1, "cpu")
+    state.x = torch.tensor(lin(mesh.vertices), dtype=torch.float32)
+    marked = np.zeros(len(mesh.tets), bool)
+    marked[:20] = True
+    new, added = fem.refine(mesh, marked, rng, min_edge=1.0)
+    assert len(added) > 0 and len(new.vertices) == len(mesh.vertices) + len(added)
+    moved = fem.transfer(mesh, new, state, "cpu")
+    err = np.abs(moved.x.numpy() - lin(new.vertices)).max(1)
+    interior = (new.vertices > 0.1).all(1) & (new.vertices < 7.9).all(1)
+    assert err[interior].max() < 1e-5 and err.max() < 0.05     # boundary points may sit just outside
+    assert moved.lam.shape[2] == len(new.tets)
+
+
+def test_data_term_votes_free_in_front_and_occupied_behind():
+    views = box_on_ground(2, 32, 24, seed=0)
+    cam = views.views[0].camera
+    o, d = cam.rays(normalize=False)
+    u, v = 16, 12
+    depth = views.views[0].depth[v, u]
+    pts = np.array([o + d[v, u] * (depth * 0.5), o + d[v, u] * (depth - 0.02), o + d[v, u] * (depth + 0.02)])
+    rho, count = sample_costs(pts, views, 5, 0.05, DataTermParameters())
+    assert rho[0, 0] < 0 and np.all(rho[0, 1:] == 0)            # free vote on the visible ray
+    assert np.all(rho[1, 1:] > 0) and np.all(rho[2, 1:] < rho[1, 1:])
+    label = views.views[0].classes[v, u]
+    assert rho[2, 1:].argmin() + 1 == label and count[2] >= 1

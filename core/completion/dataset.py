@@ -17,13 +17,13 @@ from ..synth import holes, shapes
 from . import descriptor
 
 RADII = (0.2, 0.1, 0.05)
-GT_POINTS = 100_000
+GT_POINTS = 60_000
 
 
 @dataclass(frozen=True)
 class GeneratorConfig:
-    variants: int = 4              # hole variants per shape
-    queries_per_radius: int = 12   # per variant and radius
+    variants: int = 3              # hole variants per shape
+    queries_per_radius: int = 16   # per variant and radius
     input_points: tuple = (8_000, 40_000)
 
 

@@ -66,9 +66,16 @@ def cell_centres(grid: int) -> np.ndarray:
 
 def voxel_subsample(points: np.ndarray, voxel: float) -> np.ndarray:
     """Indices of one point per occupied voxel (the first in input order, so it is deterministic)."""
-    keys = np.floor(points / voxel).astype(np.int64)
-    _, first = np.unique(keys, axis=0, return_index=True)
+    _, first = np.unique(voxel_keys(points, voxel), return_index=True)
     return np.sort(first)
+
+
+def voxel_keys(points: np.ndarray, voxel: float) -> np.ndarray:
+    """One int64 per point naming its voxel (1D keys make ``np.unique`` several times faster)."""
+    ijk = np.floor(points / voxel).astype(np.int64)
+    ijk -= ijk.min(0)
+    dims = ijk.max(0) + 1
+    return (ijk[:, 0] * dims[1] + ijk[:, 1]) * dims[2] + ijk[:, 2]
 
 
 def level_spacing(radius: float, cfg: DescriptorConfig) -> float:

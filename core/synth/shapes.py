@@ -23,7 +23,7 @@ from ..types import TriMesh
 TRAIN_FAMILIES = ("cad", "furniture", "airplane", "revolution", "sweep", "blob", "superquadric", "shell")
 HELD_OUT_FAMILIES = ("torus_knot",)
 
-_GRID = 112        # marching-cubes resolution over [-1.2, 1.2]^3
+_GRID = 96         # marching-cubes resolution over [-1.2, 1.2]^3
 _EXTENT = 1.2
 
 

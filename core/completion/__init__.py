@@ -1,0 +1,8 @@
+"""KAPLAN point-cloud completion (Richard et al., 3DV 2020): descriptor, U-Net, coarse-to-fine pipeline.
+
+``complete(points, settings, progress) -> (points, is_new)`` returns the input points unchanged and
+in order, followed by the new points that fill the cloud's holes.
+"""
+from .pipeline import CompletionSettings, complete
+
+__all__ = ["CompletionSettings", "complete"]

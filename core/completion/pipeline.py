@@ -1,0 +1,225 @@
+"""Coarse-to-fine KAPLAN completion: add points only where the network sees missing surface.
+
+Per level (radius r, coarse to fine) and pass:
+
+1. the level's support = the input, voxel-subsampled to half a cell, plus the points this level
+   has already added;
+2. representative queries = one support point per r/2 voxel (so neighbouring descriptors overlap
+   about 3-fold), plus the points coarser levels added (queries *inside* holes, so a fine level
+   reaches the middle of a hole wider than its radius);
+3. batched U-Net inference; *missing* cells = predicted valid, not within ``dilation`` cells of an
+   observed cell, in a component of at least ``min_component`` cells (sampling gaps are smaller);
+4. back-projection of missing cells to 3D, inter-descriptor consistency (a candidate needs
+   ``min_votes`` other (query, plane) sources within one cell), removal of candidates that sit on
+   observed points, voxel fusion at the input's spacing.
+
+Coarse points are kept only where no finer level added points, so fine levels refine what coarse
+levels found. Input points are never moved, removed or reordered.
+"""
+from __future__ import annotations
+
+import functools
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from scipy import ndimage
+from scipy.spatial import cKDTree
+
+from ..device import torch_device
+from ..errors import InputError
+from ..memory import check_memory
+from ..progress import as_progress
+from . import descriptor
+
+WEIGHTS = Path(__file__).parent / "weights" / "kaplan_unet.pt"
+MIN_POINTS = 100
+MAX_POINTS = 5_000_000
+
+
+@dataclass
+class CompletionSettings:
+    """Knobs of the completion; defaults were chosen on generated validation shapes only."""
+
+    device: str = "cpu"
+    radii: tuple = (0.2, 0.1, 0.05)      # level radii in units of the bounding-box diagonal
+    passes: tuple = (3, 2, 1)            # passes per level (coarse ones grow into wide holes)
+    valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
+    dilation: int = 1                    # cells around observed cells that are never "missing"
+    min_component: int = 4               # smaller missing components are sampling gaps
+    min_votes: int = 2                   # other (query, plane) sources within one cell
+    batch_size: int = 256
+    weights: str = str(WEIGHTS)
+
+
+@functools.lru_cache(maxsize=4)
+def load_model(weights: str, device: str):
+    """The trained U-Net and its descriptor settings (read from the weight card)."""
+    import torch
+
+    from .network import KaplanUNet
+
+    path = Path(weights)
+    if not path.exists():
+        raise InputError(f"KAPLAN weights not found at {path}; reinstall the extension or train them with "
+                         "python -m hifi3d.core.completion.train")
+    card = json.loads(path.with_suffix(".json").read_text())
+    cfg = descriptor.DescriptorConfig(**card["descriptor"])
+    model = KaplanUNet(cfg.planes, card["width"])
+    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    return model.to(torch_device(device)).eval(), cfg
+
+
+def validate_points(points) -> np.ndarray:
+    """(N, 3) float32 array or InputError naming what to fix."""
+    arr = np.asarray(points)
+    if arr.ndim != 2 or arr.shape[1] != 3:
+        raise InputError(f"points must be an (N, 3) array, got shape {arr.shape}")
+    if len(arr) < MIN_POINTS:
+        raise InputError(f"the point cloud has {len(arr)} points; completion needs at least {MIN_POINTS}")
+    if len(arr) > MAX_POINTS:
+        raise InputError(f"the point cloud has {len(arr):,} points; subsample it below {MAX_POINTS:,}")
+    if not np.all(np.isfinite(arr)):
+        raise InputError("the point cloud contains NaN or infinite coordinates; remove those points first")
+    lo, hi = arr.min(0), arr.max(0)
+    if not np.linalg.norm(hi.astype(np.float64) - lo) > 0:
+        raise InputError("all points of the cloud are identical; there is no surface to complete")
+    return arr
+
+
+def complete(points, settings: CompletionSettings | None = None, progress=None):
+    """Return (points, is_new): the input unchanged and in order, then the new points."""
+    settings = settings or CompletionSettings()
+    progress = as_progress(progress)
+    original = validate_points(points)
+    count = len(original)
+    check_memory(count * 200 + 400e6, f"completing {count:,} points", "subsample the cloud first")
+    progress(0.0, "loading the network")
+    model, cfg = load_model(settings.weights, settings.device)
+
+    lo, hi = original.min(0).astype(np.float64), original.max(0).astype(np.float64)
+    centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
+    cloud = ((original - centre) / diag).astype(np.float32)
+    input_tree = cKDTree(cloud)
+    probe = cloud[:: max(1, count // 20000)]
+    spacing = float(np.median(input_tree.query(probe, k=2)[0][:, 1]))
+
+    levels = [r for r in settings.radii if r / cfg.grid >= spacing] or [max(settings.radii)]
+    added = []                                   # per level: new points (normalised)
+    for li, radius in enumerate(levels):
+        level_progress = progress.sub(li / len(levels), (li + 1) / len(levels))
+        passes = settings.passes[list(settings.radii).index(radius)]
+        coarser = np.concatenate(added) if added else np.zeros((0, 3), np.float32)
+        added.append(_run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser,
+                                level_progress))
+    new = _merge_levels(added, levels, cfg)
+    progress(1.0, f"added {len(new):,} points")
+    new_points = (new.astype(np.float64) * diag + centre).astype(np.float32)
+    out = np.concatenate([original.astype(np.float32, copy=False), new_points])
+    is_new = np.zeros(len(out), bool)
+    is_new[count:] = True
+    return out, is_new
+
+
+def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser, progress):
+    base = cloud[descriptor.voxel_subsample(cloud, descriptor.level_spacing(radius, cfg))]
+    level_new = np.zeros((0, 3), np.float32)
+    recent = None                                # points of the previous pass: where to look again
+    for p in range(passes):
+        support = np.concatenate([base, level_new])
+        queries = support[descriptor.voxel_subsample(support, radius / 2)]
+        if len(coarser) and p == 0:
+            queries = np.concatenate([queries, coarser[descriptor.voxel_subsample(coarser, radius / 2)]])
+        if recent is not None:
+            near = cKDTree(recent).query(queries, distance_upper_bound=radius)[0] < radius
+            queries = queries[near]
+        pass_progress = progress.sub(p / passes, (p + 1) / passes)
+        found = _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, pass_progress)
+        if len(found) == 0:
+            break
+        level_new = np.concatenate([level_new, found])
+        recent = found
+    return level_new
+
+
+def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, progress):
+    import torch
+
+    progress(0.0, f"descriptors at r={radius:g} ({len(queries)} queries)")
+    V_in, D_in = descriptor.compute(support, cKDTree(support), queries, radius, cfg)
+    x = descriptor.network_input(V_in, D_in)
+    device = next(model.parameters()).device
+    prob = np.empty(V_in.shape, np.float32)
+    depth = np.empty(V_in.shape, np.float32)
+    with torch.no_grad():
+        for s in range(0, len(x), settings.batch_size):
+            progress(0.2 + 0.6 * s / len(x), f"network at r={radius:g}")
+            logits, d = model(torch.from_numpy(x[s:s + settings.batch_size]).to(device))
+            prob[s:s + settings.batch_size] = torch.sigmoid(logits).cpu().numpy()
+            depth[s:s + settings.batch_size] = d.cpu().numpy()
+    missing = _missing_cells(prob > settings.valid_threshold, V_in, settings)
+    progress(0.85, f"filtering at r={radius:g}")
+    b, j, i, l = np.nonzero(missing)
+    frames = descriptor.plane_frames(cfg.planes).astype(np.float32)
+    centres = descriptor.cell_centres(cfg.grid).astype(np.float32)
+    offset = centres[i, l, 0, None] * frames[j, 0] + centres[i, l, 1, None] * frames[j, 1] \
+        + depth[b, j, i, l, None] * frames[j, 2]
+    candidates = queries[b] + radius * offset
+    cell = 2 * radius / cfg.grid
+    keep = _consistent(candidates, b * cfg.planes + j, cell, settings.min_votes)
+    candidates = candidates[keep]
+    if len(candidates):
+        far = input_tree.query(candidates, distance_upper_bound=cell / 2)[0] >= cell / 2
+        candidates = candidates[far]
+    return _voxel_average(candidates, max(spacing, radius / (2 * cfg.grid)))
+
+
+def _missing_cells(predicted, V_in, settings):
+    """Predicted-valid cells away from observed ones, in components of a useful size."""
+    B, k, n, _ = V_in.shape
+    flat_in = V_in.reshape(B * k, n, n)
+    cross = ndimage.generate_binary_structure(2, 1)
+    grown = ndimage.binary_dilation(flat_in, structure=cross[None], iterations=settings.dilation) \
+        if settings.dilation else flat_in
+    disk = descriptor.disk_mask(n)[None]
+    missing = predicted.reshape(B * k, n, n) & ~grown & disk
+    labels, count = ndimage.label(missing, structure=np.stack([np.zeros_like(cross), cross, np.zeros_like(cross)]))
+    sizes = np.bincount(labels.ravel(), minlength=count + 1)
+    big = sizes >= settings.min_component
+    big[0] = False
+    return big[labels].reshape(B, k, n, n)
+
+
+def _consistent(candidates, source, radius, min_votes):
+    """Candidates supported by at least ``min_votes`` other sources within ``radius``."""
+    if len(candidates) == 0:
+        return np.zeros(0, bool)
+    pairs = cKDTree(candidates).query_pairs(radius, output_type="ndarray")
+    pairs = np.concatenate([pairs, pairs[:, ::-1]])
+    pairs = pairs[source[pairs[:, 0]] != source[pairs[:, 1]]]
+    votes = np.unique(np.stack([pairs[:, 0], source[pairs[:, 1]]], 1), axis=0)[:, 0]
+    return np.bincount(votes, minlength=len(candidates)) >= min_votes
+
+
+def _voxel_average(points, voxel):
+    """One point per occupied voxel: the mean of the candidates in it (matches input density)."""
+    if len(points) == 0:
+        return np.zeros((0, 3), np.float32)
+    _, inverse, counts = np.unique(descriptor.voxel_keys(points, voxel), return_inverse=True, return_counts=True)
+    sums = np.zeros((len(counts), 3))
+    np.add.at(sums, inverse, points)
+    return (sums / counts[:, None]).astype(np.float32)
+
+
+def _merge_levels(added, levels, cfg):
+    """The finest level's points plus coarser points in places no finer level reached."""
+    merged = added[-1]
+    for points, radius in zip(added[-2::-1], levels[-2::-1]):
+        if len(points) == 0:
+            continue
+        if len(merged):
+            cell = 2 * radius / cfg.grid
+            points = points[cKDTree(merged).query(points, distance_upper_bound=cell)[0] >= cell]
+        merged = np.concatenate([merged, points])
+    return merged

@@ -31,6 +31,8 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
                               description="Upper bound on tetrahedra / voxels")
     iterations: IntProperty(name="Iterations", default=0, min=0,
                             description="Primal-dual iteration cap (0 = automatic)")
+    resolution: IntProperty(name="Resolution", default=100_000, min=1000,
+                            description="Number of finest cells the scene's bounding box is divided into")
 
 
 class HIFI3D_PG_completion(bpy.types.PropertyGroup):

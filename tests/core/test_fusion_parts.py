@@ -3,6 +3,7 @@ import numpy as np
 import pytest
 
 torch = pytest.importorskip("torch")
+torch.set_num_threads(1)   # shared cores: threads only add contention in tests
 
 from hifi3d.core.fusion import fem  # noqa: E402
 from hifi3d.core.fusion.data_term import DataTermParameters, sample_costs  # noqa: E402

@@ -1,0 +1,74 @@
+"""Fuse Depth Maps in Blender: the object, its class materials and face attribute; errors and cancel."""
+import sys
+
+import bpy
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+torch.set_num_threads(1)   # the test machine's cores are shared; threads only add contention here
+
+from hifi3d.core.io import write_views_folder  # noqa: E402
+from hifi3d.core.synth.primitive_views import box_on_ground  # noqa: E402
+
+ADDON = "bl_ext.hifi3d_test.hifi3d"
+FAST = dict(discretisation='grid', resolution=3000, iterations=120)
+
+
+@pytest.fixture(scope="module")
+def views_folder(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("box_views")
+    write_views_folder(folder, box_on_ground(8, 48, 36, depth_noise=0.005, seed=4))
+    return folder
+
+
+def _counts():
+    return (len(bpy.data.objects), len(bpy.data.meshes), len(bpy.data.materials))
+
+
+def test_fuse_folder_creates_a_labelled_object(scene, views_folder):
+    before = set(bpy.data.objects.keys())
+    assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), **FAST) == {'FINISHED'}
+    (name,) = set(bpy.data.objects.keys()) - before
+    obj = bpy.data.objects[name]
+    me = obj.data
+    assert [m.name.split(".")[0] for m in me.materials] == ["ground", "building", "roof", "vegetation"]
+    colours = {tuple(np.round(m.diffuse_color[:3], 3)) for m in me.materials}
+    assert len(colours) == 4
+    attr = me.attributes["hifi3d_class"]
+    assert attr.domain == 'FACE' and attr.data_type == 'INT'
+    labels = np.zeros(len(me.polygons), np.int32)
+    attr.data.foreach_get("value", labels)
+    mat_index = np.zeros(len(me.polygons), np.int32)
+    me.polygons.foreach_get("material_index", mat_index)
+    assert labels.min() >= 1 and np.array_equal(mat_index, labels - 1)
+    assert {1, 2, 3} <= set(np.unique(labels).tolist())
+    # Roof faces sit on top of the building.
+    centres = np.zeros(len(me.polygons) * 3, np.float32)
+    me.polygons.foreach_get("center", centres)
+    z = centres.reshape(-1, 3)[:, 2]
+    assert np.median(z[labels == 3]) > 1.3 and np.median(z[labels == 1]) < 0.3
+
+
+def test_bad_sources_report_errors_and_change_nothing(scene, tmp_path):
+    before = _counts()
+    with pytest.raises(RuntimeError, match="no views.json"):
+        bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(tmp_path), **FAST)
+    with pytest.raises(RuntimeError, match="not a COLMAP workspace"):
+        bpy.ops.hifi3d.fuse_depth(source='COLMAP', folder=str(tmp_path), **FAST)
+    with pytest.raises(RuntimeError, match="does not exist"):
+        bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(tmp_path / "missing"), **FAST)
+    with pytest.raises(RuntimeError, match="rendering the scene's cameras failed"):
+        bpy.ops.hifi3d.fuse_depth(source='SCENE', **FAST)          # the empty scene has no cameras
+    assert _counts() == before
+
+
+def test_cancel_leaves_the_scene_unchanged(scene, views_folder):
+    op_module = sys.modules[f"{ADDON}.operators.fuse"]
+    Cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled      # the enabled extension's own classes
+    Progress = sys.modules[f"{ADDON}.core.progress"].Progress
+    inputs = op_module.FuseInputs('FOLDER', str(views_folder), False, 'grid', 100_000, 50, 3000, "cpu")
+    before = _counts()
+    with pytest.raises(Cancelled):
+        op_module.HIFI3D_OT_fuse_depth.compute(inputs, Progress(None, lambda: True))
+    assert _counts() == before

@@ -10,8 +10,10 @@ Per level (radius r, coarse to fine) and pass:
 3. batched U-Net inference; *missing* cells = predicted valid, not within ``dilation`` cells of an
    observed cell, in a component of at least ``min_component`` cells (sampling gaps are smaller);
 4. back-projection of missing cells to 3D, inter-descriptor consistency (a candidate needs
-   ``min_votes`` other (query, plane) sources within one cell), removal of candidates that sit on
-   observed points, voxel fusion at the input's spacing.
+   candidates of ``min_votes`` other queries in its cell-sized voxel; the planes of one query
+   share its mistakes, so they do not vote for each other), voxel fusion at the input's spacing;
+5. the new points are snapped onto a local quadric of the observed surface (``surface_fit``),
+   and those that then sit on observed surface are dropped (nothing was missing there).
 
 Coarse points are kept only where no finer level added points, so fine levels refine what coarse
 levels found. Input points are never moved, removed or reordered.
@@ -31,7 +33,7 @@ from ..device import torch_device
 from ..errors import InputError
 from ..memory import check_memory
 from ..progress import as_progress
-from . import descriptor
+from . import descriptor, surface_fit
 
 WEIGHTS = Path(__file__).parent / "weights" / "kaplan_unet.pt"
 MIN_POINTS = 100
@@ -48,7 +50,9 @@ class CompletionSettings:
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
     dilation: int = 1                    # cells around observed cells that are never "missing"
     min_component: int = 4               # smaller missing components are sampling gaps
-    min_votes: int = 2                   # other (query, plane) sources within one cell
+    min_votes: int = 2                   # other queries with a candidate in the same cell-sized voxel
+    min_gap: float = 1.0                 # new points lie this many input spacings from every input point
+    snap_to_surface: bool = True         # move new points onto a local quadric of the observed surface
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -88,6 +92,16 @@ def validate_points(points) -> np.ndarray:
     return arr
 
 
+def point_spacing(cloud: np.ndarray, tree: cKDTree) -> float:
+    """Typical distance between neighbouring samples, 1/sqrt(density).
+
+    From the median 4th-neighbour distance (about 1.13/sqrt(density) for uniform samples); the
+    nearest-neighbour distance would be half the spacing and make sparse clouds look dense.
+    """
+    probe = cloud[:: max(1, len(cloud) // 20000)]
+    return float(np.median(tree.query(probe, k=5)[0][:, 4])) / 1.13
+
+
 def complete(points, settings: CompletionSettings | None = None, progress=None):
     """Return (points, is_new): the input unchanged and in order, then the new points."""
     settings = settings or CompletionSettings()
@@ -102,8 +116,7 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     centre, diag = (lo + hi) / 2, float(np.linalg.norm(hi - lo))
     cloud = ((original - centre) / diag).astype(np.float32)
     input_tree = cKDTree(cloud)
-    probe = cloud[:: max(1, count // 20000)]
-    spacing = float(np.median(input_tree.query(probe, k=2)[0][:, 1]))
+    spacing = point_spacing(cloud, input_tree)
 
     levels = [r for r in settings.radii if r / cfg.grid >= spacing] or [max(settings.radii)]
     added = []                                   # per level: new points (normalised)
@@ -147,7 +160,8 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     import torch
 
     progress(0.0, f"descriptors at r={radius:g} ({len(queries)} queries)")
-    V_in, D_in = descriptor.compute(support, cKDTree(support), queries, radius, cfg)
+    support_tree = cKDTree(support)
+    V_in, D_in = descriptor.compute(support, support_tree, queries, radius, cfg)
     x = descriptor.network_input(V_in, D_in)
     device = next(model.parameters()).device
     prob = np.empty(V_in.shape, np.float32)
@@ -167,12 +181,15 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
         + depth[b, j, i, l, None] * frames[j, 2]
     candidates = queries[b] + radius * offset
     cell = 2 * radius / cfg.grid
-    keep = _consistent(candidates, b * cfg.planes + j, cell, settings.min_votes)
-    candidates = candidates[keep]
+    keep = _consistent(candidates, b, cell, settings.min_votes)
+    candidates = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)))
+    if len(candidates) and settings.snap_to_surface:
+        candidates, ok = surface_fit.project(candidates, support, support_tree, radius)
+        candidates = candidates[ok]
     if len(candidates):
-        far = input_tree.query(candidates, distance_upper_bound=cell / 2)[0] >= cell / 2
-        candidates = candidates[far]
-    return _voxel_average(candidates, max(spacing, radius / (2 * cfg.grid)))
+        gap = max(cell / 2, settings.min_gap * spacing)
+        candidates = candidates[input_tree.query(candidates, distance_upper_bound=gap)[0] >= gap]
+    return candidates
 
 
 def _missing_cells(predicted, V_in, settings):
@@ -191,15 +208,19 @@ def _missing_cells(predicted, V_in, settings):
     return big[labels].reshape(B, k, n, n)
 
 
-def _consistent(candidates, source, radius, min_votes):
-    """Candidates supported by at least ``min_votes`` other sources within ``radius``."""
+def _consistent(candidates, source, cell, min_votes):
+    """Candidates whose cell-sized voxel also holds candidates of ``min_votes`` other sources (queries).
+
+    Voxel hashing instead of a radius search keeps this linear in the number of candidates.
+    """
     if len(candidates) == 0:
         return np.zeros(0, bool)
-    pairs = cKDTree(candidates).query_pairs(radius, output_type="ndarray")
-    pairs = np.concatenate([pairs, pairs[:, ::-1]])
-    pairs = pairs[source[pairs[:, 0]] != source[pairs[:, 1]]]
-    votes = np.unique(np.stack([pairs[:, 0], source[pairs[:, 1]]], 1), axis=0)[:, 0]
-    return np.bincount(votes, minlength=len(candidates)) >= min_votes
+    voxel = descriptor.voxel_keys(candidates, cell)
+    _, voxel = np.unique(voxel, return_inverse=True)
+    voxel = voxel.ravel()
+    pairs = np.unique(voxel * (int(source.max()) + 1) + source)
+    sources_per_voxel = np.bincount(pairs // (int(source.max()) + 1), minlength=int(voxel.max()) + 1)
+    return sources_per_voxel[voxel] - 1 >= min_votes
 
 
 def _voxel_average(points, voxel):

@@ -50,8 +50,7 @@ class CompletionSettings:
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
     dilation: int = 1                    # cells around observed cells that are never "missing"
     min_component: int = 4               # smaller missing components are sampling gaps
-    min_votes: int = 2                   # other queries with a candidate in the same cell-sized voxel
-    min_gap: float = 1.0                 # new points lie this many input spacings from every input point
+    min_votes: int = 1                   # other queries with a candidate in the same cell-sized voxel
     snap_to_surface: bool = True         # move new points onto a local quadric of the observed surface
     batch_size: int = 256
     weights: str = str(WEIGHTS)
@@ -118,7 +117,8 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
 
-    levels = [r for r in settings.radii if r / cfg.grid >= spacing] or [max(settings.radii)]
+    # a level needs cells wider than the sampling gaps (1.5 spacings), else sparsity looks like holes
+    levels = [r for r in settings.radii if 2 * r / cfg.grid >= 1.5 * spacing] or [max(settings.radii)]
     added = []                                   # per level: new points (normalised)
     for li, radius in enumerate(levels):
         level_progress = progress.sub(li / len(levels), (li + 1) / len(levels))
@@ -187,7 +187,7 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
         candidates, ok = surface_fit.project(candidates, support, support_tree, radius)
         candidates = candidates[ok]
     if len(candidates):
-        gap = max(cell / 2, settings.min_gap * spacing)
+        gap = max(cell / 2, spacing)
         candidates = candidates[input_tree.query(candidates, distance_upper_bound=gap)[0] >= gap]
     return candidates
 

@@ -1,7 +1,7 @@
 """Train the KAPLAN U-Net on generated shapes and write the weights plus their JSON card.
 
-    nice -n 10 python -m hifi3d.core.completion.train --seed 0 --shapes 400 --val-shapes 40 \
-        --steps 8000 --workers 2 --out core/completion/weights
+    nice -n 10 python -m hifi3d.core.completion.train --seed 0 --shapes 200 --val-shapes 20 \
+        --steps 6000 --workers 2 --out core/completion/weights
 
 Fully determined by the command: shape i of the training set uses child i of
 ``SeedSequence(seed)``, validation shapes use ``SeedSequence(seed + 1)`` and also include the

@@ -4,7 +4,6 @@ object or folder, no Python error text, bpy.data exactly as before and no file w
 The digest (scene_digest.py) covers data-blocks by name and type, mesh / point-cloud geometry
 hashes, UV maps, attributes, material slots, transforms, scene links and render settings.
 """
-import glob
 import hashlib
 import json
 import re
@@ -64,8 +63,13 @@ def _files(root: Path) -> dict:
             for p in sorted(root.rglob("*")) if p.is_file()}
 
 
-def _hifi3d_temp_folders():
-    return sorted(glob.glob(str(Path(tempfile.gettempdir()) / "hifi3d-*")))
+@pytest.fixture
+def private_tmp(tmp_path, monkeypatch):
+    """A temporary-files folder of this test alone, so leftovers are seen (and others' are not)."""
+    folder = tmp_path / "tmp"
+    folder.mkdir()
+    monkeypatch.setattr(tempfile, "tempdir", str(folder))
+    return folder
 
 
 # -------------------------------------------------------------------------------------- scene set-ups
@@ -274,14 +278,14 @@ ROWS = [
 
 
 @pytest.mark.parametrize("row", ROWS, ids=[r.id for r in ROWS])
-def test_bad_input_is_refused_and_changes_nothing(scene, inputs, tmp_path, row, capfd):
+def test_bad_input_is_refused_and_changes_nothing(scene, inputs, tmp_path, private_tmp, row):
     if not hasattr(bpy.types, row.operator):
         pytest.skip(f"{row.operator} is not registered yet")
     paths = Paths(inputs, tmp_path / "out")
     paths.out.mkdir()
     row.setup()
     bpy.context.view_layer.update()
-    before, files, temps = digest(), _files(inputs), _hifi3d_temp_folders()
+    before, files = digest(), _files(inputs)
     with pytest.raises(row.error) as info:
         row.call(paths)
     message = str(info.value)
@@ -290,4 +294,4 @@ def test_bad_input_is_refused_and_changes_nothing(scene, inputs, tmp_path, row, 
     assert digest() == before
     assert not list(paths.out.iterdir()), "an output was written"
     assert _files(inputs) == files, "an input file changed"
-    assert _hifi3d_temp_folders() == temps, "a temporary folder was left behind"
+    assert not list(private_tmp.iterdir()), "a temporary file or folder was left behind"

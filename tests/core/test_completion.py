@@ -1,0 +1,96 @@
+"""KAPLAN completion with the shipped weights: the output contract, a known hole, bad input."""
+import numpy as np
+import pytest
+
+from hifi3d.core import InputError
+from hifi3d.core.completion import CompletionSettings, complete, evaluation
+from hifi3d.core.synth import shapes
+
+
+# Bars for the shipped weights (measured 0.99 / 1.00 / 0.00 when they were trained).
+HOLE_RECALL_BAR, PRECISION_BAR, STRAY_BAR = 0.85, 0.90, 0.05
+
+
+@pytest.fixture(scope="module")
+def holed_blob():
+    """A generated blob (never trained on: other seed) at 20k points with two holes of radius 0.05-0.06."""
+    rng = np.random.default_rng(11)
+    mesh = shapes.random_shape(rng, "blob")
+    return evaluation.holed_sample(mesh, rng, points=20_000, hole_count=2, radius_range=(0.05, 0.06))
+
+
+@pytest.fixture(scope="module")
+def small_cloud():
+    """4k points of a superquadric with one wide hole, at an arbitrary scale and position."""
+    rng = np.random.default_rng(21)
+    mesh = shapes.random_shape(rng, "superquadric")
+    observed = evaluation.holed_sample(mesh, rng, points=4000, hole_count=1, radius_range=(0.12, 0.12))[0]
+    cloud = observed[rng.permutation(len(observed))] * 37.0 + np.float32([1000, -20, 5])
+    return cloud.astype(np.float32)
+
+
+def test_known_hole_is_filled_on_the_surface(holed_blob):
+    observed, removed, gt, dense = holed_blob
+    points, is_new = complete(observed, CompletionSettings())
+    m = evaluation.hole_metrics(points, is_new, removed, gt, dense)
+    before = evaluation.hole_metrics(observed, np.zeros(len(observed), bool), removed, gt, dense)
+    assert before["hole_recall@1%"] < 0.4
+    assert m["hole_recall@1%"] >= HOLE_RECALL_BAR
+    assert m["new_precision@1%"] >= PRECISION_BAR
+    assert m["stray"] <= STRAY_BAR
+
+
+def test_input_comes_first_bit_exact_at_any_scale_and_position(small_cloud):
+    cloud = small_cloud
+    points, is_new = complete(cloud)
+    assert points.dtype == np.float32 and is_new.dtype == bool and len(points) == len(is_new)
+    assert points[:len(cloud)].tobytes() == cloud.tobytes()
+    assert not is_new[:len(cloud)].any() and is_new[len(cloud):].all()
+    assert is_new.sum() > 0
+    lo, hi = cloud.min(0), cloud.max(0)
+    assert np.all(points[is_new] > lo - 0.05 * (hi - lo)) and np.all(points[is_new] < hi + 0.05 * (hi - lo))
+    again, _ = complete(cloud)
+    assert again.tobytes() == points.tobytes()     # deterministic
+
+
+@pytest.mark.parametrize("points, match", [
+    (np.full((500, 3), np.nan, np.float32), "NaN"),
+    (np.random.default_rng(0).random((99, 3)), "at least 100"),
+    (np.ones((1000, 3)), "identical"),
+    (np.zeros((1000, 2)), r"\(N, 3\)"),
+])
+def test_bad_input_is_an_input_error(points, match):
+    with pytest.raises(InputError, match=match):
+        complete(points)
+
+
+def test_cuda_without_gpu_is_an_input_error(small_cloud):
+    torch = pytest.importorskip("torch")
+    if torch.cuda.is_available():
+        pytest.skip("a GPU is present")
+    with pytest.raises(InputError, match="cuda"):
+        complete(small_cloud, CompletionSettings(device="cuda"))
+
+
+def test_cli_writes_input_first_then_new_points(tmp_path, small_cloud):
+    from hifi3d.core import cli, io
+
+    cloud = small_cloud
+    src, out = tmp_path / "in.ply", tmp_path / "out.ply"
+    io.write_point_cloud(src, cloud)
+    assert cli.main(["--quiet", "complete", str(src), "--output", str(out)]) == 0
+    result = io.read_point_cloud(out)
+    assert result.points[:len(cloud)].tobytes() == cloud.tobytes()
+    flags = result.attributes["is_new"]
+    assert flags.dtype == np.uint8 and len(flags) > len(cloud)
+    assert flags[:len(cloud)].max() == 0 and flags[len(cloud):].min() == 1
+
+
+def test_cli_rejects_a_non_ply_file(tmp_path, capsys):
+    from hifi3d.core import cli
+
+    bad, out = tmp_path / "notes.ply", tmp_path / "out.ply"
+    bad.write_text("this is not a point cloud\n")
+    assert cli.main(["complete", str(bad), "--output", str(out)]) == 2
+    assert "error" in capsys.readouterr().err
+    assert not out.exists()

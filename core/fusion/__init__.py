@@ -46,7 +46,7 @@ class FusionSettings:
     priors: Dict[Tuple[str, str], WulffShape] = field(default_factory=lambda: dict(URBAN_PRIORS))
     data: DataTermParameters = field(default_factory=DataTermParameters)
     boundary_bias: float = 0.3
-    margin_cells: float = 4.0
+    margin_cells: float = 2.0
     fem_coarse_level: int = 3
     fem_fine_level: int = 1
     fem_refinements: int = 2

@@ -49,12 +49,17 @@ def _class_costs(view, n_classes: int, min_p: float):
 def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: float,
                  params: DataTermParameters, progress=None):
     """Costs (N, n_labels) float64 of the samples ``points`` (N, 3), normalised by the median number of
-    views that observe a sample, and that per-sample view count (N,)."""
+    views that observe a sample; that per-sample view count (N,); and the band's truncated signed
+    distance summed over views (N,) with its view count (N,): sum of clip(dist / eps, -1, 1) over the
+    views whose band holds the sample. Extraction uses the latter to place the interface inside a
+    cell instead of at the middle of an edge."""
     progress = as_progress(progress)
     n = len(points)
     n_classes = n_labels - 1
     rho = np.zeros((n, n_labels), np.float64)
     count = np.zeros(n, np.int32)
+    sdf = np.zeros(n, np.float64)
+    sdf_count = np.zeros(n, np.int32)
     for k, view in enumerate(viewset.views):
         cam = view.camera
         depth = np.where(view.valid_depth(), view.depth, 0).astype(np.float32)
@@ -90,7 +95,10 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
                 b = sel[behind]
                 block[b, 1:] += params.gamma * cls[r[behind], c[behind]]
             count[s + sel] += valid & (dist < eps)
+            band = front | behind
+            sdf[s + sel[band]] += dist[band] / eps[band]
+            sdf_count[s + sel[band]] += 1
         progress((k + 1) / len(viewset.views), f"data term: view {k + 1}/{len(viewset.views)}")
     seen = count[count > 0]
     scale = float(np.median(seen)) if len(seen) else 1.0
-    return rho / scale, count
+    return rho / scale, count, sdf, sdf_count

@@ -39,9 +39,14 @@ _TABLE = _case_table()
 
 
 def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.ndarray, class_scores: np.ndarray,
-                        class_names, scale: float = 1.0, offset=np.zeros(3)) -> SemanticMesh:
+                        class_names, scale: float = 1.0, offset=np.zeros(3), sdf=None) -> SemanticMesh:
     """Surface of {occupancy > 1/2}. ``class_scores`` (V, C) over the occupied classes; face labels are
-    1 + argmax. Output vertices are ``vertices * scale + offset``."""
+    1 + argmax. Output vertices are ``vertices * scale + offset``.
+
+    ``sdf`` (V,), optional, NaN where unobserved: a signed distance (negative outside, positive
+    inside). Where it changes sign along a crossing edge, the edge point goes to its zero crossing
+    (sub-cell accuracy; the relaxed solution itself is nearly binary, so its own 1/2 crossing sits
+    mid-edge)."""
     occ = occupancy.astype(np.float64)
     inside = occ > 0.5
     mask = (inside[tets] * (1 << np.arange(4))).sum(1)
@@ -69,6 +74,11 @@ def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.nd
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
     flip = (normal * dodx[tet_of]).sum(1) > 0
     faces[flip] = faces[flip][:, ::-1]
+    if sdf is not None:   # move the edge points only after orienting, so folds cannot flip a face
+        sa, sb = sdf[ea], sdf[eb]
+        agree = (np.sign(sb - sa) == np.sign(occ[eb] - occ[ea])) & (sa * sb < 0)
+        ts = np.clip(sa / np.where(agree, sa - sb, 1.0), 0.0, 1.0)[:, None]
+        points = np.where(agree[:, None], vertices[ea] * (1 - ts) + vertices[eb] * ts, points)
     # Label: strongest occupied class over the tet's occupied vertices.
     w = inside[tets][:, :, None] * class_scores[tets]
     labels = 1 + w.sum(1).argmax(1)

@@ -4,7 +4,7 @@ Coordinates are normalised (finest cell = 1). The vertex set is a coarse lattice
 2^levels) over the domain plus finer lattice points near the observed surface points; scipy's
 Delaunay triangulates it (a small seeded jitter puts the lattice in general position, so no
 zero-volume tets). Refinement adds the midpoints of the edges of every tet that carries an
-interface or an undecided solution (plus its one-ring), re-triangulates, interpolates the P1
+interface or an undecided solution, re-triangulates, interpolates the P1
 solution onto the new vertices (exact: nested linear interpolation) and carries the element
 duals over by locating the new tets' centroids in the old mesh.
 """
@@ -48,10 +48,21 @@ def _lattice(size: np.ndarray, spacing: float) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
 
 
+def consistent_points(points: np.ndarray, cell: float, min_count: int) -> np.ndarray:
+    """The points whose cell (side ``cell``) holds at least ``min_count`` of them: isolated depth
+    outliers must not pull fine elements into free space."""
+    if len(points) == 0:
+        return points
+    keys = np.floor(points / cell).astype(np.int64)
+    _, inverse, counts = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    return points[counts[inverse.reshape(-1)] >= min_count]
+
+
 def adaptive_vertices(size: np.ndarray, surface: np.ndarray, coarse_level: int, fine_level: int) -> np.ndarray:
     """Lattice points: spacing 2^coarse_level everywhere, 2^k (k down to fine_level) within about one
-    cell of an observed surface point."""
+    cell of an observed surface point (outliers removed first)."""
     pts = [_lattice(size, 2.0 ** coarse_level)]
+    surface = consistent_points(surface, 2.0 ** fine_level, 4)
     tree = cKDTree(surface) if len(surface) else None
     for level in range(coarse_level - 1, fine_level - 1, -1):
         s = 2.0 ** level
@@ -103,19 +114,16 @@ def splat(mesh: TetMesh, tet_id, bary, weights, costs: np.ndarray) -> np.ndarray
 
 
 def mark(mesh: TetMesh, x: np.ndarray, min_edge: float, undecided: float = 0.2) -> np.ndarray:
-    """Tets to split: those carrying the free/occupied interface or an undecided free value, dilated
-    by one ring (so the surface can move and the class interfaces next to it sharpen), restricted
-    to tets whose longest edge exceeds ``min_edge``."""
+    """Tets to split: those carrying the free/occupied interface or an undecided free value, and
+    whose longest edge exceeds ``min_edge``. (No one-ring dilation: on the city it tripled the
+    element count for no measurable gain; the re-triangulation already grades the neighbours.)"""
     free = x[:, 0]
     is_free = (free > 0.5)[mesh.tets]
     unsure = (np.minimum(free, 1 - free) > undecided)[mesh.tets].any(1)
     marked = (is_free != is_free[:, :1]).any(1) | unsure
-    touched = np.zeros(len(mesh.vertices), bool)
-    touched[mesh.tets[marked].reshape(-1)] = True
-    ring = touched[mesh.tets].any(1)
     X = mesh.vertices[mesh.tets]
     longest = np.max([np.linalg.norm(X[:, a] - X[:, b], axis=1) for a in range(4) for b in range(a + 1, 4)], 0)
-    return ring & (longest > min_edge)
+    return marked & (longest > min_edge)
 
 
 def refine(mesh: TetMesh, marked: np.ndarray, rng: np.random.Generator, min_edge: float):

@@ -49,14 +49,17 @@ def _kuhn_offsets():
 _KUHN = _kuhn_offsets()
 
 
-def extract_grid(x: np.ndarray, shape, class_names, h: float, origin: np.ndarray):
-    """Interface mesh of a grid solution x (V, L) whose voxel centres are origin + (i + 1/2) h."""
+def extract_grid(x: np.ndarray, shape, class_names, h: float, origin: np.ndarray, sdf: np.ndarray):
+    """Interface mesh of a grid solution x (V, L) whose voxel centres are origin + (i + 1/2) h; ``sdf``
+    (V,) places the interface inside the cells (NaN = unobserved)."""
     L = x.shape[1]
     vol = x.reshape(*shape, L)
     padded = np.zeros((shape[0] + 2, shape[1] + 2, shape[2] + 2, L), np.float32)
     padded[..., 0] = 1.0
     padded[1:-1, 1:-1, 1:-1] = vol
     occ = 1.0 - padded[..., 0]
+    padded_sdf = np.full(padded.shape[:3], np.nan)
+    padded_sdf[1:-1, 1:-1, 1:-1] = sdf.reshape(shape)
     inside = occ > 0.5
     ps = padded.shape[:3]
     corners = np.stack([inside[i:ps[0] - 1 + i, j:ps[1] - 1 + j, k:ps[2] - 1 + k]
@@ -70,4 +73,4 @@ def extract_grid(x: np.ndarray, shape, class_names, h: float, origin: np.ndarray
     flat_occ = occ.reshape(-1)[used]
     scores = padded.reshape(-1, L)[used, 1:]
     return marching_tetrahedra(coords, tets, flat_occ, scores, class_names, scale=h,
-                               offset=origin - 0.5 * h)
+                               offset=origin - 0.5 * h, sdf=padded_sdf.reshape(-1)[used])

@@ -17,6 +17,7 @@ from .wulff import ShapeBank, pair_shapes
 _MAX_SURFACE_POINTS = 200_000
 _GRID_ITERATIONS = 800
 _FEM_ITERATIONS = 400
+_FEM_COARSE_ITERATIONS = 150
 
 
 def check_viewset(viewset: ViewSet):
@@ -91,9 +92,10 @@ class FusionProblem:
 
     # -- shared pieces --------------------------------------------------------------------------
     def _costs(self, points_normalised, progress):
-        rho, _ = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L, self.h,
-                                  self.settings.data, progress)
-        return rho
+        """(rho, summed band signed distance, its view count) of the samples."""
+        rho, _, sdf, sdf_count = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L,
+                                              self.h, self.settings.data, progress)
+        return rho, sdf, sdf_count
 
     def _boundary_bias(self, rho, points, mass):
         """Weak prior where nothing is seen: free at the top of the domain, ground (if a class) at the bottom."""
@@ -136,13 +138,15 @@ class FusionProblem:
         n = int(np.prod(shape))
         est = self._check_memory(n, n)
         centres = np.stack(np.meshgrid(*[np.arange(s) + 0.5 for s in shape], indexing="ij"), -1).reshape(-1, 3)
-        rho = self._costs(centres, progress.sub(0.0, 0.2))
+        rho, sdf, sdf_count = self._costs(centres, progress.sub(0.0, 0.2))
         rho = self._boundary_bias(rho, centres, np.ones(n))
         el = grid_elements(shape, self.device)
         cap = self.settings.iterations or _GRID_ITERATIONS
         result = self._solve(el, rho, None, cap, progress.sub(0.2, 0.95))
         x = result.state.x.cpu().numpy()
-        mesh = extract_grid(x, shape, self.labels, self.h, self.origin)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            sdf = np.where(sdf_count > 0, sdf / sdf_count, np.nan)
+        mesh = extract_grid(x, shape, self.labels, self.h, self.origin, sdf)
         self.info["levels"] = 1
         return self._finish(mesh, x, n, n, result.iterations, result, est)
 
@@ -163,12 +167,15 @@ class FusionProblem:
             est = max(est, self._check_memory(len(mesh.vertices), len(mesh.tets)))
             stage = progress.sub(level / levels, (level + 1) / levels)
             points, tet_id, bary, weights = fem.quadrature(mesh, rng)
-            costs = self._costs(points, stage.sub(0.0, 0.3))
+            costs, sdf, sdf_count = self._costs(points, stage.sub(0.0, 0.3))
             rho = fem.splat(mesh, tet_id, bary, weights, costs)
+            # Vertex signed distance: barycentric-weighted mean over the samples that observed it.
+            band = fem.splat(mesh, tet_id, bary, weights, np.c_[sdf, sdf_count])
             mass = np.bincount(mesh.tets.reshape(-1), np.repeat(mesh.vol / 4, 4), len(mesh.vertices))
             rho = self._boundary_bias(rho, mesh.vertices, mass)
             el = mesh.elements(self.device)
-            result = self._solve(el, rho, state, cap, stage.sub(0.3, 1.0))
+            level_cap = cap if level == levels - 1 else min(cap, _FEM_COARSE_ITERATIONS)
+            result = self._solve(el, rho, state, level_cap, stage.sub(0.3, 1.0))
             state, total_it = result.state, total_it + result.iterations
             history.append({"elements": len(mesh.tets), "vertices": len(mesh.vertices),
                             "iterations": result.iterations, "gap": round(result.gap, 6)})
@@ -187,6 +194,9 @@ class FusionProblem:
         x = state.x.cpu().numpy()
         occ = 1.0 - x[:, 0]
         occ[mesh.boundary_vertices] = 0.0
-        out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            vertex_sdf = np.where(band[:, 1] > 0, band[:, 0] / band[:, 1], np.nan)
+        out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin,
+                                  sdf=vertex_sdf)
         self.info["levels"] = history
         return self._finish(out, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)

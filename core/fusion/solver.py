@@ -57,6 +57,13 @@ def state_bytes(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -
     return n_vertices * per_vertex + n_elements * per_element
 
 
+def bytes_per_iteration(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -> int:
+    """Estimated memory traffic of one iteration of :func:`solve` as written (each torch op streams its
+    operands and its temporary result: about 97 floats per element and label, 81 per element and
+    pair, 40 for stencils and ids, 16 per vertex and label)."""
+    return 4 * (n_elements * (97 * n_labels + 81 * n_pairs + 40) + n_vertices * 16 * n_labels)
+
+
 def incidence(n_labels: int, order, device) -> torch.Tensor:
     """M (L, P): (A y)^l = sum_p M[l, p] y^p, +1 for the pair's second label, -1 for its first;
     columns follow the pair ``order`` of the Wulff shape bank."""

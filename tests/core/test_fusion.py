@@ -28,7 +28,7 @@ def _regions(mesh):
     c = mesh.vertices[mesh.faces].mean(1)
     roof = (c[:, 2] > 1.3) & (np.abs(c[:, :2]).max(1) < 0.8)
     wall = (c[:, 2] > 0.3) & (c[:, 2] < 1.2) & (np.abs(c[:, :2]).max(1) < 1.3)
-    ground = (np.abs(c[:, 2]) < 0.3) & (np.abs(c[:, :2]).max(1) > 1.4)
+    ground = (np.abs(c[:, 2]) < 0.3) & (np.abs(c[:, :2]).max(1) > 1.4) & (np.abs(c[:, :2]).max(1) < 2.0)
     return c, roof, wall, ground
 
 

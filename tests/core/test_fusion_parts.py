@@ -131,8 +131,10 @@ def test_data_term_votes_free_in_front_and_occupied_behind():
     u, v = 16, 12
     depth = views.views[0].depth[v, u]
     pts = np.array([o + d[v, u] * (depth * 0.5), o + d[v, u] * (depth - 0.02), o + d[v, u] * (depth + 0.02)])
-    rho, count = sample_costs(pts, views, 5, 0.05, DataTermParameters())
+    rho, count, sdf, sdf_count = sample_costs(pts, views, 5, 0.05, DataTermParameters())
     assert rho[0, 0] < 0 and np.all(rho[0, 1:] == 0)            # free vote on the visible ray
     assert np.all(rho[1, 1:] > 0) and np.all(rho[2, 1:] < rho[1, 1:])
     label = views.views[0].classes[v, u]
     assert rho[2, 1:].argmin() + 1 == label and count[2] >= 1
+    # Truncated signed distance: negative in front of the surface, positive behind, none far away.
+    assert sdf[1] < 0 < sdf[2] and sdf_count[1] >= 1 and sdf_count[0] == 0

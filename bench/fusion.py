@@ -1,0 +1,297 @@
+"""Semantic fusion benchmark: adaptive FEM vs voxel grid vs Open3D TSDF + per-face label voting.
+
+    .venv/bin/python bench/fusion.py [--city DIR] [--city64 DIR] [--resolution N] [--no-scaling]
+
+DIR is what tools/make_city_views.py writes (views/, views_clean/, ground_truth.ply/.json); without
+--city the script renders one (32 views, 320x240, 0.5 % depth noise, 1 % outliers, 15 % wrong and
+soft classes). Every method runs in its own child process so its peak memory (RSS growth over the
+process after imports) is its own. Prints the main table, ratios, a scaling table and the solver
+iteration time against the machine's memory-bandwidth floor.
+
+Needs open3d-cpu (bench/requirements.txt; Debian's libusb-1.0-0). Open3D 0.20's legacy
+ScalableTSDFVolume returns empty meshes for float depth, so the baseline uses VoxelBlockGrid.
+"""
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import pathlib
+import resource
+import subprocess
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+DEGRADE = ["--depth-noise", "0.005", "--outliers", "0.01", "--wrong-class", "0.15", "--soft-classes", "--no-photos"]
+
+
+def _rss_mb() -> float:
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
+def _load_city(city: pathlib.Path):
+    from hifi3d.core.io import read_scene, read_semantic_mesh
+
+    meta = json.loads((city / "ground_truth.json").read_text())
+    lo, hi = (np.asarray(b, float) for b in meta["focus_bounds"])
+    return read_scene(city / "views"), read_semantic_mesh(city / "ground_truth.ply"), lo, hi, meta
+
+
+def _subset(viewset, count):
+    from hifi3d.core import ViewSet
+
+    idx = np.linspace(0, len(viewset) - 1, count).round().astype(int)
+    return ViewSet([viewset.views[i] for i in idx], viewset.class_names)
+
+
+# -- methods (child processes) ------------------------------------------------------------------
+
+def _tsdf(viewset, lo, hi, voxel, progress=None):
+    """Open3D TSDF fusion (VoxelBlockGrid) and per-face label voting over the views that see a face."""
+    import open3d as o3d
+    import open3d.core as o3c
+
+    from hifi3d.core import SemanticMesh
+
+    dev = o3c.Device("CPU:0")
+    grid = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
+                                         attr_channels=((1), (1)), voxel_size=voxel, block_resolution=8,
+                                         block_count=20_000, device=dev)
+    depth_max = float(max(np.linalg.norm(v.camera.center - (lo + hi) / 2) for v in viewset.views) * 2)
+    for v in viewset.views:
+        depth = np.where(v.valid_depth(), v.depth, 0).astype(np.float32)
+        img = o3d.t.geometry.Image(o3c.Tensor(depth))
+        K = o3c.Tensor(v.camera.K, o3c.float64)
+        T = o3c.Tensor(v.camera.camera_from_world, o3c.float64)
+        blocks = grid.compute_unique_block_coordinates(img, K, T, depth_scale=1.0, depth_max=depth_max,
+                                                       trunc_voxel_multiplier=4.0)
+        grid.integrate(blocks, img, K, T, depth_scale=1.0, depth_max=depth_max, trunc_voxel_multiplier=4.0)
+    legacy = grid.extract_triangle_mesh().to_legacy()
+    verts, faces = np.asarray(legacy.vertices), np.asarray(legacy.triangles)
+    keep = np.all((verts[faces].mean(1) > lo - voxel) & (verts[faces].mean(1) < hi + voxel), 1)
+    faces = faces[keep]
+    n_classes = len(viewset.labels) - 1
+    centres = verts[faces].mean(1)
+    votes = np.zeros((len(faces), n_classes))
+    for v in viewset.views:
+        uv, z = v.camera.project(centres)
+        c, r = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        ok = (z > 0) & (c >= 0) & (c < v.camera.width) & (r >= 0) & (r < v.camera.height)
+        d = np.zeros(len(z))
+        d[ok] = v.depth[r[ok], c[ok]]
+        seen = ok & (np.abs(z - d) < 2 * voxel)
+        votes[seen] += v.class_probabilities(n_classes)[r[seen], c[seen]]
+    labels = 1 + votes.argmax(1)
+    mesh = SemanticMesh(verts, faces, face_labels=labels, class_names=viewset.labels)
+    blocks = int(grid.hashmap().size())
+    mesh.info = {"elements": blocks * 512, "unknowns": blocks * 512 * 2}
+    return mesh
+
+
+def _run_method(args):
+    """Child: fuse with one method, evaluate, print one JSON line."""
+    import torch
+
+    torch.set_num_threads(int(os.environ.get("HIFI3D_BENCH_THREADS", "2")))
+    from hifi3d.core import metrics
+    from hifi3d.core.fusion import FusionSettings, fuse
+
+    viewset, truth, lo, hi, _ = _load_city(pathlib.Path(args.city))
+    if args.views:
+        viewset = _subset(viewset, args.views)
+    base = _rss_mb()
+    start = time.perf_counter()
+    if args.method == "tsdf":
+        h = float(np.cbrt(np.prod(hi - lo) / args.resolution))
+        mesh = _tsdf(viewset, lo, hi, h)
+    else:
+        settings = FusionSettings(discretisation=args.method, resolution=args.resolution,
+                                  bounds=(lo.tolist(), hi.tolist()), iterations=args.iterations or None)
+        if args.iterations:
+            settings.tol_gap = settings.tol_energy = 0.0
+        mesh = fuse(viewset, settings)
+    seconds = time.perf_counter() - start
+    out = {"method": args.method, "seconds": seconds, "peak_mb": _rss_mb() - base, "faces": len(mesh.faces),
+           "watertight": bool(mesh.is_watertight()), **{k: mesh.info.get(k) for k in
+                                                        ("elements", "unknowns", "iterations", "gap")}}
+    if args.evaluate:
+        samples, labels = _truth_samples(pathlib.Path(args.city), truth, lo, hi)
+        diag = float(np.linalg.norm(hi - lo))
+        rng = np.random.default_rng(0)
+        pred, _ = metrics.sample_mesh(mesh, 300_000, rng)
+        pred = pred[np.all((pred > lo) & (pred < hi), 1)]
+        for pct in (0.5, 1.0):
+            th = pct / 100 * diag
+            out[f"f@{pct}"] = metrics.fscore(pred, samples, th)["fscore"]
+            out[f"sem@{pct}"] = metrics.semantic_accuracy(samples, labels, mesh, mesh.face_labels, th)
+    print("RESULT " + json.dumps(out), flush=True)
+
+
+def _truth_samples(city, truth, lo, hi, count=150_000):
+    """Area-uniform samples of the ground truth inside the focus box that some clean view sees."""
+    from hifi3d.core import metrics
+    from hifi3d.core.io import read_scene
+
+    pts, faces = metrics.sample_mesh(truth, count, np.random.default_rng(1))
+    labels = truth.face_labels[faces]
+    inside = np.all((pts > lo) & (pts < hi), 1)
+    pts, labels = pts[inside], labels[inside]
+    clean = read_scene(city / ("views_clean" if (city / "views_clean").is_dir() else "views"))
+    tol = 0.002 * float(np.linalg.norm(hi - lo))
+    seen = np.zeros(len(pts), bool)
+    for v in clean.views:
+        uv, z = v.camera.project(pts)
+        c, r = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
+        ok = (z > 0) & (c >= 0) & (c < v.camera.width) & (r >= 0) & (r < v.camera.height)
+        d = np.zeros(len(z))
+        d[ok] = v.depth[r[ok], c[ok]]
+        seen |= ok & (np.abs(z - d) < tol + 0.01 * z)
+    return pts[seen], labels[seen]
+
+
+def _child(city, method, resolution, views=None, iterations=None, evaluate=True):
+    cmd = [sys.executable, __file__, "--worker", method, "--city", str(city), "--resolution", str(resolution)]
+    if views:
+        cmd += ["--views", str(views)]
+    if iterations:
+        cmd += ["--iterations", str(iterations)]
+    if evaluate:
+        cmd += ["--evaluate"]
+    res = subprocess.run(cmd, capture_output=True, text=True)
+    line = [l for l in res.stdout.splitlines() if l.startswith("RESULT ")]
+    if res.returncode or not line:
+        raise RuntimeError(f"{method} failed:\n{res.stderr[-3000:]}")
+    return json.loads(line[-1][7:])
+
+
+# -- bandwidth floor ----------------------------------------------------------------------------
+
+def _copy_bandwidth() -> float:
+    """Bytes per second of a large torch copy (read + write), best of 5."""
+    import torch
+
+    a = torch.ones(32 << 20)
+    b = torch.empty_like(a)
+    best = float("inf")
+    for _ in range(5):
+        t = time.perf_counter()
+        b.copy_(a)
+        best = min(best, time.perf_counter() - t)
+    return 2 * a.numel() * 4 / best
+
+
+def _iteration_floor(resolution: int):
+    """Time of one solver iteration on a grid of ``resolution`` cells vs bytes touched / copy bandwidth."""
+    import torch
+
+    from hifi3d.core.fusion.grid import grid_elements
+    from hifi3d.core.fusion.solver import bytes_per_iteration, solve, state_bytes
+    from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, pair_shapes
+
+    labels = ["free", "ground", "building", "roof", "vegetation"]
+    n = int(round(np.cbrt(resolution)))
+    el = grid_elements((n, n, n), "cpu")
+    bank = ShapeBank(pair_shapes(labels, URBAN_PRIORS, 0.3), "cpu")
+    rho = torch.randn(el.n_vertices, 5, generator=torch.Generator().manual_seed(0))
+    solve(el, rho, bank, 3, tol_gap=0, tol_energy=0, check_every=10**9)
+    t = time.perf_counter()
+    iters = 20
+    solve(el, rho, bank, iters, tol_gap=0, tol_energy=0, check_every=10**9)
+    per_iter = (time.perf_counter() - t) / iters
+    touched = bytes_per_iteration(el.n_vertices, el.n, 5, 10)
+    state = 2 * state_bytes(el.n_vertices, el.n, 5, 10)     # every state array read and written once
+    bw = _copy_bandwidth()
+    return el.n, per_iter, touched, state, bw
+
+
+# -- main ---------------------------------------------------------------------------------------
+
+def _make_city(out: pathlib.Path, views: int):
+    cmd = [sys.executable, str(ROOT / "tools" / "make_city_views.py"), str(out), "--seed", "0", "--size", "LARGE",
+           "--views", str(views), "--width", "320", "--height", "240", *DEGRADE]
+    subprocess.run(cmd, check=True, capture_output=True)
+    return out
+
+
+def _fmt(x, nd=3):
+    if x is None:
+        return "-"
+    if isinstance(x, bool):
+        return "yes" if x else "no"
+    if isinstance(x, (int, np.integer)) or (isinstance(x, float) and x >= 1000):
+        return f"{int(x):,}"
+    return f"{x:.{nd}f}"
+
+
+def main(argv=None):
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--city", type=pathlib.Path, help="a make_city_views output folder (32 views)")
+    p.add_argument("--city64", type=pathlib.Path, help="the same city with 64 views (for the scaling table)")
+    p.add_argument("--resolution", type=int, default=60_000, help="finest cells over the focus box")
+    p.add_argument("--no-scaling", action="store_true")
+    p.add_argument("--worker", choices=("fem", "grid", "tsdf"), help=argparse.SUPPRESS)
+    p.add_argument("--views", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--iterations", type=int, help=argparse.SUPPRESS)
+    p.add_argument("--evaluate", action="store_true", help=argparse.SUPPRESS)
+    args = p.parse_args(argv)
+    if args.worker:
+        args.method = args.worker
+        return _run_method(args)
+
+    tmp = pathlib.Path(tempfile.mkdtemp(prefix="hifi3d-bench-"))
+    city = args.city or _make_city(tmp / "city32", 32)
+    import torch
+
+    print(f"machine: {os.cpu_count()} CPU cores, {os.sysconf('SC_PHYS_PAGES') * os.sysconf('SC_PAGE_SIZE') / 2**30:.1f} "
+          f"GiB RAM, torch {torch.__version__}, {os.environ.get('HIFI3D_BENCH_THREADS', '2')} threads per method")
+    t_all = time.perf_counter()
+    rows = {m: _child(city, m, args.resolution) for m in ("fem", "grid", "tsdf")}
+    total = time.perf_counter() - t_all
+    meta = json.loads((city / "ground_truth.json").read_text())
+    print(f"\ncity: {meta['views']} views {meta['width']}x{meta['height']}, degradation {meta.get('degradation')}, "
+          f"finest cells {args.resolution:,}; F and semantic accuracy at % of the focus-box diagonal")
+    cols = ["f@0.5", "f@1.0", "sem@0.5", "sem@1.0", "watertight", "elements", "unknowns", "iterations", "gap",
+            "peak_mb", "seconds"]
+    print("| method | " + " | ".join(cols) + " |")
+    print("|---" * (len(cols) + 1) + "|")
+    for m, r in rows.items():
+        print(f"| {m} | " + " | ".join(_fmt(r.get(c)) for c in cols) + " |")
+    for base in ("grid", "tsdf"):
+        ratio = []
+        for c in cols:
+            a, b = rows["fem"].get(c), rows[base].get(c)
+            ok = isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) and b
+            ratio.append(f"{a / b:.2f}" if ok else "-")
+        print(f"| fem/{base} | " + " | ".join(ratio) + " |")
+    print(f"\nmain table wall time (three child processes incl. evaluation): {total:.1f} s")
+
+    if args.no_scaling:
+        return 0
+    city64 = args.city64 or _make_city(tmp / "city64", 64)
+    print("\nscaling (fixed 60 iterations, no early stop; seconds / peak MB):")
+    print("| method | 16 views | 32 views | 64 views | 1x cells | 2x cells | 4x cells | 8x cells |")
+    print("|---|---|---|---|---|---|---|---|")
+    base_res = max(args.resolution // 8, 5000)
+    for m in ("fem", "grid"):
+        cells = []
+        for nv in (16, 32, 64):
+            r = _child(city64, m, args.resolution, views=nv, iterations=60, evaluate=False)
+            cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f}")
+        for k in (1, 2, 4, 8):
+            r = _child(city64, m, base_res * k, views=32, iterations=60, evaluate=False)
+            cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f} ({r['elements']:,} el)")
+        print(f"| {m} | " + " | ".join(cells) + " |")
+    n, per_iter, touched, state, bw = _iteration_floor(args.resolution)
+    print(f"\nsolver iteration on a {n:,}-voxel grid (5 labels): {per_iter * 1e3:.1f} ms. Measured copy bandwidth "
+          f"{bw / 1e9:.2f} GB/s. Estimated traffic of the implementation {touched / 2**20:.0f} MiB -> "
+          f"{touched / bw * 1e3:.1f} ms ({per_iter / (touched / bw):.1f}x); state read+written once "
+          f"{state / 2**20:.0f} MiB -> floor {state / bw * 1e3:.1f} ms ({per_iter / (state / bw):.1f}x)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

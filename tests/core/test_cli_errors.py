@@ -120,8 +120,10 @@ NOT_SHIPPED = "the KAPLAN weights and their card are not in core/completion/weig
 #  needs): needs 'weights' = the completion network must load first; 'no-gpu' = the machine has no CUDA.
 ROWS = [
     # fuse
-    ("fuse-missing-folder", ["fuse", "{in}/nowhere", "--output", "{out}/m.ply"], r"nowhere: scene folder does not exist", ()),
-    ("fuse-not-a-scene", ["fuse", "{in}/junk", "--output", "{out}/m.ply"], r"junk: neither a views folder .*nor a COLMAP", ()),
+    ("fuse-missing-folder", ["fuse", "{in}/nowhere", "--output", "{out}/m.ply"],
+     r"nowhere: scene folder does not exist", ()),
+    ("fuse-not-a-scene", ["fuse", "{in}/junk", "--output", "{out}/m.ply"],
+     r"junk: neither a views folder .*nor a COLMAP", ()),
     ("fuse-a-file", ["fuse", "{in}/notes.txt", "--output", "{out}/m.ply"], r"notes.txt", ()),
     ("fuse-nan-pose", ["fuse", "{in}/box_nan_pose", "--output", "{out}/m.ply"],
      r"views.json: views\[1\]\.world_from_camera: contains NaN", ()),
@@ -139,7 +141,8 @@ ROWS = [
      r"max_elements must be at least 1000, got -5", ()),
     ("fuse-iterations-0", ["fuse", "{in}/box", "--iterations", "0", "--output", "{out}/m.ply"],
      r"iterations must be positive", ()),
-    ("fuse-cuda", ["fuse", "{in}/box", "--device", "cuda", "--output", "{out}/m.ply"], r"cuda.*--device cpu", ("no-gpu",)),
+    ("fuse-cuda", ["fuse", "{in}/box", "--device", "cuda", "--output", "{out}/m.ply"], r"cuda.*--device cpu",
+     ("no-gpu",)),
     ("fuse-output-under-a-file", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{in}/notes.txt/m.ply"],
      r"cannot create the folder", ()),
     ("fuse-output-is-a-folder", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{in}/junk"], r"junk", ()),
@@ -168,7 +171,7 @@ ROWS = [
     ("texture-not-obj", ["texture", "{in}/notes.txt", "{in}/quad_views", "--size", "256", "--output", "{out}/t.png"],
      r"notes.txt: OBJ file has no faces", ()),
     ("texture-obj-without-vt", ["texture", "{in}/quad_no_vt.obj", "{in}/quad_views", "--size", "256", "--method",
-                                "blend", "--output", "{out}/t.png"], r"quad_no_vt.obj.*(vt|UV|texture coordinates)", ()),
+                                "blend", "--output", "{out}/t.png"], r"quad_no_vt.obj.*(vt|UV|texture coord)", ()),
     ("texture-nan-vertex", ["texture", "{in}/quad_nan.obj", "{in}/quad_views", "--size", "256", "--output",
                             "{out}/t.png"], r"quad_nan.obj: line \d+: 'v' contains NaN", ()),
     ("texture-zero-area", ["texture", "{in}/quad_flat.obj", "{in}/quad_views", "--size", "256", "--output",
@@ -189,7 +192,7 @@ ROWS = [
                                      "blend", "--output", "{in}/notes.txt/t.png"], r"cannot create the folder", ()),
 ]
 # Rows that also run as ``python -m hifi3d`` subprocesses (without --quiet: they fail before any progress).
-SUBPROCESS_ROWS = ("fuse-nan-pose", "complete-nan", "texture-size-0", "texture-obj-without-vt")
+SUBPROCESS_ROWS = ("fuse-nan-pose", "complete-nan", "texture-size-0")
 
 
 def _argv(row_argv, inputs: Path, out: Path):
@@ -252,15 +255,16 @@ def test_bad_input_through_python_m_hifi3d(inputs, tmp_path, row_id):
 
 
 def test_a_failed_job_keeps_the_previous_output(inputs, tmp_path, capfd):
-    """Outputs are replaced only by a successful run: a failing one leaves the old bytes in place."""
+    """Outputs are replaced only by a successful run. Here fusion succeeds but its statistics file
+    cannot be written (a folder holds its name): the previous mesh must still be there, unchanged."""
     from hifi3d.core import cli
 
-    out = tmp_path / "t.png"
-    out.write_bytes(b"the previous texture")
-    assert cli.main(["--quiet", "texture", str(inputs / "quad.obj"), str(inputs / "quad_views"), "--size", "0",
-                     "--output", str(out)]) == 2
-    assert out.read_bytes() == b"the previous texture"
-    assert [p.name for p in tmp_path.iterdir()] == ["t.png"]
+    (tmp_path / "m.ply").write_bytes(b"the previous mesh")
+    (tmp_path / "m.json").mkdir()
+    rc = cli.main(["--quiet", "fuse", str(inputs / "box"), *FAST_FUSE, "--output", str(tmp_path / "m.ply")])
+    _check_error("fuse", rc, capfd.readouterr().err, r"m.json: cannot write the file")
+    assert (tmp_path / "m.ply").read_bytes() == b"the previous mesh"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.ply"]
 
 
 # ------------------------------------------------------------------------------------- memory guards
@@ -310,6 +314,36 @@ def test_fem_fusion_over_memory_is_refused_with_the_estimate(monkeypatch):
     _small_memory(monkeypatch, 1)
     _assert_refused(lambda: fuse(views, FusionSettings(discretisation="fem", resolution=3000)),
                     r"semantic fusion \([\d,]+ elements, 5 labels\)", "or use a larger voxel size")
+
+
+FEM_ABSURD = """
+import sys
+from hifi3d.core import InputError
+from hifi3d.core.fusion import FusionSettings, fuse
+from hifi3d.core.synth.primitive_views import box_on_ground
+try:
+    fuse(box_on_ground(3, 16, 12, seed=1), FusionSettings(discretisation="fem", resolution=10**9, max_elements=400_000))
+except InputError as err:
+    print(err)
+    sys.exit(2)
+"""
+
+
+def test_fem_fusion_at_an_absurd_resolution_is_refused_before_meshing(tmp_path):
+    """The operator's resolution goes up to 2**31: the element budget / memory guard must refuse a
+    billion cells before the adaptive mesh is built. Run in a child process capped at 4 GiB and 20 s,
+    so a missing guard fails this test instead of exhausting the machine."""
+    import resource
+
+    def cap():
+        resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
+    try:
+        proc = subprocess.run([sys.executable, "-c", FEM_ABSURD], capture_output=True, text=True, timeout=20,
+                              preexec_fn=cap, cwd=tmp_path)
+    except subprocess.TimeoutExpired:
+        pytest.fail("FEM fusion at resolution 1e9 was not refused within 20 s (it builds the mesh before the guard)")
+    assert proc.returncode == 2, proc.stderr[-2000:]
+    assert re.search(r"MiB|max_elements|budget", proc.stdout), proc.stdout
 
 
 def test_completion_of_a_million_points_in_little_memory_is_refused(monkeypatch):

@@ -149,7 +149,7 @@ def _truth_samples(city, truth, lo, hi, count=150_000):
         ok = (z > 0) & (c >= 0) & (c < v.camera.width) & (r >= 0) & (r < v.camera.height)
         d = np.zeros(len(z))
         d[ok] = v.depth[r[ok], c[ok]]
-        seen |= ok & (np.abs(z - d) < tol + 0.01 * z)
+        seen |= ok & (np.abs(z - d) < tol + 0.002 * z)
     return pts[seen], labels[seen]
 
 
@@ -231,7 +231,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--city", type=pathlib.Path, help="a make_city_views output folder (32 views)")
     p.add_argument("--city64", type=pathlib.Path, help="the same city with 64 views (for the scaling table)")
-    p.add_argument("--resolution", type=int, default=60_000, help="finest cells over the focus box")
+    p.add_argument("--resolution", type=int, default=30_000, help="finest cells over the focus box")
     p.add_argument("--no-scaling", action="store_true")
     p.add_argument("--worker", choices=("fem", "grid", "tsdf"), help=argparse.SUPPRESS)
     p.add_argument("--views", type=int, help=argparse.SUPPRESS)
@@ -272,14 +272,15 @@ def main(argv=None):
     if args.no_scaling:
         return 0
     city64 = args.city64 or _make_city(tmp / "city64", 64)
-    print("\nscaling (fixed 60 iterations, no early stop; seconds / peak MB):")
+    print(f"\nscaling (fixed 60 iterations, no early stop; seconds / peak MB; views at {args.resolution // 2:,} cells, "
+          f"cells with 32 views):")
     print("| method | 16 views | 32 views | 64 views | 1x cells | 2x cells | 4x cells | 8x cells |")
     print("|---|---|---|---|---|---|---|---|")
-    base_res = max(args.resolution // 8, 5000)
+    base_res = max(args.resolution // 8, 4000)
     for m in ("fem", "grid"):
         cells = []
         for nv in (16, 32, 64):
-            r = _child(city64, m, args.resolution, views=nv, iterations=60, evaluate=False)
+            r = _child(city64, m, args.resolution // 2, views=nv, iterations=60, evaluate=False)
             cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f}")
         for k in (1, 2, 4, 8):
             r = _child(city64, m, base_res * k, views=32, iterations=60, evaluate=False)

@@ -27,7 +27,7 @@ class DataTermParameters:
     ``gamma``, sky weight ``kappa``; band half-width max(``band_cells`` * h, ``band_relative`` * depth)."""
     beta: float = 1.0
     eta: float = 0.2
-    gamma: float = 1.0
+    gamma: float = 0.3
     kappa: float = 1.0
     band_cells: float = 2.0
     band_relative: float = 0.015

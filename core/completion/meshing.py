@@ -22,6 +22,7 @@ def poisson_mesh(points: np.ndarray, depth: int = 8, neighbours: int = 10) -> Tr
     ms = pymeshlab.MeshSet()
     ms.add_mesh(pymeshlab.Mesh(vertex_matrix=points))
     ms.compute_normal_for_point_clouds(k=neighbours)
-    ms.generate_surface_reconstruction_screened_poisson(depth=depth, preclean=True)
+    # one thread: OpenMP's busy-waiting makes the multi-threaded solver crawl on a shared, busy CPU
+    ms.generate_surface_reconstruction_screened_poisson(depth=depth, preclean=True, threads=1)
     mesh = ms.current_mesh()
     return TriMesh(mesh.vertex_matrix(), mesh.face_matrix())

@@ -184,7 +184,7 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     keep = _consistent(candidates, b, cell, settings.min_votes)
     candidates = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)))
     if len(candidates) and settings.snap_to_surface:
-        candidates, ok = surface_fit.project(candidates, support, support_tree, radius)
+        candidates, ok = surface_fit.project(candidates, support, support_tree, radius, max_shift=cell)
         candidates = candidates[ok]
     if len(candidates):
         gap = max(cell / 2, spacing)

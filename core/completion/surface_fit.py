@@ -13,9 +13,14 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 
-def project(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, radius: float,
+def project(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, radius: float, max_shift: float,
             min_neighbours: int = 12, chunk: int = 512):
-    """(projected (M, 3) float32, ok (M,) bool); ok is False where too few observed points are near."""
+    """(projected (M, 3) float32, ok (M,) bool).
+
+    ok is False where too few observed points are near, where the neighbourhood is not one sheet
+    (weighted RMS residual of the fit above ``max_shift / 2``: thin tubes, both sides of a plate)
+    or where the snap would move the point more than ``max_shift`` (network and surface disagree).
+    """
     out = candidates.astype(np.float32).copy()
     ok = np.zeros(len(candidates), bool)
     sigma = radius / 2
@@ -55,7 +60,9 @@ def project(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, radius: f
         cv = np.einsum("mc,mc->m", -mean, t2) / radius
         ch = np.einsum("mk,mk->m", coef, np.stack([np.ones_like(cu), cu, cv, cu * cu, cu * cv, cv * cv], 1))
         offset = mean + cu[:, None] * radius * t1 + cv[:, None] * radius * t2 + ch[:, None] * n
-        good = lengths >= min_neighbours
+        residual = h - np.einsum("ek,ek->e", phi, coef[ci])
+        rms = np.sqrt(np.bincount(ci, w * residual ** 2, minlength=len(x)) / wsum)
+        good = (lengths >= min_neighbours) & (rms <= max_shift / 2) & (np.linalg.norm(offset, axis=1) <= max_shift)
         out[s:s + chunk][good] = (x + offset)[good].astype(np.float32)
         ok[s:s + chunk] = good
     return out, ok

@@ -2,6 +2,7 @@
 import sys
 
 import bpy
+import mathutils
 import numpy as np
 import pytest
 
@@ -72,3 +73,23 @@ def test_cancel_leaves_the_scene_unchanged(scene, views_folder):
     with pytest.raises(Cancelled):
         op_module.HIFI3D_OT_fuse_depth.compute(inputs, Progress(None, lambda: True))
     assert _counts() == before
+
+
+def test_fuse_scene_cameras_renders_then_fuses(scene):
+    """Source 'SCENE': a roofed box on a plane, two cameras, rendered by Render Views into a temp folder."""
+    bpy.ops.mesh.primitive_plane_add(size=8)
+    bpy.context.object["hifi3d_class"] = "ground"
+    bpy.ops.mesh.primitive_cube_add(size=2, location=(0, 0, 1))
+    bpy.context.object["hifi3d_class"] = "building"
+    for loc in [(6, -6, 6), (-6, 6, 6)]:
+        bpy.ops.object.camera_add(location=loc)
+        cam = bpy.context.object
+        cam.rotation_euler = (mathutils.Vector((0, 0, 1)) - mathutils.Vector(loc)).to_track_quat('-Z', 'Y').to_euler()
+    scene.camera = cam
+    scene.render.resolution_x, scene.render.resolution_y = 48, 36
+    before = set(bpy.data.objects.keys())
+    assert bpy.ops.hifi3d.fuse_depth(source='SCENE', **FAST) == {'FINISHED'}
+    (name,) = set(bpy.data.objects.keys()) - before
+    labels = np.zeros(len(bpy.data.objects[name].data.polygons), np.int32)
+    bpy.data.objects[name].data.attributes["hifi3d_class"].data.foreach_get("value", labels)
+    assert {1, 2} <= set(np.unique(labels).tolist())

@@ -4,7 +4,7 @@ import importlib
 import bpy
 
 # Pipelines register in this order; a module only appears here once its operator exists.
-MODULES = ("views", "city", "fuse", "texture", "complete")
+MODULES = ("views", "city", "fuse", "texture", "complete", "pipeline")
 
 
 def _classes():

@@ -65,11 +65,11 @@ def counter(hifi3d_addon, monkeypatch):
 
 @pytest.fixture
 def quick_fusion(hifi3d_addon, monkeypatch):
-    """Fusion without output smoothing and with one refinement level: the same stages and progress
-    structure at a fraction of the time (these tests are about cancelling, not about the mesh)."""
+    """Fusion without output smoothing or FEM refinement: the same stages up to the first solve and
+    extraction at a fraction of the time (these tests are about cancelling, not about the mesh)."""
     fusion = importlib.import_module(f"{ADDON}.core.fusion")  # imported lazily by the operator
     monkeypatch.setattr(fusion, "FusionSettings",
-                        functools.partial(fusion.FusionSettings, smoothing_steps=0, fem_refinements=1))
+                        functools.partial(fusion.FusionSettings, smoothing_steps=0, fem_refinements=0))
 
 
 @pytest.fixture

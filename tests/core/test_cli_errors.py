@@ -145,7 +145,6 @@ ROWS = [
      ("no-gpu",)),
     ("fuse-output-under-a-file", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{in}/notes.txt/m.ply"],
      r"cannot create the folder", ()),
-    ("fuse-output-is-a-folder", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{in}/junk"], r"junk", ()),
     # complete
     ("complete-missing-file", ["complete", "{in}/nowhere.ply", "--output", "{out}/c.ply"],
      r"nowhere.ply: PLY file does not exist", ()),
@@ -190,6 +189,8 @@ ROWS = [
                       "--output", "{out}/t.png"], r"cuda.*--device cpu", ("no-gpu",)),
     ("texture-output-under-a-file", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method",
                                      "blend", "--output", "{in}/notes.txt/t.png"], r"cannot create the folder", ()),
+    ("texture-output-is-a-folder", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method",
+                                    "blend", "--output", "{in}/junk"], r"junk: cannot write the file", ()),
 ]
 # Rows that also run as ``python -m hifi3d`` subprocesses (without --quiet: they fail before any progress).
 SUBPROCESS_ROWS = ("fuse-nan-pose", "complete-nan", "texture-size-0")
@@ -331,17 +332,17 @@ except InputError as err:
 
 def test_fem_fusion_at_an_absurd_resolution_is_refused_before_meshing(tmp_path):
     """The operator's resolution goes up to 2**31: the element budget / memory guard must refuse a
-    billion cells before the adaptive mesh is built. Run in a child process capped at 4 GiB and 20 s,
+    billion cells before the adaptive mesh is built. Run in a child process capped at 4 GiB and 15 s,
     so a missing guard fails this test instead of exhausting the machine."""
     import resource
 
     def cap():
         resource.setrlimit(resource.RLIMIT_AS, (4 << 30, 4 << 30))
     try:
-        proc = subprocess.run([sys.executable, "-c", FEM_ABSURD], capture_output=True, text=True, timeout=20,
+        proc = subprocess.run([sys.executable, "-c", FEM_ABSURD], capture_output=True, text=True, timeout=15,
                               preexec_fn=cap, cwd=tmp_path)
     except subprocess.TimeoutExpired:
-        pytest.fail("FEM fusion at resolution 1e9 was not refused within 20 s (it builds the mesh before the guard)")
+        pytest.fail("FEM fusion at resolution 1e9 was not refused within 15 s (it builds the mesh before the guard)")
     assert proc.returncode == 2, proc.stderr[-2000:]
     assert re.search(r"MiB|max_elements|budget", proc.stdout), proc.stdout
 

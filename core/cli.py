@@ -36,8 +36,11 @@ def _cmd_fuse(args, progress) -> None:
     settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
                                      iterations=args.iterations, device=args.device)
     mesh = fusion.fuse(viewset, settings, progress)
-    io.write_semantic_mesh(args.output, mesh)
-    io.write_json(Path(args.output).with_suffix(".json"), {"class_names": list(mesh.class_names), **mesh.info})
+    # The mesh is renamed into place only after its statistics file was written, so a failed run
+    # never leaves a new mesh beside old statistics (or replaces a previous good output).
+    with io.atomic_write(args.output) as mesh_tmp:
+        io.write_semantic_mesh(mesh_tmp, mesh)
+        io.write_json(Path(args.output).with_suffix(".json"), {"class_names": list(mesh.class_names), **mesh.info})
 
 
 def _cmd_complete(args, progress) -> None:
@@ -53,6 +56,9 @@ def _cmd_texture(args, progress) -> None:
     from . import io, texture
 
     mesh = io.read_obj(args.mesh)
+    if mesh.uv is None:
+        raise InputError(f"{args.mesh}: the mesh has no 'vt' texture coordinates; the texture is laid out in the "
+                         "mesh's UVs, so unwrap it first (e.g. UV > Smart UV Project in Blender) and export with UVs")
     viewset = io.read_scene(args.scene_dir)
     settings = texture.TextureSettings(device=args.device)
     result = texture.super_resolve(mesh, viewset.views, args.size, args.method, settings, progress)

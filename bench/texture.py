@@ -193,15 +193,20 @@ def psnr_ssim(texture, gt, mask):
     return 10 * np.log10(255 ** 2 / max(mse, 1e-10)), float(smap[mask].mean())
 
 
+VARIATIONAL_ITERATIONS = 300
+
+
 def evaluate(mesh, gt, views, scale, methods=METHODS):
     out = {}
     for label, method, sip_only in methods:
         t = time.perf_counter()
-        res = super_resolve(mesh, views, gt.shape[0], method, TextureSettings(scale=scale), sip_only=sip_only)
+        settings = TextureSettings(scale=scale, iterations=VARIATIONAL_ITERATIONS)
+        res = super_resolve(mesh, views, gt.shape[0], method, settings, sip_only=sip_only)
         seconds = time.perf_counter() - t
         mask = region(res, mesh, scale)
         p, s = psnr_ssim(res.texture, gt, mask)
         out[label] = (p, s, seconds)
+    out["texels"] = int(mask.sum())
     return out
 
 
@@ -226,14 +231,15 @@ def _row(r):
     name, scale, n, width, res = r
     cells = " | ".join(f"{res[m][0]:5.2f} / {res[m][1]:.3f}" for m, _, _ in METHODS)
     secs = " / ".join(f"{res[m][2]:.1f}" for m, _, _ in METHODS)
-    return f"| {name} | x{scale} | {n} | {width}² | {cells} | {secs} |"
+    return f"| {name} | x{scale} | {n} | {width}² | {res.get('texels', '-')} | {cells} | {secs} |"
 
 
 def print_table(rows):
     print(f"\nTexture SR, {TEXELS}² ground truth, Blender-rendered views; PSNR dB / SSIM over observed texels; "
-          "seconds per method in the last column")
-    print("| case | scale | views | photo | " + " | ".join(m for m, _, _ in METHODS) + " | seconds (same order) |")
-    print("|---|---|---|---|" + "---|" * (len(METHODS) + 1))
+          f"seconds per method in the last column; variational: {VARIATIONAL_ITERATIONS} iterations")
+    print("| case | scale | views | photo | texels | " + " | ".join(m for m, _, _ in METHODS) +
+          " | seconds (same order) |")
+    print("|---|---|---|---|---|" + "---|" * (len(METHODS) + 1))
     for r in rows:
         print(_row(r))
     for scale in sorted({r[1] for r in rows}):
@@ -267,37 +273,49 @@ def timing(sizes=(512, 1024, 2048), view_counts=(1, 8, 16)):
         print(f"| {size}² | {n} | 512² | " + " | ".join(cells) + " |", flush=True)
 
 
-def validate(seeds=(10100, 10101, 10102), n_views=8):
+def bumpy_sphere(rng, rings=24, segments=48) -> TriMesh:
+    """A generated latitude-longitude sphere with smooth random radial bumps (no UVs)."""
+    theta = np.linspace(0, np.pi, rings + 1)[1:-1]
+    phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    T, P = np.meshgrid(theta, phi, indexing="ij")
+    r = 0.5 * (1 + 0.08 * np.sin(3 * T + rng.uniform(0, 6)) * np.cos(2 * P + rng.uniform(0, 6)))
+    ring = np.stack([r * np.sin(T) * np.cos(P), r * np.sin(T) * np.sin(P), r * np.cos(T)], -1).reshape(-1, 3)
+    V = np.concatenate([ring, [[0, 0, 0.5], [0, 0, -0.5]]])
+    idx = np.arange(len(ring)).reshape(rings - 1, segments)
+    a, b = idx[:-1], np.roll(idx[:-1], -1, axis=1)
+    c, d = np.roll(idx[1:], -1, axis=1), idx[1:]
+    quads = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)])
+    top = np.stack([np.full(segments, len(ring)), idx[0, (np.arange(segments) + 1) % segments], idx[0]], 1)
+    bottom = np.stack([np.full(segments, len(ring) + 1), idx[-1], idx[-1, (np.arange(segments) + 1) % segments]], 1)
+    return TriMesh(V, np.concatenate([quads, top, bottom]))
+
+
+def validate(seeds=(10100, 10101, 10102, 10103), n_views=8):
     """Learned vs baselines on generated content rendered by Blender (held-out seeds); into the cards."""
-    from scipy.spatial import ConvexHull
 
     for scale in (2, 4):
         results = []
         for seed in seeds:
             rng = np.random.default_rng(seed)
             if seed % 2 == 0:
-                mesh = relief_patch(rng, amplitude=0.1)
-                hemi = True
+                mesh, hemi = relief_patch(rng, amplitude=0.1), True
             else:
-                k = np.arange(400) + 0.5
-                phi, theta = np.arccos(1 - 2 * k / 400), np.pi * (1 + 5 ** 0.5) * k
-                pts = 0.5 * np.stack([np.cos(theta) * np.sin(phi), np.sin(theta) * np.sin(phi), np.cos(phi)], 1)
-                pts *= 1 + 0.15 * rng.random((1, 3))
-                mesh = xatlas_unwrap(TriMesh(pts, ConvexHull(pts).simplices), TEXELS, padding=8)
-                hemi = False
+                mesh, hemi = xatlas_unwrap(bumpy_sphere(rng), TEXELS, padding=8), False
             gt = procedural_texture(TEXELS, seed)
             cams = cameras_at_scale(mesh, n_views, TEXELS, scale, seed, hemisphere=hemi)
             images = blender_render(mesh, gt, cams)
             views = [View(str(i), c, image=im) for i, (c, im) in enumerate(zip(cams, images))]
             for n in (1, n_views):
                 res = evaluate(mesh, gt, views[:n], scale, [m for m in METHODS if m[0] != "variational"])
-                results.append({"seed": seed, "views": n, **{k: round(v[0], 2) for k, v in res.items()}})
+                texels = res.pop("texels")
+                results.append({"seed": seed, "views": n, "texels": texels,
+                                **{k: round(v[0], 2) for k, v in res.items()}})
                 print(scale, results[-1], flush=True)
         card_path = WEIGHTS_DIR / f"mvsr_x{scale}.json"
         card = json.loads(card_path.read_text())
         card["validation_blender"] = {
-            "what": (f"generated content, held-out seeds {list(seeds)} (procedural textures on a relief patch and "
-                     f"a convex blob unwrapped by xatlas), {TEXELS}² texture, views rendered by Blender Cycles "
+            "what": (f"generated content, held-out seeds {list(seeds)} (procedural textures on relief patches and "
+                     f"bumpy spheres unwrapped by xatlas), {TEXELS}² texture, views rendered by Blender Cycles "
                      "(emission, box filter 1 px, 32 samples); PSNR dB over observed texels"),
             "results": results,
             "command": "python bench/texture.py --validate",
@@ -314,7 +332,10 @@ def main():
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])
     p.add_argument("--scales", type=int, nargs="+", default=[2, 4])
+    p.add_argument("--iterations", type=int, default=300, help="variational primal-dual iterations")
     args = p.parse_args()
+    global VARIATIONAL_ITERATIONS
+    VARIATIONAL_ITERATIONS = args.iterations
     torch.set_num_threads(args.threads)
     if args.validate:
         validate()

@@ -14,6 +14,7 @@ import bpy
 import numpy as np
 from mathutils import Matrix
 
+from ..core.colour import linear_to_srgb, srgb_to_linear
 from ..core.errors import InputError
 from ..core.types import Camera, TriMesh
 
@@ -341,18 +342,6 @@ def pointcloud_object(name: str, points: np.ndarray, collection, attributes: Opt
 
 # -- images ------------------------------------------------------------------------------------
 
-def srgb_to_linear(encoded: np.ndarray) -> np.ndarray:
-    """The sRGB transfer function, decoded (IEC 61966-2-1)."""
-    c = np.asarray(encoded, np.float32)
-    return np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def linear_to_srgb(linear: np.ndarray) -> np.ndarray:
-    """The sRGB transfer function, encoded (IEC 61966-2-1); input clipped to [0, 1]."""
-    c = np.clip(np.asarray(linear, np.float32), 0.0, 1.0)
-    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.maximum(c, 0.0031308) ** (1 / 2.4) - 0.055).astype(np.float32)
-
-
 def image_to_linear(image) -> np.ndarray:
     """(H, W, 3) float32 linear RGB, row 0 at the top, from a Blender image of any storage."""
     width, height = image.size
@@ -392,7 +381,7 @@ def linear_to_image(name: str, array: np.ndarray, float_buffer: bool = True):
         image.colorspace_settings.name = 'Linear Rec.709'
     else:
         image.colorspace_settings.name = 'sRGB'
-        rgba[..., :3] = linear_to_srgb(rgba[..., :3])
+        rgba[..., :3] = linear_to_srgb(np.clip(rgba[..., :3], 0.0, 1.0))
     image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).reshape(-1))
     image.update()
     image.pack()  # a generated image's pixels would be lost on save (and on a colour-space change)

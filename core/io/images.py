@@ -11,26 +11,13 @@ from pathlib import Path
 import numpy as np
 from PIL import Image
 
+from ..colour import linear_to_srgb, srgb_to_linear
 from ..errors import InputError
 from .atomic import atomic_write
 from .paths import is_file
 
 # Refuse images beyond this many pixels before decoding them (Pillow's own bomb guard, made an error).
 MAX_IMAGE_PIXELS = 1 << 28
-
-
-def srgb_to_linear(srgb) -> np.ndarray:
-    """IEC 61966-2-1 decode: sRGB-encoded values in [0, 1] to linear light (float32)."""
-    c = np.asarray(srgb, np.float64)
-    out = np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4)
-    return out.astype(np.float32)
-
-
-def linear_to_srgb(linear) -> np.ndarray:
-    """IEC 61966-2-1 encode: linear light to sRGB-encoded values (float32; not clipped)."""
-    c = np.asarray(linear, np.float64)
-    out = np.where(c <= 0.0031308, c * 12.92, 1.055 * np.maximum(c, 0.0031308) ** (1 / 2.4) - 0.055)
-    return out.astype(np.float32)
 
 
 def _open(path, what: str) -> Image.Image:

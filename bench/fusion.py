@@ -246,6 +246,8 @@ def main(argv=None):
     city = args.city or _make_city(tmp / "city32", 32)
     import torch
 
+    torch.set_num_threads(int(os.environ.get("HIFI3D_BENCH_THREADS", "2")))
+
     print(f"machine: {os.cpu_count()} CPU cores, {os.sysconf('SC_PHYS_PAGES') * os.sysconf('SC_PAGE_SIZE') / 2**30:.1f} "
           f"GiB RAM, torch {torch.__version__}, {os.environ.get('HIFI3D_BENCH_THREADS', '2')} threads per method")
     t_all = time.perf_counter()

@@ -51,6 +51,7 @@ class CompletionSettings:
     dilation: int = 1                    # cells around observed cells that are never "missing"
     min_component: int = 4               # smaller missing components are sampling gaps
     min_votes: int = 1                   # other queries with a candidate in the same cell-sized voxel
+    max_rim_offset: float = 0.3          # observed centroid offset (x radius) beyond which a point is past an edge
     snap_to_surface: bool = True         # move new points onto a local quadric of the observed surface
     batch_size: int = 256
     weights: str = str(WEIGHTS)
@@ -184,7 +185,8 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     keep = _consistent(candidates, b, cell, settings.min_votes)
     candidates = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)))
     if len(candidates) and settings.snap_to_surface:
-        candidates, ok = surface_fit.project(candidates, support, support_tree, radius, max_shift=cell)
+        candidates, ok = surface_fit.project(candidates, support, support_tree, radius, max_shift=cell,
+                                             max_offset=settings.max_rim_offset)
         candidates = candidates[ok]
     if len(candidates):
         gap = max(cell / 2, spacing)

@@ -14,12 +14,15 @@ from scipy.spatial import cKDTree
 
 
 def project(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, radius: float, max_shift: float,
-            min_neighbours: int = 12, chunk: int = 512):
+            max_offset: float = 0.25, min_neighbours: int = 12, chunk: int = 512):
     """(projected (M, 3) float32, ok (M,) bool).
 
     ok is False where too few observed points are near, where the neighbourhood is not one sheet
-    (weighted RMS residual of the fit above ``max_shift / 2``: thin tubes, both sides of a plate)
-    or where the snap would move the point more than ``max_shift`` (network and surface disagree).
+    (weighted RMS residual of the fit above ``max_shift / 2``: thin tubes, both sides of a plate),
+    where the snap would move the point more than ``max_shift`` (network and surface disagree), or
+    where the observed points lie on one side of it (their weighted centroid more than
+    ``max_offset * radius`` away along the surface): a hole is surrounded by its rim, while a point
+    past a real boundary (a table's edge) is not.
     """
     out = candidates.astype(np.float32).copy()
     ok = np.zeros(len(candidates), bool)
@@ -62,7 +65,8 @@ def project(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, radius: f
         offset = mean + cu[:, None] * radius * t1 + cv[:, None] * radius * t2 + ch[:, None] * n
         residual = h - np.einsum("ek,ek->e", phi, coef[ci])
         rms = np.sqrt(np.bincount(ci, w * residual ** 2, minlength=len(x)) / wsum)
-        good = (lengths >= min_neighbours) & (rms <= max_shift / 2) & (np.linalg.norm(offset, axis=1) <= max_shift)
+        good = (lengths >= min_neighbours) & (rms <= max_shift / 2) & (np.linalg.norm(offset, axis=1) <= max_shift) \
+            & (np.hypot(cu, cv) <= max_offset)
         out[s:s + chunk][good] = (x + offset)[good].astype(np.float32)
         ok[s:s + chunk] = good
     return out, ok

@@ -79,7 +79,7 @@ class HIFI3D_OT_complete_point_cloud(JobOperator, bpy.types.Operator):
         return super().invoke(context, event)
 
     def gather(self, context) -> CompleteInputs:
-        from ..core.completion.pipeline import MIN_POINTS
+        from ..core.completion.pipeline import validate_points
 
         obj = context.active_object
         if obj is None:
@@ -88,9 +88,7 @@ class HIFI3D_OT_complete_point_cloud(JobOperator, bpy.types.Operator):
             raise InputError(f"Complete Point Cloud: object '{obj.name}' is a {obj.type.lower()}; "
                              "select a point cloud or a mesh (its vertices are used)")
         points = convert.points_from_object(obj, context.evaluated_depsgraph_get(), world=True)
-        if len(points) < MIN_POINTS:
-            raise InputError(f"Complete Point Cloud: object '{obj.name}' has {len(points)} points; "
-                             f"completion needs at least {MIN_POINTS}")
+        validate_points(points, f"Complete Point Cloud: object '{obj.name}'")
         return CompleteInputs(obj.name, points, self.also_mesh, compute_device(context))
 
     @staticmethod

@@ -68,27 +68,32 @@ def load_model(weights: str, device: str):
     if not path.exists():
         raise InputError(f"KAPLAN weights not found at {path}; reinstall the extension or train them with "
                          "python -m hifi3d.core.completion.train")
-    card = json.loads(path.with_suffix(".json").read_text())
-    cfg = descriptor.DescriptorConfig(**card["descriptor"])
-    model = KaplanUNet(cfg.planes, card["width"])
-    model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    card_path = path.with_suffix(".json")
+    try:
+        card = json.loads(card_path.read_text())
+        cfg = descriptor.DescriptorConfig(**card["descriptor"])
+        model = KaplanUNet(cfg.planes, card["width"])
+        model.load_state_dict(torch.load(path, map_location="cpu", weights_only=True))
+    except (OSError, ValueError, KeyError, TypeError, RuntimeError) as err:
+        raise InputError(f"KAPLAN weights {path} or their card {card_path.name} cannot be used ({err}); reinstall "
+                         "the extension or retrain with the command in the card") from None
     return model.to(torch_device(device)).eval(), cfg
 
 
-def validate_points(points) -> np.ndarray:
-    """(N, 3) float32 array or InputError naming what to fix."""
+def validate_points(points, what: str = "the point cloud") -> np.ndarray:
+    """(N, 3) float32 array or InputError naming ``what`` (e.g. the Blender object) and what to fix."""
     arr = np.asarray(points)
     if arr.ndim != 2 or arr.shape[1] != 3:
-        raise InputError(f"points must be an (N, 3) array, got shape {arr.shape}")
+        raise InputError(f"{what}: points must be an (N, 3) array, got shape {arr.shape}")
     if len(arr) < MIN_POINTS:
-        raise InputError(f"the point cloud has {len(arr)} points; completion needs at least {MIN_POINTS}")
+        raise InputError(f"{what} has {len(arr)} points; completion needs at least {MIN_POINTS}")
     if len(arr) > MAX_POINTS:
-        raise InputError(f"the point cloud has {len(arr):,} points; subsample it below {MAX_POINTS:,}")
+        raise InputError(f"{what} has {len(arr):,} points; subsample it below {MAX_POINTS:,}")
     if not np.all(np.isfinite(arr)):
-        raise InputError("the point cloud contains NaN or infinite coordinates; remove those points first")
+        raise InputError(f"{what} contains NaN or infinite coordinates; remove those points first")
     lo, hi = arr.min(0), arr.max(0)
     if not np.linalg.norm(hi.astype(np.float64) - lo) > 0:
-        raise InputError("all points of the cloud are identical; there is no surface to complete")
+        raise InputError(f"{what}: all points are identical; there is no surface to complete")
     return arr
 
 

@@ -154,7 +154,7 @@ ROWS = [
     ("complete-50-points", ["complete", "{in}/cloud_few.ply", "--output", "{out}/c.ply"],
      r"50 points; completion needs at least 100", ()),
     ("complete-identical-points", ["complete", "{in}/cloud_same.ply", "--output", "{out}/c.ply"],
-     r"all points of the cloud are identical", ()),
+     r"all points are identical", ()),
     ("complete-a-mesh-obj", ["complete", "{in}/quad.obj", "--output", "{out}/c.ply"], r"quad.obj: not a PLY file", ()),
     ("complete-cuda", ["complete", "{in}/cloud.ply", "--device", "cuda", "--output", "{out}/c.ply"],
      r"cuda.*--device cpu", ("no-gpu", "weights")),

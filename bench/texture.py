@@ -231,7 +231,8 @@ def _row(r):
     name, scale, n, width, res = r
     cells = " | ".join(f"{res[m][0]:5.2f} / {res[m][1]:.3f}" for m, _, _ in METHODS)
     secs = " / ".join(f"{res[m][2]:.1f}" for m, _, _ in METHODS)
-    return f"| {name} | x{scale} | {n} | {width}² | {res.get('texels', '-')} | {cells} | {secs} |"
+    photo = f"{width}²" if isinstance(width, int) else width
+    return f"| {name} | x{scale} | {n} | {photo} | {res.get('texels', '-')} | {cells} | {secs} |"
 
 
 def print_table(rows):
@@ -250,27 +251,28 @@ def print_table(rows):
 
 
 def timing(sizes=(512, 1024, 2048), view_counts=(1, 8, 16)):
-    """Seconds vs texture size (8 views of 512²) and vs number of views (2048²); photos by our renderer.
+    """Seconds vs texture size (8 views, photos size/4 wide) and vs number of views (2048², photos 512²).
 
-    The variational solver is timed up to 1024² only (300 primal-dual iterations at 2048² take minutes).
+    Photos by our renderer (only time is measured). The variational solver is timed up to 1024² only
+    (300 primal-dual iterations at 2048² take minutes on the shared CPU).
     """
     sphere = xatlas_unwrap(_blender_primitive("sphere"), 2048, padding=8)
     gt = procedural_texture(2048, 12345)
-    cams = orbit_cameras(sphere, max(view_counts), 512, seed=3)
-    views = [View(str(i), c, image=render_view(sphere, c, gt, 2)) for i, c in enumerate(cams)]
     print("| texture | views | photo | blend | variational | learned |")
     print("|---|---|---|---|---|---|")
     cases = [(s, 8) for s in sizes] + [(2048, n) for n in view_counts if n != 8]
     for size, n in cases:
+        cams = orbit_cameras(sphere, n, size // 4, seed=3)
+        views = [View(str(i), c, image=render_view(sphere, c, gt, 2)) for i, c in enumerate(cams)]
         cells = []
         for method in ("blend", "variational", "learned"):
             if method == "variational" and size > 1024:
                 cells.append("-")
                 continue
             t = time.perf_counter()
-            super_resolve(sphere, views[:n], size, method, TextureSettings(scale=4))
+            super_resolve(sphere, views, size, method, TextureSettings(scale=4))
             cells.append(f"{time.perf_counter() - t:.1f} s")
-        print(f"| {size}² | {n} | 512² | " + " | ".join(cells) + " |", flush=True)
+        print(f"| {size}² | {n} | {size // 4}² | " + " | ".join(cells) + " |", flush=True)
 
 
 def bumpy_sphere(rng, rings=24, segments=48) -> TriMesh:

@@ -155,6 +155,16 @@ class FusionProblem:
         s = self.settings
         rng = np.random.default_rng(s.seed)
         surf = (self.surface - self.origin) / self.h
+        # Refuse before building anything: the coarse lattice alone has ~6 tets per coarse cell, and the
+        # vertex search scans the finest lattice (about 64 bytes per candidate point).
+        cells = np.asarray(self.size, np.float64)
+        coarse_tets = 6.0 * float(np.prod(np.ceil(cells / 2.0 ** s.fem_coarse_level)))
+        if s.max_elements and coarse_tets > s.max_elements:
+            raise InputError(f"the coarsest tetrahedral mesh alone would have about {coarse_tets:,.0f} elements, over "
+                             f"the budget of {s.max_elements:,}; lower the resolution or raise max_elements")
+        fine_candidates = float(np.prod(np.ceil(cells / 2.0 ** s.fem_fine_level) + 1))
+        check_memory(64.0 * fine_candidates, f"the adaptive FEM vertex search ({fine_candidates:,.0f} lattice points)",
+                     "lower the resolution, or use a larger voxel size")
         verts = fem.adaptive_vertices(self.size, surf, s.fem_coarse_level, s.fem_fine_level)
         mesh = fem.triangulate(verts, rng, np.ones(len(verts)))
         cap = s.iterations or _FEM_ITERATIONS

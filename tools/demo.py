@@ -73,6 +73,13 @@ class Demo:
     def render_png(self, shown, camera, path, size=(640, 480), samples=24):
         """A Cycles render of only ``shown`` objects (and lights) from ``camera``."""
         scene = bpy.context.scene
+        if not any(o.type == 'LIGHT' for o in scene.objects):
+            sun = bpy.data.objects.new("Demo Sun", bpy.data.lights.new("Demo Sun", 'SUN'))
+            sun.data.energy, sun.rotation_euler = 3.0, (0.6, 0.2, 0.8)
+            scene.collection.objects.link(sun)
+        if scene.world is None:
+            scene.world = bpy.data.worlds.new("Demo Sky")
+            scene.world.color = (0.35, 0.4, 0.45)
         hidden = {o: o.hide_render for o in scene.objects}
         for o in scene.objects:
             o.hide_render = o.type not in {'LIGHT'} and o not in shown
@@ -153,6 +160,7 @@ class Demo:
         evaluation = self.core(".completion.evaluation")
         bunny = io.read_mesh(os.path.join(os.path.dirname(pymeshlab.__file__), "tests", "sample_meshes", "bunny.obj"))
         bunny = shapes.normalise_mesh(bunny)
+        bunny.vertices = bunny.vertices[:, [0, 2, 1]] * np.array([1, -1, 1], np.float32)  # y-up scan -> Blender's z-up
         rng = np.random.default_rng(self.args.seed)
         count = 10_000 if self.args.quick else 20_000
         scan, _ = shapes.sample_surface(bunny, count, rng)
@@ -164,17 +172,22 @@ class Demo:
         say(f"completion: bunny scan with {removed.sum()} of {count} points removed by occlusion and holes")
         coll = self.collection("Completion")
         source = self.convert.pointcloud_object("Bunny Scan", observed, coll)
-        source.location = (3.0, 0.0, 0.0)
+        source.location = (3.0, 0.0, 0.0)  # beside the city block
+        bpy.context.view_layer.update()
         self.select_only([source])
         created, seconds = self.new_objects(lambda: bpy.ops.hifi3d.complete_point_cloud(also_mesh=True))
         cloud = next(o for o in created if o.type == 'POINTCLOUD' or "hifi3d_is_new" in o.data.attributes)
-        points = self.convert.points_from_object(cloud, bpy.context.evaluated_depsgraph_get(), world=False)
+        offset = np.asarray(source.location, np.float32)
+        points = self.convert.points_from_object(cloud, bpy.context.evaluated_depsgraph_get(), world=True) - offset
         is_new = self.convert.read_attribute(cloud.data.attributes, "hifi3d_is_new").astype(bool)
         m = evaluation.hole_metrics(points, is_new, scan[removed], gt, dense)
         self.rows.append(("KAPLAN completion", f"bunny, {count} pts, {removed.mean():.0%} missing",
                           f"hole recall {m['hole_recall@1%']:.3f}, new-pt precision {m['new_precision@1%']:.3f}, "
                           f"stray {m['stray']:.1%}, +{m['new_points']} pts", seconds))
-        cam = self.look_camera("Demo Completion Camera", (3.0, -1.6, 0.5), (3.0, 0.0, 0.0), lens=50)
+        for obj in (source, cloud):
+            self.convert.write_attribute(obj.data.attributes, "radius", 'POINT',
+                                         np.full(len(obj.data.points), 0.0035, np.float32))
+        cam = self.look_camera("Demo Completion Camera", (3.9, -1.3, 0.45), (3.0, 0.0, 0.0), lens=50)
         self.render_png([source], cam, self.out / "completion_input.png", size=(480, 480))
         self.render_png([cloud], cam, self.out / "completion_result.png", size=(480, 480))
         say(f"completion: done ({seconds:.1f} s): hole recall {m['hole_recall@1%']:.3f}, "

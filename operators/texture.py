@@ -95,6 +95,8 @@ def _unwrap(obj, mesh: TriMesh, size: int):
 
 
 def _check_mesh(obj, mesh: TriMesh) -> None:
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise InputError(f"mesh '{obj.name}' has vertices with NaN or infinite coordinates; fix or delete them first")
     if len(mesh.faces) == 0 or float(mesh.face_areas().sum()) <= 1e-20:
         raise InputError(f"mesh '{obj.name}' has no faces with area; bake onto a mesh with surface")
     if mesh.uv is None:

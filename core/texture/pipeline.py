@@ -215,6 +215,10 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
     from ..device import torch_device
 
     device = torch_device(settings.device)
+    # Checked before the unwrap and the native-scale probe, which already scale with the texture size;
+    # x4 (unless fixed) bounds the estimate, since the scale is only known after the probe.
+    check_memory(_estimate_bytes(views, size, settings.scale or 4, method), f"a {size}x{size} {method} texture "
+                 f"from {len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
 
     unwrapped = mesh.uv is None
     if unwrapped:
@@ -230,8 +234,6 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
     scale = settings.scale or (4 if eff >= 3.0 else 2)
     if scale not in (2, 4):
         raise InputError(f"texture scale {scale} is not supported; use 2 or 4")
-    check_memory(_estimate_bytes(views, size, scale, method), f"a {size}x{size} {method} texture from "
-                 f"{len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
 
     size_lr = max(4, int(round(size / scale)))
     t_lr = _lr_blend(mesh, views, size_lr, progress.sub(0.1, 0.25))

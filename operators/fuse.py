@@ -14,15 +14,15 @@ from typing import Optional
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, IntProperty, StringProperty
 
 from ..addon import convert
 from ..addon.jobs import JobOperator
 from ..addon.preferences import compute_device, poll_requires_torch
-from ..addon.properties import SOURCE_ITEMS
+from ..addon.properties import HIFI3D_PG_fusion
 from ..core.errors import InputError
 
 CLASS_ATTRIBUTE = "hifi3d_class"
+_SETTINGS = HIFI3D_PG_fusion.__annotations__
 
 
 @dataclass
@@ -70,17 +70,13 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
     job_label = "Fuse Depth Maps"
 
-    source: EnumProperty(name="Source", items=SOURCE_ITEMS, default='SCENE')
-    folder: StringProperty(name="Folder", subtype='DIR_PATH', description="Views folder or COLMAP workspace to fuse")
-    discretisation: EnumProperty(name="Discretisation", default='fem', items=(
-        ('fem', "Adaptive FEM", "P1 finite elements on an adaptive tetrahedral mesh"),
-        ('grid', "Voxel Grid", "Regular voxel grid with finite differences (baseline)")))
-    max_elements: IntProperty(name="Element Budget", default=400_000, min=1000,
-                              description="Upper bound on tetrahedra / voxels")
-    iterations: IntProperty(name="Iterations", default=0, min=0,
-                            description="Primal-dual iteration cap (0 = automatic)")
-    resolution: IntProperty(name="Resolution", default=100_000, min=1000,
-                            description="Number of finest cells the scene's bounding box is divided into")
+    # The same settings as the panel's (scene.hifi3d.fusion), so both always agree.
+    source: _SETTINGS["source"]
+    folder: _SETTINGS["folder"]
+    discretisation: _SETTINGS["discretisation"]
+    max_elements: _SETTINGS["max_elements"]
+    iterations: _SETTINGS["iterations"]
+    resolution: _SETTINGS["resolution"]
 
     @classmethod
     def poll(cls, context):

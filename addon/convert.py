@@ -381,7 +381,7 @@ def linear_to_image(name: str, array: np.ndarray, float_buffer: bool = True):
         image.colorspace_settings.name = 'Linear Rec.709'
     else:
         image.colorspace_settings.name = 'sRGB'
-        rgba[..., :3] = linear_to_srgb(np.clip(rgba[..., :3], 0.0, 1.0))
+        rgba[..., :3] = linear_to_srgb(rgba[..., :3], clip=True)
     image.pixels.foreach_set(np.ascontiguousarray(rgba[::-1]).reshape(-1))
     image.update()
     image.pack()  # a generated image's pixels would be lost on save (and on a colour-space change)

@@ -25,7 +25,8 @@ import numpy as np
 
 from hifi3d.addon import convert  # noqa: E402
 from hifi3d.core.io import read_image, read_obj  # noqa: E402
-from hifi3d.core.synth.textures import linear_to_srgb, procedural_texture  # noqa: E402
+from hifi3d.core.colour import linear_to_srgb
+from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
 from hifi3d.core.texture.formation import render_view  # noqa: E402
 from hifi3d.core.texture.layout import uv_layout, xatlas_unwrap  # noqa: E402
@@ -60,7 +61,7 @@ def _hdr_crop(name: str, size: int, seed: int) -> np.ndarray:
         x0 = int(rng.integers(0, hdr.shape[1] - side + 1))
         crop = hdr[y0:y0 + side, x0:x0 + side][idx][:, idx]
         crop = np.clip(crop / max(np.percentile(crop, 98), 1e-6), 0, 1)
-        detail = float(np.abs(np.diff(linear_to_srgb(crop), axis=1)).mean())
+        detail = float(np.abs(np.diff(linear_to_srgb(crop, clip=True), axis=1)).mean())
         if detail > best_detail:
             best, best_detail = crop, detail
     crop = best
@@ -185,8 +186,8 @@ def region(result, mesh, scale):
 def psnr_ssim(texture, gt, mask):
     from skimage.metrics import structural_similarity
 
-    a = np.round(linear_to_srgb(texture) * 255)
-    b = np.round(linear_to_srgb(gt) * 255)
+    a = np.round(linear_to_srgb(texture, clip=True) * 255)
+    b = np.round(linear_to_srgb(gt, clip=True) * 255)
     mse = ((a - b) ** 2)[mask].mean()
     _, smap = structural_similarity(b, a, channel_axis=2, data_range=255, gaussian_weights=True, sigma=1.5,
                                     use_sample_covariance=False, full=True)

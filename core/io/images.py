@@ -86,7 +86,7 @@ def _to_srgb8(linear: np.ndarray, what: str) -> np.ndarray:
     if a.ndim != 3 or a.shape[2] != 3 or a.shape[0] == 0 or a.shape[1] == 0:
         raise InputError(f"{what} must be a linear float (H, W, 3) array, got shape {a.shape}")
     a = np.nan_to_num(a, nan=0.0, posinf=1.0, neginf=0.0)
-    return np.round(np.clip(linear_to_srgb(np.clip(a, 0.0, 1.0)), 0.0, 1.0) * 255.0).astype(np.uint8)
+    return np.round(np.clip(linear_to_srgb(a, clip=True), 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
 def write_texture_png(path, texture_linear) -> None:

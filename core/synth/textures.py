@@ -8,17 +8,9 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..colour import srgb_to_linear
+
 FAMILIES = ("fbm", "cells", "bricks", "stripes", "checkers", "text", "polygons")
-
-
-def srgb_to_linear(c: np.ndarray) -> np.ndarray:
-    c = np.clip(c, 0.0, 1.0)
-    return np.where(c <= 0.04045, c / 12.92, ((c + 0.055) / 1.055) ** 2.4).astype(np.float32)
-
-
-def linear_to_srgb(c: np.ndarray) -> np.ndarray:
-    c = np.clip(c, 0.0, 1.0)
-    return np.where(c <= 0.0031308, c * 12.92, 1.055 * np.power(c, 1 / 2.4) - 0.055).astype(np.float32)
 
 
 def _grid(size: int):
@@ -164,4 +156,4 @@ def procedural_texture(size: int, seed: int, family: str | None = None) -> np.nd
     img = _GENERATORS[family](size, rng)
     if rng.random() < 0.4:  # shading-like modulation, as photos of real surfaces have
         img = img * (0.6 + 0.4 * fbm(size, rng, 4))[..., None]
-    return srgb_to_linear(img.astype(np.float32))
+    return srgb_to_linear(img.astype(np.float32), clip=True)

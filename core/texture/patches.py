@@ -12,7 +12,8 @@ from typing import List
 
 import numpy as np
 
-from ..synth.textures import linear_to_srgb, procedural_texture, srgb_to_linear
+from ..colour import linear_to_srgb, srgb_to_linear
+from ..synth.textures import procedural_texture
 from ..types import Camera, TriMesh
 from .formation import ViewOperator, build_view_operator, render_view
 
@@ -69,8 +70,8 @@ def patch_cameras(rng, n: int, texels: int, scale: int, max_tilt_deg: float = 55
 
 def add_noise(image: np.ndarray, rng, sigma_srgb: float = 1.0 / 255) -> np.ndarray:
     """Gaussian noise of ``sigma_srgb`` in display space, as in 8-bit photos."""
-    noisy = linear_to_srgb(image) + rng.normal(0, sigma_srgb, image.shape).astype(np.float32)
-    return srgb_to_linear(noisy)
+    noisy = linear_to_srgb(image, clip=True) + rng.normal(0, sigma_srgb, image.shape).astype(np.float32)
+    return srgb_to_linear(noisy, clip=True)
 
 
 @dataclass

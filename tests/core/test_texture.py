@@ -5,7 +5,8 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from hifi3d.core.errors import InputError  # noqa: E402
-from hifi3d.core.synth.textures import linear_to_srgb, procedural_texture  # noqa: E402
+from hifi3d.core.colour import linear_to_srgb
+from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import super_resolve  # noqa: E402
 from hifi3d.core.texture.formation import build_view_operator, render_view  # noqa: E402
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
@@ -29,7 +30,7 @@ def frontal_camera(texels: int, scale: int, dx=0.0, dy=0.0) -> Camera:
 
 
 def psnr(a, b, mask):
-    err = ((np.round(linear_to_srgb(a) * 255) - np.round(linear_to_srgb(b) * 255)) ** 2)[mask].mean()
+    err = ((np.round(linear_to_srgb(a, clip=True) * 255) - np.round(linear_to_srgb(b, clip=True) * 255)) ** 2)[mask].mean()
     return 10 * np.log10(255 ** 2 / err)
 
 

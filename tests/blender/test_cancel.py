@@ -18,18 +18,11 @@ import numpy as np
 import pytest
 
 from hifi3d.core.completion.pipeline import WEIGHTS as KAPLAN_WEIGHTS
-from hifi3d.core.io import write_views_folder
-from hifi3d.core.synth.primitive_views import box_on_ground
-from hifi3d.core.synth.textures import procedural_texture
-from hifi3d.core.texture.formation import render_view
-from hifi3d.core.texture.patches import look_at
-from hifi3d.core.types import Camera, TriMesh, View, ViewSet
 
+import tiny_inputs  # noqa: E402  (tests/blender, on sys.path via conftest)
 from scene_digest import digest
 
 ADDON = "bl_ext.hifi3d_test.hifi3d"
-QUAD = np.array([(-.5, -.5, 0), (.5, -.5, 0), (.5, .5, 0), (-.5, .5, 0)], np.float32)
-QUAD_F = np.array([[0, 1, 2], [0, 2, 3]])
 
 
 class Counter:
@@ -84,15 +77,7 @@ def private_tmp(tmp_path, monkeypatch):
 @pytest.fixture(scope="module")
 def folders(tmp_path_factory):
     root = tmp_path_factory.mktemp("cancel_inputs")
-    write_views_folder(root / "box", box_on_ground(4, 24, 18, seed=2))
-    gt = procedural_texture(128, 5)
-    mesh = TriMesh(QUAD, QUAD_F, (QUAD[:, :2] + 0.5)[QUAD_F])
-    views = []
-    for i in range(2):
-        cam = Camera(np.array([[128.0, 0, 35.5 + 0.4 * i], [0, 128.0, 35.5], [0, 0, 1]]),
-                     look_at(np.array([0.04 * i, 0.0, 2.0]), np.zeros(3), 0.0), 72, 72)
-        views.append(View(f"q{i}", cam, depth=np.zeros((72, 72), np.float32), image=render_view(mesh, cam, gt, 2)))
-    write_views_folder(root / "quad", ViewSet(views))
+    tiny_inputs.write_views(root)
     return root
 
 
@@ -109,20 +94,14 @@ def _link(obj):
 
 def _quad_with_uvs():
     me = bpy.data.meshes.new("Quad")
-    me.from_pydata(QUAD.tolist(), [], [(0, 1, 2, 3)])
-    me.uv_layers.new(name="UVMap").uv.foreach_set("vector", np.array([0, 0, 1, 0, 1, 1, 0, 1], np.float32))
+    me.from_pydata(tiny_inputs.QUAD.tolist(), [], [(0, 1, 2, 3)])
+    me.uv_layers.new(name="UVMap").uv.foreach_set("vector", tiny_inputs.QUAD_UV)
     _link(bpy.data.objects.new("Quad", me))
 
 
 def _scan():
-    from hifi3d.core.completion import evaluation
-    from hifi3d.core.synth import shapes
-
-    rng = np.random.default_rng(8)
-    points = evaluation.holed_sample(shapes.random_shape(rng, "superquadric"), rng, points=1500, hole_count=1,
-                                     radius_range=(0.12, 0.12))[0]
     me = bpy.data.meshes.new("Scan")
-    me.from_pydata(points.tolist(), [], [])
+    me.from_pydata(tiny_inputs.scan_points().tolist(), [], [])
     _link(bpy.data.objects.new("Scan", me))
 
 

@@ -46,14 +46,9 @@ def bilinear_taps(x: np.ndarray, y: np.ndarray, size: int):
 
 
 def supersampled_camera(camera: Camera, q: int):
-    """K and size of the virtual sensor q times finer than ``camera`` (spec §2.1)."""
-    K = camera.K.copy()
-    K[0, 0] *= q
-    K[1, 1] *= q
-    K[0, 1] *= q
-    K[0, 2] = q * K[0, 2] + (q - 1) / 2
-    K[1, 2] = q * K[1, 2] + (q - 1) / 2
-    return K, camera.height * q, camera.width * q
+    """K and size (height, width) of the virtual sensor q times finer than ``camera`` (spec §2.1)."""
+    fine = camera.scaled(q)
+    return fine.K, fine.height, fine.width
 
 
 def _depth_jumps(depth: np.ndarray, q: int) -> np.ndarray:

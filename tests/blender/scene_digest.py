@@ -73,3 +73,12 @@ def digest() -> dict:
                         render={k: getattr(scene.render, k) for k in RENDER},
                         frame=scene.frame_current)
     return out
+
+
+def file_hashes(root) -> dict:
+    """SHA-256 of every file below ``root`` by relative path (inputs must stay byte-identical)."""
+    from pathlib import Path
+
+    root = Path(root)
+    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
+            for p in sorted(root.rglob("*")) if p.is_file()}

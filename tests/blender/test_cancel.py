@@ -7,20 +7,16 @@ it is cancelled at the first, the third and the last of them, and each time bpy.
 files and the temporary folders must be exactly as before.
 """
 import functools
-import hashlib
 import importlib
 import sys
-import tempfile
-from pathlib import Path
 
 import bpy
-import numpy as np
 import pytest
 
 from hifi3d.core.completion.pipeline import WEIGHTS as KAPLAN_WEIGHTS
 
 import tiny_inputs  # noqa: E402  (tests/blender, on sys.path via conftest)
-from scene_digest import digest
+from scene_digest import digest, file_hashes
 
 ADDON = "bl_ext.hifi3d_test.hifi3d"
 
@@ -65,25 +61,11 @@ def quick_fusion(hifi3d_addon, monkeypatch):
                         functools.partial(fusion.FusionSettings, smoothing_steps=0, fem_refinements=0))
 
 
-@pytest.fixture
-def private_tmp(tmp_path, monkeypatch):
-    """A temporary-files folder of this test alone, so leftovers are seen (and others' are not)."""
-    folder = tmp_path / "tmp"
-    folder.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(folder))
-    return folder
-
-
 @pytest.fixture(scope="module")
 def folders(tmp_path_factory):
     root = tmp_path_factory.mktemp("cancel_inputs")
     tiny_inputs.write_views(root)
     return root
-
-
-def _files(root: Path) -> dict:
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
 
 
 def _link(obj):
@@ -151,7 +133,7 @@ def test_cancel_at_first_third_and_last_progress_call_changes_nothing(counter, q
         pytest.skip(f"{rna} is not registered yet")
     if rna == "HIFI3D_OT_complete_point_cloud" and not KAPLAN_WEIGHTS.with_suffix(".json").exists():
         pytest.skip("the KAPLAN weights and their card are not in core/completion/weights yet")
-    files = _files(folders)
+    files = file_hashes(folders)
 
     _fresh(setup)
     counter.reset()
@@ -169,5 +151,5 @@ def test_cancel_at_first_third_and_last_progress_call_changes_nothing(counter, q
         assert "cancelled; nothing was changed" in out, f"k={k}: {out}"
         assert counter.calls == k, f"the job went on after the cancel at call {k} ({counter.calls} calls)"
         assert digest() == before, f"cancelled at call {k}/{total} ({counter.messages[-1:]}) changed bpy.data"
-    assert _files(folders) == files, "an input file changed"
+    assert file_hashes(folders) == files, "an input file changed"
     assert not list(private_tmp.iterdir()), "a temporary file or folder was left behind"

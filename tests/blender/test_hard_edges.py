@@ -4,12 +4,10 @@ object or folder, no Python error text, bpy.data exactly as before and no file w
 The digest (scene_digest.py) covers data-blocks by name and type, mesh / point-cloud geometry
 hashes, UV maps, attributes, material slots, transforms, scene links and render settings.
 """
-import hashlib
 import json
 import re
 import shutil
 import sys
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable
@@ -23,7 +21,7 @@ from hifi3d.core.synth.primitive_views import box_on_ground
 from hifi3d.core.texture.patches import look_at
 from hifi3d.core.types import Camera
 
-from scene_digest import digest
+from scene_digest import digest, file_hashes
 
 ADDON = "bl_ext.hifi3d_test.hifi3d"
 # Text that means an exception escaped instead of a message written for the user.
@@ -56,20 +54,6 @@ def inputs(tmp_path_factory):
     (root / "colmap_opencv" / "sparse" / "cameras.txt").write_text("1 OPENCV 16 12 20 20 8 6 0 0.01 0 0\n")
     (root / "colmap_opencv" / "sparse" / "images.txt").write_text("1 1 0 0 0 0 0 3 1 a.png\n\n")
     return root
-
-
-def _files(root: Path) -> dict:
-    return {p.relative_to(root).as_posix(): hashlib.sha256(p.read_bytes()).hexdigest()
-            for p in sorted(root.rglob("*")) if p.is_file()}
-
-
-@pytest.fixture
-def private_tmp(tmp_path, monkeypatch):
-    """A temporary-files folder of this test alone, so leftovers are seen (and others' are not)."""
-    folder = tmp_path / "tmp"
-    folder.mkdir()
-    monkeypatch.setattr(tempfile, "tempdir", str(folder))
-    return folder
 
 
 # -------------------------------------------------------------------------------------- scene set-ups
@@ -285,7 +269,7 @@ def test_bad_input_is_refused_and_changes_nothing(scene, inputs, tmp_path, priva
     paths.out.mkdir()
     row.setup()
     bpy.context.view_layer.update()
-    before, files = digest(), _files(inputs)
+    before, files = digest(), file_hashes(inputs)
     with pytest.raises(row.error) as info:
         row.call(paths)
     message = str(info.value)
@@ -293,5 +277,5 @@ def test_bad_input_is_refused_and_changes_nothing(scene, inputs, tmp_path, priva
     assert not PYTHON_ERRORS.search(message) or row.error is TypeError, message
     assert digest() == before
     assert not list(paths.out.iterdir()), "an output was written"
-    assert _files(inputs) == files, "an input file changed"
+    assert file_hashes(inputs) == files, "an input file changed"
     assert not list(private_tmp.iterdir()), "a temporary file or folder was left behind"

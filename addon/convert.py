@@ -202,18 +202,24 @@ def _vertex_positions(mesh) -> np.ndarray:
     return co.reshape(-1, 3)
 
 
+def _evaluated_mesh(obj, evaluated, problem: str):
+    """``evaluated.to_mesh()`` or an InputError "object 'X' (type) <problem>"; pair with ``to_mesh_clear()``."""
+    try:
+        mesh = evaluated.to_mesh()
+    except RuntimeError as err:
+        raise InputError(f"object '{obj.name}' ({obj.type.lower()}) {problem} ({err})") from err
+    if mesh is None:
+        raise InputError(f"object '{obj.name}' ({obj.type.lower()}) {problem}")
+    return mesh
+
+
 def mesh_to_trimesh(obj, depsgraph, world: bool = True, uv: Union[bool, str] = True) -> TriMesh:
     """The evaluated (modifiers applied), triangulated geometry of ``obj``.
 
     ``uv``: True for the active UV map (None if the mesh has none), a name for that map, False for none.
     """
     evaluated = obj.evaluated_get(depsgraph)
-    try:
-        mesh = evaluated.to_mesh()
-    except RuntimeError as err:
-        raise InputError(f"object '{obj.name}' ({obj.type.lower()}) has no mesh geometry: {err}") from err
-    if mesh is None:
-        raise InputError(f"object '{obj.name}' ({obj.type.lower()}) has no mesh geometry")
+    mesh = _evaluated_mesh(obj, evaluated, "has no mesh geometry")
     try:
         mesh.calc_loop_triangles()
         vertices = _vertex_positions(mesh)
@@ -278,12 +284,7 @@ def points_from_object(obj, depsgraph, world: bool = True) -> np.ndarray:
     if obj.type == 'POINTCLOUD':
         points = read_attribute(evaluated.data.attributes, "position")
     else:
-        try:
-            mesh = evaluated.to_mesh()
-        except RuntimeError as err:
-            raise InputError(f"object '{obj.name}' ({obj.type.lower()}) has no points: {err}") from err
-        if mesh is None:
-            raise InputError(f"object '{obj.name}' ({obj.type.lower()}) has no points; select a point cloud or mesh")
+        mesh = _evaluated_mesh(obj, evaluated, "has no points; select a point cloud or mesh")
         points = _vertex_positions(mesh)
         evaluated.to_mesh_clear()
     return _transform(points, evaluated.matrix_world) if world else points

@@ -31,6 +31,7 @@ class DataTermParameters:
     kappa: float = 1.0
     band_cells: float = 2.0
     band_relative: float = 0.015
+    class_band_cells: float = 1.0
     min_probability: float = 1e-3
 
 
@@ -92,8 +93,8 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
                 free -= params.gamma * params.kappa * w * sky[r, c]
             block[sel, 0] += free
             if cls is not None:
-                b = sel[behind]
-                block[b, 1:] += params.gamma * cls[r[behind], c[behind]]
+                near = behind & (dist < params.class_band_cells * cell)
+                block[sel[near], 1:] += params.gamma * cls[r[near], c[near]]
             count[s + sel] += valid & (dist < eps)
             band = front | behind
             sdf[s + sel[band]] += dist[band] / eps[band]

@@ -4,9 +4,9 @@ Coordinates are normalised (finest cell = 1). The vertex set is a coarse lattice
 2^levels) over the domain plus finer lattice points near the observed surface points; scipy's
 Delaunay triangulates it (a small seeded jitter puts the lattice in general position, so no
 zero-volume tets). Refinement adds the midpoints of the edges of every tet that carries an
-interface or an undecided solution, re-triangulates, interpolates the P1
-solution onto the new vertices (exact: nested linear interpolation) and carries the element
-duals over by locating the new tets' centroids in the old mesh.
+interface or an undecided solution, re-triangulates, gives each midpoint the mean of its edge's
+ends (the P1 solution is linear along the edge) and carries the element duals over from the
+nearest old element.
 """
 from __future__ import annotations
 
@@ -127,8 +127,9 @@ def mark(mesh: TetMesh, x: np.ndarray, min_edge: float, undecided: float = 0.2) 
 
 
 def refine(mesh: TetMesh, marked: np.ndarray, rng: np.random.Generator, min_edge: float):
-    """New mesh with the midpoints of the marked tets' edges (longer than ``min_edge / 2``) inserted,
-    and the ids of the new vertices."""
+    """New mesh with the midpoints of the marked tets' edges (longer than ``min_edge / 2``) inserted
+    after the old vertices (which keep their ids and positions), and those edges (M, 2): the
+    midpoints' parents."""
     e = mesh.tets[marked][:, [[0, 1], [0, 2], [0, 3], [1, 2], [1, 3], [2, 3]]].reshape(-1, 2)
     e = np.unique(np.sort(e, 1), axis=0)
     length = np.linalg.norm(mesh.vertices[e[:, 0]] - mesh.vertices[e[:, 1]], axis=1)
@@ -136,27 +137,17 @@ def refine(mesh: TetMesh, marked: np.ndarray, rng: np.random.Generator, min_edge
     mid = 0.5 * (mesh.vertices[e[:, 0]] + mesh.vertices[e[:, 1]])
     pts = np.concatenate([mesh.vertices, mid])
     scale = np.concatenate([np.zeros(len(mesh.vertices)), 0.5 * length])
-    new = triangulate(pts, rng, scale)
-    return new, np.arange(len(mesh.vertices), len(pts))
+    return triangulate(pts, rng, scale), e
 
 
-def transfer(old: TetMesh, new: TetMesh, state: SolverState, device) -> SolverState:
-    """Warm start on ``new``: P1 interpolation of x at the vertices, element duals by centroid lookup."""
-    x_old = state.x.cpu().numpy().astype(np.float64)
-    simplex = old.delaunay.find_simplex(new.vertices)
-    outside = simplex < 0       # jittered boundary points just outside the old hull: nearest tet, clipped
-    if outside.any():
-        _, simplex[outside] = cKDTree(old.vertices[old.tets].mean(1)).query(new.vertices[outside])
-    T = old.delaunay.transform[simplex]
-    b = np.einsum("sij,sj->si", T[:, :3], new.vertices - T[:, 3])
-    bary = np.clip(np.c_[b, 1 - b.sum(1)], 0, None)
-    bary /= bary.sum(1, keepdims=True)
-    x = np.einsum("sa,sal->sl", bary, x_old[old.delaunay.simplices[simplex]])
-    centroid = new.vertices[new.tets].mean(1)
-    parent = old.delaunay.find_simplex(centroid)
-    if (parent < 0).any():
-        _, parent[parent < 0] = cKDTree(old.vertices[old.tets].mean(1)).query(centroid[parent < 0])
+def transfer(old: TetMesh, new: TetMesh, parents: np.ndarray, state: SolverState, device) -> SolverState:
+    """Warm start on ``new`` (from :func:`refine`): old vertices keep x, each midpoint gets the mean of
+    its edge's ends (P1 is linear along the edge, so the interpolation is exact up to the jitter);
+    the piecewise-constant duals come from the old tet with the nearest centroid (a warm start only
+    needs to be close, and a KD-tree query is ~10x cheaper than point location in the old mesh)."""
+    x_old = state.x
+    pe = torch.as_tensor(parents, device=device)
+    x = torch.cat([x_old, 0.5 * (x_old[pe[:, 0]] + x_old[pe[:, 1]])])
+    _, parent = cKDTree(old.vertices[old.tets].mean(1)).query(new.vertices[new.tets].mean(1))
     parent = torch.as_tensor(parent, device=device)
-    return SolverState(torch.as_tensor(x, dtype=torch.float32, device=device),
-                       state.y[:, :, parent].clone(), state.lam[:, :, parent].clone(),
-                       state.p[:, :, parent].clone())
+    return SolverState(x, state.y[:, :, parent].clone(), state.lam[:, :, parent].clone())

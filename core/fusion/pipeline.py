@@ -118,7 +118,7 @@ class FusionProblem:
                      self.settings.tol_gap, self.settings.tol_energy, progress=progress)
 
     def _unknowns(self, n_vertices, n_elements):
-        return int(n_vertices * self.L + n_elements * 3 * (self.L + 2 * self.P))
+        return int(n_vertices * self.L + n_elements * 3 * (self.L + self.P))
 
     def _finish(self, mesh: SemanticMesh, x, n_vertices, n_elements, iterations, result, est):
         mesh = smooth(mesh, self.settings.smoothing_steps)
@@ -195,11 +195,11 @@ class FusionProblem:
             marked = fem.mark(mesh, x, min_edge=1.9)
             if not marked.any():
                 break
-            new, _ = fem.refine(mesh, marked, rng, min_edge=1.9)
+            new, parents = fem.refine(mesh, marked, rng, min_edge=1.9)
             if s.max_elements and len(new.tets) > s.max_elements:
                 self.info["budget_reached"] = True
                 break
-            state = fem.transfer(mesh, new, state, self.device)
+            state = fem.transfer(mesh, new, parents, state, self.device)
             mesh = new
         x = state.x.cpu().numpy()
         occ = 1.0 - x[:, 0]

@@ -7,7 +7,9 @@ barycentric gradients; the voxel grid fills it with forward-difference stencils 
 and FEM run this one function.
 
 Unknowns: x (V, L) on the simplex, jump fields y (P, 3, E); duals lambda (L, 3, E) for the
-constraint grad x^i = (A y)^i, p (P, 3, E) in the Wulff shapes. Stops when the relative
+constraint grad x^i = (A y)^i. The surface cost phi(y) is handled by its proximal map (Moreau:
+prox_{t phi}(v) = v - t Pi_W(v / t)) instead of a stored dual p in the Wulff shapes (§5.1 as
+written), which saves P * 3 floats per element and one extrapolation. Stops when the relative
 primal-dual gap or the relative energy change per check falls under its tolerance.
 """
 from __future__ import annotations
@@ -38,7 +40,6 @@ class SolverState:
     x: torch.Tensor
     y: torch.Tensor
     lam: torch.Tensor
-    p: torch.Tensor
 
 
 @dataclass
@@ -53,15 +54,15 @@ class SolverResult:
 def state_bytes(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -> int:
     """Bytes the solver holds (float32 state, its extrapolations and temporaries, plus the elements)."""
     per_vertex = 4 * n_labels * 6
-    per_element = 4 * (n_labels * 3 * 3 + n_pairs * 3 * 5 + 12 + 1 + 3) + 8 * 4 + 4 * 4 * n_labels
+    per_element = 4 * (n_labels * 3 * 3 + n_pairs * 3 * 4 + 12 + 1 + 3) + 8 * 4 + 4 * 4 * n_labels
     return n_vertices * per_vertex + n_elements * per_element
 
 
 def bytes_per_iteration(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -> int:
     """Estimated memory traffic of one iteration of :func:`solve` as written (each torch op streams its
-    operands and its temporary result: about 97 floats per element and label, 81 per element and
+    operands and its temporary result: about 97 floats per element and label, 66 per element and
     pair, 40 for stencils and ids, 16 per vertex and label)."""
-    return 4 * (n_elements * (97 * n_labels + 81 * n_pairs + 40) + n_vertices * 16 * n_labels)
+    return 4 * (n_elements * (97 * n_labels + 66 * n_pairs + 40) + n_vertices * 16 * n_labels)
 
 
 def incidence(n_labels: int, order, device) -> torch.Tensor:
@@ -88,7 +89,7 @@ def project_simplex(v: torch.Tensor) -> torch.Tensor:
 def initial_state(n_vertices, n_elements, n_labels, n_pairs, device) -> SolverState:
     x = torch.full((n_vertices, n_labels), 1.0 / n_labels, device=device)
     z = lambda *s: torch.zeros(*s, device=device)
-    return SolverState(x, z(n_pairs, 3, n_elements), z(n_labels, 3, n_elements), z(n_pairs, 3, n_elements))
+    return SolverState(x, z(n_pairs, 3, n_elements), z(n_labels, 3, n_elements))
 
 
 class _Operators:
@@ -131,13 +132,14 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     if state is None:
         state = initial_state(V, el.n, L, ops.P, dev)
     rho_t = rho.T.contiguous()
-    x, y, lam, p = state.x.T.contiguous(), state.y, state.lam, state.p
-    # Diagonal preconditioning (Pock-Chambolle, alpha = 1); the element volumes cancel in the dual steps.
+    x, y, lam = state.x.T.contiguous(), state.y, state.lam
+    # Diagonal preconditioning (Pock-Chambolle, alpha = 1); the element volumes cancel in the steps of
+    # lambda and y (every y^ij enters the two constraints of labels i and j: tau_y = 1/2).
     sigma = (1.0 / (el.g.abs().sum(1) + (L - 1))).T[None].contiguous()
     tau_acc = torch.zeros(V, device=dev)
     tau_acc.index_add_(0, el.idx.reshape(-1), (el.vol[:, None] * el.g.abs().sum(2)).reshape(-1))
     tau = 1.0 / tau_acc.clamp_min(1e-12)
-    tau_y = 1.0 / 3.0
+    tau_y = 0.5
     vol = el.vol
     x_bar, y_bar = x.clone(), y.clone()
     history = []
@@ -145,10 +147,11 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     it = 0
     while it < max_iterations:
         lam.addcmul_(sigma, ops.grad(x_bar) - ops.jumps(y_bar))
-        p.add_(y_bar)
-        shapes.project_(p)
         x_new = project_simplex(x - tau * (rho_t + ops.grad_adjoint(lam, vol)))
-        y_new = y - tau_y * (p - ops.jumps_adjoint(lam))
+        y_new = y + tau_y * ops.jumps_adjoint(lam)
+        w = y_new / tau_y
+        shapes.project_(w)
+        y_new.sub_(w, alpha=tau_y)
         torch.sub(2 * x_new, x, out=x_bar)
         torch.sub(2 * y_new, y, out=y_bar)
         x, y = x_new, y_new
@@ -164,7 +167,7 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
             prev_energy = energy
             if converged:
                 break
-    return SolverResult(SolverState(x.T.contiguous(), y, lam, p), it, float(gap), float(energy), history)
+    return SolverResult(SolverState(x.T.contiguous(), y, lam), it, float(gap), float(energy), history)
 
 
 def _bounds(ops, rho, shapes, x, y, lam, vol):

@@ -69,8 +69,8 @@ def _layered_problem(n_up, prior_strength=0.3):
 
 def test_solver_converges_with_a_small_gap_and_the_right_layer():
     el, rho, bank = _layered_problem(5)
-    res = solve(el, rho, bank, 2000, tol_gap=1e-4, tol_energy=0)
-    assert res.gap < 1e-3 and res.iterations < 2000
+    res = solve(el, rho, bank, 2000, tol_gap=1e-4, tol_energy=0, check_every=5)
+    assert res.gap < 1e-4 and res.iterations < 200
     x = res.state.x.numpy().reshape(6, 6, 12, 2)
     assert (x[..., :5, 1] > 0.99).all() and (x[..., 5:, 0] > 0.99).all()
     # The gap history decreases overall.
@@ -115,13 +115,16 @@ def test_fem_transfer_is_exact_for_linear_fields():
     state.x = torch.tensor(lin(mesh.vertices), dtype=torch.float32)
     marked = np.zeros(len(mesh.tets), bool)
     marked[:20] = True
-    new, added = fem.refine(mesh, marked, rng, min_edge=1.0)
-    assert len(added) > 0 and len(new.vertices) == len(mesh.vertices) + len(added)
-    moved = fem.transfer(mesh, new, state, "cpu")
+    new, parents = fem.refine(mesh, marked, rng, min_edge=1.0)
+    assert len(parents) > 0 and len(new.vertices) == len(mesh.vertices) + len(parents)
+    assert np.array_equal(new.vertices[:len(mesh.vertices)], mesh.vertices)
+    moved = fem.transfer(mesh, new, parents, state, "cpu")
     err = np.abs(moved.x.numpy() - lin(new.vertices)).max(1)
-    interior = (new.vertices > 0.1).all(1) & (new.vertices < 7.9).all(1)
-    assert err[interior].max() < 1e-5 and err.max() < 0.05     # boundary points may sit just outside
-    assert moved.lam.shape[2] == len(new.tets)
+    assert err[:len(mesh.vertices)].max() < 1e-6
+    # Midpoints: exact up to their jitter (slope 0.05 times at most 2 % of half the edge per axis).
+    half = 0.5 * np.linalg.norm(mesh.vertices[parents[:, 0]] - mesh.vertices[parents[:, 1]], axis=1)
+    assert np.all(err[len(mesh.vertices):] <= 0.05 * 0.02 * half + 1e-6)
+    assert moved.lam.shape[2] == len(new.tets) and moved.y.shape[2] == len(new.tets)
 
 
 def test_data_term_votes_free_in_front_and_occupied_behind():

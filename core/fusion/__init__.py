@@ -33,7 +33,8 @@ class FusionSettings:
     ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
     of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
     class pair, by class name; ``smoothing_steps``: label-preserving Taubin smoothing of the output
-    (pymeshlab; 0 = raw marching tetrahedra).
+    (pymeshlab; 0 = raw marching tetrahedra); ``decimation``: share of the faces to keep after a
+    label-preserving quadric decimation (pymeshlab; 1 = none).
     """
     discretisation: str = "fem"
     max_elements: Optional[int] = None
@@ -53,6 +54,7 @@ class FusionSettings:
     tol_gap: float = 1e-3
     tol_energy: float = 2e-4
     smoothing_steps: int = 10
+    decimation: float = 1.0
     seed: int = 0
 
     def validate(self):
@@ -64,6 +66,8 @@ class FusionSettings:
             raise InputError(f"iterations must be positive, got {self.iterations}")
         if self.smoothing_steps < 0:
             raise InputError(f"smoothing_steps must be >= 0, got {self.smoothing_steps}")
+        if not 0.0 < self.decimation <= 1.0:
+            raise InputError(f"decimation is the share of faces to keep, in (0, 1], got {self.decimation}")
         if self.voxel_size is not None and not self.voxel_size > 0:
             raise InputError(f"voxel_size must be positive, got {self.voxel_size}")
 

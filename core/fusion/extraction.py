@@ -101,3 +101,32 @@ def smooth(mesh: SemanticMesh, steps: int) -> SemanticMesh:
         raise RuntimeError("pymeshlab changed the vertex count while smoothing")
     return SemanticMesh(vertices, mesh.faces, face_labels=mesh.face_labels, class_names=mesh.class_names,
                         info=mesh.info)
+
+
+def decimate(mesh: SemanticMesh, keep: float) -> SemanticMesh:
+    """Quadric edge-collapse decimation (pymeshlab) to about ``keep`` of the faces, label-preserving:
+    only faces away from class borders may collapse (every face touching a vertex shared by two
+    classes is locked), and the surviving faces keep their labels (carried as face scalars: the
+    sign marks locked faces). Topology is preserved, so a watertight mesh stays watertight."""
+    if keep >= 1.0 or len(mesh.faces) == 0:
+        return mesh
+    import pymeshlab
+
+    faces, labels = mesh.faces, np.asarray(mesh.face_labels, np.int64)
+    corner_labels = np.repeat(labels, 3)
+    lo = np.full(len(mesh.vertices), labels.max() + 1)
+    hi = np.full(len(mesh.vertices), -1)
+    np.minimum.at(lo, faces.reshape(-1), corner_labels)
+    np.maximum.at(hi, faces.reshape(-1), corner_labels)
+    locked = (lo != hi)[faces].any(1)
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(mesh.vertices.astype(np.float64), faces.astype(np.int32),
+                               f_scalar_array=np.where(locked, -labels, labels).astype(np.float64)))
+    ms.compute_selection_by_condition_per_face(condselect="(fq > 0)")
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=max(4, int(keep * len(faces))), selected=True,
+                                                preservetopology=True, preservenormal=True, planarquadric=True,
+                                                autoclean=True)
+    out = ms.current_mesh()
+    return SemanticMesh(out.vertex_matrix(), out.face_matrix().astype(np.int64),
+                        face_labels=np.abs(np.rint(out.face_scalar_array())).astype(np.int32),
+                        class_names=mesh.class_names, info=mesh.info)

@@ -9,7 +9,7 @@ from ..memory import check_memory
 from ..types import SemanticMesh, ViewSet
 from . import fem
 from .data_term import sample_costs
-from .extraction import marching_tetrahedra, smooth
+from .extraction import decimate, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
 from .solver import solve, state_bytes
 from .wulff import ShapeBank, pair_shapes
@@ -121,7 +121,7 @@ class FusionProblem:
         return int(n_vertices * self.L + n_elements * 3 * (self.L + self.P))
 
     def _finish(self, mesh: SemanticMesh, x, n_vertices, n_elements, iterations, result, est):
-        mesh = smooth(mesh, self.settings.smoothing_steps)
+        mesh = decimate(smooth(mesh, self.settings.smoothing_steps), self.settings.decimation)
         undecided = float((x.max(1) < 0.9).mean())
         self.info.update(elements=int(n_elements), vertices=int(n_vertices),
                          unknowns=self._unknowns(n_vertices, n_elements), iterations=int(iterations),

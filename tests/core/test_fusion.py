@@ -109,3 +109,23 @@ def test_malformed_sources_are_input_errors(box_views):
         fuse(box_views, FusionSettings(discretisation="octree"))
     with pytest.raises(InputError, match="MiB"):
         fuse(box_views, FusionSettings(discretisation="grid", voxel_size=1e-3, bounds=BOX_BOUNDS))
+
+
+def test_label_preserving_decimation_keeps_the_surface_closed_labelled_and_close(box_views, box_meshes):
+    full = box_meshes["grid"]
+    mesh = fuse(box_views, FusionSettings(discretisation="grid", decimation=0.25, **SMALL))
+    assert mesh.is_watertight() and mesh.info["watertight"]
+    assert 0.2 * len(full.faces) < len(mesh.faces) < 0.35 * len(full.faces)   # class borders stay locked
+    c, roof, wall, ground = _regions(mesh)
+    assert (mesh.face_labels[roof] == 3).mean() > 0.95
+    assert (mesh.face_labels[wall] == 2).mean() > 0.95
+    assert (mesh.face_labels[ground] == 1).mean() > 0.95
+    # Area per class and the distance to the truth hardly change.
+    for k in (1, 2, 3):
+        a, b = mesh.face_areas()[mesh.face_labels == k].sum(), full.face_areas()[full.face_labels == k].sum()
+        assert abs(a / b - 1) < 0.05
+    observed = c[:, 2] > -0.3
+    d = distance_to_surface(c[observed], BOX_ON_GROUND)
+    assert np.median(d) < 0.6 * full.info["cell_size"]
+    with pytest.raises(InputError, match="decimation"):
+        fuse(box_views, FusionSettings(decimation=0.0, **SMALL))

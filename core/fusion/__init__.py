@@ -22,6 +22,7 @@ from .wulff import URBAN_PRIORS, WulffShape, ball, cylinder
 __all__ = ["FusionSettings", "fuse", "DataTermParameters", "WulffShape", "ball", "cylinder", "URBAN_PRIORS"]
 
 DISCRETISATIONS = ("fem", "grid")
+PRIOR_MODELS = ("metric", "non-metric")
 
 
 @dataclass
@@ -32,7 +33,9 @@ class FusionSettings:
     ``voxel_size`` is given); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
     ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
     of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
-    class pair, by class name; ``smoothing_steps``: label-preserving Taubin smoothing of the output
+    class pair, by class name; ``prior_model``: 'metric' (jump fields, the fast default; priors that
+    break the triangle inequality act as their metric closure) or 'non-metric' (edge couplings: each
+    pair pays its own cost; about 4x the memory per element); ``smoothing_steps``: label-preserving Taubin smoothing of the output
     (pymeshlab; 0 = raw marching tetrahedra); ``decimation``: share of the faces to keep after a
     label-preserving quadric decimation (pymeshlab; 1 = none).
     """
@@ -45,6 +48,7 @@ class FusionSettings:
     bounds: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
     regularisation: float = 0.3
     priors: Dict[Tuple[str, str], WulffShape] = field(default_factory=lambda: dict(URBAN_PRIORS))
+    prior_model: str = "metric"
     data: DataTermParameters = field(default_factory=DataTermParameters)
     boundary_bias: float = 0.3
     margin_cells: float = 2.0
@@ -60,6 +64,8 @@ class FusionSettings:
     def validate(self):
         if self.discretisation not in DISCRETISATIONS:
             raise InputError(f"discretisation must be one of {DISCRETISATIONS}, got '{self.discretisation}'")
+        if self.prior_model not in PRIOR_MODELS:
+            raise InputError(f"prior_model must be one of {PRIOR_MODELS}, got '{self.prior_model}'")
         if self.max_elements is not None and self.max_elements < 1000:
             raise InputError(f"max_elements must be at least 1000, got {self.max_elements}")
         if self.iterations is not None and self.iterations < 1:

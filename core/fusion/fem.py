@@ -10,13 +10,13 @@ nearest old element.
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 
 import numpy as np
 import torch
 from scipy.spatial import Delaunay, cKDTree
 
-from .solver import Elements, SolverState
+from .solver import Elements
 
 _JITTER = 0.02
 _MAX_SAMPLES_PER_TET = 8
@@ -140,8 +140,9 @@ def refine(mesh: TetMesh, marked: np.ndarray, rng: np.random.Generator, min_edge
     return triangulate(pts, rng, scale), e
 
 
-def transfer(old: TetMesh, new: TetMesh, parents: np.ndarray, state: SolverState, device) -> SolverState:
-    """Warm start on ``new`` (from :func:`refine`): old vertices keep x, each midpoint gets the mean of
+def transfer(old: TetMesh, new: TetMesh, parents: np.ndarray, state, device):
+    """Warm start on ``new`` (from :func:`refine`) for either solver's state (x per vertex, every other
+    field per element along its last axis): old vertices keep x, each midpoint gets the mean of
     its edge's ends (P1 is linear along the edge, so the interpolation is exact up to the jitter);
     the piecewise-constant duals come from the old tet with the nearest centroid (a warm start only
     needs to be close, and a KD-tree query is ~10x cheaper than point location in the old mesh)."""
@@ -150,4 +151,5 @@ def transfer(old: TetMesh, new: TetMesh, parents: np.ndarray, state: SolverState
     x = torch.cat([x_old, 0.5 * (x_old[pe[:, 0]] + x_old[pe[:, 1]])])
     _, parent = cKDTree(old.vertices[old.tets].mean(1)).query(new.vertices[new.tets].mean(1))
     parent = torch.as_tensor(parent, device=device)
-    return SolverState(x, state.y[:, :, parent].clone(), state.lam[:, :, parent].clone())
+    element_fields = {f.name: getattr(state, f.name)[..., parent].clone() for f in fields(state) if f.name != "x"}
+    return type(state)(x=x, **element_fields)

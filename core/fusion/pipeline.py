@@ -7,11 +7,11 @@ import torch
 from ..errors import InputError
 from ..memory import check_memory
 from ..types import SemanticMesh, ViewSet
-from . import fem
+from . import fem, nonmetric
 from .data_term import sample_costs
 from .extraction import decimate, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
-from .solver import solve, state_bytes
+from . import solver
 from .wulff import ShapeBank, pair_shapes
 
 _MAX_SURFACE_POINTS = 200_000
@@ -107,17 +107,23 @@ class FusionProblem:
             rho[bottom, self.ground] -= b[bottom]
         return rho
 
+    @property
+    def _solver(self):
+        return nonmetric if self.settings.prior_model == "non-metric" else solver
+
     def _check_memory(self, n_vertices, n_elements):
-        est = state_bytes(n_vertices, n_elements, self.L, self.P)
+        est = self._solver.state_bytes(n_vertices, n_elements, self.L, self.P)
         check_memory(est, f"semantic fusion ({n_elements:,} elements, {self.L} labels)",
                      "lower --max-elements, the resolution, or use a larger voxel size")
         return est
 
     def _solve(self, el, rho, state, cap, progress):
-        return solve(el, torch.as_tensor(rho, dtype=torch.float32, device=self.device), self.shapes, cap, state,
-                     self.settings.tol_gap, self.settings.tol_energy, progress=progress)
+        return self._solver.solve(el, torch.as_tensor(rho, dtype=torch.float32, device=self.device), self.shapes,
+                                  cap, state, self.settings.tol_gap, self.settings.tol_energy, progress=progress)
 
     def _unknowns(self, n_vertices, n_elements):
+        if self.settings.prior_model == "non-metric":
+            return nonmetric.unknowns(n_vertices, n_elements, self.L, self.P)
         return int(n_vertices * self.L + n_elements * 3 * (self.L + self.P))
 
     def _finish(self, mesh: SemanticMesh, x, n_vertices, n_elements, iterations, result, est):
@@ -177,10 +183,8 @@ class FusionProblem:
             est = max(est, self._check_memory(len(mesh.vertices), len(mesh.tets)))
             stage = progress.sub(level / levels, (level + 1) / levels)
             points, tet_id, bary, weights = fem.quadrature(mesh, rng)
-            costs, sdf, sdf_count = self._costs(points, stage.sub(0.0, 0.3))
+            costs, _, _ = self._costs(points, stage.sub(0.0, 0.3))
             rho = fem.splat(mesh, tet_id, bary, weights, costs)
-            # Vertex signed distance: barycentric-weighted mean over the samples that observed it.
-            band = fem.splat(mesh, tet_id, bary, weights, np.c_[sdf, sdf_count])
             mass = np.bincount(mesh.tets.reshape(-1), np.repeat(mesh.vol / 4, 4), len(mesh.vertices))
             rho = self._boundary_bias(rho, mesh.vertices, mass)
             el = mesh.elements(self.device)
@@ -204,8 +208,11 @@ class FusionProblem:
         x = state.x.cpu().numpy()
         occ = 1.0 - x[:, 0]
         occ[mesh.boundary_vertices] = 0.0
+        # Signed distance at the vertices themselves (as the grid has it at its voxel centres): a splat of
+        # the quadrature samples' values would blur it over each vertex's one-ring.
+        _, sdf, sdf_count = self._costs(mesh.vertices, progress.sub(0.98, 0.99))
         with np.errstate(invalid="ignore", divide="ignore"):
-            vertex_sdf = np.where(band[:, 1] > 0, band[:, 0] / band[:, 1], np.nan)
+            vertex_sdf = np.where(sdf_count > 0, sdf / sdf_count, np.nan)
         out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin,
                                   sdf=vertex_sdf)
         self.info["levels"] = history

@@ -129,3 +129,20 @@ def test_label_preserving_decimation_keeps_the_surface_closed_labelled_and_close
     assert np.median(d) < 0.6 * full.info["cell_size"]
     with pytest.raises(InputError, match="decimation"):
         fuse(box_views, FusionSettings(decimation=0.0, **SMALL))
+
+
+def test_non_metric_prior_fuses_the_box_like_the_metric_one(box_views, box_meshes):
+    metric = box_meshes["grid"]
+    mesh = fuse(box_views, FusionSettings(discretisation="grid", prior_model="non-metric", **SMALL))
+    assert mesh.is_watertight()
+    c, roof, wall, ground = _regions(mesh)
+    assert (mesh.face_labels[roof] == 3).mean() > 0.95
+    assert (mesh.face_labels[wall] == 2).mean() > 0.95
+    assert (mesh.face_labels[ground] == 1).mean() > 0.95
+    d = distance_to_surface(c[c[:, 2] > -0.3], BOX_ON_GROUND)
+    assert np.median(d) < 0.6 * mesh.info["cell_size"]
+    assert mesh.info["gap"] < 0.01
+    # 3 L^2 couplings and 6 L marginal duals per voxel instead of 3 L gradient duals: 3 (L^2 + L) more.
+    assert mesh.info["unknowns"] == metric.info["unknowns"] + metric.info["elements"] * 3 * (25 + 5)
+    with pytest.raises(InputError, match="prior_model"):
+        fuse(box_views, FusionSettings(prior_model="closure", **SMALL))

@@ -141,3 +141,27 @@ def test_data_term_votes_free_in_front_and_occupied_behind():
     assert rho[2, 1:].argmin() + 1 == label and count[2] >= 1
     # Truncated signed distance: negative in front of the surface, positive behind, none far away.
     assert sdf[1] < 0 < sdf[2] and sdf_count[1] >= 1 and sdf_count[0] == 0
+
+
+def test_non_metric_prior_pays_the_pair_cost_that_the_metric_model_routes_around():
+    """free | b costs 2 per face, free | a and a | b 0.5 each, and label a is expensive everywhere: the
+    metric relaxation puts an infinitely thin a layer between b and free (cost 1), the coupled
+    non-metric one cannot (cost 2); both keep b below z = 5 and free above."""
+    from hifi3d.core.fusion import nonmetric
+
+    shape = (6, 6, 12)
+    el = grid_elements(shape, "cpu")
+    z = np.indices(shape)[2].reshape(-1)
+    rho = np.zeros((el.n_vertices, 3))
+    rho[:, 2] = np.where(z < 5, -1.0, 1.0)
+    rho[:, 1] = 5.0
+    rho = torch.tensor(rho, dtype=torch.float32)
+    bank = ShapeBank([ball(0.5), ball(2.0), ball(0.5)], "cpu")       # pairs (free, a), (free, b), (a, b)
+    data = -5 * 36.0
+    area = 36
+    for module, pair_cost in ((__import__("hifi3d.core.fusion.solver", fromlist=["solve"]), 1.0), (nonmetric, 2.0)):
+        res = module.solve(el, rho, bank, 3000, tol_gap=1e-4, tol_energy=0)
+        x = res.state.x.numpy().reshape(*shape, 3)
+        assert (x[..., :5, 2] > 0.99).all() and (x[..., 5:, 0] > 0.99).all()
+        assert res.energy == pytest.approx(data + area * pair_cost, abs=0.5)
+        assert 0 <= res.gap < 1e-4 and res.iterations < 1000

@@ -34,15 +34,15 @@ def bilinear_taps(x: np.ndarray, y: np.ndarray, size: int):
     x, y = x.astype(np.float32), y.astype(np.float32)
     xf, yf = np.floor(x), np.floor(y)
     ax, ay = x - xf, y - yf
-    xi, yi = xf.astype(np.int64), yf.astype(np.int64)
-    cols, weights = [], []
-    for dy, wy in ((0, 1 - ay), (1, ay)):
-        for dx, wx in ((0, 1 - ax), (1, ax)):
-            cx = np.clip(xi + dx, 0, size - 1)
-            cy = np.clip(yi + dy, 0, size - 1)
-            cols.append(cy * size + cx)
-            weights.append(wx * wy)
-    return np.stack(cols, 1), np.stack(weights, 1)
+    xi, yi = xf.astype(np.int32), yf.astype(np.int32)
+    xs = (np.clip(xi, 0, size - 1), np.clip(xi + 1, 0, size - 1))
+    ys = (np.clip(yi, 0, size - 1) * size, np.clip(yi + 1, 0, size - 1) * size)
+    cols = np.empty((len(x), 4), np.int32)
+    weights = np.empty((len(x), 4), np.float32)
+    for k, (dy, dx) in enumerate(((0, 0), (0, 1), (1, 0), (1, 1))):
+        cols[:, k] = ys[dy] + xs[dx]
+        weights[:, k] = (ay if dy else 1 - ay) * (ax if dx else 1 - ax)
+    return cols, weights
 
 
 def supersampled_camera(camera: Camera, q: int):

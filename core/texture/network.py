@@ -3,8 +3,10 @@
 Spec §4 (Richard et al. 3DV 2019, design filled in by us): the SIP branch super-resolves the LR
 blend (bicubic + a learned residual); the MVA block then runs K preconditioned gradient steps on
 the multi-view data term through the *given* image-formation operator plus a small learned
-correction. Every view enters only through sums (``Aᵀ C (A t − y)`` and ``Aᵀ c``), so the network
-accepts any number of views in any order; with ω = 0 a texel keeps the prior's value.
+correction; an optional HR prior (``Refiner``) then restores what the views leave undetermined,
+followed by one more data-consistency solve. Every view enters only through sums
+(``Aᵀ C (A t − y)`` and ``Aᵀ c``), so the network accepts any number of views in any order; with
+ω = 0 a texel keeps the prior's value.
 """
 from __future__ import annotations
 
@@ -84,6 +86,40 @@ class Correction(nn.Module):
         return self.net(x)
 
 
+class Refiner(nn.Module):
+    """HR prior on the data-consistent MVA estimate: a residual U-Net at 1/2 and 1/4 resolution.
+
+    PROPOSAL, added to the spec's design: at x4 a texel is seen by well under one photo pixel, so
+    the data term leaves most of the texture's detail undetermined; the 7x7 correction of the MVA
+    steps is too small a prior for that (learned stayed 0.2 dB below TV). The input is folded 2x2
+    into channels (pixel unshuffle) and the output unfolded, so no convolution runs at full
+    resolution: ~16 k multiply-adds per texel, a few seconds for a 2048² texture on a CPU.
+    Input: sRGB estimate, chart mask, log coverage; last layer zero-init (starts as the identity).
+    """
+
+    def __init__(self, widths=(24, 48)):
+        super().__init__()
+        w1, w2 = widths
+        self.head = nn.Conv2d(5 * 4, w1, 3, padding=1)
+        self.enc1 = nn.Sequential(ResBlock(w1), ResBlock(w1))
+        self.down = nn.Conv2d(w1, w2, 3, stride=2, padding=1)
+        self.enc2 = nn.Sequential(ResBlock(w2), ResBlock(w2))
+        self.up = nn.Conv2d(w2, w1, 3, padding=1)
+        self.dec1 = ResBlock(w1)
+        self.tail = nn.Conv2d(w1, 3 * 4, 3, padding=1)
+        nn.init.zeros_(self.tail.weight)
+        nn.init.zeros_(self.tail.bias)
+
+    def forward(self, x):
+        """``x`` (B, 5, H, W): sRGB estimate, mask, log coverage; returns the refined sRGB estimate."""
+        H, W = x.shape[-2:]
+        f1 = self.enc1(self.head(F.pixel_unshuffle(F.pad(x, (0, W % 2, 0, H % 2), mode="replicate"), 2)))
+        f2 = self.enc2(self.down(f1))
+        u1 = self.dec1(f1 + self.up(F.interpolate(f2, size=f1.shape[-2:], mode="bilinear", align_corners=False)))
+        residual = F.pixel_shuffle(self.tail(F.relu(u1)), 2)[..., :H, :W]
+        return (x[:, :3] + residual).clamp(0.0, 1.0)
+
+
 class SparseViews:
     """The stacked operator of a set of views as torch CSR tensors (A and Aᵀ), weights c, data y.
 
@@ -135,14 +171,15 @@ def _to_torch_csr(M, device):
 class MVSR(nn.Module):
     """SIP + K unrolled steps: a learned correction ``z = t + h_φ([t, ĝ, aux])`` followed by a
     data-consistency step ``t = argmin ½‖C^½(A t − y)‖² + ½ μ_k ‖t − z‖²`` (a few warm-started
-    Jacobi-preconditioned CG iterations, parameter-free physics).
+    Jacobi-preconditioned CG iterations, parameter-free physics); with ``prior``, the Refiner's
+    output ``z`` gets one more such step (its own μ).
 
     PROPOSAL, changed from the spec's single gradient step per stage: one preconditioned
     Landweber step per stage reached only ~40 % of the multi-view gain of 200 steps on our
     validation patches, a CG solve per stage reaches it with K = 4 (MoDL-style unrolling).
     """
 
-    def __init__(self, scale: int, steps: int = 4, cg_iterations: int = 6):
+    def __init__(self, scale: int, steps: int = 4, cg_iterations: int = 6, prior: bool = False):
         super().__init__()
         self.scale = scale
         self.steps = steps
@@ -151,10 +188,17 @@ class MVSR(nn.Module):
         self.correction = Correction()
         # μ_k in units of one frontal view's coverage (ω ≈ N / s² per texel).
         self.mu = nn.Parameter(torch.full((steps,), float(np.log(np.expm1(0.1)))))
+        self.prior = Refiner() if prior else None
+        if prior:
+            self.mu_prior = nn.Parameter(torch.tensor(float(np.log(np.expm1(1.0)))))
 
-    def refine(self, t_sip: torch.Tensor, views: SparseViews, mask: torch.Tensor, correct=None):
-        """The MVA block; ``correct`` replaces ``self.correction`` (tiled inference)."""
-        correct = correct or self.correction
+    def _consistent(self, views, z, mu, omega, rhs_data, mask):
+        """argmin_t ½‖C^½(A t − y)‖² + ½ μ ‖t − z‖², warm-started at z."""
+        return conjugate_gradient(lambda v: views.data_grad(v) + rhs_data + mu * v, rhs_data + mu * z, z,
+                                  1.0 / (omega + mu), self.cg_iterations) * mask
+
+    def aggregate(self, t_sip: torch.Tensor, views: SparseViews, mask: torch.Tensor, tile=None):
+        """The MVA steps from the SIP estimate; ``tile`` (texels) runs the convolutions tile by tile."""
         unit = 1.0 / self.scale ** 2
         omega = views.omega
         aux = torch.cat([mask, torch.log1p(omega / unit)], 1)
@@ -162,11 +206,24 @@ class MVSR(nn.Module):
         t = t_sip
         for k in range(self.steps):
             g = (views.data_grad(t)) / (omega + 0.1 * unit)
-            z = t + correct(torch.cat([srgb_encode(t), g, aux], 1))
-            mu = F.softplus(self.mu[k]) * unit
-            t = conjugate_gradient(lambda v: views.data_grad(v) + rhs_data + mu * v, rhs_data + mu * z, z,
-                                   1.0 / (omega + mu), self.cg_iterations) * mask
-        return t
+            x = torch.cat([srgb_encode(t), g, aux], 1)
+            z = t + (self.correction(x) if tile is None else tiled(self.correction, x, tile, 8))
+            t = self._consistent(views, z, F.softplus(self.mu[k]) * unit, omega, rhs_data, mask)
+        return t, aux, rhs_data
+
+    def refine(self, t_sip: torch.Tensor, views: SparseViews, mask: torch.Tensor, tile=None):
+        """The MVA block, then (with ``prior``) the Refiner and its data-consistency step."""
+        t, aux, rhs_data = self.aggregate(t_sip, views, mask, tile)
+        if self.prior is None:
+            return t
+        return self.restore(t, views, mask, aux, rhs_data, tile)
+
+    def restore(self, t, views, mask, aux, rhs_data, tile=None):
+        """Refiner on the MVA estimate ``t`` + one data-consistency solve."""
+        x = torch.cat([srgb_encode(t), aux], 1)
+        z = srgb_decode(self.prior(x) if tile is None else tiled(self.prior, x, tile, 64)) * mask
+        mu = F.softplus(self.mu_prior) / self.scale ** 2
+        return self._consistent(views, z, mu, views.omega, rhs_data, mask)
 
     def forward(self, t_lr, mask_lr, mask, views: SparseViews):
         t_sip = self.sip(t_lr, mask_lr) * mask

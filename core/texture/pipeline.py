@@ -153,7 +153,7 @@ def load_model(scale: int, device, weights_dir: Optional[str] = None):
         raise InputError(f"learned texture weights '{path}' are missing; reinstall the extension or use the "
                          "'variational' method")
     ckpt = torch.load(path, map_location=device, weights_only=True)
-    model = MVSR(ckpt["scale"], ckpt["steps"]).to(device)
+    model = MVSR(ckpt["scale"], ckpt["steps"], prior=ckpt.get("prior", False)).to(device)
     model.load_state_dict(ckpt["state_dict"])
     model.eval()
     return model
@@ -179,7 +179,7 @@ def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
         t_sip = t_sip * mask
         if sip_only:
             return t_sip
-        return model.refine(t_sip, views, mask, correct=lambda z: tiled(model.correction, z, tile, 8))
+        return model.refine(t_sip, views, mask, tile=tile)
 
 
 def _variational(ops_hr, size, layout: UVLayout, settings, device, progress):

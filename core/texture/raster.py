@@ -63,23 +63,40 @@ def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, wid
     k2 = np.stack([-e1[:, 1] * inv, e1[:, 0] * inv], 1).astype(np.float32)   # l2 = k2 · (p − a)
     iz = (1.0 / np.where(keep[:, None], tz, 1.0)).astype(np.float32)
     ids = np.nonzero(keep)[0]
-    counts = (nx * ny)[ids]
+    counts = ny[ids]
     cum = np.cumsum(counts)
+    tol = np.float32(-1e-6)
     start = 0
     while start < len(ids):
-        stop = max(int(np.searchsorted(cum, cum[start] - counts[start] + _CHUNK, side="right")), start + 1)
-        chunk, c = ids[start:stop], counts[start:stop]
+        # Chunks of triangle rows; each row's candidates are the pixels of its analytic span.
+        stop = max(int(np.searchsorted(cum, cum[start] - counts[start] + _CHUNK // 8, side="right")), start + 1)
+        chunk = ids[start:stop]
         start = stop
-        f = np.repeat(chunk, c)
-        local = np.arange(c.sum()) - np.repeat(np.cumsum(c) - c, c)
-        px = x0[f] + local % nx[f]
-        py = y0[f] + local // nx[f]
-        dx = px.astype(np.float32) - ax[f]
-        dy = py.astype(np.float32) - ay[f]
-        l1 = k1[f, 0] * dx + k1[f, 1] * dy
-        l2 = k2[f, 0] * dx + k2[f, 1] * dy
+        f_row = np.repeat(chunk, ny[chunk])
+        y_row = y0[f_row] + np.arange(len(f_row)) - np.repeat(np.cumsum(ny[chunk]) - ny[chunk], ny[chunk])
+        # On a row the barycentrics are affine in x: l_i = a_i x + b_i (i = 1, 2; l0 = 1 − l1 − l2).
+        dy = y_row - tri[f_row, 0, 1]
+        a1, a2 = k1[f_row, 0].astype(np.float64), k2[f_row, 0].astype(np.float64)
+        b1 = k1[f_row, 1] * dy - a1 * tri[f_row, 0, 0]
+        b2 = k2[f_row, 1] * dy - a2 * tri[f_row, 0, 0]
+        lo, hi = x0[f_row].astype(np.float64), x1[f_row].astype(np.float64)
+        for a, b in ((a1, b1), (a2, b2), (-(a1 + a2), 1.0 - b1 - b2)):
+            with np.errstate(divide="ignore", invalid="ignore"):
+                bound = (tol - b) / a
+            lo = np.where(a > 0, np.maximum(lo, bound), lo)
+            hi = np.where(a < 0, np.minimum(hi, bound), hi)
+            hi = np.where((a == 0) & (b < tol), -1.0, hi)
+        # One pixel of slack each side: the exact float32 test below decides, as for a full scan.
+        xl = np.maximum(np.ceil(lo) - 1, x0[f_row]).astype(np.int64)
+        n = np.maximum(np.minimum(np.floor(hi) + 1, x1[f_row]).astype(np.int64) - xl + 1, 0)
+        f = np.repeat(f_row, n)
+        px = np.repeat(xl, n) + np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)
+        py = np.repeat(y_row, n)
+        dxf = px.astype(np.float32) - ax[f]
+        dyf = py.astype(np.float32) - ay[f]
+        l1 = k1[f, 0] * dxf + k1[f, 1] * dyf
+        l2 = k2[f, 0] * dxf + k2[f, 1] * dyf
         l0 = 1.0 - l1 - l2
-        tol = np.float32(-1e-6)
         inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
         f, px, py, l0, l1, l2 = f[inside], px[inside], py[inside], l0[inside], l1[inside], l2[inside]
         # Perspective correction: screen-space weights divided by depth, renormalised.

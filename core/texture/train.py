@@ -3,8 +3,10 @@
     python -m hifi3d.core.texture.train --scale 4 --sip-steps 1500 --joint-steps 1500
 
 Stage A trains the single-image prior alone on LR blends (cheap); stage B trains SIP + MVA
-jointly with random view subsets N ∈ {1, 2, 4, 8}. Validation (masked sRGB PSNR on held-out
-seeds ≥ 10000) picks the best checkpoint. Data: procedural textures only (core.synth.textures).
+jointly with random view subsets N ∈ {1, 2, 4, 8}; stage C (``--prior-steps``) trains the HR
+Refiner and its data-consistency weight on the frozen stage-B network (``--init`` resumes from a
+stage-B checkpoint). Validation (masked sRGB PSNR on held-out seeds ≥ 10000) picks the best
+checkpoint. Data: procedural textures only (core.synth.textures).
 """
 from __future__ import annotations
 
@@ -117,12 +119,20 @@ def train(args) -> dict:
     val = [make_patch_scene(VAL_SEED + i, P, args.scale, 8) for i in range(args.val_scenes)]
     print(f"data: {len(scenes)} train / {len(val)} val scenes in {time.time() - t0:.0f} s", flush=True)
 
-    model = MVSR(args.scale)
+    model = MVSR(args.scale, prior=args.prior_steps > 0)
+    init_card = None
+    if args.init:
+        ckpt = torch.load(args.init, map_location="cpu", weights_only=True)
+        missing, unexpected = model.load_state_dict(ckpt["state_dict"], strict=False)
+        if unexpected or any(not k.startswith(("prior.", "mu_prior")) for k in missing):
+            raise SystemExit(f"{args.init} does not match MVSR x{args.scale}: {missing} {unexpected}")
+        card_path = Path(args.init).with_suffix(".json")
+        init_card = json.loads(card_path.read_text()) if card_path.exists() else None
     log = []
     best = (-1.0, None, None)
     stopped = {}
 
-    def run_stage(name, steps, params, lr, joint):
+    def run_stage(name, steps, params, lr):
         nonlocal best
         opt = torch.optim.Adam(params, lr=lr)
         for step in range(steps):
@@ -135,9 +145,13 @@ def train(args) -> dict:
             idx = rng.integers(len(scenes), size=args.batch)
             batch = [scenes[i] for i in idx]
             t_lr, mask_lr, mask, views, gt, lm = make_batch(batch, random_subsets(rng, args.batch, 8), args.scale)
-            if joint:
+            if name == "joint":
                 out, t_sip = model(t_lr, mask_lr, mask, views)
                 loss = masked_l1(out, gt, lm) + 0.2 * masked_l1(t_sip, gt, lm)
+            elif name == "prior":
+                with torch.no_grad():
+                    t, aux, rhs = model.aggregate(model.sip(t_lr, mask_lr) * mask, views, mask)
+                loss = masked_l1(model.restore(t, views, mask, aux, rhs), gt, lm)
             else:
                 loss = masked_l1(model.sip(t_lr, mask_lr), gt, lm)
             opt.zero_grad()
@@ -149,24 +163,33 @@ def train(args) -> dict:
                 log.append(entry)
                 print(json.dumps(entry), flush=True)
                 score = metrics["mvsr_psnr_8view"] + metrics["mvsr_psnr_1view"]
-                if joint and score > best[0]:
+                if name != "sip" and score > best[0]:
                     best = (score, {k: v.clone() for k, v in model.state_dict().items()}, entry)
 
-    run_stage("sip", args.sip_steps, model.sip.parameters(), args.lr, joint=False)
+    run_stage("sip", args.sip_steps, model.sip.parameters(), args.lr)
     sip_params = list(model.sip.parameters())
-    other = [p for n, p in model.named_parameters() if not n.startswith("sip.")]
-    params = [{"params": other, "lr": args.lr, "initial_lr": args.lr},
+    mva = [p for n, p in model.named_parameters() if n.startswith(("correction.", "mu"))
+           and not n.startswith("mu_prior")]
+    params = [{"params": mva, "lr": args.lr, "initial_lr": args.lr},
               {"params": sip_params, "lr": args.lr * 0.1, "initial_lr": args.lr * 0.1}]
-    run_stage("joint", args.joint_steps, params, args.lr, joint=True)
-    model.load_state_dict(best[1])
+    run_stage("joint", args.joint_steps, params, args.lr)
+    if model.prior is not None:
+        if best[1] is not None:
+            model.load_state_dict(best[1])
+        run_stage("prior", args.prior_steps, list(model.prior.parameters()) + [model.mu_prior], args.lr)
+    if best[1] is not None:
+        model.load_state_dict(best[1])
     seconds = time.time() - t0
 
-    WEIGHTS_DIR.mkdir(exist_ok=True)
+    out_dir = Path(args.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
     name = f"mvsr_x{args.scale}"
-    torch.save({"scale": args.scale, "steps": model.steps, "state_dict": model.state_dict()},
-               WEIGHTS_DIR / f"{name}.pt")
+    torch.save({"scale": args.scale, "steps": model.steps, "prior": model.prior is not None,
+                "state_dict": model.state_dict()},
+               out_dir / f"{name}.pt")
     card = {
-        "model": f"MVSR (SIP-S + {model.steps}-step MVA), x{args.scale}",
+        "model": f"MVSR (SIP-S + {model.steps}-step MVA{' + HR Refiner' if model.prior is not None else ''}), "
+                 f"x{args.scale}",
         "parameters": n_parameters(model),
         "data": (f"Route A: {args.scenes} training scenes (seeds {args.seed * 100000}..), procedural textures "
                  f"{P}x{P} (core.synth.textures, all families) on relief patches, 8 views each rendered by our "
@@ -184,7 +207,10 @@ def train(args) -> dict:
         "validation_log": log,
         "command": "python -m hifi3d.core.texture.train " + " ".join(sys.argv[1:]),
     }
-    card_path = WEIGHTS_DIR / f"{name}.json"
+    if init_card is not None:  # stage C resumed from a stage-A/B checkpoint: keep how that was made
+        card["init"] = {k: init_card.get(k) for k in ("command", "steps", "best_checkpoint", "training_seconds",
+                                                       "device", "validation_log")}
+    card_path = out_dir / f"{name}.json"
     if card_path.exists():  # keep the Blender-rendered validation written by bench/texture.py
         old = json.loads(card_path.read_text())
         if "validation_blender" in old:
@@ -202,6 +228,9 @@ def main(argv=None):
     p.add_argument("--sip-steps", type=int, default=1500)
     p.add_argument("--joint-steps", type=int, default=1500)
     p.add_argument("--batch", type=int, default=8)
+    p.add_argument("--prior-steps", type=int, default=0, help="stage C: train the HR Refiner (0: no Refiner)")
+    p.add_argument("--init", help="start from this checkpoint (e.g. a stage-B mvsr_x4.pt); its .json card is kept")
+    p.add_argument("--output-dir", default=str(WEIGHTS_DIR), help="where mvsr_x{s}.pt and its card go")
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--val-every", type=int, default=250)
     p.add_argument("--threads", type=int, default=1)

@@ -141,3 +141,29 @@ def test_bad_input_raises_input_error():
                                views[0].camera.width, views[0].camera.height), image=views[0].image)
     with pytest.raises(InputError, match="none of the 1 views sees"):
         super_resolve(mesh, [away], size, "blend")
+
+
+def test_learned_network_is_view_order_invariant_and_tiles_exactly():
+    """The MVSR + Refiner only sums over views, and tiled inference (halo) equals the untiled pass."""
+    from hifi3d.core.texture.formation import StackedOperator
+    from hifi3d.core.texture.network import MVSR, SparseViews
+
+    torch.manual_seed(0)
+    size, scale = 192, 4
+    gt = procedural_texture(size, 5)
+    mesh, views = _shifted_views(gt, size, scale)
+    ops = [build_view_operator(mesh, v.camera, size, scale, v.image) for v in views[:3]]
+    model = MVSR(scale, prior=True).eval()
+    for layer in (model.prior.tail, model.correction.net[-1]):   # zero-init layers: make them act
+        torch.nn.init.normal_(layer.weight, std=0.05)
+
+    def run(order, tile=None):
+        st = StackedOperator.of([ops[i] for i in order])
+        sv = SparseViews(st.A, st.weight, st.y, (1, size, size))
+        t0 = torch.from_numpy(gt).permute(2, 0, 1)[None] * 0.5
+        with torch.no_grad():
+            return model.refine(t0, sv, torch.ones(1, 1, size, size), tile=tile)
+
+    ref = run([0, 1, 2])
+    assert float((ref - run([2, 0, 1])).abs().max()) < 1e-3   # float32 summation order only
+    assert float((ref - run([0, 1, 2], tile=64)).abs().max()) < 1e-4

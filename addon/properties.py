@@ -4,7 +4,7 @@ One PropertyGroup per pipeline, all under ``HIFI3D_PG_settings`` (``bpy.types.Sc
 Operators copy these into their own properties in ``invoke()``; script calls pass keywords.
 """
 import bpy
-from bpy.props import BoolProperty, EnumProperty, IntProperty, PointerProperty, StringProperty
+from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
 
 SOURCE_ITEMS = (
     ('SCENE', "Scene Cameras", "Render depth and classes from the scene's cameras first"),
@@ -33,6 +33,12 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
                             description="Primal-dual iteration cap (0 = automatic)")
     resolution: IntProperty(name="Resolution", default=100_000, min=1000,
                             description="Number of finest cells the scene's bounding box is divided into")
+    prior_model: EnumProperty(name="Class Priors", default='metric', items=(
+        ('metric', "Metric", "Jump fields per class pair (fast); priors that break the triangle inequality "
+                             "act as their cheapest chain of pairs"),
+        ('non_metric', "Non-Metric", "Edge couplings: every class pair pays its own cost (about 4x the memory)")))
+    decimation: FloatProperty(name="Keep Faces", default=1.0, min=0.01, max=1.0, subtype='FACTOR',
+                              description="Share of the faces kept by a label-preserving decimation (1 = none)")
 
 
 class HIFI3D_PG_completion(bpy.types.PropertyGroup):

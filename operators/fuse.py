@@ -35,6 +35,8 @@ class FuseInputs:
     iterations: Optional[int]
     resolution: int
     device: str
+    prior_model: str = 'metric'
+    decimation: float = 1.0
 
 
 def _read_source(inputs: FuseInputs):
@@ -77,6 +79,8 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
     max_elements: _SETTINGS["max_elements"]
     iterations: _SETTINGS["iterations"]
     resolution: _SETTINGS["resolution"]
+    prior_model: _SETTINGS["prior_model"]
+    decimation: _SETTINGS["decimation"]
 
     @classmethod
     def poll(cls, context):
@@ -84,7 +88,8 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
 
     def invoke(self, context, event):
         settings = context.scene.hifi3d.fusion
-        for name in ("source", "folder", "discretisation", "max_elements", "iterations", "resolution"):
+        for name in ("source", "folder", "discretisation", "max_elements", "iterations", "resolution", "prior_model",
+                     "decimation"):
             if not self.properties.is_property_set(name):
                 setattr(self, name, getattr(settings, name))
         return super().invoke(context, event)
@@ -106,7 +111,8 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
             if not Path(folder).is_dir():
                 raise InputError(f"Fuse Depth Maps: folder '{folder}' does not exist")
         return FuseInputs(self.source, folder, temporary, self.discretisation, self.max_elements,
-                          self.iterations or None, self.resolution, compute_device(context))
+                          self.iterations or None, self.resolution, compute_device(context), self.prior_model,
+                          self.decimation)
 
     @staticmethod
     def compute(inputs: FuseInputs, progress):
@@ -119,7 +125,8 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
                 shutil.rmtree(inputs.folder, ignore_errors=True)
         settings = fusion.FusionSettings(discretisation=inputs.discretisation, max_elements=inputs.max_elements,
                                          iterations=inputs.iterations, device=inputs.device,
-                                         resolution=inputs.resolution)
+                                         resolution=inputs.resolution, prior_model=inputs.prior_model.replace("_", "-"),
+                                         decimation=inputs.decimation)
         return fusion.fuse(viewset, settings, progress)
 
     def apply(self, context, mesh):

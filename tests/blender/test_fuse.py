@@ -93,3 +93,18 @@ def test_fuse_scene_cameras_renders_then_fuses(scene):
     labels = np.zeros(len(bpy.data.objects[name].data.polygons), np.int32)
     bpy.data.objects[name].data.attributes["hifi3d_class"].data.foreach_get("value", labels)
     assert {1, 2} <= set(np.unique(labels).tolist())
+
+
+def test_non_metric_priors_and_decimation_reach_the_core(scene, views_folder):
+    faces = {}
+    for key, extra in (("plain", {}), ("decimated", dict(decimation=0.3)), ("non_metric", dict(prior_model='non_metric'))):
+        before = set(bpy.data.objects.keys())
+        assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), **FAST, **extra) == {'FINISHED'}
+        (name,) = set(bpy.data.objects.keys()) - before
+        me = bpy.data.objects[name].data
+        labels = np.zeros(len(me.polygons), np.int32)
+        me.attributes["hifi3d_class"].data.foreach_get("value", labels)
+        assert {1, 2, 3} <= set(np.unique(labels).tolist())
+        faces[key] = len(me.polygons)
+    assert faces["decimated"] < 0.45 * faces["plain"]
+    assert abs(faces["non_metric"] / faces["plain"] - 1) < 0.2

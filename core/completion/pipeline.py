@@ -12,11 +12,18 @@ Per level (radius r, coarse to fine) and pass:
 4. back-projection of missing cells to 3D, inter-descriptor consistency (a candidate needs
    candidates of ``min_votes`` other queries in its cell-sized voxel; the planes of one query
    share its mistakes, so they do not vote for each other), voxel fusion at the input's spacing;
-5. the new points are snapped onto a local quadric of the observed surface (``surface_fit``),
-   and those that then sit on observed surface are dropped (nothing was missing there).
+5. the new points are snapped onto a local quadric of the observed sheet they sit on
+   (``surface_fit.project``: a sheet-locking fit, so thin parts and creases are fitted one side at
+   a time); points whose sheet does not surround them (``surface_fit.enclosed``: a real boundary
+   such as a wing's edge, not a hole) are dropped, and so are those that then sit on observed
+   surface (nothing was missing there).
 
-Coarse points are kept only where no finer level added points, so fine levels refine what coarse
-levels found. Input points are never moved, removed or reordered.
+Several passes per level grow a wide hole inward ring by ring, as each pass's points become
+support and queries of the next. Coarse points are kept only where no finer level added points,
+so fine levels refine what coarse levels found. Input points are never moved, removed or
+reordered. The default levels start at r = 0.1: with the shipped 16-cell grid a 0.2 level's
+cells (0.025) are too coarse to place points (its candidates were almost all off the surface on
+the generated validation shapes).
 """
 from __future__ import annotations
 
@@ -45,14 +52,19 @@ class CompletionSettings:
     """Knobs of the completion; defaults were chosen on generated validation shapes only."""
 
     device: str = "cpu"
-    radii: tuple = (0.2, 0.1, 0.05)      # level radii in units of the bounding-box diagonal
-    passes: tuple = (3, 2, 1)            # passes per level (coarse ones grow into wide holes)
+    radii: tuple = (0.1, 0.05)           # level radii in units of the bounding-box diagonal
+    passes: tuple = (4, 1)               # passes per level (each grows about one ring into a wide hole)
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
     dilation: int = 1                    # cells around observed cells that are never "missing"
     min_component: int = 4               # smaller missing components are sampling gaps
     min_votes: int = 1                   # other queries with a candidate in the same cell-sized voxel
-    max_rim_offset: float = 0.3          # observed centroid offset (x radius) beyond which a point is past an edge
-    snap_to_surface: bool = True         # move new points onto a local quadric of the observed surface
+    fit_radius: float = 0.5              # neighbourhood of that quadric (x level radius)
+    max_shift: float = 2.0               # cells a snap may move a point (farther: network and surface disagree)
+    max_residual: float = 0.5            # RMS residual (cells) of the quadric above which the sheet is not smooth
+    max_rim_offset: float = 0.6          # observed centroid offset (x fit radius) beyond which a point is past an edge
+    enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
+    enclosure_alignment: float = 0.7     # |cos| of normals that count as the same sheet there
+    min_sectors: int = 7                 # of 8 tangent-plane sectors that must hold that sheet (0: no test)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -189,13 +201,30 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     cell = 2 * radius / cfg.grid
     keep = _consistent(candidates, b, cell, settings.min_votes)
     candidates = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)))
-    if len(candidates) and settings.snap_to_surface:
-        candidates, ok = surface_fit.project(candidates, support, support_tree, radius, max_shift=cell,
-                                             max_offset=settings.max_rim_offset)
-        candidates = candidates[ok]
+    if len(candidates):
+        candidates = _on_enclosed_surface(candidates, support, support_tree, radius, cell, settings)
     if len(candidates):
         gap = max(cell / 2, spacing)
         candidates = candidates[input_tree.query(candidates, distance_upper_bound=gap)[0] >= gap]
+    return candidates
+
+
+def _on_enclosed_surface(candidates, support, support_tree, radius, cell, settings):
+    """Candidates snapped onto their observed sheet, kept where that sheet surrounds them."""
+    normals = surface_fit.pca_normals(support, support_tree)
+    candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree, radius,
+                                                 max_shift=settings.max_shift * cell,
+                                                 max_residual=settings.max_residual * cell,
+                                                 max_offset=settings.max_rim_offset,
+                                                 fit_radius=settings.fit_radius * radius)
+    candidates, fitted = candidates[ok], fitted[ok]
+    if settings.min_sectors and len(candidates):
+        coarse = support[descriptor.voxel_subsample(support, cell)]
+        coarse_tree = cKDTree(coarse)
+        inside = surface_fit.enclosed(candidates, fitted, coarse, surface_fit.pca_normals(coarse, coarse_tree),
+                                      coarse_tree, settings.enclosure * radius, settings.min_sectors,
+                                      aligned=settings.enclosure_alignment)
+        candidates = candidates[inside]
     return candidates
 
 

@@ -1,72 +1,149 @@
-"""Snap predicted points onto a local quadric of the observed surface around them.
+"""Snap predicted points onto a local quadric of the observed sheet they belong to.
 
 The network says *where* surface is missing and roughly where it lies; its depth is the least
 accurate part of a prediction. Each new point is moved along the normal of a Gaussian-weighted
 least-squares height field h(u, v) = a0 + a1 u + a2 v + a3 u^2 + a4 uv + a5 v^2 fitted to the
-observed points within ``radius`` (a batched moving-least-squares step: one weighted PCA and one
-6x6 solve per point, all with array operations). The network's in-plane position is kept, and
-the Gaussian weights centred on the prediction favour the sheet it chose on thin parts.
+observed points within ``radius`` (a batched moving-least-squares step: weighted PCA and one 6x6
+solve per point, all with array operations).
+
+Thin parts (both sides of a plate or a wing) and creases put several sheets into one ball, and one
+fit through all of them lies between the sheets. So the plane is re-fitted a few times with the
+neighbours re-weighted by how close they are, along its normal, to the candidate's own height
+and by how parallel their own (PCA) normal is to the fit's, an iteratively re-weighted fit that
+locks onto the sheet the prediction sits on; only that sheet is fitted and checked. The normal
+term matters: without it a point floating beside a table's legs "finds" a sheet in the
+cross-section of the legs at its own height.
 """
 from __future__ import annotations
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+SHEET_ITERATIONS = 3
+SECTORS = 8
+ALIGNED = 0.7          # |cos| between a neighbour's own normal and the sheet's: same sheet
 
-def project(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, radius: float, max_shift: float,
-            max_offset: float = 0.25, min_neighbours: int = 12, chunk: int = 512):
+
+def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12) -> np.ndarray:
+    """(N, 3) unoriented unit normals: smallest principal axis of each point's k nearest neighbours."""
+    idx = tree.query(points, k=min(neighbours, len(points)))[1]
+    rel = points[idx].astype(np.float64) - points[idx].mean(1, keepdims=True)
+    return np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))[1][:, :, 0].astype(np.float32)
+
+
+def _moments(ci, w, rel, count):
+    """Weighted mean and covariance per candidate (neighbour e belongs to candidate ci[e])."""
+    wsum = np.bincount(ci, w, minlength=count) + 1e-12
+    mean = np.stack([np.bincount(ci, w * rel[:, a], minlength=count) for a in range(3)], 1) / wsum[:, None]
+    centred = rel - mean[ci]
+    cov = np.zeros((count, 3, 3))
+    for a in range(3):
+        for b in range(a, 3):
+            cov[:, a, b] = cov[:, b, a] = np.bincount(ci, w * centred[:, a] * centred[:, b], minlength=count)
+    _, vecs = np.linalg.eigh(cov)                      # ascending: column 0 is the normal
+    return wsum, mean, centred, vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
+
+
+def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float,
+            max_shift: float,
+            max_offset: float = 0.25, min_neighbours: int = 12, chunk: int = 512,
+            max_residual: float | None = None, fit_radius: float | None = None):
     """(projected (M, 3) float32, ok (M,) bool).
 
-    ok is False where too few observed points are near, where the neighbourhood is not one sheet
-    (weighted RMS residual of the fit above ``max_shift / 2``: thin tubes, both sides of a plate),
-    where the snap would move the point more than ``max_shift`` (network and surface disagree), or
-    where the observed points lie on one side of it (their weighted centroid more than
-    ``max_offset * radius`` away along the surface): a hole is surrounded by its rim, while a point
-    past a real boundary (a table's edge) is not.
+    ok is False where fewer than ``min_neighbours`` observed points of the candidate's sheet are
+    near, where that sheet is not smooth (weighted RMS residual of the fit above ``max_residual``,
+    default ``max_shift / 2``), where the snap would move the point more than ``max_shift``
+    (network and surface disagree), or where the sheet's points lie on one side of it (their
+    weighted centroid more than ``max_offset * radius`` away along the surface): a hole is
+    surrounded by its rim, while a point past a real boundary (a table's edge) is not.
     """
+    max_residual = max_shift / 2 if max_residual is None else max_residual
     out = candidates.astype(np.float32).copy()
     ok = np.zeros(len(candidates), bool)
-    sigma = radius / 2
+    normal_out = np.zeros((len(candidates), 3), np.float32)
+    fit_radius = radius if fit_radius is None else fit_radius
+    sigma = fit_radius / 2
     for s in range(0, len(candidates), chunk):
         x = candidates[s:s + chunk].astype(np.float64)
-        lists = tree.query_ball_point(x, radius)
-        lengths = np.fromiter((len(v) for v in lists), np.int64, count=len(x))
+        m = len(x)
+        lists = tree.query_ball_point(x, fit_radius)
+        lengths = np.fromiter((len(v) for v in lists), np.int64, count=m)
         if lengths.sum() == 0:
             continue
         idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
-        ci = np.repeat(np.arange(len(x)), lengths)
+        ci = np.repeat(np.arange(m), lengths)
         rel = points[idx].astype(np.float64) - x[ci]
-        w = np.exp(-np.sum(rel ** 2, 1) / sigma ** 2)
-        wsum = np.bincount(ci, w, minlength=len(x)) + 1e-12
-        mean = np.stack([np.bincount(ci, w * rel[:, a], minlength=len(x)) for a in range(3)], 1) / wsum[:, None]
-        centred = rel - mean[ci]
-        cov = np.zeros((len(x), 3, 3))
-        for a in range(3):
-            for b in range(a, 3):
-                cov[:, a, b] = cov[:, b, a] = np.bincount(ci, w * centred[:, a] * centred[:, b], minlength=len(x))
-        _, vecs = np.linalg.eigh(cov)                      # ascending: column 0 is the normal
-        t1, t2, n = vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
-        u = np.einsum("ec,ec->e", centred, t1[ci]) / radius
-        v = np.einsum("ec,ec->e", centred, t2[ci]) / radius
+        w0 = np.exp(-np.sum(rel ** 2, 1) / sigma ** 2)
+        w = w0
+        wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, m)
+        for _ in range(SHEET_ITERATIONS):
+            # height of each neighbour above the candidate, along the current normal
+            gap = np.einsum("ec,ec->e", rel, n[ci])
+            cos = np.einsum("ec,ec->e", normals[idx], n[ci])
+            w = w0 * np.exp(-(gap / max_shift) ** 2) * cos ** 4
+            wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, m)
+        on_sheet = (np.abs(np.einsum("ec,ec->e", rel, n[ci])) <= 2 * max_shift) \
+            & (np.abs(np.einsum("ec,ec->e", normals[idx], n[ci])) >= ALIGNED)
+        sheet_count = np.bincount(ci, on_sheet, minlength=m)
+        u = np.einsum("ec,ec->e", centred, t1[ci]) / fit_radius
+        v = np.einsum("ec,ec->e", centred, t2[ci]) / fit_radius
         h = np.einsum("ec,ec->e", centred, n[ci])
         phi = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], 1)
-        A = np.zeros((len(x), 6, 6))
-        rhs = np.zeros((len(x), 6))
+        A = np.zeros((m, 6, 6))
+        rhs = np.zeros((m, 6))
         for a in range(6):
-            rhs[:, a] = np.bincount(ci, w * phi[:, a] * h, minlength=len(x))
+            rhs[:, a] = np.bincount(ci, w * phi[:, a] * h, minlength=m)
             for b in range(a, 6):
-                A[:, a, b] = A[:, b, a] = np.bincount(ci, w * phi[:, a] * phi[:, b], minlength=len(x))
+                A[:, a, b] = A[:, b, a] = np.bincount(ci, w * phi[:, a] * phi[:, b], minlength=m)
         A += 1e-9 * np.eye(6) * (A[:, :1, :1] + 1e-12)
         coef = np.linalg.solve(A, rhs[..., None])[..., 0]
         # the candidate sits at -mean in the centred frame
-        cu = np.einsum("mc,mc->m", -mean, t1) / radius
-        cv = np.einsum("mc,mc->m", -mean, t2) / radius
+        cu = np.einsum("mc,mc->m", -mean, t1) / fit_radius
+        cv = np.einsum("mc,mc->m", -mean, t2) / fit_radius
         ch = np.einsum("mk,mk->m", coef, np.stack([np.ones_like(cu), cu, cv, cu * cu, cu * cv, cv * cv], 1))
-        offset = mean + cu[:, None] * radius * t1 + cv[:, None] * radius * t2 + ch[:, None] * n
+        offset = mean + cu[:, None] * fit_radius * t1 + cv[:, None] * fit_radius * t2 + ch[:, None] * n
         residual = h - np.einsum("ek,ek->e", phi, coef[ci])
-        rms = np.sqrt(np.bincount(ci, w * residual ** 2, minlength=len(x)) / wsum)
-        good = (lengths >= min_neighbours) & (rms <= max_shift / 2) & (np.linalg.norm(offset, axis=1) <= max_shift) \
-            & (np.hypot(cu, cv) <= max_offset)
+        rms = np.sqrt(np.bincount(ci, w * residual ** 2, minlength=m) / wsum)
+        good = (sheet_count >= min_neighbours) & (rms <= max_residual) \
+            & (np.linalg.norm(offset, axis=1) <= max_shift) & (np.hypot(cu, cv) <= max_offset)
         out[s:s + chunk][good] = (x + offset)[good].astype(np.float32)
         ok[s:s + chunk] = good
-    return out, ok
+        normal_out[s:s + chunk] = n
+    return out, ok, normal_out
+
+
+def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, point_normals: np.ndarray,
+             tree: cKDTree, radius: float, min_sectors: int, belt: float = 0.35, aligned: float = 0.5,
+             chunk: int = 1024) -> np.ndarray:
+    """(M,) bool: observed points surround each candidate within ``radius`` on at least ``min_sectors``
+    of 8 angular sectors of its tangent plane.
+
+    Only points of the same, continuing sheet count: near the tangent plane (|height| <= ``belt`` x
+    distance, a belt that follows moderately curved surfaces) and with a normal within
+    acos(``aligned``) of the candidate's (so a fuselage beside a wing's edge does not count). Inside a hole the rim surrounds the candidate; past a real
+    boundary (a wing tip, a shell's edge, beside a leg) one side is empty.
+    """
+    result = np.zeros(len(candidates), bool)
+    for s in range(0, len(candidates), chunk):
+        x = candidates[s:s + chunk].astype(np.float64)
+        n = normals[s:s + chunk].astype(np.float64)
+        m = len(x)
+        lists = tree.query_ball_point(x, radius)
+        lengths = np.fromiter((len(v) for v in lists), np.int64, count=m)
+        if lengths.sum() == 0:
+            continue
+        idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
+        ci = np.repeat(np.arange(m), lengths)
+        rel = points[idx].astype(np.float64) - x[ci]
+        e = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+        t1 = np.cross(n, e)
+        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+        t2 = np.cross(n, t1)
+        height = np.abs(np.einsum("ec,ec->e", rel, n[ci]))
+        in_belt = (height <= belt * np.linalg.norm(rel, axis=1)) \
+            & (np.abs(np.einsum("ec,ec->e", point_normals[idx], n[ci])) >= aligned)
+        angle = np.arctan2(np.einsum("ec,ec->e", rel, t2[ci]), np.einsum("ec,ec->e", rel, t1[ci]))
+        sector = np.minimum(((angle + np.pi) / (2 * np.pi) * SECTORS).astype(np.int64), SECTORS - 1)
+        occupied = np.unique(ci[in_belt] * SECTORS + sector[in_belt]) // SECTORS
+        result[s:s + chunk] = np.bincount(occupied, minlength=m) >= min_sectors
+    return result

@@ -61,6 +61,7 @@ class CompletionSettings:
     fit_radius: float = 0.5              # neighbourhood of that quadric (x level radius)
     max_shift: float = 2.0               # cells a snap may move a point (farther: network and surface disagree)
     max_residual: float = 0.5            # RMS residual (cells) of the quadric above which the sheet is not smooth
+    max_bend: float = 1.0                # max principal curvature x fit radius of that quadric (tubes fail)
     max_rim_offset: float = 0.6          # observed centroid offset (x fit radius) beyond which a point is past an edge
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
     enclosure_alignment: float = 0.7     # |cos| of normals that count as the same sheet there
@@ -216,7 +217,7 @@ def _on_enclosed_surface(candidates, support, support_tree, radius, cell, settin
                                                  max_shift=settings.max_shift * cell,
                                                  max_residual=settings.max_residual * cell,
                                                  max_offset=settings.max_rim_offset,
-                                                 fit_radius=settings.fit_radius * radius)
+                                                 fit_radius=settings.fit_radius * radius, max_bend=settings.max_bend)
     candidates, fitted = candidates[ok], fitted[ok]
     if settings.min_sectors and len(candidates):
         coarse = support[descriptor.voxel_subsample(support, cell)]

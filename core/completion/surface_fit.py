@@ -47,7 +47,7 @@ def _moments(ci, w, rel, count):
 def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float,
             max_shift: float,
             max_offset: float = 0.25, min_neighbours: int = 12, chunk: int = 512,
-            max_residual: float | None = None, fit_radius: float | None = None):
+            max_residual: float | None = None, fit_radius: float | None = None, max_bend: float = np.inf):
     """(projected (M, 3) float32, ok (M,) bool).
 
     ok is False where fewer than ``min_neighbours`` observed points of the candidate's sheet are
@@ -104,7 +104,11 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
         offset = mean + cu[:, None] * fit_radius * t1 + cv[:, None] * fit_radius * t2 + ch[:, None] * n
         residual = h - np.einsum("ek,ek->e", phi, coef[ci])
         rms = np.sqrt(np.bincount(ci, w * residual ** 2, minlength=m) / wsum)
-        good = (sheet_count >= min_neighbours) & (rms <= max_residual) \
+        # principal curvatures x fit radius: a sheet that bends round within the fit (a thin tube)
+        # cannot be extrapolated across a hole
+        hessian = np.stack([2 * coef[:, 3], coef[:, 4], coef[:, 4], 2 * coef[:, 5]], 1).reshape(-1, 2, 2)
+        bend = np.abs(np.linalg.eigvalsh(hessian)).max(1) / fit_radius
+        good = (bend <= max_bend) & (sheet_count >= min_neighbours) & (rms <= max_residual) \
             & (np.linalg.norm(offset, axis=1) <= max_shift) & (np.hypot(cu, cv) <= max_offset)
         out[s:s + chunk][good] = (x + offset)[good].astype(np.float32)
         ok[s:s + chunk] = good

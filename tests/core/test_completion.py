@@ -7,7 +7,7 @@ from hifi3d.core.completion import CompletionSettings, complete, evaluation
 from hifi3d.core.synth import shapes
 
 
-# Bars for the shipped weights (measured 0.99 / 1.00 / 0.00 when they were trained).
+# Bars for the shipped weights and default settings (measured 0.875 / 1.00 / 0.00).
 HOLE_RECALL_BAR, PRECISION_BAR, STRAY_BAR = 0.85, 0.90, 0.05
 
 

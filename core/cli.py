@@ -76,7 +76,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("scene_dir", help="views folder (views.json) or COLMAP dense workspace")
     f.add_argument("--output", required=True, help="output .ply (face property 'label'); a .json with "
                                                    "statistics is written beside it")
-    f.add_argument("--discretisation", choices=("fem", "grid"), default="fem")
+    f.add_argument("--discretisation", choices=("fem", "grid"), default="grid")
     f.add_argument("--max-elements", type=int, default=None, help="element budget (tetrahedra or voxels)")
     f.add_argument("--iterations", type=int, default=None, help="primal-dual iteration cap")
     f.add_argument("--device", choices=("cpu", "cuda"), default="cpu")

@@ -30,7 +30,8 @@ class FusionSettings:
     """Everything ``fuse`` needs besides the views.
 
     ``resolution``: number of finest cells the domain is divided into (sets the cell size unless
-    ``voxel_size`` is given); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
+    ``voxel_size`` is given); None = automatic: 100,000 cells, but at least ``min_cell_footprints``
+    median pixel footprints wide (finer cells than the depth maps resolve only cost time); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
     ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
     of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
     class pair, by class name; ``prior_model``: 'metric' (jump fields, the fast default; priors that
@@ -39,11 +40,12 @@ class FusionSettings:
     (pymeshlab; 0 = raw marching tetrahedra); ``decimation``: share of the faces to keep after a
     label-preserving quadric decimation (pymeshlab; 1 = none).
     """
-    discretisation: str = "fem"
+    discretisation: str = "grid"
     max_elements: Optional[int] = None
     iterations: Optional[int] = None
     device: str = "cpu"
-    resolution: int = 100_000
+    resolution: Optional[int] = None
+    min_cell_footprints: float = 2.0
     voxel_size: Optional[float] = None
     bounds: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
     regularisation: float = 0.3
@@ -68,6 +70,8 @@ class FusionSettings:
             raise InputError(f"prior_model must be one of {PRIOR_MODELS}, got '{self.prior_model}'")
         if self.max_elements is not None and self.max_elements < 1000:
             raise InputError(f"max_elements must be at least 1000, got {self.max_elements}")
+        if self.resolution is not None and self.resolution < 1:
+            raise InputError(f"resolution must be a positive number of cells, got {self.resolution}")
         if self.iterations is not None and self.iterations < 1:
             raise InputError(f"iterations must be positive, got {self.iterations}")
         if self.smoothing_steps < 0:

@@ -113,14 +113,19 @@ def splat(mesh: TetMesh, tet_id, bary, weights, costs: np.ndarray) -> np.ndarray
     return rho
 
 
-def mark(mesh: TetMesh, x: np.ndarray, min_edge: float, undecided: float = 0.2) -> np.ndarray:
-    """Tets to split: those carrying the free/occupied interface or an undecided free value, and
-    whose longest edge exceeds ``min_edge``. (No one-ring dilation: on the city it tripled the
-    element count for no measurable gain; the re-triangulation already grades the neighbours.)"""
+def mark(mesh: TetMesh, x: np.ndarray, min_edge: float, undecided: float = 0.2, observed_sdf=None) -> np.ndarray:
+    """Tets to split: those carrying the free/occupied interface or an undecided free value, or (with
+    ``observed_sdf``, per vertex, NaN = unobserved) those the views see a surface cross although the
+    coarse solution has none there (small objects the coarse elements smoothed away), and whose
+    longest edge exceeds ``min_edge``. (No one-ring dilation: on the city it tripled the element
+    count for no measurable gain; the re-triangulation already grades the neighbours.)"""
     free = x[:, 0]
     is_free = (free > 0.5)[mesh.tets]
     unsure = (np.minimum(free, 1 - free) > undecided)[mesh.tets].any(1)
     marked = (is_free != is_free[:, :1]).any(1) | unsure
+    if observed_sdf is not None:
+        sd = observed_sdf[mesh.tets]                 # NaN compares false: unobserved vertices do not count
+        marked |= (sd > 0).any(1) & (sd < 0).any(1)
     X = mesh.vertices[mesh.tets]
     longest = np.max([np.linalg.norm(X[:, a] - X[:, b], axis=1) for a in range(4) for b in range(a + 1, 4)], 0)
     return marked & (longest > min_edge)

@@ -15,9 +15,10 @@ from . import solver
 from .wulff import ShapeBank, pair_shapes
 
 _MAX_SURFACE_POINTS = 200_000
+AUTO_RESOLUTION = 100_000
 _GRID_ITERATIONS = 800
 _FEM_ITERATIONS = 400
-_FEM_COARSE_ITERATIONS = 150
+_FEM_COARSE_ITERATIONS = 75
 
 
 def check_viewset(viewset: ViewSet):
@@ -63,6 +64,12 @@ def surface_points(viewset: ViewSet, limit: int = _MAX_SURFACE_POINTS) -> np.nda
     return np.concatenate(out)
 
 
+def pixel_footprint(viewset: ViewSet) -> float:
+    """Median size (metres) of a pixel's footprint on the observed surfaces: z-depth / focal length."""
+    sizes = [v.depth[v.valid_depth()][::97] / np.sqrt(v.camera.K[0, 0] * v.camera.K[1, 1]) for v in viewset.views]
+    return float(np.median(np.concatenate(sizes)))
+
+
 class FusionProblem:
     def __init__(self, viewset: ViewSet, settings, device):
         self.viewset, self.settings, self.device = viewset, settings, device
@@ -77,7 +84,10 @@ class FusionProblem:
         else:
             lo, hi = np.percentile(self.surface, 0.5, 0), np.percentile(self.surface, 99.5, 0)
         extent = np.maximum(hi - lo, 1e-6)
-        h = settings.voxel_size or float(np.cbrt(np.prod(extent) / settings.resolution))
+        h = settings.voxel_size or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
+        if settings.voxel_size is None and settings.resolution is None:
+            # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
+            h = max(h, settings.min_cell_footprints * pixel_footprint(viewset))
         if settings.discretisation == "grid" and settings.max_elements:
             cells = np.prod(np.ceil(extent / h + 2 * settings.margin_cells))
             h *= max(1.0, float(np.cbrt(cells / settings.max_elements)))
@@ -157,6 +167,14 @@ class FusionProblem:
         return self._finish(mesh, x, n, n, result.iterations, result, est)
 
     # -- adaptive FEM ---------------------------------------------------------------------------
+    def _vertex_sdf(self, mesh, progress):
+        """Mean truncated signed distance of the views at the vertices themselves (NaN = unobserved), as the
+        grid has it at its voxel centres: a splat of the quadrature samples' values would blur it over
+        each vertex's one-ring."""
+        _, sdf, sdf_count = self._costs(mesh.vertices, progress)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(sdf_count > 0, sdf / sdf_count, np.nan)
+
     def solve_fem(self, progress):
         s = self.settings
         rng = np.random.default_rng(s.seed)
@@ -196,7 +214,7 @@ class FusionProblem:
             if level == levels - 1:
                 break
             x = state.x.cpu().numpy()
-            marked = fem.mark(mesh, x, min_edge=1.9)
+            marked = fem.mark(mesh, x, min_edge=1.9, observed_sdf=self._vertex_sdf(mesh, stage.sub(0.98, 1.0)))
             if not marked.any():
                 break
             new, parents = fem.refine(mesh, marked, rng, min_edge=1.9)
@@ -208,12 +226,7 @@ class FusionProblem:
         x = state.x.cpu().numpy()
         occ = 1.0 - x[:, 0]
         occ[mesh.boundary_vertices] = 0.0
-        # Signed distance at the vertices themselves (as the grid has it at its voxel centres): a splat of
-        # the quadrature samples' values would blur it over each vertex's one-ring.
-        _, sdf, sdf_count = self._costs(mesh.vertices, progress.sub(0.98, 0.99))
-        with np.errstate(invalid="ignore", divide="ignore"):
-            vertex_sdf = np.where(sdf_count > 0, sdf / sdf_count, np.nan)
         out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin,
-                                  sdf=vertex_sdf)
+                                  sdf=self._vertex_sdf(mesh, progress.sub(0.98, 0.99)))
         self.info["levels"] = history
         return self._finish(out, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)

@@ -130,10 +130,12 @@ class ShapeBank:
         for kind, sl, a, b, c in self.groups:
             v = y[sl]
             lin = (v * c).sum(1)
+            # (v * v).sum(1).sqrt(): torch's norm over the middle axis is several times slower on CPU.
             if kind == "ball":
-                total += (a[:, 0] * v.norm(dim=1) + lin).sum(0)
+                total += (a[:, 0] * (v * v).sum(1).sqrt() + lin).sum(0)
             else:
-                total += (a[:, 0] * v[:, :2].norm(dim=1) + b * v[:, 2].abs() + lin).sum(0)
+                xy = v[:, :2]
+                total += (a[:, 0] * (xy * xy).sum(1).sqrt() + b * v[:, 2].abs() + lin).sum(0)
         return total
 
     def gauge(self, q: torch.Tensor) -> torch.Tensor:

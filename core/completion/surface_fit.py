@@ -31,17 +31,24 @@ def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12) -> np.n
     return np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))[1][:, :, 0].astype(np.float32)
 
 
-def _moments(ci, w, rel, count):
-    """Weighted mean and covariance per candidate (neighbour e belongs to candidate ci[e])."""
+def _moments(ci, w, rel, normals, count):
+    """Weighted mean, in-plane axes and normal of each candidate's neighbours (e belongs to ci[e]).
+
+    The normal is the principal axis of the neighbours' own (PCA) normals rather than of their
+    positions: an arc of the top sheet and a patch of the bottom sheet of a plate are spread like
+    a tilted plane, but every one of their normals says "up".
+    """
     wsum = np.bincount(ci, w, minlength=count) + 1e-12
     mean = np.stack([np.bincount(ci, w * rel[:, a], minlength=count) for a in range(3)], 1) / wsum[:, None]
-    centred = rel - mean[ci]
-    cov = np.zeros((count, 3, 3))
+    tensor = np.zeros((count, 3, 3))
     for a in range(3):
         for b in range(a, 3):
-            cov[:, a, b] = cov[:, b, a] = np.bincount(ci, w * centred[:, a] * centred[:, b], minlength=count)
-    _, vecs = np.linalg.eigh(cov)                      # ascending: column 0 is the normal
-    return wsum, mean, centred, vecs[:, :, 2], vecs[:, :, 1], vecs[:, :, 0]
+            tensor[:, a, b] = tensor[:, b, a] = np.bincount(ci, w * normals[:, a] * normals[:, b], minlength=count)
+    n = np.linalg.eigh(tensor)[1][:, :, 2]
+    e = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+    t1 = np.cross(n, e)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return wsum, mean, rel - mean[ci], t1, np.cross(n, t1), n
 
 
 def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float,
@@ -74,14 +81,17 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
         ci = np.repeat(np.arange(m), lengths)
         rel = points[idx].astype(np.float64) - x[ci]
         w0 = np.exp(-np.sum(rel ** 2, 1) / sigma ** 2)
+        point_normals = normals[idx].astype(np.float64)
         w = w0
-        wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, m)
-        for _ in range(SHEET_ITERATIONS):
-            # height of each neighbour above the candidate, along the current normal
-            gap = np.einsum("ec,ec->e", rel, n[ci])
-            cos = np.einsum("ec,ec->e", normals[idx], n[ci])
-            w = w0 * np.exp(-(gap / max_shift) ** 2) * cos ** 4
-            wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, m)
+        wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, point_normals, m)
+        for it in range(SHEET_ITERATIONS):
+            # first the height of each neighbour above the candidate (picks the sheet it is nearest
+            # to), then above the fitted plane with a narrower band (drops the other sheet entirely)
+            gap = np.einsum("ec,ec->e", rel if it == 0 else centred, n[ci])
+            band = max_shift if it == 0 else max_shift / 2
+            cos = np.einsum("ec,ec->e", point_normals, n[ci])
+            w = w0 * np.exp(-(gap / band) ** 2) * cos ** 4
+            wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, point_normals, m)
         on_sheet = (np.abs(np.einsum("ec,ec->e", rel, n[ci])) <= 2 * max_shift) \
             & (np.abs(np.einsum("ec,ec->e", normals[idx], n[ci])) >= ALIGNED)
         sheet_count = np.bincount(ci, on_sheet, minlength=m)

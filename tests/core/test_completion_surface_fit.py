@@ -1,0 +1,56 @@
+"""The geometric filters of new points: the sheet-locking snap and the enclosure test."""
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hifi3d.core.completion import surface_fit
+
+
+def _plate(z, spacing=0.004, extent=0.15, hole=0.0):
+    a = np.arange(-extent, extent, spacing)
+    x, y = (g.ravel() for g in np.meshgrid(a, a))
+    keep = np.hypot(x, y) >= hole
+    return np.stack([x[keep], y[keep], np.full(keep.sum(), z)], 1).astype(np.float32)
+
+
+def _fit(points, candidates, **kw):
+    tree = cKDTree(points)
+    return surface_fit.project(np.float32(candidates), points, surface_fit.pca_normals(points, tree), tree,
+                               radius=0.1, max_shift=0.0125, fit_radius=0.05, **kw)
+
+
+def test_snap_locks_onto_the_nearer_sheet_of_a_thin_plate():
+    # a plate 0.02 thick with a hole of radius 0.03 in its top sheet; predictions in the hole lie
+    # near the top sheet's height (as the network's depths do, with an error of ~1/2 cell); the
+    # rim-offset test is off here (near a rim it rightly waits for a later growth pass)
+    plate = np.concatenate([_plate(0.01, hole=0.03), _plate(-0.01)])
+    candidates = [[0.0, 0.02, 0.014], [0.01, -0.015, 0.006], [-0.02, 0.0, 0.012]]
+    out, ok, normals = _fit(plate, candidates, max_offset=np.inf)
+    assert ok.all()
+    assert np.allclose(out[:, 2], 0.01, atol=1e-3)          # on the top sheet, not between the two
+    assert np.allclose(np.abs(normals[:, 2]), 1.0, atol=1e-3)
+
+
+def test_snap_rejects_a_tube_thinner_than_the_fit():
+    t = np.linspace(0, 2 * np.pi, 60, endpoint=False)
+    z = np.arange(-0.15, 0.15, 0.004)
+    tube = np.stack([0.015 * np.cos(t)[:, None].repeat(len(z), 1), 0.015 * np.sin(t)[:, None].repeat(len(z), 1),
+                     np.broadcast_to(z, (len(t), len(z)))], -1).reshape(-1, 3).astype(np.float32)
+    _, ok, _ = _fit(tube, [[0.016, 0.0, 0.0]], max_bend=1.0, max_residual=1.0)
+    _, loose, _ = _fit(tube, [[0.016, 0.0, 0.0]], max_bend=np.inf, max_residual=1.0)
+    assert not ok[0] and loose[0]
+
+
+def test_a_hole_is_enclosed_but_a_point_past_an_edge_is_not():
+    holed = _plate(0.0, hole=0.05)
+    tree = cKDTree(holed)
+    normals = surface_fit.pca_normals(holed, tree)
+    up = np.float32([[0, 0, 1]] * 3)
+    candidates = np.float32([[0.0, 0.0, 0.0], [0.04, 0.0, 0.0], [0.2, 0.0, 0.0]])   # centre, rim, outside
+    inside = surface_fit.enclosed(candidates, up, holed, normals, tree, radius=0.15, min_sectors=7)
+    assert inside.tolist() == [True, True, False]
+    # a perpendicular wall beside the edge is not the same sheet and does not enclose the point
+    wall = _plate(0.0, extent=0.1)[:, [2, 1, 0]] + np.float32([0.3, 0, 0])
+    both = np.concatenate([holed, wall])
+    both_tree = cKDTree(both)
+    assert not surface_fit.enclosed(candidates[2:], up[2:], both, surface_fit.pca_normals(both, both_tree),
+                                    both_tree, radius=0.15, min_sectors=7)[0]

@@ -12,7 +12,7 @@ from .data_term import sample_costs
 from .extraction import decimate, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
 from . import solver
-from .wulff import ShapeBank, pair_shapes
+from .wulff import ShapeBank, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
 AUTO_RESOLUTION = 100_000
@@ -75,7 +75,6 @@ class FusionProblem:
         self.viewset, self.settings, self.device = viewset, settings, device
         self.labels = check_viewset(viewset)
         self.L = len(self.labels)
-        self.P = self.L * (self.L - 1) // 2
         self.surface = surface_points(viewset)
         if settings.bounds is not None:
             lo, hi = (np.asarray(b, float) for b in settings.bounds)
@@ -94,7 +93,10 @@ class FusionProblem:
         self.h = h
         self.origin = lo - settings.margin_cells * h
         self.size = np.ceil((hi + settings.margin_cells * h - self.origin) / h)
-        self.shapes = ShapeBank(pair_shapes(self.labels, settings.priors, settings.regularisation), device)
+        shapes = pair_shapes(self.labels, settings.priors, settings.regularisation)
+        skip = redundant_pairs(shapes, self.L) if settings.prior_model == "metric" else []
+        self.shapes = ShapeBank(shapes, device, skip=skip)
+        self.P = len(self.shapes.order)
         self.ground = self.labels.index("ground") if "ground" in self.labels else None
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
                      "domain_min": self.origin.round(4).tolist(),

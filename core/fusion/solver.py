@@ -67,9 +67,9 @@ def bytes_per_iteration(n_vertices: int, n_elements: int, n_labels: int, n_pairs
 
 def incidence(n_labels: int, order, device) -> torch.Tensor:
     """M (L, P): (A y)^l = sum_p M[l, p] y^p, +1 for the pair's second label, -1 for its first;
-    columns follow the pair ``order`` of the Wulff shape bank."""
+    columns follow the pair ``order`` of the Wulff shape bank (which may leave redundant pairs out)."""
     pairs = [(i, j) for i in range(n_labels) for j in range(i + 1, n_labels)]
-    M = torch.zeros(n_labels, len(pairs), device=device)
+    M = torch.zeros(n_labels, len(order), device=device)
     for k, pair in enumerate(order):
         i, j = pairs[pair]
         M[i, k], M[j, k] = -1.0, 1.0

@@ -88,17 +88,64 @@ def pair_shapes(labels: Sequence[str], priors: Dict[Tuple[str, str], WulffShape]
     return out
 
 
+def _contains_sum(outer: WulffShape, parts: Sequence[WulffShape]) -> bool:
+    """Whether outer contains the Minkowski sum of ``parts`` (exact for balls and cylinders).
+
+    The sum of balls r_k and cylinders (a_k, b_k) centred at sum c_k is a ball of radius sum r_k added
+    to a cylinder (sum a_k, sum b_k); d = its centre minus outer's. A cylinder holds it iff the
+    horizontal and vertical extents fit: |d_xy| + sum r + sum a <= A, |d_z| + sum r + sum b <= B. A
+    ball holds it iff its farthest point fits: sum r + sqrt((|d_xy| + sum a)^2 + (|d_z| + sum b)^2) <= R."""
+    r = sum(p.a for p in parts if p.kind == "ball")
+    a = sum(p.a for p in parts if p.kind == "cylinder")
+    b = sum(p.b for p in parts if p.kind == "cylinder")
+    d = [sum(p.c[k] for p in parts) - outer.c[k] for k in range(3)]
+    dxy, dz = (d[0] ** 2 + d[1] ** 2) ** 0.5, abs(d[2])
+    tol = 1e-9
+    if outer.kind == "cylinder":
+        return dxy + r + a <= outer.a + tol and dz + r + b <= outer.b + tol
+    return r + ((dxy + a) ** 2 + (dz + b) ** 2) ** 0.5 <= outer.a + tol
+
+
+def redundant_pairs(shapes: Sequence[WulffShape], n_labels: int) -> List[int]:
+    """Ids of stored pairs (i < j) whose constraint lambda^j - lambda^i in W^ij the metric model implies.
+
+    If W^ij contains W^ik + W^kj for a label k whose pairs with i and j are kept, then
+    phi^ij >= phi^ik + phi^kj in every direction: the metric relaxation already routes every i|j
+    interface through an infinitely thin k layer, so dropping pair ij changes no energy and saves
+    its jump unknowns (with the urban defaults: ground|roof via building). Only valid for the metric
+    solver; the non-metric one must keep every pair."""
+    pairs = [(i, j) for i in range(n_labels) for j in range(i + 1, n_labels)]
+    pid = {pq: k for k, pq in enumerate(pairs)}
+
+    def shape(i, j):        # W^ij for any order: W^ji = -W^ij
+        return shapes[pid[(i, j)]] if i < j else shapes[pid[(j, i)]].flipped()
+
+    dropped: List[int] = []
+    for k, (i, j) in enumerate(pairs):
+        for m in range(n_labels):
+            if m in (i, j):
+                continue
+            route = (pid[tuple(sorted((i, m)))], pid[tuple(sorted((m, j)))])
+            if any(r in dropped for r in route):
+                continue
+            if _contains_sum(shapes[k], [shape(i, m), shape(m, j)]):
+                dropped.append(k)
+                break
+    return dropped
+
+
 class ShapeBank:
     """The pair shapes as tensors, grouped by family so every operation is one batched call.
 
-    Dual and jump fields are laid out (P, 3, E) (component-major, so the per-vector reductions are
+    ``skip``: stored pair ids left out (see :func:`redundant_pairs`). Dual and jump fields are laid
+    out (P, 3, E) (component-major, so the per-vector reductions are
     adds of contiguous rows) with the pairs reordered by family (``order``
     lists the stored pair ids in bank order), so each family is a contiguous slice, updated in place.
     """
 
-    def __init__(self, shapes: Sequence[WulffShape], device, dtype=torch.float32):
+    def __init__(self, shapes: Sequence[WulffShape], device, dtype=torch.float32, skip: Sequence[int] = ()):
         kinds = ("ball", "cylinder")
-        self.order = [k for kind in kinds for k, s in enumerate(shapes) if s.kind == kind]
+        self.order = [k for kind in kinds for k, s in enumerate(shapes) if s.kind == kind and k not in skip]
         self.groups = []
         start = 0
         for kind in kinds:

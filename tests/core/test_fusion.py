@@ -142,7 +142,10 @@ def test_non_metric_prior_fuses_the_box_like_the_metric_one(box_views, box_meshe
     d = distance_to_surface(c[c[:, 2] > -0.3], BOX_ON_GROUND)
     assert np.median(d) < 0.6 * mesh.info["cell_size"]
     assert mesh.info["gap"] < 0.01
-    # 3 L^2 couplings and 6 L marginal duals per voxel instead of 3 L gradient duals: 3 (L^2 + L) more.
-    assert mesh.info["unknowns"] == metric.info["unknowns"] + metric.info["elements"] * 3 * (25 + 5)
+    # Per voxel 3 L^2 couplings, 6 L marginal duals and all 10 pairs' Wulff duals, against 3 L gradient
+    # duals and 9 pairs' jumps (ground|roof is implied by ground|building + building|roof) when metric.
+    n = metric.info["elements"]
+    assert mesh.info["unknowns"] == n * 5 + n * 3 * (25 + 10 + 10)
+    assert metric.info["unknowns"] == n * 5 + n * 3 * (5 + 9)
     with pytest.raises(InputError, match="prior_model"):
         fuse(box_views, FusionSettings(prior_model="closure", **SMALL))

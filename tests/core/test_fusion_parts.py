@@ -165,3 +165,27 @@ def test_non_metric_prior_pays_the_pair_cost_that_the_metric_model_routes_around
         assert (x[..., :5, 2] > 0.99).all() and (x[..., 5:, 0] > 0.99).all()
         assert res.energy == pytest.approx(data + area * pair_cost, abs=0.5)
         assert 0 <= res.gap < 1e-4 and res.iterations < 1000
+
+
+def test_redundant_pairs_are_dropped_without_changing_the_metric_energy():
+    from hifi3d.core.fusion.wulff import redundant_pairs
+
+    labels = ["free", "ground", "building", "roof", "vegetation"]
+    urban = pair_shapes(labels, URBAN_PRIORS, 0.3)
+    assert redundant_pairs(urban, 5) == [5]                          # (ground, roof): routed via building
+    assert redundant_pairs([ball(0.5), ball(0.99), ball(0.5)], 3) == []
+    assert redundant_pairs([ball(0.5), ball(1.0), ball(0.5)], 3) == [1]
+    # Cylinders: the sum is cylinder(2, 0.6) centred 0.1 below the origin, so it needs half height 0.7.
+    assert redundant_pairs([cylinder(1.0, 0.3, (0, 0, -0.2)), cylinder(2.0, 0.7), cylinder(1.0, 0.3, (0, 0, 0.1))],
+                           3) == [1]
+    assert redundant_pairs([cylinder(1.0, 0.3, (0, 0, -0.2)), cylinder(2.0, 0.65), cylinder(1.0, 0.3, (0, 0, 0.1))],
+                           3) == []
+    el = grid_elements((6, 6, 12), "cpu")
+    z = np.indices((6, 6, 12))[2].reshape(-1)
+    rho = torch.tensor(np.c_[np.zeros(len(z)), np.full(len(z), 5.0), np.where(z < 5, -1.0, 1.0)], dtype=torch.float32)
+    shapes = [ball(0.5), ball(2.0), ball(0.5)]
+    full = solve(el, rho, ShapeBank(shapes, "cpu"), 3000, tol_gap=1e-5, tol_energy=0)
+    pruned = solve(el, rho, ShapeBank(shapes, "cpu", skip=redundant_pairs(shapes, 3)), 3000, tol_gap=1e-5,
+                   tol_energy=0)
+    assert pruned.state.y.shape[0] == 2 and full.state.y.shape[0] == 3
+    assert pruned.energy == pytest.approx(full.energy, abs=0.05) and full.energy == pytest.approx(-180 + 36, abs=0.5)

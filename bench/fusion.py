@@ -132,7 +132,12 @@ def _run_method(args):
 
 
 def _truth_samples(city, truth, lo, hi, count=150_000):
-    """Area-uniform samples of the ground truth inside the focus box that some clean view sees."""
+    """Area-uniform samples of the ground truth inside the focus box that some view sees: the ray from
+    the camera centre to the sample (inside the image) hits the truth mesh itself no earlier than 2 cm
+    before it. (A depth-map tolerance would also keep hidden faces within it of a visible one, such as
+    the top of a building's walls under its 0.4 m flat-roof slab, with the label of the hidden face.)"""
+    import open3d as o3d
+
     from hifi3d.core import metrics
     from hifi3d.core.io import read_scene
 
@@ -140,16 +145,19 @@ def _truth_samples(city, truth, lo, hi, count=150_000):
     labels = truth.face_labels[faces]
     inside = np.all((pts > lo) & (pts < hi), 1)
     pts, labels = pts[inside], labels[inside]
-    clean = read_scene(city / ("views_clean" if (city / "views_clean").is_dir() else "views"))
-    tol = 0.002 * float(np.linalg.norm(hi - lo))
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(truth.vertices.astype(np.float32)), o3d.core.Tensor(truth.faces.astype(np.uint32)))
+    views = read_scene(city / ("views_clean" if (city / "views_clean").is_dir() else "views"))
     seen = np.zeros(len(pts), bool)
-    for v in clean.views:
+    for v in views.views:
         uv, z = v.camera.project(pts)
-        c, r = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-        ok = (z > 0) & (c >= 0) & (c < v.camera.width) & (r >= 0) & (r < v.camera.height)
-        d = np.zeros(len(z))
-        d[ok] = v.depth[r[ok], c[ok]]
-        seen |= ok & (np.abs(z - d) < tol + 0.002 * z)
+        ok = (z > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < v.camera.width - 0.5) & (uv[:, 1] > -0.5) & \
+            (uv[:, 1] < v.camera.height - 0.5) & ~seen
+        ray = pts[ok] - v.camera.center
+        dist = np.linalg.norm(ray, axis=1)
+        rays = np.c_[np.broadcast_to(v.camera.center, ray.shape), ray / dist[:, None]].astype(np.float32)
+        hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        seen[np.nonzero(ok)[0][hit >= dist - 0.02]] = True
     return pts[seen], labels[seen]
 
 

@@ -14,6 +14,7 @@ primal-dual gap or the relative energy change per check falls under its toleranc
 """
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from typing import Optional
 
@@ -52,9 +53,10 @@ class SolverResult:
 
 
 def state_bytes(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -> int:
-    """Bytes the solver holds (float32 state, its extrapolations and temporaries, plus the elements)."""
+    """Bytes the solver holds (float32 state, its extrapolations and temporaries, the elements and the
+    two CSR stencil matrices)."""
     per_vertex = 4 * n_labels * 6
-    per_element = 4 * (n_labels * 3 * 3 + n_pairs * 3 * 4 + 12 + 1 + 3) + 8 * 4 + 4 * 4 * n_labels
+    per_element = 4 * (n_labels * 3 * 3 + n_pairs * 3 * 4 + 12 + 1 + 3) + 8 * 4 + 4 * 4 * n_labels + 2 * 12 * 12
     return n_vertices * per_vertex + n_elements * per_element
 
 
@@ -93,25 +95,30 @@ def initial_state(n_vertices, n_elements, n_labels, n_pairs, device) -> SolverSt
 
 
 class _Operators:
-    """grad and its adjoint on label-major fields: x (L, V), gradients (L, 3, E)."""
+    """grad and its adjoint on label-major fields: x (L, V), gradients (L, 3, E).
+
+    Both are sparse CSR products with the (3E x V) stencil matrix and its transpose, built once per
+    solve: about 2x faster on CPU than four gathers plus four index_add_ scatters (which serialise
+    on repeated vertex ids), for 12 values and column indices per element and direction."""
 
     def __init__(self, el: Elements, M: torch.Tensor):
         self.el, self.M = el, M
         self.L, self.P = M.shape
-        self.cols = [el.idx[:, a].contiguous() for a in range(4)]
-        self.g = [el.g[:, a].T.contiguous() for a in range(4)]
+        E, dev = el.n, el.idx.device
+        rows = (torch.arange(3, device=dev)[:, None, None] * E + torch.arange(E, device=dev)[None, :, None])
+        index = torch.stack([rows.expand(3, E, 4).reshape(-1), el.idx[None].expand(3, E, 4).reshape(-1)])
+        G = torch.sparse_coo_tensor(index, el.g.permute(2, 0, 1).reshape(-1), (3 * E, el.n_vertices),
+                                    check_invariants=False).coalesce()
+        with warnings.catch_warnings():       # "sparse CSR support is in beta": the products used here are stable
+            warnings.simplefilter("ignore", UserWarning)
+            self.G = G.to_sparse_csr()
+            self.Gt = G.t().coalesce().to_sparse_csr()
 
     def grad(self, x):
-        out = x[:, None, self.cols[0]] * self.g[0]
-        for a in range(1, 4):
-            out.addcmul_(x[:, None, self.cols[a]], self.g[a])
-        return out
+        return (self.G @ x.T).T.reshape(self.L, 3, -1)
 
     def grad_adjoint(self, lam, weight):
-        out = torch.zeros(self.L, self.el.n_vertices, device=lam.device, dtype=lam.dtype)
-        for a in range(4):
-            out.index_add_(1, self.cols[a], (lam * self.g[a]).sum(1) * weight)
-        return out
+        return (self.Gt @ (lam * weight).reshape(self.L, -1).T).T
 
     def jumps(self, y):
         """(A y): (P, 3, E) -> (L, 3, E)."""

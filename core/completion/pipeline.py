@@ -64,8 +64,7 @@ class CompletionSettings:
     max_bend: float = 1.0                # max principal curvature x fit radius of that quadric (tubes fail)
     max_rim_offset: float = 0.6          # observed centroid offset (x fit radius) beyond which a point is past an edge
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
-    enclosure_alignment: float = 0.7     # |cos| of normals that count as the same sheet there
-    min_sectors: int = 7                 # of 8 tangent-plane sectors that must hold that sheet (0: no test)
+    min_sectors: int = 7                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -221,10 +220,8 @@ def _on_enclosed_surface(candidates, support, support_tree, radius, cell, settin
     candidates, fitted = candidates[ok], fitted[ok]
     if settings.min_sectors and len(candidates):
         coarse = support[descriptor.voxel_subsample(support, cell)]
-        coarse_tree = cKDTree(coarse)
-        inside = surface_fit.enclosed(candidates, fitted, coarse, surface_fit.pca_normals(coarse, coarse_tree),
-                                      coarse_tree, settings.enclosure * radius, settings.min_sectors,
-                                      aligned=settings.enclosure_alignment)
+        inside = surface_fit.enclosed(candidates, fitted, coarse, cKDTree(coarse), settings.enclosure * radius,
+                                      settings.min_sectors)
         candidates = candidates[inside]
     return candidates
 

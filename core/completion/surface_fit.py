@@ -126,15 +126,14 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
     return out, ok, normal_out
 
 
-def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, point_normals: np.ndarray,
-             tree: cKDTree, radius: float, min_sectors: int, belt: float = 0.35, aligned: float = 0.5,
-             chunk: int = 1024) -> np.ndarray:
+def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tree: cKDTree, radius: float,
+             min_sectors: int, belt: float = 0.35, chunk: int = 1024) -> np.ndarray:
     """(M,) bool: observed points surround each candidate within ``radius`` on at least ``min_sectors``
     of 8 angular sectors of its tangent plane.
 
-    Only points of the same, continuing sheet count: near the tangent plane (|height| <= ``belt`` x
-    distance, a belt that follows moderately curved surfaces) and with a normal within
-    acos(``aligned``) of the candidate's (so a fuselage beside a wing's edge does not count). Inside a hole the rim surrounds the candidate; past a real
+    Only points near the tangent plane count (|height| <= ``belt`` x distance, a belt that follows
+    moderately curved surfaces). Also requiring the same normal there (only the continuing sheet
+    counts) lost recall at box edges and gained nothing on the generated validation shapes. Inside a hole the rim surrounds the candidate; past a real
     boundary (a wing tip, a shell's edge, beside a leg) one side is empty.
     """
     result = np.zeros(len(candidates), bool)
@@ -154,8 +153,7 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, po
         t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
         t2 = np.cross(n, t1)
         height = np.abs(np.einsum("ec,ec->e", rel, n[ci]))
-        in_belt = (height <= belt * np.linalg.norm(rel, axis=1)) \
-            & (np.abs(np.einsum("ec,ec->e", point_normals[idx], n[ci])) >= aligned)
+        in_belt = height <= belt * np.linalg.norm(rel, axis=1)
         angle = np.arctan2(np.einsum("ec,ec->e", rel, t2[ci]), np.einsum("ec,ec->e", rel, t1[ci]))
         sector = np.minimum(((angle + np.pi) / (2 * np.pi) * SECTORS).astype(np.int64), SECTORS - 1)
         occupied = np.unique(ci[in_belt] * SECTORS + sector[in_belt]) // SECTORS

@@ -42,15 +42,13 @@ def test_snap_rejects_a_tube_thinner_than_the_fit():
 
 def test_a_hole_is_enclosed_but_a_point_past_an_edge_is_not():
     holed = _plate(0.0, hole=0.05)
-    tree = cKDTree(holed)
-    normals = surface_fit.pca_normals(holed, tree)
     up = np.float32([[0, 0, 1]] * 3)
     candidates = np.float32([[0.0, 0.0, 0.0], [0.04, 0.0, 0.0], [0.2, 0.0, 0.0]])   # centre, rim, outside
-    inside = surface_fit.enclosed(candidates, up, holed, normals, tree, radius=0.15, min_sectors=7)
+    inside = surface_fit.enclosed(candidates, up, holed, cKDTree(holed), radius=0.15, min_sectors=7)
     assert inside.tolist() == [True, True, False]
-    # a perpendicular wall beside the edge is not the same sheet and does not enclose the point
-    wall = _plate(0.0, extent=0.1)[:, [2, 1, 0]] + np.float32([0.3, 0, 0])
-    both = np.concatenate([holed, wall])
-    both_tree = cKDTree(both)
-    assert not surface_fit.enclosed(candidates[2:], up[2:], both, surface_fit.pca_normals(both, both_tree),
-                                    both_tree, radius=0.15, min_sectors=7)[0]
+    # a sheet 0.1 above is outside the tangent-plane belt and does not enclose the outside point
+    roof = _plate(0.1, extent=0.4)
+    both = np.concatenate([holed, roof])
+    assert not surface_fit.enclosed(candidates[2:], up[2:], both, cKDTree(both), radius=0.15, min_sectors=7)[0]
+    assert surface_fit.enclosed(candidates[2:], up[2:], both, cKDTree(both), radius=0.15, min_sectors=7,
+                                belt=np.inf)[0]

@@ -64,7 +64,7 @@ class CompletionSettings:
     max_bend: float = 1.0                # max principal curvature x fit radius of that quadric (tubes fail)
     max_rim_offset: float = 0.6          # observed centroid offset (x fit radius) beyond which a point is past an edge
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
-    min_sectors: int = 7                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
+    min_sectors: int = 6                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 

@@ -7,11 +7,10 @@ import torch
 from ..errors import InputError
 from ..memory import check_memory
 from ..types import SemanticMesh, ViewSet
-from . import fem, nonmetric
+from . import fem, nonmetric, solver
 from .data_term import sample_costs
 from .extraction import decimate, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
-from . import solver
 from .wulff import ShapeBank, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
@@ -201,7 +200,7 @@ class FusionProblem:
                 raise InputError(f"the initial tetrahedral mesh has {len(mesh.tets):,} elements, over the budget "
                                  f"of {s.max_elements:,}; raise max_elements or lower the resolution")
             est = max(est, self._check_memory(len(mesh.vertices), len(mesh.tets)))
-            stage = progress.sub(level / levels, (level + 1) / levels)
+            stage = progress.sub(0.97 * level / levels, 0.97 * (level + 1) / levels)
             points, tet_id, bary, weights = fem.quadrature(mesh, rng)
             costs, _, _ = self._costs(points, stage.sub(0.0, 0.3))
             rho = fem.splat(mesh, tet_id, bary, weights, costs)
@@ -209,14 +208,14 @@ class FusionProblem:
             rho = self._boundary_bias(rho, mesh.vertices, mass)
             el = mesh.elements(self.device)
             level_cap = cap if level == levels - 1 else min(cap, _FEM_COARSE_ITERATIONS)
-            result = self._solve(el, rho, state, level_cap, stage.sub(0.3, 1.0))
+            result = self._solve(el, rho, state, level_cap, stage.sub(0.3, 0.95))
             state, total_it = result.state, total_it + result.iterations
             history.append({"elements": len(mesh.tets), "vertices": len(mesh.vertices),
                             "iterations": result.iterations, "gap": round(result.gap, 6)})
             if level == levels - 1:
                 break
             x = state.x.cpu().numpy()
-            marked = fem.mark(mesh, x, min_edge=1.9, observed_sdf=self._vertex_sdf(mesh, stage.sub(0.98, 1.0)))
+            marked = fem.mark(mesh, x, min_edge=1.9, observed_sdf=self._vertex_sdf(mesh, stage.sub(0.95, 1.0)))
             if not marked.any():
                 break
             new, parents = fem.refine(mesh, marked, rng, min_edge=1.9)
@@ -229,6 +228,6 @@ class FusionProblem:
         occ = 1.0 - x[:, 0]
         occ[mesh.boundary_vertices] = 0.0
         out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin,
-                                  sdf=self._vertex_sdf(mesh, progress.sub(0.98, 0.99)))
+                                  sdf=self._vertex_sdf(mesh, progress.sub(0.97, 0.99)))
         self.info["levels"] = history
         return self._finish(out, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)

@@ -14,9 +14,10 @@ Per level (radius r, coarse to fine) and pass:
    share its mistakes, so they do not vote for each other), voxel fusion at the input's spacing;
 5. the new points are snapped onto a local quadric of the observed sheet they sit on
    (``surface_fit.project``: a sheet-locking fit, so thin parts and creases are fitted one side at
-   a time); points whose sheet does not surround them (``surface_fit.enclosed``: a real boundary
-   such as a wing's edge, not a hole) are dropped, and so are those that then sit on observed
-   surface (nothing was missing there).
+   a time, and sheets that bend round within the fit, thin tubes, are refused); points that
+   observed surface does not surround in their tangent plane (``surface_fit.enclosed``: past a
+   real boundary such as a shell's edge, not in a hole) are dropped, and so are those that then
+   sit on observed surface (nothing was missing there).
 
 Several passes per level grow a wide hole inward ring by ring, as each pass's points become
 support and queries of the next. Coarse points are kept only where no finer level added points,
@@ -58,7 +59,7 @@ class CompletionSettings:
     dilation: int = 1                    # cells around observed cells that are never "missing"
     min_component: int = 4               # smaller missing components are sampling gaps
     min_votes: int = 1                   # other queries with a candidate in the same cell-sized voxel
-    fit_radius: float = 0.5              # neighbourhood of that quadric (x level radius)
+    fit_radius: float = 0.5              # neighbourhood of the snap's quadric (x level radius)
     max_shift: float = 2.0               # cells a snap may move a point (farther: network and surface disagree)
     max_residual: float = 0.5            # RMS residual (cells) of the quadric above which the sheet is not smooth
     max_bend: float = 1.0                # max principal curvature x fit radius of that quadric (tubes fail)
@@ -212,11 +213,10 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
 def _on_enclosed_surface(candidates, support, support_tree, radius, cell, settings):
     """Candidates snapped onto their observed sheet, kept where that sheet surrounds them."""
     normals = surface_fit.pca_normals(support, support_tree)
-    candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree, radius,
-                                                 max_shift=settings.max_shift * cell,
+    candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree,
+                                                 settings.fit_radius * radius, max_shift=settings.max_shift * cell,
                                                  max_residual=settings.max_residual * cell,
-                                                 max_offset=settings.max_rim_offset,
-                                                 fit_radius=settings.fit_radius * radius, max_bend=settings.max_bend)
+                                                 max_offset=settings.max_rim_offset, max_bend=settings.max_bend)
     candidates, fitted = candidates[ok], fitted[ok]
     if settings.min_sectors and len(candidates):
         coarse = support[descriptor.voxel_subsample(support, cell)]

@@ -3,16 +3,17 @@
 The network says *where* surface is missing and roughly where it lies; its depth is the least
 accurate part of a prediction. Each new point is moved along the normal of a Gaussian-weighted
 least-squares height field h(u, v) = a0 + a1 u + a2 v + a3 u^2 + a4 uv + a5 v^2 fitted to the
-observed points within ``radius`` (a batched moving-least-squares step: weighted PCA and one 6x6
-solve per point, all with array operations).
+observed points within ``radius`` (a batched moving-least-squares step: one 6x6 solve per point,
+all with array operations).
 
 Thin parts (both sides of a plate or a wing) and creases put several sheets into one ball, and one
-fit through all of them lies between the sheets. So the plane is re-fitted a few times with the
-neighbours re-weighted by how close they are, along its normal, to the candidate's own height
-and by how parallel their own (PCA) normal is to the fit's, an iteratively re-weighted fit that
-locks onto the sheet the prediction sits on; only that sheet is fitted and checked. The normal
-term matters: without it a point floating beside a table's legs "finds" a sheet in the
-cross-section of the legs at its own height.
+fit through all of them lies between the sheets. So the frame's normal comes from the neighbours'
+own PCA normals, and it is re-fitted a few times with the neighbours re-weighted by how close
+they are, along it, first to the candidate's height and then to the fitted plane, and by how
+parallel their normal is to it: an iteratively re-weighted fit that locks onto the sheet the
+prediction sits on; only that sheet is fitted and checked. The normal term matters: without it a
+point floating beside a table's legs "finds" a sheet in the cross-section of the legs at its own
+height.
 """
 from __future__ import annotations
 
@@ -52,28 +53,29 @@ def _moments(ci, w, rel, normals, count):
 
 
 def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float,
-            max_shift: float,
-            max_offset: float = 0.25, min_neighbours: int = 12, chunk: int = 512,
-            max_residual: float | None = None, fit_radius: float | None = None, max_bend: float = np.inf):
-    """(projected (M, 3) float32, ok (M,) bool).
+            max_shift: float, max_offset: float = 0.25, min_neighbours: int = 12, chunk: int = 512,
+            max_residual: float | None = None, max_bend: float = np.inf):
+    """(projected (M, 3) float32, ok (M,) bool, sheet normal (M, 3) float32).
 
-    ok is False where fewer than ``min_neighbours`` observed points of the candidate's sheet are
-    near, where that sheet is not smooth (weighted RMS residual of the fit above ``max_residual``,
-    default ``max_shift / 2``), where the snap would move the point more than ``max_shift``
-    (network and surface disagree), or where the sheet's points lie on one side of it (their
-    weighted centroid more than ``max_offset * radius`` away along the surface): a hole is
-    surrounded by its rim, while a point past a real boundary (a table's edge) is not.
+    ``normals`` are the unoriented normals of ``points`` (``pca_normals``). ok is False where
+    fewer than ``min_neighbours`` observed points of the candidate's sheet are near, where that
+    sheet is not smooth (weighted RMS residual of the fit above ``max_residual``, default
+    ``max_shift / 2``), where it bends round within the fit (a principal curvature above
+    ``max_bend / radius``: a tube thinner than the fit cannot be extrapolated across a hole), where
+    the snap would move the point more than ``max_shift`` (network and surface disagree), or where
+    the sheet's points lie on one side of it (their weighted centroid more than
+    ``max_offset * radius`` away along the surface): a hole is surrounded by its rim, while a
+    point past a real boundary (a table's edge) is not, at least not until growth reaches it.
     """
     max_residual = max_shift / 2 if max_residual is None else max_residual
     out = candidates.astype(np.float32).copy()
     ok = np.zeros(len(candidates), bool)
     normal_out = np.zeros((len(candidates), 3), np.float32)
-    fit_radius = radius if fit_radius is None else fit_radius
-    sigma = fit_radius / 2
+    sigma = radius / 2
     for s in range(0, len(candidates), chunk):
         x = candidates[s:s + chunk].astype(np.float64)
         m = len(x)
-        lists = tree.query_ball_point(x, fit_radius)
+        lists = tree.query_ball_point(x, radius)
         lengths = np.fromiter((len(v) for v in lists), np.int64, count=m)
         if lengths.sum() == 0:
             continue
@@ -95,8 +97,8 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
         on_sheet = (np.abs(np.einsum("ec,ec->e", rel, n[ci])) <= 2 * max_shift) \
             & (np.abs(np.einsum("ec,ec->e", normals[idx], n[ci])) >= ALIGNED)
         sheet_count = np.bincount(ci, on_sheet, minlength=m)
-        u = np.einsum("ec,ec->e", centred, t1[ci]) / fit_radius
-        v = np.einsum("ec,ec->e", centred, t2[ci]) / fit_radius
+        u = np.einsum("ec,ec->e", centred, t1[ci]) / radius
+        v = np.einsum("ec,ec->e", centred, t2[ci]) / radius
         h = np.einsum("ec,ec->e", centred, n[ci])
         phi = np.stack([np.ones_like(u), u, v, u * u, u * v, v * v], 1)
         A = np.zeros((m, 6, 6))
@@ -108,16 +110,15 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
         A += 1e-9 * np.eye(6) * (A[:, :1, :1] + 1e-12)
         coef = np.linalg.solve(A, rhs[..., None])[..., 0]
         # the candidate sits at -mean in the centred frame
-        cu = np.einsum("mc,mc->m", -mean, t1) / fit_radius
-        cv = np.einsum("mc,mc->m", -mean, t2) / fit_radius
+        cu = np.einsum("mc,mc->m", -mean, t1) / radius
+        cv = np.einsum("mc,mc->m", -mean, t2) / radius
         ch = np.einsum("mk,mk->m", coef, np.stack([np.ones_like(cu), cu, cv, cu * cu, cu * cv, cv * cv], 1))
-        offset = mean + cu[:, None] * fit_radius * t1 + cv[:, None] * fit_radius * t2 + ch[:, None] * n
+        offset = mean + cu[:, None] * radius * t1 + cv[:, None] * radius * t2 + ch[:, None] * n
         residual = h - np.einsum("ek,ek->e", phi, coef[ci])
         rms = np.sqrt(np.bincount(ci, w * residual ** 2, minlength=m) / wsum)
-        # principal curvatures x fit radius: a sheet that bends round within the fit (a thin tube)
-        # cannot be extrapolated across a hole
+        # principal curvatures x radius (u, v are in units of the radius)
         hessian = np.stack([2 * coef[:, 3], coef[:, 4], coef[:, 4], 2 * coef[:, 5]], 1).reshape(-1, 2, 2)
-        bend = np.abs(np.linalg.eigvalsh(hessian)).max(1) / fit_radius
+        bend = np.abs(np.linalg.eigvalsh(hessian)).max(1) / radius
         good = (bend <= max_bend) & (sheet_count >= min_neighbours) & (rms <= max_residual) \
             & (np.linalg.norm(offset, axis=1) <= max_shift) & (np.hypot(cu, cv) <= max_offset)
         out[s:s + chunk][good] = (x + offset)[good].astype(np.float32)

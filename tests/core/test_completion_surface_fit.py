@@ -15,7 +15,7 @@ def _plate(z, spacing=0.004, extent=0.15, hole=0.0):
 def _fit(points, candidates, **kw):
     tree = cKDTree(points)
     return surface_fit.project(np.float32(candidates), points, surface_fit.pca_normals(points, tree), tree,
-                               radius=0.1, max_shift=0.0125, fit_radius=0.05, **kw)
+                               radius=0.05, max_shift=0.0125, **kw)
 
 
 def test_snap_locks_onto_the_nearer_sheet_of_a_thin_plate():

@@ -46,7 +46,7 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
 
     fuse: BoolProperty(name="Fuse Scene", default=True, description="Render the scene's cameras and fuse them")
     discretisation: EnumProperty(name="Discretisation", items=Fuse.__annotations__["discretisation"].keywords["items"],
-                                 default='fem')
+                                 default='grid')
     resolution: IntProperty(name="Resolution", default=Fuse.__annotations__["resolution"].keywords["default"],
                             min=1000, description="Number of finest cells the scene's bounding box is divided into")
     complete: BoolProperty(name="Complete Selected Point Clouds", default=True)

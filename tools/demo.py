@@ -3,7 +3,7 @@
     bash tools/demo.sh [--out out/demo] [--quick]
 
 1. Semantic fusion: a procedural city block is rendered from aerial cameras (Render Views) and
-   fused into a semantic mesh (Fuse Depth Maps, adaptive FEM).
+   fused into a semantic mesh (Fuse Depth Maps, voxel grid: the default discretisation).
 2. Completion: a statue-like real scan (the Stanford bunny that ships with pymeshlab, evaluation
    data the network never saw) with holes from occlusion is completed (Complete Point Cloud).
 3. Texture: a sphere with a generated texture, photographed by low-resolution cameras, gets a x4
@@ -119,8 +119,8 @@ class Demo:
         say(f"fusion: building a procedural city block with {n_views} aerial cameras")
         city_objs, _ = self.new_objects(lambda: bpy.ops.hifi3d.add_procedural_city(
             seed=self.args.seed, size='SMALL', n_views=n_views, width=240, height=180))
-        say("fusion: rendering depth + classes and fusing them (adaptive FEM)")
-        fused, seconds = self.new_objects(lambda: bpy.ops.hifi3d.fuse_depth(source='SCENE', discretisation='fem'))
+        say("fusion: rendering depth + classes and fusing them (voxel grid, the default)")
+        fused, seconds = self.new_objects(lambda: bpy.ops.hifi3d.fuse_depth(source='SCENE', discretisation='grid'))
         mesh_obj = next(o for o in fused if o.type == 'MESH')
         depsgraph = bpy.context.evaluated_depsgraph_get()
         mesh = self.convert.mesh_to_trimesh(mesh_obj, depsgraph, uv=False)
@@ -137,7 +137,7 @@ class Demo:
         pred_pts = pred_pts[np.all((pred_pts >= lo) & (pred_pts <= hi), axis=1)]
         f1 = metrics.fscore(pred_pts, gt_pts, 0.01 * diag)["fscore"]
         acc = metrics.semantic_accuracy(gt_pts, gt_labels, mesh, labels, 0.01 * diag)
-        self.rows.append(("Semantic fusion (FEM)", f"{n_views} views 240x180",
+        self.rows.append(("Semantic fusion (grid)", f"{n_views} views 240x180",
                           f"F@1% {f1:.3f}, semantic acc. {acc:.3f}, watertight {mesh.is_watertight()}", seconds))
         centre = (lo + hi) / 2
         cam = self.look_camera("Demo Fusion Camera", centre + np.array([0.9, -1.1, 0.8]) * diag * 0.75, centre)

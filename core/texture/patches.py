@@ -1,7 +1,8 @@
-"""Route A training scenes: a procedural texture on a generated relief patch, seen by N LR views.
+"""Training scenes: a procedural texture on a generated relief patch, seen by N LR views.
 
-Views are rendered by our own area-sampling renderer (fast, exact; an "inverse crime", which the
-Blender-rendered validation in bench/texture.py checks against). Each scene holds, per view, the
+Route A views are rendered by our own area-sampling renderer (fast, exact; an "inverse crime");
+Route B views of the same kind of scene are rendered by Blender (tools/render_texture_scenes.py),
+so the network also learns Cycles' sampling noise and filtering. Each scene holds, per view, the
 HR operator (texture size P, q = s) and the LR operator (texture P/s, q = 2) with their data, so
 a training step can pick any view subset.
 """
@@ -81,13 +82,24 @@ class PatchScene:
     lr: List[ViewOperator]              # texture size P / scale, q = 2
 
 
-def make_patch_scene(seed: int, texels: int, scale: int, n_views: int) -> PatchScene:
+def patch_geometry(seed: int, texels: int, scale: int, n_views: int):
+    """The texture, relief patch and cameras of training scene ``seed`` (whoever renders it)."""
     rng = np.random.default_rng(seed)
     texture = procedural_texture(texels, seed)
     mesh = relief_patch(rng, amplitude=rng.uniform(0.0, 0.15) if rng.random() < 0.5 else 0.0)
-    hr, lr = [], []
-    for cam in patch_cameras(rng, n_views, texels, scale):
-        image = add_noise(render_view(mesh, cam, texture, q=scale + 2), rng)
-        hr.append(build_view_operator(mesh, cam, texels, scale, image))
-        lr.append(build_view_operator(mesh, cam, texels // scale, 2, image))
+    return texture, mesh, patch_cameras(rng, n_views, texels, scale), rng
+
+
+def patch_scene(texture: np.ndarray, mesh: TriMesh, cameras: List[Camera], images, scale: int) -> PatchScene:
+    """The HR and LR operators of a scene from its photos (ours or Blender's)."""
+    texels = texture.shape[0]
+    hr = [build_view_operator(mesh, cam, texels, scale, im) for cam, im in zip(cameras, images)]
+    lr = [build_view_operator(mesh, cam, texels // scale, 2, im) for cam, im in zip(cameras, images)]
     return PatchScene(texture, hr, lr)
+
+
+def make_patch_scene(seed: int, texels: int, scale: int, n_views: int) -> PatchScene:
+    """Route A: photos by our own renderer plus 8-bit-like noise."""
+    texture, mesh, cameras, rng = patch_geometry(seed, texels, scale, n_views)
+    images = [add_noise(render_view(mesh, cam, texture, q=scale + 2), rng) for cam in cameras]
+    return patch_scene(texture, mesh, cameras, images, scale)

@@ -24,11 +24,26 @@ import torch
 
 from .layout import push_pull
 from .network import MVSR, SparseViews, n_parameters, srgb_encode
-from .patches import PatchScene, make_patch_scene
+from .patches import PatchScene, make_patch_scene, patch_geometry, patch_scene
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 VIEW_COUNTS = (1, 2, 4, 8)
 VAL_SEED = 10000
+
+
+def load_blender_scenes(folder: str, texels: int, scale: int) -> list:
+    """Route B scenes written by tools/render_texture_scenes.py (geometry rebuilt from the seed)."""
+    scenes = []
+    for path in sorted(Path(folder).glob("scene_*.npz")):
+        data = np.load(path)
+        images = [data[f"image_{k}"] for k in range(sum(1 for n in data.files if n.startswith("image_")))]
+        texture, mesh, cameras, _ = patch_geometry(int(path.stem.split("_")[1]), texels, scale, len(images))
+        if texture.shape != data["texture"].shape or not np.allclose(texture, data["texture"], atol=1e-6):
+            raise SystemExit(f"{path} was rendered with other settings than --texels {texels} --scale {scale}")
+        scenes.append(patch_scene(texture, mesh, cameras, images, scale))
+    if not scenes:
+        raise SystemExit(f"no scene_*.npz in {folder}")
+    return scenes
 
 
 def lr_blend(scene: PatchScene, subset) -> tuple:
@@ -116,8 +131,11 @@ def train(args) -> dict:
     P = args.texels
     t0 = time.time()
     scenes = [make_patch_scene(args.seed * 100000 + i, P, args.scale, 8) for i in range(args.scenes)]
+    route_b = load_blender_scenes(args.blender_scenes, P, args.scale) if args.blender_scenes else []
+    scenes += route_b
     val = [make_patch_scene(VAL_SEED + i, P, args.scale, 8) for i in range(args.val_scenes)]
-    print(f"data: {len(scenes)} train / {len(val)} val scenes in {time.time() - t0:.0f} s", flush=True)
+    print(f"data: {len(scenes)} train ({len(route_b)} Blender-rendered) / {len(val)} val scenes in "
+          f"{time.time() - t0:.0f} s", flush=True)
 
     model = MVSR(args.scale, prior=args.prior_steps > 0)
     init_card = None
@@ -159,7 +177,7 @@ def train(args) -> dict:
             opt.step()
             if (step + 1) % args.val_every == 0 or step + 1 == steps or time.time() - t0 > args.max_minutes * 60:
                 metrics = validate(model, val, args.scale)
-                entry = {"stage": name, "step": step + 1, "loss": float(loss), "seconds": time.time() - t0, **metrics}
+                entry = {"stage": name, "step": step + 1, "loss": loss.item(), "seconds": time.time() - t0, **metrics}
                 log.append(entry)
                 print(json.dumps(entry), flush=True)
                 score = metrics["mvsr_psnr_8view"] + metrics["mvsr_psnr_1view"]
@@ -193,8 +211,10 @@ def train(args) -> dict:
         "parameters": n_parameters(model),
         "data": (f"Route A: {args.scenes} training scenes (seeds {args.seed * 100000}..), procedural textures "
                  f"{P}x{P} (core.synth.textures, all families) on relief patches, 8 views each rendered by our "
-                 f"area-sampling renderer (q={args.scale + 2}) + sRGB noise 1/255; validation: {args.val_scenes} "
-                 f"scenes, seeds {VAL_SEED}.. (held-out seeds)"),
+                 f"area-sampling renderer (q={args.scale + 2}) + sRGB noise 1/255"
+                 + (f"; Route B: {len(route_b)} scenes of the same generator rendered by Blender Cycles "
+                    f"(tools/render_texture_scenes.py {args.blender_scenes_command})" if route_b else "")
+                 + f"; validation: {args.val_scenes} scenes, seeds {VAL_SEED}.. (held-out seeds)"),
         "seed": args.seed,
         "steps": {"sip": stopped.get("sip", args.sip_steps), "joint": stopped.get("joint", args.joint_steps),
                   "batch": args.batch, "planned": {"sip": args.sip_steps, "joint": args.joint_steps},
@@ -208,8 +228,8 @@ def train(args) -> dict:
         "command": "python -m hifi3d.core.texture.train " + " ".join(sys.argv[1:]),
     }
     if init_card is not None:  # stage C resumed from a stage-A/B checkpoint: keep how that was made
-        card["init"] = {k: init_card.get(k) for k in ("command", "steps", "best_checkpoint", "training_seconds",
-                                                       "device", "validation_log")}
+        card["init"] = {k: init_card.get(k) for k in ("command", "data", "steps", "best_checkpoint",
+                                                       "training_seconds", "device", "validation_log", "init")}
     card_path = out_dir / f"{name}.json"
     if card_path.exists():  # keep the Blender-rendered validation written by bench/texture.py
         old = json.loads(card_path.read_text())
@@ -229,6 +249,8 @@ def main(argv=None):
     p.add_argument("--joint-steps", type=int, default=1500)
     p.add_argument("--batch", type=int, default=8)
     p.add_argument("--prior-steps", type=int, default=0, help="stage C: train the HR Refiner (0: no Refiner)")
+    p.add_argument("--blender-scenes", help="folder of Route B scenes (tools/render_texture_scenes.py) to add")
+    p.add_argument("--blender-scenes-command", default="", help="how that folder was made (for the card)")
     p.add_argument("--init", help="start from this checkpoint (e.g. a stage-B mvsr_x4.pt); its .json card is kept")
     p.add_argument("--output-dir", default=str(WEIGHTS_DIR), help="where mvsr_x{s}.pt and its card go")
     p.add_argument("--lr", type=float, default=5e-4)

@@ -10,7 +10,7 @@ Per level (radius r, coarse to fine) and pass:
 3. batched U-Net inference; *missing* cells = predicted valid, not within ``dilation`` cells of an
    observed cell, in a component of at least ``min_component`` cells (sampling gaps are smaller);
 4. back-projection of missing cells to 3D, inter-descriptor consistency (a candidate needs
-   candidates of ``min_votes`` other queries in its cell-sized voxel; the planes of one query
+   candidates of ``min_votes`` other queries in its voxel of ``vote_cells`` cells; the planes of one query
    share its mistakes, so they do not vote for each other), voxel fusion at the input's spacing;
 5. the new points are snapped onto a local quadric of the observed sheet they sit on
    (``surface_fit.project``: a sheet-locking fit, so thin parts and creases are fitted one side at
@@ -58,7 +58,8 @@ class CompletionSettings:
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
     dilation: int = 1                    # cells around observed cells that are never "missing"
     min_component: int = 4               # smaller missing components are sampling gaps
-    min_votes: int = 1                   # other queries with a candidate in the same cell-sized voxel
+    min_votes: int = 1                   # other queries with a candidate in the same voting voxel (0: no vote)
+    vote_cells: float = 2.0              # voting voxel size in cells (one cell is too strict for depth errors)
     fit_radius: float = 0.5              # neighbourhood of the snap's quadric (x level radius)
     max_shift: float = 2.0               # cells a snap may move a point (farther: network and surface disagree)
     max_residual: float = 0.5            # RMS residual (cells) of the quadric above which the sheet is not smooth
@@ -200,7 +201,7 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
         + depth[b, j, i, l, None] * frames[j, 2]
     candidates = queries[b] + radius * offset
     cell = 2 * radius / cfg.grid
-    keep = _consistent(candidates, b, cell, settings.min_votes)
+    keep = _consistent(candidates, b, settings.vote_cells * cell, settings.min_votes)
     candidates = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)))
     if len(candidates):
         candidates = _on_enclosed_surface(candidates, support, support_tree, radius, cell, settings)
@@ -242,14 +243,14 @@ def _missing_cells(predicted, V_in, settings):
     return big[labels].reshape(B, k, n, n)
 
 
-def _consistent(candidates, source, cell, min_votes):
-    """Candidates whose cell-sized voxel also holds candidates of ``min_votes`` other sources (queries).
+def _consistent(candidates, source, voxel_size, min_votes):
+    """Candidates whose voxel also holds candidates of ``min_votes`` other sources (queries).
 
     Voxel hashing instead of a radius search keeps this linear in the number of candidates.
     """
     if len(candidates) == 0:
         return np.zeros(0, bool)
-    voxel = descriptor.voxel_keys(candidates, cell)
+    voxel = descriptor.voxel_keys(candidates, voxel_size)
     _, voxel = np.unique(voxel, return_inverse=True)
     voxel = voxel.ravel()
     pairs = np.unique(voxel * (int(source.max()) + 1) + source)

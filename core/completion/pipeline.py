@@ -57,7 +57,7 @@ class CompletionSettings:
     passes: tuple = (4, 1)               # passes per level (each grows about one ring into a wide hole)
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
     dilation: int = 1                    # cells around observed cells that are never "missing"
-    min_component: int = 4               # smaller missing components are sampling gaps
+    min_component: int = 2               # smaller missing components are sampling gaps
     min_votes: int = 1                   # other queries with a candidate in the same voting voxel (0: no vote)
     vote_cells: float = 2.0              # voting voxel size in cells (one cell is too strict for depth errors)
     fit_radius: float = 0.5              # neighbourhood of the snap's quadric (x level radius)

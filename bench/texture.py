@@ -144,13 +144,14 @@ def psnr_ssim(texture, gt, mask):
 
 
 VARIATIONAL_ITERATIONS = 300
+WEIGHTS = None  # folder with mvsr_x{2,4}.pt; None: the shipped weights
 
 
 def evaluate(mesh, gt, views, scale, methods=METHODS):
     out = {}
     for label, method, sip_only in methods:
         t = time.perf_counter()
-        settings = TextureSettings(scale=scale, iterations=VARIATIONAL_ITERATIONS)
+        settings = TextureSettings(scale=scale, iterations=VARIATIONAL_ITERATIONS, weights_dir=WEIGHTS)
         res = super_resolve(mesh, views, gt.shape[0], method, settings, sip_only=sip_only)
         seconds = time.perf_counter() - t
         mask = region(res, mesh, scale)
@@ -220,7 +221,7 @@ def timing(sizes=(512, 1024, 2048), view_counts=(1, 8, 16)):
                 cells.append("-")
                 continue
             t = time.perf_counter()
-            super_resolve(sphere, views, size, method, TextureSettings(scale=4))
+            super_resolve(sphere, views, size, method, TextureSettings(scale=4, weights_dir=WEIGHTS))
             cells.append(f"{time.perf_counter() - t:.1f} s")
         print(f"| {size}² | {n} | {size // 4}² | " + " | ".join(cells) + " |", flush=True)
 
@@ -263,7 +264,7 @@ def validate(seeds=(10100, 10101, 10102, 10103), n_views=8):
                 results.append({"seed": seed, "views": n, "texels": texels,
                                 **{k: round(v[0], 2) for k, v in res.items()}})
                 print(scale, results[-1], flush=True)
-        card_path = WEIGHTS_DIR / f"mvsr_x{scale}.json"
+        card_path = Path(WEIGHTS or WEIGHTS_DIR) / f"mvsr_x{scale}.json"
         card = json.loads(card_path.read_text())
         card["validation_blender"] = {
             "what": (f"generated content, held-out seeds {list(seeds)} (procedural textures on relief patches and "
@@ -285,9 +286,10 @@ def main():
     p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])
     p.add_argument("--scales", type=int, nargs="+", default=[2, 4])
     p.add_argument("--iterations", type=int, default=300, help="variational primal-dual iterations")
+    p.add_argument("--weights", help="folder with mvsr_x{2,4}.pt to evaluate instead of the shipped weights")
     args = p.parse_args()
-    global VARIATIONAL_ITERATIONS
-    VARIATIONAL_ITERATIONS = args.iterations
+    global VARIATIONAL_ITERATIONS, WEIGHTS
+    VARIATIONAL_ITERATIONS, WEIGHTS = args.iterations, args.weights
     torch.set_num_threads(args.threads)
     if args.validate:
         validate()

@@ -1,4 +1,4 @@
-"""Procedural HR textures (noise, cells, bricks, stripes, checkers, text, polygons) for training.
+"""Procedural HR textures (noise, cells, bricks, stripes, checkers, text, polygons, dead leaves).
 
 Project rule: the texture networks are trained and validated on generated content only, so every
 image here comes from a seeded generator. Outputs are float32 (S, S, 3) *linear* RGB in [0, 1]
@@ -11,6 +11,8 @@ import numpy as np
 from ..colour import srgb_to_linear
 
 FAMILIES = ("fbm", "cells", "bricks", "stripes", "checkers", "text", "polygons")
+# Asked for by name only, so that seeds keep the families they were trained with.
+EXTRA_FAMILIES = ("deadleaves",)
 
 
 def _grid(size: int):
@@ -137,6 +139,38 @@ def _polygons(size, rng):
     return np.asarray(img, np.float32) / 255.0
 
 
+def _dead_leaves(size, rng):
+    """Occluding discs and ellipses with scale-invariant radii (density ∝ r⁻³), drawn at 2x.
+
+    The dead-leaves model reproduces the statistics of natural photographs (1/f spectrum,
+    occlusion edges at every scale) that the graphic families lack; colours come from a small
+    random palette with jitter, and a slight blur stands in for optics.
+    """
+    from PIL import Image, ImageDraw
+    from scipy.ndimage import gaussian_filter
+
+    big = 2 * size
+    hues = rng.random((int(rng.integers(3, 7)), 3))
+    grey = hues.mean(1, keepdims=True)
+    palette = grey + rng.uniform(0.2, 1.0, (len(hues), 1)) * (hues - grey)   # photos are rarely saturated
+    img = Image.new("RGB", (big, big), tuple(int(c) for c in (palette[0] * 255)))
+    draw = ImageDraw.Draw(img)
+    r_min, r_max = 1.5, big * float(rng.uniform(0.2, 0.6))
+    n = int(rng.integers(800, 3000))
+    u = rng.random(n)
+    radii = (r_min ** -2 - u * (r_min ** -2 - r_max ** -2)) ** -0.5
+    centres = rng.random((n, 2)) * big
+    aspect = rng.uniform(0.4, 1.0, n)
+    colours = np.clip(palette[rng.integers(len(palette), size=n)] + rng.normal(0, 0.08, (n, 3)), 0, 1)
+    for (cx, cy), r, a, c in zip(centres, radii, aspect, colours):
+        ry = r * a if rng.random() < 0.5 else r
+        rx = r * a if ry == r else r
+        draw.ellipse([cx - rx, cy - ry, cx + rx, cy + ry], fill=tuple(int(v * 255) for v in c))
+    out = np.asarray(img, np.float32).reshape(size, 2, size, 2, 3).mean(axis=(1, 3)) / 255.0
+    sigma = float(rng.uniform(0.0, 0.8))
+    return gaussian_filter(out, (sigma, sigma, 0)) if sigma > 0.1 else out
+
+
 _GENERATORS = {
     "fbm": lambda size, rng: _ramp(fbm(size, rng), rng),
     "cells": _cells,
@@ -145,11 +179,12 @@ _GENERATORS = {
     "checkers": _checkers,
     "text": _text,
     "polygons": _polygons,
+    "deadleaves": _dead_leaves,
 }
 
 
 def procedural_texture(size: int, seed: int, family: str | None = None) -> np.ndarray:
-    """One seeded texture, linear RGB (size, size, 3); ``family`` None picks one from the seed."""
+    """One seeded texture, linear RGB (size, size, 3); ``family`` None picks one of FAMILIES from the seed."""
     rng = np.random.default_rng(seed)
     if family is None:
         family = FAMILIES[int(rng.integers(len(FAMILIES)))]

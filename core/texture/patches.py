@@ -82,10 +82,10 @@ class PatchScene:
     lr: List[ViewOperator]              # texture size P / scale, q = 2
 
 
-def patch_geometry(seed: int, texels: int, scale: int, n_views: int):
-    """The texture, relief patch and cameras of training scene ``seed`` (whoever renders it)."""
+def patch_geometry(seed: int, texels: int, scale: int, n_views: int, texture=None):
+    """The texture (procedural unless given), relief patch and cameras of training scene ``seed``."""
     rng = np.random.default_rng(seed)
-    texture = procedural_texture(texels, seed)
+    texture = procedural_texture(texels, seed) if texture is None else texture
     mesh = relief_patch(rng, amplitude=rng.uniform(0.0, 0.15) if rng.random() < 0.5 else 0.0)
     return texture, mesh, patch_cameras(rng, n_views, texels, scale), rng
 
@@ -98,8 +98,8 @@ def patch_scene(texture: np.ndarray, mesh: TriMesh, cameras: List[Camera], image
     return PatchScene(texture, hr, lr)
 
 
-def make_patch_scene(seed: int, texels: int, scale: int, n_views: int) -> PatchScene:
+def make_patch_scene(seed: int, texels: int, scale: int, n_views: int, texture=None) -> PatchScene:
     """Route A: photos by our own renderer plus 8-bit-like noise."""
-    texture, mesh, cameras, rng = patch_geometry(seed, texels, scale, n_views)
+    texture, mesh, cameras, rng = patch_geometry(seed, texels, scale, n_views, texture)
     images = [add_noise(render_view(mesh, cam, texture, q=scale + 2), rng) for cam in cameras]
     return patch_scene(texture, mesh, cameras, images, scale)

@@ -24,6 +24,7 @@ import torch
 
 from .layout import push_pull
 from .network import MVSR, SparseViews, n_parameters, srgb_encode
+from ..synth.textures import procedural_texture
 from .patches import PatchScene, make_patch_scene, patch_geometry, patch_scene
 
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -133,8 +134,13 @@ def train(args) -> dict:
     scenes = [make_patch_scene(args.seed * 100000 + i, P, args.scale, 8) for i in range(args.scenes)]
     route_b = load_blender_scenes(args.blender_scenes, P, args.scale) if args.blender_scenes else []
     scenes += route_b
+    leaves_seed = args.seed * 100000 + 50000
+    scenes += [make_patch_scene(leaves_seed + i, P, args.scale, 8,
+                                texture=procedural_texture(P, leaves_seed + i, "deadleaves"))
+               for i in range(args.dead_leaves)]
     val = [make_patch_scene(VAL_SEED + i, P, args.scale, 8) for i in range(args.val_scenes)]
-    print(f"data: {len(scenes)} train ({len(route_b)} Blender-rendered) / {len(val)} val scenes in "
+    print(f"data: {len(scenes)} train ({len(route_b)} Blender-rendered, {args.dead_leaves} dead leaves) / "
+          f"{len(val)} val scenes in "
           f"{time.time() - t0:.0f} s", flush=True)
 
     model = MVSR(args.scale, prior=args.prior_steps > 0)
@@ -214,6 +220,8 @@ def train(args) -> dict:
                  f"area-sampling renderer (q={args.scale + 2}) + sRGB noise 1/255"
                  + (f"; Route B: {len(route_b)} scenes of the same generator rendered by Blender Cycles "
                     f"(tools/render_texture_scenes.py {args.blender_scenes_command})" if route_b else "")
+                 + (f"; {args.dead_leaves} Route A scenes with dead-leaves textures (seeds {leaves_seed}..)"
+                    if args.dead_leaves else "")
                  + f"; validation: {args.val_scenes} scenes, seeds {VAL_SEED}.. (held-out seeds)"),
         "seed": args.seed,
         "steps": {"sip": stopped.get("sip", args.sip_steps), "joint": stopped.get("joint", args.joint_steps),
@@ -251,6 +259,7 @@ def main(argv=None):
     p.add_argument("--prior-steps", type=int, default=0, help="stage C: train the HR Refiner (0: no Refiner)")
     p.add_argument("--blender-scenes", help="folder of Route B scenes (tools/render_texture_scenes.py) to add")
     p.add_argument("--blender-scenes-command", default="", help="how that folder was made (for the card)")
+    p.add_argument("--dead-leaves", type=int, default=0, help="extra Route A scenes with dead-leaves textures")
     p.add_argument("--init", help="start from this checkpoint (e.g. a stage-B mvsr_x4.pt); its .json card is kept")
     p.add_argument("--output-dir", default=str(WEIGHTS_DIR), help="where mvsr_x{s}.pt and its card go")
     p.add_argument("--lr", type=float, default=5e-4)

@@ -167,3 +167,24 @@ def test_learned_network_is_view_order_invariant_and_tiles_exactly():
     ref = run([0, 1, 2])
     assert float((ref - run([2, 0, 1])).abs().max()) < 1e-3   # float32 summation order only
     assert float((ref - run([0, 1, 2], tile=64)).abs().max()) < 1e-4
+
+
+def test_dead_leaves_textures_have_a_natural_spectrum_and_keep_seeds():
+    """Dead leaves: power spectrum ∝ f^-2..-4 like photographs; asked for by name only."""
+    from hifi3d.core.synth.textures import FAMILIES
+
+    def spectrum_slope(img):
+        g = img.mean(2) - img.mean()
+        power = np.abs(np.fft.fftshift(np.fft.fft2(g))) ** 2
+        n = g.shape[0]
+        y, x = np.mgrid[:n, :n] - n // 2
+        r = np.hypot(x, y).astype(int)
+        profile = np.bincount(r.ravel(), power.ravel()) / np.bincount(r.ravel())
+        k = np.arange(4, n // 2)
+        return np.polyfit(np.log(k), np.log(profile[k]), 1)[0]
+
+    images = [procedural_texture(256, s, "deadleaves") for s in range(5)]
+    assert all(im.dtype == np.float32 and im.min() >= 0 and im.max() <= 1 for im in images)
+    assert np.array_equal(images[0], procedural_texture(256, 0, "deadleaves"))
+    assert all(-4.2 < spectrum_slope(im) < -1.8 for im in images)
+    assert "deadleaves" not in FAMILIES   # seeds of earlier training runs keep their families

@@ -9,6 +9,7 @@ import os
 import tempfile
 
 import bpy
+import numpy as np
 
 from hifi3d.addon import convert
 from hifi3d.core.types import TriMesh

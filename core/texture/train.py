@@ -205,6 +205,7 @@ def train(args) -> dict:
         model.load_state_dict(best[1])
     seconds = time.time() - t0
 
+    stages = {"sip": args.sip_steps, "joint": args.joint_steps, "prior": args.prior_steps}
     out_dir = Path(args.output_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     name = f"mvsr_x{args.scale}"
@@ -224,8 +225,7 @@ def train(args) -> dict:
                     if args.dead_leaves else "")
                  + f"; validation: {args.val_scenes} scenes, seeds {VAL_SEED}.. (held-out seeds)"),
         "seed": args.seed,
-        "steps": {"sip": stopped.get("sip", args.sip_steps), "joint": stopped.get("joint", args.joint_steps),
-                  "batch": args.batch, "planned": {"sip": args.sip_steps, "joint": args.joint_steps},
+        "steps": {**{k: stopped.get(k, n) for k, n in stages.items()}, "batch": args.batch, "planned": stages,
                   "time_limit_minutes": args.max_minutes},
         "best_checkpoint": best[2],
         "training_seconds": round(seconds, 1),

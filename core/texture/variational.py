@@ -21,9 +21,9 @@ class ChartGradient:
     def grad(self, t):
         gx = torch.zeros_like(t)
         gy = torch.zeros_like(t)
-        gx[..., :, :-1] = t[..., :, 1:] - t[..., :, :-1]
-        gy[..., :-1, :] = t[..., 1:, :] - t[..., :-1, :]
-        return gx * self.right, gy * self.down
+        torch.sub(t[..., :, 1:], t[..., :, :-1], out=gx[..., :, :-1])
+        torch.sub(t[..., 1:, :], t[..., :-1, :], out=gy[..., :-1, :])
+        return gx.mul_(self.right), gy.mul_(self.down)
 
     def div(self, px, py):
         px = px * self.right
@@ -48,9 +48,13 @@ def power_iteration(views: SparseViews, shape, iterations: int = 20, seed: int =
 
 
 def solve_tv(views: SparseViews, t0: torch.Tensor, D: ChartGradient, lam: float, iterations: int,
-             tol: float, progress=None) -> torch.Tensor:
-    """Condat–Vũ: σ = 1/(2√8), τ = 1/(L/2 + 8σ); stops when ‖Δt‖/‖t‖ < tol."""
-    L = power_iteration(views, t0.shape)
+             tol: float, progress=None, lipschitz: float = None) -> torch.Tensor:
+    """Condat–Vũ: σ = 1/(2√8), τ = 1/(L/2 + 8σ); stops when ‖Δt‖/‖t‖ < tol.
+
+    ``lipschitz``: an upper bound on L to use instead of 20 power iterations (e.g. max ω: every
+    row of A sums to 1, so the row sums of AᵀCA are ω and bound its largest eigenvalue).
+    """
+    L = power_iteration(views, t0.shape) if lipschitz is None else lipschitz
     sigma = 1.0 / (2.0 * 8 ** 0.5)
     tau = 1.0 / (L / 2 + 8 * sigma)
     t = t0.clone()
@@ -58,16 +62,19 @@ def solve_tv(views: SparseViews, t0: torch.Tensor, D: ChartGradient, lam: float,
     px = torch.zeros_like(t)
     py = torch.zeros_like(t)
     for k in range(iterations):
+        # In place where possible: on a 2048² texture each full-size temporary costs ~50 MB of traffic.
         gx, gy = D.grad(t_bar)
-        px = px + sigma * gx
-        py = py + sigma * gy
+        px.add_(gx, alpha=sigma)
+        py.add_(gy, alpha=sigma)
         # Project each texel's 2×3 block onto the ball of radius λ (vectorial TV over RGB).
-        norm = torch.sqrt((px ** 2 + py ** 2).sum(1, keepdim=True))
-        scale = torch.clamp(lam / norm.clamp_min(1e-20), max=1.0)
-        px, py = px * scale, py * scale
-        t_new = (t - tau * (views.data_grad(t) - D.div(px, py))).clamp(0.0, 1.0)
+        norm = (px.square() + py.square()).sum(1, keepdim=True).sqrt_().clamp_min_(1e-20)
+        scale = norm.reciprocal_().mul_(lam).clamp_max_(1.0)
+        px.mul_(scale)
+        py.mul_(scale)
+        step = views.data_grad(t).sub_(D.div(px, py))
+        t_new = torch.add(t, step, alpha=-tau).clamp_(0.0, 1.0)
         change = float((t_new - t).norm() / t.norm().clamp_min(1e-20))
-        t_bar = 2 * t_new - t
+        t_bar = torch.mul(t_new, 2.0).sub_(t)
         t = t_new
         if progress is not None and k % 10 == 0:
             progress(k / iterations, f"variational: iteration {k}")

@@ -25,6 +25,17 @@ SECTORS = 8
 ALIGNED = 0.7          # |cos| between a neighbour's own normal and the sheet's: same sheet
 
 
+
+def _ball_neighbours(tree, points, x, radius):
+    """All (point index, query index, offset) pairs within ``radius`` of the queries ``x``, flat."""
+    lists = tree.query_ball_point(x, radius)
+    lengths = np.fromiter((len(v) for v in lists), np.int64, count=len(x))
+    if lengths.sum() == 0:
+        return None
+    idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
+    ci = np.repeat(np.arange(len(x)), lengths)
+    return idx, ci, points[idx].astype(np.float64) - x[ci]
+
 def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12) -> np.ndarray:
     """(N, 3) unoriented unit normals: smallest principal axis of each point's k nearest neighbours."""
     idx = tree.query(points, k=min(neighbours, len(points)))[1]
@@ -75,13 +86,10 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
     for s in range(0, len(candidates), chunk):
         x = candidates[s:s + chunk].astype(np.float64)
         m = len(x)
-        lists = tree.query_ball_point(x, radius)
-        lengths = np.fromiter((len(v) for v in lists), np.int64, count=m)
-        if lengths.sum() == 0:
+        found = _ball_neighbours(tree, points, x, radius)
+        if found is None:
             continue
-        idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
-        ci = np.repeat(np.arange(m), lengths)
-        rel = points[idx].astype(np.float64) - x[ci]
+        idx, ci, rel = found
         w0 = np.exp(-np.sum(rel ** 2, 1) / sigma ** 2)
         point_normals = normals[idx].astype(np.float64)
         w = w0
@@ -142,13 +150,10 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tr
         x = candidates[s:s + chunk].astype(np.float64)
         n = normals[s:s + chunk].astype(np.float64)
         m = len(x)
-        lists = tree.query_ball_point(x, radius)
-        lengths = np.fromiter((len(v) for v in lists), np.int64, count=m)
-        if lengths.sum() == 0:
+        found = _ball_neighbours(tree, points, x, radius)
+        if found is None:
             continue
-        idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
-        ci = np.repeat(np.arange(m), lengths)
-        rel = points[idx].astype(np.float64) - x[ci]
+        idx, ci, rel = found
         e = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
         t1 = np.cross(n, e)
         t1 /= np.linalg.norm(t1, axis=1, keepdims=True)

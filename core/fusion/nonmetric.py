@@ -24,7 +24,7 @@ from typing import Optional
 import torch
 
 from ..progress import as_progress
-from .solver import Elements, SolverResult, project_simplex
+from .solver import Elements, SolverResult, project_simplex, stopped
 from .wulff import ShapeBank
 
 
@@ -140,7 +140,7 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     tau_x = 1.0 / tau_acc.clamp_min(1e-12)
     x_bar, m_bar = x.clone(), m.clone()
     history = []
-    gap, energy, prev_energy = float("inf"), float("inf"), None
+    gap, energy = float("inf"), float("inf")
     it = 0
     while it < max_iterations:
         rows, cols = ops.marginals(m_bar)
@@ -159,13 +159,8 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
         if it % check_every == 0 or it == max_iterations:
             energy, dual = _bounds(ops, rho_t, shapes, x, mu, nu, q, vol)
             gap = (energy - dual) / max(abs(energy), abs(dual), 1e-9)
-            history.append((it, energy, gap))
             progress(it / max_iterations, f"primal-dual iteration {it} (non-metric), gap {gap:.2e}")
-            converged = gap < tol_gap
-            if prev_energy is not None:
-                converged |= abs(energy - prev_energy) < tol_energy * max(abs(energy), 1e-9)
-            prev_energy = energy
-            if converged:
+            if stopped(history, it, energy, gap, tol_gap, tol_energy):
                 break
     return SolverResult(CouplingState(x.T.contiguous(), m, mu, nu, q), it, float(gap), float(energy), history)
 

@@ -150,7 +150,7 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     vol = el.vol
     x_bar, y_bar = x.clone(), y.clone()
     history = []
-    gap, energy, prev_energy = float("inf"), float("inf"), None
+    gap, energy = float("inf"), float("inf")
     it = 0
     while it < max_iterations:
         lam.addcmul_(sigma, ops.grad(x_bar) - ops.jumps(y_bar))
@@ -166,15 +166,17 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
         if it % check_every == 0 or it == max_iterations:
             energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol)
             gap = (energy - dual) / max(abs(energy), abs(dual), 1e-9)
-            history.append((it, energy, gap))
             progress(it / max_iterations, f"primal-dual iteration {it}, gap {gap:.2e}")
-            converged = gap < tol_gap
-            if prev_energy is not None:
-                converged |= abs(energy - prev_energy) < tol_energy * max(abs(energy), 1e-9)
-            prev_energy = energy
-            if converged:
+            if stopped(history, it, energy, gap, tol_gap, tol_energy):
                 break
     return SolverResult(SolverState(x.T.contiguous(), y, lam), it, float(gap), float(energy), history)
+
+
+def stopped(history: list, it: int, energy: float, gap: float, tol_gap: float, tol_energy: float) -> bool:
+    """Record a check in ``history``; stop on a small relative primal-dual gap or a stalled energy."""
+    stalled = bool(history) and abs(energy - history[-1][1]) < tol_energy * max(abs(energy), 1e-9)
+    history.append((it, energy, gap))
+    return gap < tol_gap or stalled
 
 
 def _bounds(ops, rho, shapes, x, y, lam, vol):

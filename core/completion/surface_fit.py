@@ -26,15 +26,19 @@ ALIGNED = 0.7          # |cos| between a neighbour's own normal and the sheet's:
 
 
 
-def _ball_neighbours(tree, points, x, radius):
-    """All (point index, query index, offset) pairs within ``radius`` of the queries ``x``, flat."""
-    lists = tree.query_ball_point(x, radius)
-    lengths = np.fromiter((len(v) for v in lists), np.int64, count=len(x))
-    if lengths.sum() == 0:
-        return None
-    idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
-    ci = np.repeat(np.arange(len(x)), lengths)
-    return idx, ci, points[idx].astype(np.float64) - x[ci]
+def _neighbour_chunks(candidates, tree, points, radius, chunk):
+    """Per chunk of queries with any neighbour: (start, queries, point index, query index, offset).
+
+    Flat (point, query) pairs within ``radius`` keep the per-candidate fits vectorised."""
+    for s in range(0, len(candidates), chunk):
+        x = candidates[s:s + chunk].astype(np.float64)
+        lists = tree.query_ball_point(x, radius)
+        lengths = np.fromiter((len(v) for v in lists), np.int64, count=len(x))
+        if lengths.sum() == 0:
+            continue
+        idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
+        ci = np.repeat(np.arange(len(x)), lengths)
+        yield s, x, idx, ci, points[idx].astype(np.float64) - x[ci]
 
 def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12) -> np.ndarray:
     """(N, 3) unoriented unit normals: smallest principal axis of each point's k nearest neighbours."""
@@ -83,13 +87,8 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
     ok = np.zeros(len(candidates), bool)
     normal_out = np.zeros((len(candidates), 3), np.float32)
     sigma = radius / 2
-    for s in range(0, len(candidates), chunk):
-        x = candidates[s:s + chunk].astype(np.float64)
+    for s, x, idx, ci, rel in _neighbour_chunks(candidates, tree, points, radius, chunk):
         m = len(x)
-        found = _ball_neighbours(tree, points, x, radius)
-        if found is None:
-            continue
-        idx, ci, rel = found
         w0 = np.exp(-np.sum(rel ** 2, 1) / sigma ** 2)
         point_normals = normals[idx].astype(np.float64)
         w = w0
@@ -146,14 +145,9 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tr
     boundary (a wing tip, a shell's edge, beside a leg) one side is empty.
     """
     result = np.zeros(len(candidates), bool)
-    for s in range(0, len(candidates), chunk):
-        x = candidates[s:s + chunk].astype(np.float64)
+    for s, x, idx, ci, rel in _neighbour_chunks(candidates, tree, points, radius, chunk):
         n = normals[s:s + chunk].astype(np.float64)
         m = len(x)
-        found = _ball_neighbours(tree, points, x, radius)
-        if found is None:
-            continue
-        idx, ci, rel = found
         e = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
         t1 = np.cross(n, e)
         t1 /= np.linalg.norm(t1, axis=1, keepdims=True)

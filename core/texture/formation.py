@@ -159,6 +159,11 @@ class StackedOperator:
         return (num / (omega[:, None] + eps)).astype(np.float32)
 
 
+def observed_texels(omega: np.ndarray) -> np.ndarray:
+    """Texels some photo constrains: coverage above 1e-3 of the median covered texel's."""
+    return omega > 1e-3 * float(np.median(omega[omega > 0])) if (omega > 0).any() else omega > 0
+
+
 def best_footprint(ops: List[ViewOperator]) -> np.ndarray:
     """f = max_i A_iᵀ 1: LR-pixel area per texel in the best view (1/s² at native scale s)."""
     out = np.zeros(ops[0].n_texels, np.float32)

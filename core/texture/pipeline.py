@@ -14,7 +14,8 @@ from ..errors import InputError
 from ..memory import check_memory
 from ..progress import as_progress
 from ..types import TriMesh, View
-from .formation import StackedOperator, best_footprint, build_view_operator, face_footprints, operator_nnz_estimate
+from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
+                        operator_nnz_estimate)
 from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
 
 METHODS = ("learned", "variational", "blend")
@@ -145,8 +146,7 @@ def _lr_blend(mesh, views, size_lr, progress):
     ops = build_operators(mesh, views, size_lr, 2, progress)
     progress(1.0, "blending photos")
     st = StackedOperator.of(ops)
-    omega = st.coverage()
-    known = (omega > 1e-3 * float(np.median(omega[omega > 0]))).reshape(size_lr, size_lr)
+    known = observed_texels(st.coverage()).reshape(size_lr, size_lr)
     return push_pull(st.back_project().reshape(size_lr, size_lr, 3), known)
 
 
@@ -201,17 +201,16 @@ def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
         return model.refine(t_sip, views, mask, tile=tile)
 
 
-def _solve_tv(views, omega, layout: UVLayout, t0, settings, iterations, device, progress, lipschitz=None):
+def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, iterations, device, progress, lipschitz=None):
     """The variational energy (spec §3) from ``t0``; λ relative to the mean coverage of observed texels."""
     import torch
 
     from .variational import ChartGradient, solve_tv
 
     size = layout.mask.shape[0]
-    known = omega > 1e-3 * float(np.median(omega[omega > 0]))
     D = ChartGradient(torch.from_numpy(layout.same_chart_right())[None, None].to(device),
                       torch.from_numpy(layout.same_chart_down())[None, None].to(device))
-    lam = settings.tv_weight * float(omega[known].mean())
+    lam = settings.tv_weight * float(omega[observed].mean())
     t0 = t0 if torch.is_tensor(t0) else torch.from_numpy(t0.reshape(size, size, 3)).permute(2, 0, 1)[None]
     return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress, lipschitz)
 
@@ -258,12 +257,12 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
     footprint = best_footprint(ops_hr)
     stacked = StackedOperator.of(ops_hr)
     omega = stacked.coverage()
-    observed = omega > 1e-3 * float(np.median(omega[omega > 0])) if (omega > 0).any() else omega > 0
+    observed = observed_texels(omega)
     if method == "blend":
         texture = _to_image(_bicubic(t_lr, size))
     elif method == "variational":
         t0 = push_pull(stacked.back_project().reshape(size, size, 3), observed.reshape(size, size))
-        texture = _to_image(_solve_tv(_torch_views(stacked, size, device), omega, layout, t0, settings,
+        texture = _to_image(_solve_tv(_torch_views(stacked, size, device), omega, observed, layout, t0, settings,
                                       settings.iterations, device, progress.sub(0.5, 0.98)))
     else:
         import torch
@@ -282,7 +281,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
             # prior has filled in detail, so the polish keeps that detail and removes what is
             # inconsistent with the photos: +0.3 to +0.6 dB over either alone on held-out content.
             progress(0.85, "learned super-resolution: variational polish")
-            t = _solve_tv(tv, omega, layout, t.clamp(0.0, 1.0), settings, settings.polish_iterations, device,
+            t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, settings.polish_iterations, device,
                           progress.sub(0.85, 0.98), lipschitz=float(omega.max()))
         texture = _to_image(t)
     progress(0.98, "padding charts")

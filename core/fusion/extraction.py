@@ -3,16 +3,27 @@
 Marching tetrahedra on the occupancy o = 1 - x^free at level 1/2: one triangle per tet with one or
 three occupied vertices, a quad (two triangles) with two. Edge points are welded by their edge's
 vertex pair, so a conforming tet mesh whose outer boundary is free yields a closed surface. Each
-triangle is turned so that its normal opposes grad o (points into free space) and is labelled with
-the strongest occupied class over the tet's occupied vertices. The grid runs the same code on the
-Kuhn split of its voxel-centre lattice. Hand-written because no library does vectorised marching
-tetrahedra with per-face labels.
+triangle is turned so that its normal opposes grad o (points into free space). The grid runs the
+same code on the Kuhn split of its voxel-centre lattice. Hand-written because no library does
+vectorised marching tetrahedra with per-face labels.
+
+Labels: every face gets the occupied-class shares m_c of the solution around it (the class
+indicators over the occupied vertices of its tet and of their one-ring), and, once the surface is
+final (smoothed), the class c minimising its local energy per unit area, phi^{c,free}(n) + (1 - m_c):
+the orientation cost the model's Wulff shape charges for a c|free face with that normal, plus the
+disagreement with the solution. A cell is the finest unit the solver can label, so where one cell
+holds a roof edge and the top of its wall (or a wall foot and the ground), its one class would go
+to both; the face's own normal, under the class priors, splits them at sub-cell precision.
 """
 from __future__ import annotations
 
+from typing import Sequence
+
 import numpy as np
+import scipy.sparse as sp
 
 from ..types import SemanticMesh
+from .wulff import WulffShape
 
 _EDGES = np.array([(0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3)])
 
@@ -38,10 +49,21 @@ def _case_table():
 _TABLE = _case_table()
 
 
+def _one_ring_scores(tets: np.ndarray, inside: np.ndarray, class_scores: np.ndarray) -> np.ndarray:
+    """Sum of the occupied class scores over each vertex's one-ring (the vertices it shares a tet with)."""
+    n = len(class_scores)
+    rows, cols = np.repeat(tets, 4, axis=1).reshape(-1), np.tile(tets, (1, 4)).reshape(-1)
+    ring = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    ring.data[:] = 1.0                        # duplicates (shared by several tets) count once
+    return ring @ (class_scores * inside[:, None])
+
+
 def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.ndarray, class_scores: np.ndarray,
-                        class_names, scale: float = 1.0, offset=np.zeros(3), sdf=None) -> SemanticMesh:
-    """Surface of {occupancy > 1/2}. ``class_scores`` (V, C) over the occupied classes; face labels are
-    1 + argmax. Output vertices are ``vertices * scale + offset``.
+                        class_names, scale: float = 1.0, offset=np.zeros(3), sdf=None):
+    """Surface of {occupancy > 1/2} and its faces' occupied-class shares (F, C), each row summing to 1
+    (``class_scores`` (V, C) over the occupied classes, accumulated over the one-ring of the tet's
+    occupied vertices). Face labels are 1 + argmax of the shares (see :func:`label_by_orientation`
+    for the final ones). Output vertices are ``vertices * scale + offset``.
 
     ``sdf`` (V,), optional, NaN where unobserved: a signed distance (negative outside, positive
     inside). Where it changes sign along a crossing edge, the edge point goes to its zero crossing
@@ -51,10 +73,11 @@ def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.nd
     inside = occ > 0.5
     mask = (inside[tets] * (1 << np.arange(4))).sum(1)
     keep = (mask > 0) & (mask < 15)
+    ring_scores = _one_ring_scores(tets, inside, class_scores) if keep.any() else None
     tets, mask = tets[keep], mask[keep]
     if len(tets) == 0:
         return SemanticMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), face_labels=np.zeros(0, np.int32),
-                            class_names=class_names)
+                            class_names=class_names), np.zeros((0, class_scores.shape[1]))
     tri_edges = _TABLE[mask]                                   # (T, 2, 3) local edge ids
     has = tri_edges[:, :, 0] >= 0
     tet_of = np.broadcast_to(np.arange(len(tets))[:, None], has.shape)[has]
@@ -79,10 +102,25 @@ def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.nd
         agree = (np.sign(sb - sa) == np.sign(occ[eb] - occ[ea])) & (sa * sb < 0)
         ts = np.clip(sa / np.where(agree, sa - sb, 1.0), 0.0, 1.0)[:, None]
         points = np.where(agree[:, None], vertices[ea] * (1 - ts) + vertices[eb] * ts, points)
-    # Label: strongest occupied class over the tet's occupied vertices.
-    w = inside[tets][:, :, None] * class_scores[tets]
-    labels = 1 + w.sum(1).argmax(1)
-    return SemanticMesh(points * scale + offset, faces, face_labels=labels[tet_of], class_names=class_names)
+    shares = (inside[tets][:, :, None] * ring_scores[tets]).sum(1)[tet_of]
+    shares /= shares.sum(1, keepdims=True).clip(1e-12)
+    return SemanticMesh(points * scale + offset, faces, face_labels=1 + shares.argmax(1),
+                        class_names=class_names), shares
+
+
+def label_by_orientation(mesh: SemanticMesh, shares: np.ndarray, free_shapes: Sequence[WulffShape],
+                         weight: float = 1.0) -> SemanticMesh:
+    """Relabel each face with argmin_c weight * phi^{c,free}(n) + (1 - m_c): ``free_shapes[c - 1]`` is the
+    unit-strength Wulff shape of (class c, free), n the face's unit normal (towards free space) and
+    m the face's class shares from :func:`marching_tetrahedra`; only classes the solution puts
+    around the face (m_c > 0) compete. The weight 1 was the best of 0.25 - 3 on two generated
+    cities (seeds 0 and 1)."""
+    if len(mesh.faces) == 0:
+        return mesh
+    n = mesh.face_normals()
+    cost = np.where(shares > 0, weight * np.stack([w.support(n) for w in free_shapes], 1) - shares, np.inf)
+    return SemanticMesh(mesh.vertices, mesh.faces, face_labels=1 + cost.argmin(1), class_names=mesh.class_names,
+                        info=mesh.info)
 
 
 def smooth(mesh: SemanticMesh, steps: int) -> SemanticMesh:

@@ -50,8 +50,9 @@ _KUHN = _kuhn_offsets()
 
 
 def extract_grid(x: np.ndarray, shape, class_names, h: float, origin: np.ndarray, sdf: np.ndarray):
-    """Interface mesh of a grid solution x (V, L) whose voxel centres are origin + (i + 1/2) h; ``sdf``
-    (V,) places the interface inside the cells (NaN = unobserved)."""
+    """Interface mesh of a grid solution x (V, L) whose voxel centres are origin + (i + 1/2) h, and its
+    faces' class shares (see :func:`marching_tetrahedra`); ``sdf`` (V,) places the interface inside
+    the cells (NaN = unobserved)."""
     L = x.shape[1]
     vol = x.reshape(*shape, L)
     padded = np.zeros((shape[0] + 2, shape[1] + 2, shape[2] + 2, L), np.float32)

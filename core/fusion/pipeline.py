@@ -9,9 +9,9 @@ from ..memory import check_memory
 from ..types import SemanticMesh, ViewSet
 from . import fem, nonmetric, solver
 from .data_term import sample_costs
-from .extraction import decimate, marching_tetrahedra, smooth
+from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
-from .wulff import ShapeBank, pair_shapes, redundant_pairs
+from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
 AUTO_RESOLUTION = 100_000
@@ -137,8 +137,11 @@ class FusionProblem:
             return nonmetric.unknowns(n_vertices, n_elements, self.L, self.P)
         return int(n_vertices * self.L + n_elements * 3 * (self.L + self.P))
 
-    def _finish(self, mesh: SemanticMesh, x, n_vertices, n_elements, iterations, result, est):
-        mesh = decimate(smooth(mesh, self.settings.smoothing_steps), self.settings.decimation)
+    def _finish(self, mesh: SemanticMesh, shares, x, n_vertices, n_elements, iterations, result, est):
+        """Smooth, label the faces by their final normals (extraction.label_by_orientation), decimate."""
+        mesh = smooth(mesh, self.settings.smoothing_steps)
+        mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
+        mesh = decimate(mesh, self.settings.decimation)
         undecided = float((x.max(1) < 0.9).mean())
         self.info.update(elements=int(n_elements), vertices=int(n_vertices),
                          unknowns=self._unknowns(n_vertices, n_elements), iterations=int(iterations),
@@ -163,9 +166,9 @@ class FusionProblem:
         x = result.state.x.cpu().numpy()
         with np.errstate(invalid="ignore", divide="ignore"):
             sdf = np.where(sdf_count > 0, sdf / sdf_count, np.nan)
-        mesh = extract_grid(x, shape, self.labels, self.h, self.origin, sdf)
+        mesh, shares = extract_grid(x, shape, self.labels, self.h, self.origin, sdf)
         self.info["levels"] = 1
-        return self._finish(mesh, x, n, n, result.iterations, result, est)
+        return self._finish(mesh, shares, x, n, n, result.iterations, result, est)
 
     # -- adaptive FEM ---------------------------------------------------------------------------
     def _vertex_sdf(self, mesh, progress):
@@ -227,7 +230,7 @@ class FusionProblem:
         x = state.x.cpu().numpy()
         occ = 1.0 - x[:, 0]
         occ[mesh.boundary_vertices] = 0.0
-        out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin,
+        out, shares = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin,
                                   sdf=self._vertex_sdf(mesh, progress.sub(0.97, 0.99)))
         self.info["levels"] = history
-        return self._finish(out, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)
+        return self._finish(out, shares, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)

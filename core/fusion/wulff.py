@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Dict, List, Sequence, Tuple
 
+import numpy as np
 import torch
 
 from ..errors import InputError
@@ -40,6 +41,14 @@ class WulffShape:
 
     def scaled(self, s: float) -> "WulffShape":
         return WulffShape(self.kind, self.a * s, self.b * s, tuple(v * s for v in self.c))
+
+    def support(self, n: np.ndarray) -> np.ndarray:
+        """phi(n) = max_{p in W} <p, n> for directions n (N, 3) (numpy, for per-face use outside the solver)."""
+        n = np.asarray(n, np.float64)
+        lin = n @ np.asarray(self.c, np.float64)
+        if self.kind == "ball":
+            return self.a * np.linalg.norm(n, axis=1) + lin
+        return self.a * np.linalg.norm(n[:, :2], axis=1) + self.b * np.abs(n[:, 2]) + lin
 
 
 def ball(r: float, c=(0.0, 0.0, 0.0)) -> WulffShape:
@@ -86,6 +95,13 @@ def pair_shapes(labels: Sequence[str], priors: Dict[Tuple[str, str], WulffShape]
                 shape = DEFAULT_SHAPE
             out.append(shape.scaled(strength))
     return out
+
+
+def free_interface_shapes(labels: Sequence[str], priors: Dict[Tuple[str, str], WulffShape]) -> List[WulffShape]:
+    """Unit-strength shape of (class, free) for every occupied class, normal from the class into free space:
+    W^{c,free} = -W^{free,c} of the stored pair (0, c)."""
+    shapes = pair_shapes(labels, priors, 1.0)
+    return [shapes[c - 1].flipped() for c in range(1, len(labels))]
 
 
 def _contains_sum(outer: WulffShape, parts: Sequence[WulffShape]) -> bool:

@@ -59,6 +59,22 @@ def test_box_on_ground_is_watertight_labelled_and_close(box_meshes, disc):
     assert 0 < mesh.info["iterations"] and mesh.info["gap"] < 0.05
 
 
+def _area_share(mesh, select, label):
+    a = mesh.face_areas()[select]
+    return float((a * (mesh.face_labels[select] == label)).sum() / a.sum())
+
+
+def test_faces_at_class_corners_are_labelled_by_their_orientation(box_meshes):
+    """Within one cell of the roof edge and of the wall foot a cell holds two classes; the faces'
+    normals split them (argmax of the cell's class got 0.62 and 0.36 / 0.94 here)."""
+    for disc, roof_edge, wall_foot in (("fem", 0.95, 0.5), ("grid", 0.95, 0.95)):
+        mesh = box_meshes[disc]
+        c, h = mesh.vertices[mesh.faces].mean(1), mesh.info["cell_size"]
+        r = np.abs(c[:, :2]).max(1)
+        assert _area_share(mesh, (c[:, 2] > 1.4) & (r > 1 - h) & (r < 0.95), 3) > roof_edge
+        assert _area_share(mesh, (c[:, 2] > 0.05) & (c[:, 2] < h) & (r > 0.9) & (r < 1.1), 2) > wall_foot
+
+
 def test_fem_and_grid_agree(box_meshes):
     from scipy.spatial import cKDTree
 

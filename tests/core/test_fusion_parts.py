@@ -7,10 +7,11 @@ torch.set_num_threads(1)   # shared cores: threads only add contention in tests
 
 from hifi3d.core.fusion import fem  # noqa: E402
 from hifi3d.core.fusion.data_term import DataTermParameters, sample_costs  # noqa: E402
-from hifi3d.core.fusion.extraction import marching_tetrahedra  # noqa: E402
+from hifi3d.core.fusion.extraction import label_by_orientation, marching_tetrahedra  # noqa: E402
 from hifi3d.core.fusion.grid import grid_elements  # noqa: E402
 from hifi3d.core.fusion.solver import project_simplex, solve  # noqa: E402
-from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, ball, cylinder, pair_shapes  # noqa: E402
+from hifi3d.core.fusion.wulff import (URBAN_PRIORS, ShapeBank, ball, cylinder, free_interface_shapes,  # noqa: E402
+                                      pair_shapes)
 from hifi3d.core.synth.primitive_views import box_on_ground  # noqa: E402
 
 
@@ -95,13 +96,38 @@ def test_marching_tetrahedra_closes_and_orients_a_sphere():
     occ = np.clip(0.5 + (0.7 - r) * 3, 0, 1)
     occ[mesh.boundary_vertices] = 0
     scores = np.c_[occ, 1 - occ]
-    out = marching_tetrahedra(mesh.vertices, mesh.tets, occ, scores, ["free", "a", "b"])
+    out, shares = marching_tetrahedra(mesh.vertices, mesh.tets, occ, scores, ["free", "a", "b"])
     assert out.is_watertight()                           # closed and consistently oriented
     c = out.vertices[out.faces].mean(1)
     outward = (out.face_normals() * c).sum(1) > 0         # slivers may tilt tiny faces
     assert out.face_areas()[outward].sum() > 0.99 * out.face_areas().sum()
     assert np.abs(np.linalg.norm(out.vertices, axis=1) - 0.7).max() < 0.05
     assert set(np.unique(out.face_labels)) == {1}
+    assert shares.shape == (len(out.faces), 2) and np.allclose(shares.sum(1), 1)
+
+
+def test_faces_of_a_mixed_cell_take_the_class_their_normal_prefers():
+    from hifi3d.core import SemanticMesh
+
+    names = ["free", "ground", "building", "roof", "vegetation"]
+    shapes = free_interface_shapes(names, URBAN_PRIORS)
+    up, side = np.array([[0.0, 0, 1]]), np.array([[1.0, 0, 0]])
+    # phi^{c,free}(n), n from the class into free space: roofs and ground face up, walls sideways.
+    assert np.allclose([w.support(up)[0] for w in shapes], [0.05, 1.0, 0.3, 0.5])
+    assert np.allclose([w.support(side)[0] for w in shapes], [1.0, 0.3, 0.6, 0.5])
+    # A roof-top face, a wall face and a wall-foot face whose cells hold two classes in equal
+    # shares (argmax would tie-break all three to the lower class id), and a wall face whose cell
+    # is all roof (a class absent around a face never wins, however cheap its orientation).
+    tri = np.array([[0, 1, 2]])
+    v_up = np.array([[0.0, 0, 0], [1, 0, 0], [0, 1, 0]])
+    v_side = np.array([[0.0, 0, 0], [0, 1, 0], [0, 0, 1]])
+    vertices = np.concatenate([v_up, v_side, v_side + [0, 0, 2], v_side + [0, 0, 4]])
+    faces = np.concatenate([tri, tri + 3, tri + 6, tri + 9])
+    mesh = SemanticMesh(vertices, faces, face_labels=np.ones(4, np.int32), class_names=names)
+    shares = np.array([[0, 0.5, 0.5, 0], [0, 0.5, 0.5, 0], [0.5, 0.5, 0, 0], [0, 0, 1.0, 0]])
+    out = label_by_orientation(mesh, shares, shapes)
+    assert out.face_labels.tolist() == [3, 2, 2, 3]
+    assert np.array_equal(out.faces, mesh.faces) and np.array_equal(out.vertices, mesh.vertices)
 
 
 def test_fem_transfer_is_exact_for_linear_fields():

@@ -3,7 +3,7 @@
 ``fuse(viewset, settings, progress)`` turns calibrated depth maps (plus optional class maps) into a
 watertight mesh of the free/occupied interface whose faces carry the class of their occupied
 side. Pipeline: domain from the observed points -> data term (data_term.py) on voxel centres or
-tet quadrature points -> primal-dual solve (solver.py) with Wulff-shape class-pair priors
+tet vertices -> primal-dual solve (solver.py) with Wulff-shape class-pair priors
 (wulff.py) -> for FEM, adaptive refinement and re-solve (fem.py) -> marching tetrahedra
 (extraction.py).
 """

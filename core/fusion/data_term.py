@@ -48,12 +48,17 @@ def _class_costs(view, n_classes: int, min_p: float):
 
 
 def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: float,
-                 params: DataTermParameters, progress=None):
+                 params: DataTermParameters, progress=None, spacing=None):
     """Costs (N, n_labels) float64 of the samples ``points`` (N, 3), normalised by the median number of
     views that observe a sample; that per-sample view count (N,); and the band's truncated signed
     distance summed over views (N,) with its view count (N,): sum of clip(dist / eps, -1, 1) over the
     views whose band holds the sample. Extraction uses the latter to place the interface inside a
-    cell instead of at the middle of an edge."""
+    cell instead of at the middle of an edge.
+
+    ``spacing`` (N,), optional: the distance between neighbouring samples in cells (default 1). Class
+    evidence is a surface density (one class vote per pixel); a sample s cells from its neighbours
+    takes it from a band s times as deep at 1/s the weight, so the evidence per unit of surface
+    stays that of one cell, and no surface slips between two coarse samples' class bands."""
     progress = as_progress(progress)
     n = len(points)
     n_classes = n_labels - 1
@@ -61,6 +66,7 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
     count = np.zeros(n, np.int32)
     sdf = np.zeros(n, np.float64)
     sdf_count = np.zeros(n, np.int32)
+    spacing = np.ones(n) if spacing is None else np.maximum(np.asarray(spacing, np.float64), 1.0)
     for k, view in enumerate(viewset.views):
         cam = view.camera
         depth = np.where(view.valid_depth(), view.depth, 0).astype(np.float32)
@@ -93,8 +99,9 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
                 free -= params.gamma * params.kappa * w * sky[r, c]
             block[sel, 0] += free
             if cls is not None:
-                near = behind & (dist < params.class_band_cells * cell)
-                block[sel[near], 1:] += params.gamma * cls[r[near], c[near]]
+                s_near = spacing[s + sel]
+                near = behind & (dist < params.class_band_cells * cell * s_near)
+                block[sel[near], 1:] += (params.gamma / s_near[near])[:, None] * cls[r[near], c[near]]
             count[s + sel] += valid & (dist < eps)
             band = front | behind
             sdf[s + sel[band]] += dist[band] / eps[band]

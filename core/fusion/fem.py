@@ -19,7 +19,6 @@ from scipy.spatial import Delaunay, cKDTree
 from .solver import Elements
 
 _JITTER = 0.02
-_MAX_SAMPLES_PER_TET = 8
 
 
 @dataclass
@@ -89,28 +88,6 @@ def triangulate(points: np.ndarray, rng: np.random.Generator, jitter_scale: np.n
     g[:, 1:] = Rinv.transpose(0, 2, 1)          # grad beta_k = column k of R^-1
     g[:, 0] = -g[:, 1:].sum(1)
     return TetMesh(pts, tets, tri, np.abs(det) / 6.0, g)
-
-
-def quadrature(mesh: TetMesh, rng: np.random.Generator):
-    """Sample points standing for the tets' volume: about one per unit cell (at least one, at most
-    8 per tet), random barycentric coordinates. Returns points (S, 3), tet ids, barycentrics (S, 4),
-    weights (S,) summing to each tet's volume."""
-    m = np.clip(np.rint(mesh.vol), 1, _MAX_SAMPLES_PER_TET).astype(np.int64)
-    tet_id = np.repeat(np.arange(len(mesh.tets)), m)
-    bary = rng.exponential(1.0, (len(tet_id), 4))
-    bary /= bary.sum(1, keepdims=True)
-    points = np.einsum("sa,sac->sc", bary, mesh.vertices[mesh.tets[tet_id]])
-    weights = (mesh.vol / m)[tet_id]
-    return points, tet_id, bary, weights
-
-
-def splat(mesh: TetMesh, tet_id, bary, weights, costs: np.ndarray) -> np.ndarray:
-    """rho_v = sum_k w_k phi_v(s_k) c_k: each sample's cost onto its tet's 4 vertices."""
-    rho = np.zeros((len(mesh.vertices), costs.shape[1]))
-    vids = mesh.tets[tet_id].reshape(-1)
-    contrib = (weights[:, None] * bary)[:, :, None] * costs[:, None, :]
-    np.add.at(rho, vids, contrib.reshape(-1, costs.shape[1]))
-    return rho
 
 
 def mark(mesh: TetMesh, x: np.ndarray, min_edge: float, undecided: float = 0.2, observed_sdf=None) -> np.ndarray:

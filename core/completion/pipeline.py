@@ -17,7 +17,8 @@ Per level (radius r, coarse to fine) and pass:
    a time, and sheets that bend round within the fit, thin tubes, are refused); points that
    observed surface does not surround in their tangent plane (``surface_fit.enclosed``: past a
    real boundary such as a shell's edge, not in a hole) are dropped, and so are those that then
-   sit on observed surface (nothing was missing there).
+   sit on observed surface (nothing was missing there) or float above it (``surface_fit.floating``:
+   off the plane of their nearest input points, as beside a thin plate or in a concave corner).
 
 Several passes per level grow a wide hole inward ring by ring, as each pass's points become
 support and queries of the next. Coarse points are kept only where no finer level added points,
@@ -56,17 +57,19 @@ class CompletionSettings:
     radii: tuple = (0.1, 0.05)           # level radii in units of the bounding-box diagonal
     passes: tuple = (4, 1)               # passes per level (each grows about one ring into a wide hole)
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
-    dilation: int = 1                    # cells around observed cells that are never "missing"
-    min_component: int = 2               # smaller missing components are sampling gaps
+    dilation: int = 0                    # cells around observed cells that are never "missing"
+    min_component: int = 6               # smaller missing components are sampling gaps
     min_votes: int = 1                   # other queries with a candidate in the same voting voxel (0: no vote)
     vote_cells: float = 2.0              # voting voxel size in cells (one cell is too strict for depth errors)
     fit_radius: float = 0.5              # neighbourhood of the snap's quadric (x level radius)
     max_shift: float = 2.0               # cells a snap may move a point (farther: network and surface disagree)
     max_residual: float = 0.5            # RMS residual (cells) of the quadric above which the sheet is not smooth
-    max_bend: float = 1.0                # max principal curvature x fit radius of that quadric (tubes fail)
+    max_bend: float = 2.0                # max principal curvature x fit radius of that quadric (tubes fail)
     max_rim_offset: float = 0.6          # observed centroid offset (x fit radius) beyond which a point is past an edge
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
     min_sectors: int = 6                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
+    min_gap: float = 1.5                 # new points are at least this many input spacings from every input point
+    max_float: float = 1.2               # height above the plane of the nearest input points (x their spread; 0: no test)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -206,8 +209,10 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     if len(candidates):
         candidates = _on_enclosed_surface(candidates, support, support_tree, radius, cell, settings)
     if len(candidates):
-        gap = max(cell / 2, spacing)
+        gap = max(cell / 2, settings.min_gap * spacing)
         candidates = candidates[input_tree.query(candidates, distance_upper_bound=gap)[0] >= gap]
+    if len(candidates) and settings.max_float:
+        candidates = candidates[~surface_fit.floating(candidates, input_tree.data, input_tree, settings.max_float)]
     return candidates
 
 

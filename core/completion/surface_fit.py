@@ -159,3 +159,22 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tr
         occupied = np.unique(ci[in_belt] * SECTORS + sector[in_belt]) // SECTORS
         result[s:s + chunk] = np.bincount(occupied, minlength=m) >= min_sectors
     return result
+
+
+def floating(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, max_height: float,
+             neighbours: int = 16) -> np.ndarray:
+    """(M,) bool: candidates that float above the plane of their ``neighbours`` nearest observed points.
+
+    A point in a hole has observed points only round its rim, so it lies in their plane (height
+    near 0 in units of their RMS in-plane spread; under 0.85 for 90 % of correct additions on the
+    generated tuning shapes). A point that the snap left off the surface (beside a thin plate, in a
+    concave corner) sits above a patch of observed points that are all below it (median 3.4).
+    """
+    k = min(neighbours, len(points))
+    idx = tree.query(candidates, k=k)[1]
+    rel = points[idx].astype(np.float64)
+    centre = rel.mean(1)
+    rel -= centre[:, None]
+    eigval, eigvec = np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))
+    height = np.abs(np.einsum("nc,nc->n", candidates - centre, eigvec[:, :, 0]))
+    return height > max_height * np.sqrt(eigval[:, 2] / k)

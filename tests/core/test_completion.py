@@ -7,7 +7,7 @@ from hifi3d.core.completion import CompletionSettings, complete, evaluation
 from hifi3d.core.synth import shapes
 
 
-# Bars for the shipped weights and default settings (measured 0.998 / 1.00 / 0.00).
+# Bars for the shipped weights and default settings (measured 1.00 / 1.00 / 0.00).
 HOLE_RECALL_BAR, PRECISION_BAR, STRAY_BAR = 0.95, 0.95, 0.02
 
 
@@ -38,6 +38,20 @@ def test_known_hole_is_filled_on_the_surface(holed_blob):
     assert m["hole_recall@1%"] >= HOLE_RECALL_BAR
     assert m["new_precision@1%"] >= PRECISION_BAR
     assert m["stray"] <= STRAY_BAR
+
+
+def test_points_floating_beside_thin_wings_are_dropped():
+    # a generated airplane (never trained on: other seed): without the floating test most new points
+    # sit beside the thin wings (measured precision 0.17 / 0.79 without / with it)
+    rng = np.random.default_rng(5)
+    mesh = shapes.random_shape(rng, "airplane")
+    observed, removed, gt, dense = evaluation.holed_sample(mesh, rng, points=12_000, hole_count=3)
+    precision = {}
+    for max_float in (0.0, CompletionSettings().max_float):
+        points, is_new = complete(observed, CompletionSettings(max_float=max_float))
+        precision[max_float] = evaluation.hole_metrics(points, is_new, removed, gt, dense)["new_precision@1%"]
+    assert precision[0.0] < 0.4
+    assert precision[CompletionSettings().max_float] > 0.7
 
 
 def test_input_comes_first_bit_exact_at_any_scale_and_position(small_cloud):

@@ -52,3 +52,14 @@ def test_a_hole_is_enclosed_but_a_point_past_an_edge_is_not():
     assert not surface_fit.enclosed(candidates[2:], up[2:], both, cKDTree(both), radius=0.15, min_sectors=7)[0]
     assert surface_fit.enclosed(candidates[2:], up[2:], both, cKDTree(both), radius=0.15, min_sectors=7,
                                 belt=np.inf)[0]
+
+
+def test_points_in_a_hole_lie_in_the_rim_plane_but_points_above_a_patch_float():
+    holed = _plate(0.0, hole=0.03)
+    tree = cKDTree(holed)
+    in_hole = np.float32([[0.0, 0.0, 0.0], [0.02, 0.0, 0.0], [0.0, -0.025, 0.001]])
+    above = np.float32([[0.1, 0.1, 0.01], [-0.08, 0.05, 0.015]])    # over observed plate, 2.5-4 spacings up
+    assert not surface_fit.floating(in_hole, holed, tree, max_height=1.2).any()
+    assert surface_fit.floating(above, holed, tree, max_height=1.2).all()
+    # the height is relative to the spread of the neighbours: a coarser plate tolerates more
+    assert not surface_fit.floating(above[:1], holed, tree, max_height=1.2, neighbours=400)[0]

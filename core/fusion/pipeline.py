@@ -96,8 +96,12 @@ class FusionProblem:
             cells = np.prod(np.ceil(extent / h + 2 * settings.margin_cells))
             h *= max(1.0, float(np.cbrt(cells / settings.max_elements)))
         self.h = h
-        self.origin = lo - settings.margin_cells * h
-        self.size = np.ceil((hi + settings.margin_cells * h - self.origin) / h)
+        # The grid's unknowns sit at cell centres, half a cell off the bounds; the FEM lattice gets the
+        # same offset. The bounds come from the lowest observed points, so an unshifted vertex layer
+        # would lie on the ground itself, where depth noise flips the sign of its observed distance.
+        offset = 0.5 * (settings.discretisation == "fem")
+        self.size = np.ceil((hi - lo) / h + 2 * settings.margin_cells) + 2 * offset
+        self.origin = lo - (settings.margin_cells + offset) * h
         shapes = pair_shapes(self.labels, settings.priors, settings.regularisation)
         skip = redundant_pairs(shapes, self.L) if settings.prior_model == "metric" else []
         self.shapes = ShapeBank(shapes, device, skip=skip)

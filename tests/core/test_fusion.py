@@ -43,10 +43,7 @@ def test_box_on_ground_is_watertight_labelled_and_close(box_meshes, disc):
     n = mesh.face_normals() * mesh.face_areas()[:, None]
     n /= np.linalg.norm(n, axis=1).mean()
     assert roof.sum() > 50 and wall.sum() > 100 and ground.sum() > 200
-    # FEM: the vertices under this roof sit 0.75 cells deep, which the oblique rays measure as more
-    # than the one-cell class band, so the roof class rests on fewer vertices than on the grid (the
-    # benchmark city, seen from higher up, is best with the one-cell band).
-    assert (mesh.face_labels[roof] == 3).mean() > (0.9 if disc == "fem" else 0.95)
+    assert (mesh.face_labels[roof] == 3).mean() > 0.95
     assert (mesh.face_labels[wall] == 2).mean() > 0.95
     assert (mesh.face_labels[ground] == 1).mean() > 0.95
     # Normals point into free space: up on the roof and on the ground, outwards on the walls.
@@ -70,8 +67,8 @@ def _area_share(mesh, select, label):
 
 def test_faces_at_class_corners_are_labelled_by_their_orientation(box_meshes):
     """Within one cell of the roof edge and of the wall foot a cell holds two classes; the faces'
-    normals split them (the argmax of the cells' class got FEM 0.0 and 0.30, grid 1.0 and 0.935)."""
-    for disc, roof_edge, wall_foot in (("fem", 0.4, 0.5), ("grid", 0.95, 0.95)):
+    normals split them (the argmax of the cells' class got FEM 0.99 and 0.896, grid 1.0 and 0.935)."""
+    for disc, roof_edge, wall_foot in (("fem", 0.95, 0.92), ("grid", 0.95, 0.95)):
         mesh = box_meshes[disc]
         c, h = mesh.vertices[mesh.faces].mean(1), mesh.info["cell_size"]
         r = np.abs(c[:, :2]).max(1)
@@ -111,6 +108,21 @@ def test_fem_keeps_objects_smaller_than_two_cells():
     c = mesh.vertices[mesh.faces].mean(1)[mesh.face_labels == 4]
     per_tree = (np.linalg.norm(c[:, None] - centres[None], axis=2) < 0.25).sum(0)
     assert per_tree.min() >= 15, per_tree
+
+
+def test_fem_ground_on_the_domain_bound_is_flat():
+    """Bounds just under the ground (as the lowest observed points give them): the FEM lattice, half a
+    cell off the bounds like the grid's cell centres, keeps the noisy ground flat (a vertex layer on
+    the ground itself gave p90 |z| 0.24 cells and median 0.064 here)."""
+    torch.set_num_threads(1)
+    views = box_on_ground(8, 64, 48, depth_noise=0.01, wrong_class_fraction=0.1, seed=1)
+    mesh = fuse(views, FusionSettings(discretisation="fem", resolution=4000, iterations=200, fem_refinements=1,
+                                      bounds=((-2.2, -2.2, -0.02), (2.2, 2.2, 2.0))))
+    c, h = mesh.vertices[mesh.faces].mean(1), mesh.info["cell_size"]
+    assert np.isclose(mesh.info["domain_min"][2], -0.02 - 2.5 * h, atol=1e-3)
+    r = np.abs(c[:, :2]).max(1)
+    z = np.abs(c[(r > 1.2) & (r < 2.0) & (c[:, 2] < 0.6), 2]) / h
+    assert len(z) > 1000 and np.median(z) < 0.045 and np.percentile(z, 90) < 0.12
 
 
 def test_geometry_only_sphere():

@@ -62,10 +62,11 @@ class CompletionSettings:
     min_votes: int = 1                   # other queries with a candidate in the same voting voxel (0: no vote)
     vote_cells: float = 2.0              # voting voxel size in cells (one cell is too strict for depth errors)
     fit_radius: float = 0.5              # neighbourhood of the snap's quadric (x level radius)
-    max_shift: float = 2.0               # cells a snap may move a point (farther: network and surface disagree)
+    max_shift: float = 3.0               # cells a snap may move a point (farther: network and surface disagree)
+    sheet_band: float = 2.0              # cells: height band that tells the point's sheet from a nearby one
     max_residual: float = 0.5            # RMS residual (cells) of the quadric above which the sheet is not smooth
     max_bend: float = 2.0                # max principal curvature x fit radius of that quadric (tubes fail)
-    max_rim_offset: float = 0.6          # observed centroid offset (x fit radius) beyond which a point is past an edge
+    max_rim_offset: float = 0.8          # observed centroid offset (x fit radius) beyond which a point is past an edge
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
     min_sectors: int = 6                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
     min_gap: float = 1.5                 # new points are at least this many input spacings from every input point
@@ -221,6 +222,7 @@ def _on_enclosed_surface(candidates, support, support_tree, radius, cell, settin
     normals = surface_fit.pca_normals(support, support_tree)
     candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree,
                                                  settings.fit_radius * radius, max_shift=settings.max_shift * cell,
+                                                 band=settings.sheet_band * cell,
                                                  max_residual=settings.max_residual * cell,
                                                  max_offset=settings.max_rim_offset, max_bend=settings.max_bend)
     candidates, fitted = candidates[ok], fitted[ok]

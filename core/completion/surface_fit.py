@@ -69,7 +69,7 @@ def _moments(ci, w, rel, normals, count):
 
 def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float,
             max_shift: float, max_offset: float = 0.25, min_neighbours: int = 12, chunk: int = 512,
-            max_residual: float | None = None, max_bend: float = np.inf):
+            max_residual: float | None = None, max_bend: float = np.inf, band: float | None = None):
     """(projected (M, 3) float32, ok (M,) bool, sheet normal (M, 3) float32).
 
     ``normals`` are the unoriented normals of ``points`` (``pca_normals``). ok is False where
@@ -81,8 +81,12 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
     the sheet's points lie on one side of it (their weighted centroid more than
     ``max_offset * radius`` away along the surface): a hole is surrounded by its rim, while a
     point past a real boundary (a table's edge) is not, at least not until growth reaches it.
+    ``band`` (default ``max_shift``) is the height band that separates the candidate's sheet from
+    others: the fit's sheet-locking needs it small, while a network depth a few cells off still
+    snaps to the right place.
     """
     max_residual = max_shift / 2 if max_residual is None else max_residual
+    band = max_shift if band is None else band
     out = candidates.astype(np.float32).copy()
     ok = np.zeros(len(candidates), bool)
     normal_out = np.zeros((len(candidates), 3), np.float32)
@@ -97,11 +101,11 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
             # first the height of each neighbour above the candidate (picks the sheet it is nearest
             # to), then above the fitted plane with a narrower band (drops the other sheet entirely)
             gap = np.einsum("ec,ec->e", rel if it == 0 else centred, n[ci])
-            band = max_shift if it == 0 else max_shift / 2
+            height_band = band if it == 0 else band / 2
             cos = np.einsum("ec,ec->e", point_normals, n[ci])
-            w = w0 * np.exp(-(gap / band) ** 2) * cos ** 4
+            w = w0 * np.exp(-(gap / height_band) ** 2) * cos ** 4
             wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, point_normals, m)
-        on_sheet = (np.abs(np.einsum("ec,ec->e", rel, n[ci])) <= 2 * max_shift) \
+        on_sheet = (np.abs(np.einsum("ec,ec->e", rel, n[ci])) <= 2 * band) \
             & (np.abs(np.einsum("ec,ec->e", normals[idx], n[ci])) >= ALIGNED)
         sheet_count = np.bincount(ci, on_sheet, minlength=m)
         u = np.einsum("ec,ec->e", centred, t1[ci]) / radius

@@ -63,3 +63,19 @@ def test_points_in_a_hole_lie_in_the_rim_plane_but_points_above_a_patch_float():
     assert surface_fit.floating(above, holed, tree, max_height=1.2).all()
     # the height is relative to the spread of the neighbours: a coarser plate tolerates more
     assert not surface_fit.floating(above[:1], holed, tree, max_height=1.2, neighbours=400)[0]
+
+
+def test_a_wide_snap_still_locks_onto_one_sheet_with_a_narrow_band():
+    # the acceptance distance (max_shift) and the sheet-separating band are separate: a snap may move a
+    # point 2 cells while the 0.02-thick plate's two sheets are told apart by a 1-cell band
+    plate = np.concatenate([_plate(0.01, hole=0.03), _plate(-0.01)])
+    candidates = [[0.0, 0.02, 0.014], [0.01, -0.015, 0.006], [-0.02, 0.0, 0.012]]
+    out, ok, _ = _fit(plate, candidates, max_offset=np.inf, max_residual=0.00625)
+    assert ok.all() and np.allclose(out[:, 2], 0.01, atol=1e-3)
+    tree = cKDTree(plate)
+    wide = dict(radius=0.05, max_shift=0.025, max_offset=np.inf, max_residual=0.00625)
+    out, ok, _ = surface_fit.project(np.float32(candidates), plate, surface_fit.pca_normals(plate, tree), tree,
+                                     band=0.0125, **wide)
+    assert ok.all() and np.allclose(out[:, 2], 0.01, atol=1e-3)
+    out, ok, _ = surface_fit.project(np.float32(candidates), plate, surface_fit.pca_normals(plate, tree), tree, **wide)
+    assert not (ok & (np.abs(out[:, 2] - 0.01) < 1e-3)).all()

@@ -24,14 +24,17 @@ _CHUNK = 1 << 18
 @dataclass
 class DataTermParameters:
     """Weights of §3: occupancy vote ``beta``, free-ray vote ``eta`` (relative to beta), class weight
-    ``gamma``, sky weight ``kappa``; band half-width max(``band_cells`` * h, ``band_relative`` * depth)."""
+    ``gamma``, sky weight ``kappa``; band half-width max(``band_cells`` * h, ``band_relative`` * depth);
+    class evidence on the samples less than ``class_band_cells`` * h behind the observed surface
+    (0.5 was the best of 0.5, 0.75, 1, 1.5, 2 on two generated cities, seeds 0 and 1, for both
+    discretisations: a deeper band spreads a roof's class into the top of its walls)."""
     beta: float = 1.0
     eta: float = 0.2
     gamma: float = 0.3
     kappa: float = 1.0
     band_cells: float = 2.0
     band_relative: float = 0.015
-    class_band_cells: float = 1.0
+    class_band_cells: float = 0.5
     min_probability: float = 1e-3
 
 

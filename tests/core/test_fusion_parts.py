@@ -169,6 +169,25 @@ def test_data_term_votes_free_in_front_and_occupied_behind():
     assert sdf[1] < 0 < sdf[2] and sdf_count[1] >= 1 and sdf_count[0] == 0
 
 
+def test_class_evidence_lies_in_a_half_cell_band_widened_by_the_sample_spacing():
+    from hifi3d.core import ViewSet
+
+    views = box_on_ground(2, 32, 24, seed=0)
+    one = ViewSet(views.views[:1], views.class_names)
+    o, d = one.views[0].camera.rays(normalize=False)
+    u, v = 16, 12
+    depth = one.views[0].depth[v, u]
+    cell = 0.05
+    behind = [0.4, 0.7, 0.7]                                   # cells behind the observed surface
+    pts = np.array([o + d[v, u] * (depth + b * cell) for b in behind])
+    rho, *_ = sample_costs(pts, one, 5, cell, DataTermParameters(), spacing=np.array([1.0, 1.0, 2.0]))
+    cls = rho[:, 1:] - rho[:, 1:].mean(1, keepdims=True)        # class part (occupancy is equal for all)
+    assert np.ptp(cls[0]) > 0.1                                # within half a cell: class evidence
+    assert np.allclose(cls[1], 0)                              # 0.7 cells deep: none (a 1-cell band had it)
+    assert np.allclose(cls[2], 0.5 * cls[0])                   # spacing 2: a band twice as deep, half weight
+    assert np.allclose(rho[:, 1:].mean(1), rho[0, 1:].mean())
+
+
 def test_non_metric_prior_pays_the_pair_cost_that_the_metric_model_routes_around():
     """free | b costs 2 per face, free | a and a | b 0.5 each, and label a is expensive everywhere: the
     metric relaxation puts an infinitely thin a layer between b and free (cost 1), the coupled

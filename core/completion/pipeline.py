@@ -25,7 +25,8 @@ support and queries of the next. Coarse points are kept only where no finer leve
 so fine levels refine what coarse levels found. Input points are never moved, removed or
 reordered. The default levels start at r = 0.1: with the shipped 16-cell grid a 0.2 level's
 cells (0.025) are too coarse to place points (its candidates were almost all off the surface on
-the generated validation shapes).
+the generated validation shapes), except for clouds so sparse (under about 4k points) that the
+finer levels cannot tell holes from sampling gaps (``_levels``).
 """
 from __future__ import annotations
 
@@ -56,6 +57,7 @@ class CompletionSettings:
     device: str = "cpu"
     radii: tuple = (0.1, 0.05)           # level radii in units of the bounding-box diagonal
     passes: tuple = (4, 1)               # passes per level (each grows about one ring into a wide hole)
+    sparse_radius: float = 0.2           # the one level of clouds too sparse for all of ``radii`` (a trained radius)
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
     dilation: int = 0                    # cells around observed cells that are never "missing"
     min_component: int = 6               # smaller missing components are sampling gaps
@@ -141,22 +143,37 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
 
-    # a level needs cells wider than the sampling gaps (1.5 spacings), else sparsity looks like holes
-    levels = [r for r in settings.radii if 2 * r / cfg.grid >= 1.5 * spacing] or [max(settings.radii)]
+    levels = _levels(settings, cfg, spacing)
     added = []                                   # per level: new points (normalised)
-    for li, radius in enumerate(levels):
+    for li, (radius, passes) in enumerate(levels):
         level_progress = progress.sub(li / len(levels), (li + 1) / len(levels))
-        passes = settings.passes[list(settings.radii).index(radius)]
         coarser = np.concatenate(added) if added else np.zeros((0, 3), np.float32)
         added.append(_run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser,
                                 level_progress))
-    new = _merge_levels(added, levels, cfg)
+    new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     progress(1.0, f"added {len(new):,} points")
     new_points = (new.astype(np.float64) * diag + centre).astype(np.float32)
     out = np.concatenate([original.astype(np.float32, copy=False), new_points])
     is_new = np.zeros(len(out), bool)
     is_new[count:] = True
     return out, is_new
+
+
+def _levels(settings, cfg, spacing):
+    """(radius, passes) per level, coarse to fine, for a cloud of this sampling spacing.
+
+    A level needs cells wider than the sampling gaps (1.5 spacings), else sparsity looks like
+    holes. A cloud too sparse for every level runs the coarsest one alone, or, when even its cells
+    are finer than 0.8 spacings (under about 4k points on a closed object), ``sparse_radius``:
+    on generated shapes at 2k-3k points r = 0.2 fills holes that r = 0.1 cannot see, while at 5k-9k
+    r = 0.1 is better.
+    """
+    levels = [(r, p) for r, p in zip(settings.radii, settings.passes) if 2 * r / cfg.grid >= 1.5 * spacing]
+    if levels:
+        return levels
+    coarsest = max(settings.radii)
+    passes = settings.passes[list(settings.radii).index(coarsest)]
+    return [(coarsest if 2 * coarsest / cfg.grid >= 0.8 * spacing else settings.sparse_radius, passes)]
 
 
 def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser, progress):

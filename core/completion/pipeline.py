@@ -72,7 +72,7 @@ class CompletionSettings:
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
     min_sectors: int = 6                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
     min_gap: float = 1.5                 # new points are at least this many input spacings from every input point
-    max_float: float = 1.2               # height above the plane of the nearest input points (x their spread; 0: no test)
+    max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 

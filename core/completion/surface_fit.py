@@ -166,13 +166,15 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tr
 
 
 def floating(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, max_height: float,
-             neighbours: int = 16) -> np.ndarray:
+             neighbours: int = 8) -> np.ndarray:
     """(M,) bool: candidates that float above the plane of their ``neighbours`` nearest observed points.
 
     A point in a hole has observed points only round its rim, so it lies in their plane (height
-    near 0 in units of their RMS in-plane spread; under 0.85 for 90 % of correct additions on the
+    near 0 in units of their RMS in-plane spread; under 0.73 for 90 % of correct additions on the
     generated tuning shapes). A point that the snap left off the surface (beside a thin plate, in a
-    concave corner) sits above a patch of observed points that are all below it (median 3.4).
+    concave corner) sits above a patch of observed points that are all below it (median 5.0, over
+    2.2 for 90 %). Few neighbours keep the rim of a hole on a thin part's face nearer than the far
+    face (16 neighbours lost 0.03 of recall there and let more off-surface points through).
     """
     k = min(neighbours, len(points))
     idx = tree.query(candidates, k=k)[1]

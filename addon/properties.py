@@ -25,9 +25,10 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
     folder: StringProperty(name="Folder", subtype='DIR_PATH',
                            description="Views folder or COLMAP workspace to fuse")
     discretisation: EnumProperty(name="Discretisation", default='grid', items=(
-        ('fem', "Adaptive FEM", "P1 finite elements on an adaptive tetrahedral mesh (about 6 elements per "
-                                "vertex: slower than the grid unless most of the volume is far from surfaces)"),
-        ('grid', "Voxel Grid", "Regular voxel grid with finite differences (the fast, accurate default)")))
+        ('fem', "Adaptive FEM", "P1 finite elements on an adaptive tetrahedral mesh (slightly more accurate "
+                                "class borders, but several times slower than the grid unless most of the "
+                                "volume is far from surfaces)"),
+        ('grid', "Voxel Grid", "Regular voxel grid with finite differences (the fast default)")))
     max_elements: IntProperty(name="Element Budget", default=400_000, min=1000,
                               description="Upper bound on tetrahedra / voxels")
     iterations: IntProperty(name="Iterations", default=0, min=0,

@@ -57,6 +57,7 @@ class CompletionSettings:
     device: str = "cpu"
     radii: tuple = (0.1, 0.05)           # level radii in units of the bounding-box diagonal
     passes: tuple = (4, 1)               # passes per level (each grows about one ring into a wide hole)
+    min_cell: float = 1.3                # a level's cells must be at least this many input spacings wide
     sparse_radius: float = 0.2           # the one level of clouds too sparse for all of ``radii`` (a trained radius)
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
     dilation: int = 0                    # cells around observed cells that are never "missing"
@@ -162,13 +163,14 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
 def _levels(settings, cfg, spacing):
     """(radius, passes) per level, coarse to fine, for a cloud of this sampling spacing.
 
-    A level needs cells wider than the sampling gaps (1.5 spacings), else sparsity looks like
-    holes. A cloud too sparse for every level runs the coarsest one alone, or, when even its cells
+    A level needs cells wider than the sampling gaps (``min_cell`` spacings), else sparsity looks
+    like holes (at 1.0 stray additions tripled on the generated tuning shapes; 1.3 lets the r = 0.05
+    level run on 20k-point clouds, which fills holes on thin parts: recall 0.882 -> 0.894 there). A cloud too sparse for every level runs the coarsest one alone, or, when even its cells
     are finer than 0.8 spacings (under about 4k points on a closed object), ``sparse_radius``:
     on generated shapes at 2k-3k points r = 0.2 fills holes that r = 0.1 cannot see, while at 5k-9k
     r = 0.1 is better.
     """
-    levels = [(r, p) for r, p in zip(settings.radii, settings.passes) if 2 * r / cfg.grid >= 1.5 * spacing]
+    levels = [(r, p) for r, p in zip(settings.radii, settings.passes) if 2 * r / cfg.grid >= settings.min_cell * spacing]
     if levels:
         return levels
     coarsest = max(settings.radii)

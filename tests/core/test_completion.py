@@ -69,6 +69,21 @@ def test_a_sparse_cloud_is_completed_at_the_coarse_trained_radius():
     assert evaluation.hole_metrics(points, is_new, removed, gt, dense)["new_precision@1%"] > 0.9
 
 
+@pytest.mark.parametrize("count, radii", [(2000, [0.2]), (5000, [0.1]), (45000, [0.1, 0.05])])
+def test_the_levels_follow_the_sampling_density(count, radii):
+    # a level runs where its cells are wider than the sampling gaps (1.3 spacings: at 1.5 the 45k-point
+    # blob would skip the fine level, which fills holes on thin parts); a 2k-point cloud runs the coarse
+    # trained radius alone
+    from hifi3d.core.completion.pipeline import _levels, load_model, point_spacing
+
+    mesh = shapes.normalise_mesh(shapes.random_shape(np.random.default_rng(3), "blob"))
+    cloud, _ = shapes.sample_surface(mesh, count, np.random.default_rng(4))
+    settings = CompletionSettings()
+    cfg = load_model(settings.weights, "cpu")[1]
+    levels = _levels(settings, cfg, point_spacing(cloud, cKDTree(cloud)))
+    assert [r for r, _ in levels] == radii
+
+
 def test_input_comes_first_bit_exact_at_any_scale_and_position(small_cloud):
     cloud = small_cloud
     points, is_new = complete(cloud)

@@ -165,12 +165,14 @@ def _levels(settings, cfg, spacing):
 
     A level needs cells wider than the sampling gaps (``min_cell`` spacings), else sparsity looks
     like holes (at 1.0 stray additions tripled on the generated tuning shapes; 1.3 lets the r = 0.05
-    level run on 20k-point clouds, which fills holes on thin parts: recall 0.882 -> 0.894 there). A cloud too sparse for every level runs the coarsest one alone, or, when even its cells
-    are finer than 0.8 spacings (under about 4k points on a closed object), ``sparse_radius``:
-    on generated shapes at 2k-3k points r = 0.2 fills holes that r = 0.1 cannot see, while at 5k-9k
+    level run on 20k-point clouds, which fills holes on thin parts: recall 0.882 -> 0.894 there).
+    A cloud too sparse for every level runs the coarsest one alone, or, when even its cells are
+    finer than 0.8 spacings (under about 4k points on a closed object), ``sparse_radius``: on
+    generated shapes at 2k-3k points r = 0.2 fills holes that r = 0.1 cannot see, while at 5k-9k
     r = 0.1 is better.
     """
-    levels = [(r, p) for r, p in zip(settings.radii, settings.passes) if 2 * r / cfg.grid >= settings.min_cell * spacing]
+    levels = [(r, p) for r, p in zip(settings.radii, settings.passes)
+              if 2 * r / cfg.grid >= settings.min_cell * spacing]
     if levels:
         return levels
     coarsest = max(settings.radii)

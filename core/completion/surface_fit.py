@@ -25,7 +25,6 @@ SECTORS = 8
 ALIGNED = 0.7          # |cos| between a neighbour's own normal and the sheet's: same sheet
 
 
-
 def _neighbour_chunks(candidates, tree, points, radius, chunk):
     """Per chunk of queries with any neighbour: (start, queries, point index, query index, offset).
 
@@ -40,11 +39,28 @@ def _neighbour_chunks(candidates, tree, points, radius, chunk):
         ci = np.repeat(np.arange(len(x)), lengths)
         yield s, x, idx, ci, points[idx].astype(np.float64) - x[ci]
 
+
+def _nearest_pca(queries: np.ndarray, points: np.ndarray, tree: cKDTree, neighbours: int):
+    """Centre (N, 3), ascending eigenvalues (N, 3) and axes (N, 3, 3) of each query's k nearest points' scatter."""
+    k = min(neighbours, len(points))
+    near = points[tree.query(queries, k=k)[1]].astype(np.float64)
+    centre = near.mean(1)
+    near -= centre[:, None]
+    eigval, eigvec = np.linalg.eigh(np.einsum("nki,nkj->nij", near, near))
+    return centre, eigval / k, eigvec
+
+
+def _tangent_frame(n: np.ndarray):
+    """Two unit tangents (M, 3) completing the unit normals ``n`` (M, 3) to a right-handed frame."""
+    e = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
+    t1 = np.cross(n, e)
+    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
+    return t1, np.cross(n, t1)
+
+
 def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12) -> np.ndarray:
     """(N, 3) unoriented unit normals: smallest principal axis of each point's k nearest neighbours."""
-    idx = tree.query(points, k=min(neighbours, len(points)))[1]
-    rel = points[idx].astype(np.float64) - points[idx].mean(1, keepdims=True)
-    return np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))[1][:, :, 0].astype(np.float32)
+    return _nearest_pca(points, points, tree, neighbours)[2][:, :, 0].astype(np.float32)
 
 
 def _moments(ci, w, rel, normals, count):
@@ -61,10 +77,8 @@ def _moments(ci, w, rel, normals, count):
         for b in range(a, 3):
             tensor[:, a, b] = tensor[:, b, a] = np.bincount(ci, w * normals[:, a] * normals[:, b], minlength=count)
     n = np.linalg.eigh(tensor)[1][:, :, 2]
-    e = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
-    t1 = np.cross(n, e)
-    t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-    return wsum, mean, rel - mean[ci], t1, np.cross(n, t1), n
+    t1, t2 = _tangent_frame(n)
+    return wsum, mean, rel - mean[ci], t1, t2, n
 
 
 def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tree: cKDTree, radius: float,
@@ -106,7 +120,7 @@ def project(candidates: np.ndarray, points: np.ndarray, normals: np.ndarray, tre
             w = w0 * np.exp(-(gap / height_band) ** 2) * cos ** 4
             wsum, mean, centred, t1, t2, n = _moments(ci, w, rel, point_normals, m)
         on_sheet = (np.abs(np.einsum("ec,ec->e", rel, n[ci])) <= 2 * band) \
-            & (np.abs(np.einsum("ec,ec->e", normals[idx], n[ci])) >= ALIGNED)
+            & (np.abs(np.einsum("ec,ec->e", point_normals, n[ci])) >= ALIGNED)
         sheet_count = np.bincount(ci, on_sheet, minlength=m)
         u = np.einsum("ec,ec->e", centred, t1[ci]) / radius
         v = np.einsum("ec,ec->e", centred, t2[ci]) / radius
@@ -145,17 +159,15 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tr
 
     Only points near the tangent plane count (|height| <= ``belt`` x distance, a belt that follows
     moderately curved surfaces). Also requiring the same normal there (only the continuing sheet
-    counts) lost recall at box edges and gained nothing on the generated validation shapes. Inside a hole the rim surrounds the candidate; past a real
-    boundary (a wing tip, a shell's edge, beside a leg) one side is empty.
+    counts) lost recall at box edges and gained nothing on the generated validation shapes. Inside a
+    hole the rim surrounds the candidate; past a real boundary (a wing tip, a shell's edge, beside a
+    leg) one side is empty.
     """
     result = np.zeros(len(candidates), bool)
     for s, x, idx, ci, rel in _neighbour_chunks(candidates, tree, points, radius, chunk):
         n = normals[s:s + chunk].astype(np.float64)
         m = len(x)
-        e = np.where(np.abs(n[:, :1]) > 0.9, [[0.0, 1.0, 0.0]], [[1.0, 0.0, 0.0]])
-        t1 = np.cross(n, e)
-        t1 /= np.linalg.norm(t1, axis=1, keepdims=True)
-        t2 = np.cross(n, t1)
+        t1, t2 = _tangent_frame(n)
         height = np.abs(np.einsum("ec,ec->e", rel, n[ci]))
         in_belt = height <= belt * np.linalg.norm(rel, axis=1)
         angle = np.arctan2(np.einsum("ec,ec->e", rel, t2[ci]), np.einsum("ec,ec->e", rel, t1[ci]))
@@ -176,11 +188,6 @@ def floating(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, max_heig
     2.2 for 90 %). Few neighbours keep the rim of a hole on a thin part's face nearer than the far
     face (16 neighbours lost 0.03 of recall there and let more off-surface points through).
     """
-    k = min(neighbours, len(points))
-    idx = tree.query(candidates, k=k)[1]
-    rel = points[idx].astype(np.float64)
-    centre = rel.mean(1)
-    rel -= centre[:, None]
-    eigval, eigvec = np.linalg.eigh(np.einsum("nki,nkj->nij", rel, rel))
+    centre, eigval, eigvec = _nearest_pca(candidates, points, tree, neighbours)
     height = np.abs(np.einsum("nc,nc->n", candidates - centre, eigvec[:, :, 0]))
-    return height > max_height * np.sqrt(eigval[:, 2] / k)
+    return height > max_height * np.sqrt(eigval[:, 2])

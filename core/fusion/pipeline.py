@@ -239,7 +239,7 @@ class FusionProblem:
         x = state.x.cpu().numpy()
         occ = 1.0 - x[:, 0]
         occ[mesh.boundary_vertices] = 0.0
-        out, shares = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h, self.origin,
-                                  sdf=sdf)
+        out, shares = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h,
+                                          self.origin, sdf=sdf)
         self.info["levels"] = history
         return self._finish(out, shares, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)

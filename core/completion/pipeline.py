@@ -18,7 +18,11 @@ Per level (radius r, coarse to fine) and pass:
    observed surface does not surround in their tangent plane (``surface_fit.enclosed``: past a
    real boundary such as a shell's edge, not in a hole) are dropped, and so are those that then
    sit on observed surface (nothing was missing there) or float above it (``surface_fit.floating``:
-   off the plane of their nearest input points, as beside a thin plate or in a concave corner).
+   off the plane of their nearest input points, as beside a thin plate or in a concave corner);
+6. the rim path: where a hole has cut off the end of a thin part (a wing tip), nothing surrounds
+   the missing piece, so points that ``rim_votes`` other queries agree on skip the enclosure test
+   if the thin part's far face also ends at the rim (``surface_fit.two_sided``; an open sheet's
+   edge has no far face). On the generated tuning shapes: recall 0.887 -> 0.894 at equal stray.
 
 Several passes per level grow a wide hole inward ring by ring, as each pass's points become
 support and queries of the next. Coarse points are kept only where no finer level added points,
@@ -72,6 +76,7 @@ class CompletionSettings:
     max_rim_offset: float = 0.8          # observed centroid offset (x fit radius) beyond which a point is past an edge
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
     min_sectors: int = 6                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
+    rim_votes: int = 6                   # other queries agreeing on a point past the rim of a thin part (0: never)
     min_gap: float = 1.5                 # new points are at least this many input spacings from every input point
     max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
     batch_size: int = 256
@@ -226,10 +231,20 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
         + depth[b, j, i, l, None] * frames[j, 2]
     candidates = queries[b] + radius * offset
     cell = 2 * radius / cfg.grid
-    keep = _consistent(candidates, b, settings.vote_cells * cell, settings.min_votes)
-    candidates = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)))
+    vote_voxel = settings.vote_cells * cell
+    keep = _consistent(candidates, b, vote_voxel, settings.min_votes)
+    fuse_voxel = max(spacing, radius / (2 * cfg.grid))
+    voted = candidates[keep]
+    candidates = _voxel_average(voted, fuse_voxel)
     if len(candidates):
-        candidates = _on_enclosed_surface(candidates, support, support_tree, radius, cell, settings)
+        normals = surface_fit.pca_normals(support, support_tree)
+        candidates = _on_surface(candidates, support, normals, support_tree, radius, cell, settings, past_rim=False)
+        if settings.rim_votes:
+            strong = _voxel_average(voted[_consistent(voted, b[keep], vote_voxel, settings.rim_votes)], fuse_voxel)
+            strong = _on_surface(strong, support, normals, support_tree, radius, cell, settings, past_rim=True)
+            if len(candidates) and len(strong):
+                strong = strong[cKDTree(candidates).query(strong)[0] > fuse_voxel]
+            candidates = np.concatenate([candidates, strong])
     if len(candidates):
         gap = max(cell / 2, settings.min_gap * spacing)
         candidates = candidates[input_tree.query(candidates, distance_upper_bound=gap)[0] >= gap]
@@ -238,15 +253,21 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     return candidates
 
 
-def _on_enclosed_surface(candidates, support, support_tree, radius, cell, settings):
-    """Candidates snapped onto their observed sheet, kept where that sheet surrounds them."""
-    normals = surface_fit.pca_normals(support, support_tree)
+def _on_surface(candidates, support, normals, support_tree, radius, cell, settings, past_rim):
+    """Candidates snapped onto their observed sheet, kept where that sheet surrounds them or, with
+    ``past_rim``, where they continue a thin part whose two faces both end at the rim."""
+    if len(candidates) == 0:
+        return candidates
     candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree,
                                                  settings.fit_radius * radius, max_shift=settings.max_shift * cell,
                                                  band=settings.sheet_band * cell,
                                                  max_residual=settings.max_residual * cell,
-                                                 max_offset=settings.max_rim_offset, max_bend=settings.max_bend)
+                                                 max_offset=settings.max_rim_offset,
+                                                 max_bend=settings.max_bend)
     candidates, fitted = candidates[ok], fitted[ok]
+    if past_rim:
+        return candidates[surface_fit.two_sided(candidates, fitted, support, normals, support_tree, radius,
+                                                settings.sheet_band * cell)]
     if settings.min_sectors and len(candidates):
         coarse = support[descriptor.voxel_subsample(support, cell)]
         inside = surface_fit.enclosed(candidates, fitted, coarse, cKDTree(coarse), settings.enclosure * radius,

@@ -55,6 +55,27 @@ def test_points_floating_beside_thin_wings_are_dropped():
     assert precision[CompletionSettings().max_float] > 0.7
 
 
+def test_an_amputated_wing_tip_is_continued():
+    # a generated airplane (never trained on: other seed) whose wing tip lies in a hole: the points
+    # past the stump are not enclosed by observed surface, but the far face of the thin wing ends at
+    # the same rim (measured recall 0.21 / 0.88 without / with the rim path, precision 0.99 / 1.00)
+    rng = np.random.default_rng(7)
+    mesh = shapes.normalise_mesh(shapes.random_shape(rng, "airplane"))
+    scan, _ = shapes.sample_surface(mesh, 20_000, rng)
+    dense, _ = shapes.sample_surface(mesh, evaluation.DENSE_POINTS, rng)
+    gt, _ = shapes.sample_surface(mesh, evaluation.GT_POINTS, rng)
+    span = np.argmax(scan.max(0) - scan.min(0))
+    removed = np.linalg.norm(scan - scan[np.argmax(scan[:, span])], axis=1) < 0.06
+    recall = {}
+    for rim_votes in (0, CompletionSettings().rim_votes):
+        points, is_new = complete(scan[~removed], CompletionSettings(rim_votes=rim_votes))
+        m = evaluation.hole_metrics(points, is_new, scan[removed], gt, dense)
+        recall[rim_votes] = m["hole_recall@1%"]
+        assert m["new_precision@1%"] >= PRECISION_BAR
+    assert recall[0] < 0.4
+    assert recall[CompletionSettings().rim_votes] > 0.75
+
+
 def test_a_sparse_cloud_is_completed_at_the_coarse_trained_radius():
     # 2k points: the default levels' cells are finer than the sampling gaps; the sparse level fills
     # the holes (measured: output within 3 % of 99.5 % of the removed surface, from 25 %; precision 1.00)

@@ -79,3 +79,24 @@ def test_a_wide_snap_still_locks_onto_one_sheet_with_a_narrow_band():
     assert ok.all() and np.allclose(out[:, 2], 0.01, atol=1e-3)
     out, ok, _ = surface_fit.project(np.float32(candidates), plate, surface_fit.pca_normals(plate, tree), tree, **wide)
     assert not (ok & (np.abs(out[:, 2] - 0.01) < 1e-3)).all()
+
+
+def test_a_point_past_a_thin_parts_rim_sees_the_far_face_but_one_past_a_sheets_edge_does_not():
+    # a plate 0.02 thick (two sheets) and a single open sheet, both ending at x = 0.15; candidates
+    # continue the top sheet past that rim
+    up = np.float32([[0, 0, 1]] * 2)
+    candidates = np.float32([[0.16, 0.0, 0.01], [0.17, 0.05, 0.01]])
+    plate = np.concatenate([_plate(0.01), _plate(-0.01)])
+    sheet = _plate(0.01)
+    for points, expected in ((plate, True), (sheet, False)):
+        tree = cKDTree(points)
+        two = surface_fit.two_sided(candidates, up, points, surface_fit.pca_normals(points, tree), tree,
+                                    radius=0.05, band=0.005)
+        assert two.tolist() == [expected, expected]
+    # a sheet curving down (a sphere's cap of radius 0.3 seen from above) is still one sheet
+    a = np.arange(-0.15, 0.15, 0.004)
+    x, y = (g.ravel() for g in np.meshgrid(a, a))
+    cap = np.stack([x, y, np.sqrt(0.3 ** 2 - x ** 2 - y ** 2) - 0.3], 1).astype(np.float32)
+    tree = cKDTree(cap)
+    assert not surface_fit.two_sided(np.float32([[0.0, 0.0, 0.0]]), up[:1], cap, surface_fit.pca_normals(cap, tree),
+                                     tree, radius=0.05, band=0.005)[0]

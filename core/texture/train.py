@@ -6,7 +6,8 @@ Stage A trains the single-image prior alone on LR blends (cheap); stage B trains
 jointly with random view subsets N ∈ {1, 2, 4, 8}; stage C (``--prior-steps``) trains the HR
 Refiner and its data-consistency weight on the frozen stage-B network (``--init`` resumes from a
 stage-B checkpoint). Validation (masked sRGB PSNR on held-out seeds ≥ 10000) picks the best
-checkpoint. Data: procedural textures only (core.synth.textures).
+checkpoint. Data: generated only: procedural textures (core.synth.textures, incl. dead leaves) and
+textures cut from Blender renders of random procedural 3D scenes (``--photo-textures``).
 """
 from __future__ import annotations
 
@@ -45,6 +46,23 @@ def load_blender_scenes(folder: str, texels: int, scale: int) -> list:
     if not scenes:
         raise SystemExit(f"no scene_*.npz in {folder}")
     return scenes
+
+
+def photo_textures(folder: str, count: int, texels: int, seed: int) -> list:
+    """``count`` HR textures cut from the renders of tools/render_photo_textures.py: a random crop of
+    ``texels`` or of twice that, area-averaged to ``texels`` (finer detail per texel)."""
+    photos = [np.load(path)["image"] for path in sorted(Path(folder).glob("photo_*.npz"))]
+    if not photos:
+        raise SystemExit(f"no photo_*.npz in {folder}")
+    rng = np.random.default_rng(seed)
+    out = []
+    for i in range(count):
+        photo = photos[i % len(photos)]
+        k = int(rng.integers(1, 3)) if min(photo.shape[:2]) >= 2 * texels else 1
+        r, c = (int(rng.integers(0, n - k * texels + 1)) for n in photo.shape[:2])
+        crop = photo[r:r + k * texels, c:c + k * texels].reshape(texels, k, texels, k, 3).mean((1, 3))
+        out.append(np.ascontiguousarray(crop[:, ::-1] if rng.random() < 0.5 else crop, np.float32))
+    return out
 
 
 def lr_blend(scene: PatchScene, subset) -> tuple:
@@ -138,8 +156,13 @@ def train(args) -> dict:
     scenes += [make_patch_scene(leaves_seed + i, P, args.scale, 8,
                                 texture=procedural_texture(P, leaves_seed + i, "deadleaves"))
                for i in range(args.dead_leaves)]
+    photo_seed = args.seed * 100000 + 70000
+    if args.photo_scenes:
+        textures = photo_textures(args.photo_textures, args.photo_scenes, P, photo_seed)
+        scenes += [make_patch_scene(photo_seed + i, P, args.scale, 8, texture=t) for i, t in enumerate(textures)]
     val = [make_patch_scene(VAL_SEED + i, P, args.scale, 8) for i in range(args.val_scenes)]
-    print(f"data: {len(scenes)} train ({len(route_b)} Blender-rendered, {args.dead_leaves} dead leaves) / "
+    print(f"data: {len(scenes)} train ({len(route_b)} Blender-rendered, {args.dead_leaves} dead leaves, "
+          f"{args.photo_scenes} photo textures) / "
           f"{len(val)} val scenes in "
           f"{time.time() - t0:.0f} s", flush=True)
 
@@ -223,6 +246,9 @@ def train(args) -> dict:
                     f"(tools/render_texture_scenes.py {args.blender_scenes_command})" if route_b else "")
                  + (f"; {args.dead_leaves} Route A scenes with dead-leaves textures (seeds {leaves_seed}..)"
                     if args.dead_leaves else "")
+                 + (f"; {args.photo_scenes} Route A scenes with textures cut from Blender renders of random "
+                    f"procedural 3D scenes (tools/render_photo_textures.py {args.photo_textures_command}; seeds "
+                    f"{photo_seed}..)" if args.photo_scenes else "")
                  + f"; validation: {args.val_scenes} scenes, seeds {VAL_SEED}.. (held-out seeds)"),
         "seed": args.seed,
         "steps": {**{k: stopped.get(k, n) for k, n in stages.items()}, "batch": args.batch, "planned": stages,
@@ -260,6 +286,9 @@ def main(argv=None):
     p.add_argument("--blender-scenes", help="folder of Route B scenes (tools/render_texture_scenes.py) to add")
     p.add_argument("--blender-scenes-command", default="", help="how that folder was made (for the card)")
     p.add_argument("--dead-leaves", type=int, default=0, help="extra Route A scenes with dead-leaves textures")
+    p.add_argument("--photo-textures", help="folder of tools/render_photo_textures.py renders to cut textures from")
+    p.add_argument("--photo-textures-command", default="", help="how that folder was made (for the card)")
+    p.add_argument("--photo-scenes", type=int, default=0, help="extra Route A scenes with those photo textures")
     p.add_argument("--init", help="start from this checkpoint (e.g. a stage-B mvsr_x4.pt); its .json card is kept")
     p.add_argument("--output-dir", default=str(WEIGHTS_DIR), help="where mvsr_x{s}.pt and its card go")
     p.add_argument("--lr", type=float, default=5e-4)

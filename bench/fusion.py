@@ -109,8 +109,10 @@ def _run_method(args):
         h = float(np.cbrt(np.prod(hi - lo) / args.resolution))
         mesh = _tsdf(viewset, lo, hi, h)
     else:
+        # --resolution 0: the command line's defaults (automatic domain and cell size)
         settings = FusionSettings(discretisation=args.method, resolution=args.resolution,
-                                  bounds=(lo.tolist(), hi.tolist()), iterations=args.iterations or None)
+                                  bounds=(lo.tolist(), hi.tolist()), iterations=args.iterations or None) \
+            if args.resolution else FusionSettings(discretisation=args.method)
         if args.iterations:
             settings.tol_gap = settings.tol_energy = 0.0
         mesh = fuse(viewset, settings)
@@ -239,7 +241,7 @@ def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--city", type=pathlib.Path, help="a make_city_views output folder (32 views)")
     p.add_argument("--city64", type=pathlib.Path, help="the same city with 64 views (for the scaling table)")
-    p.add_argument("--resolution", type=int, default=30_000, help="finest cells over the focus box")
+    p.add_argument("--resolution", type=int, default=30_000, help="finest cells over the focus box (0: automatic)")
     p.add_argument("--no-scaling", action="store_true")
     p.add_argument("--worker", choices=("fem", "grid", "tsdf"), help=argparse.SUPPRESS)
     p.add_argument("--views", type=int, help=argparse.SUPPRESS)
@@ -278,6 +280,9 @@ def main(argv=None):
             ratio.append(f"{a / b:.2f}" if ok else "-")
         print(f"| fem/{base} | " + " | ".join(ratio) + " |")
     print(f"\nmain table wall time (three child processes incl. evaluation): {total:.1f} s")
+    cli = _child(city, "grid", 0)
+    print(f"\n`python -m hifi3d fuse` defaults (grid, automatic domain and cell size): "
+          + ", ".join(f"{c} {_fmt(cli.get(c))}" for c in cols))
 
     if args.no_scaling:
         return 0

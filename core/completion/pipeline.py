@@ -22,7 +22,7 @@ Per level (radius r, coarse to fine) and pass:
 6. the rim path: where a hole has cut off the end of a thin part (a wing tip), nothing surrounds
    the missing piece, so points that ``rim_votes`` other queries agree on skip the enclosure test
    if the thin part's far face also ends at the rim (``surface_fit.two_sided``; an open sheet's
-   edge has no far face). On the generated tuning shapes: recall 0.887 -> 0.894 at equal stray.
+   edge has no far face). On the generated tuning shapes: recall 0.887 -> 0.892 at equal stray.
 
 Several passes per level grow a wide hole inward ring by ring, as each pass's points become
 support and queries of the next. Coarse points are kept only where no finer level added points,
@@ -231,20 +231,11 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
         + depth[b, j, i, l, None] * frames[j, 2]
     candidates = queries[b] + radius * offset
     cell = 2 * radius / cfg.grid
-    vote_voxel = settings.vote_cells * cell
-    keep = _consistent(candidates, b, vote_voxel, settings.min_votes)
-    fuse_voxel = max(spacing, radius / (2 * cfg.grid))
-    voted = candidates[keep]
-    candidates = _voxel_average(voted, fuse_voxel)
-    if len(candidates):
-        normals = surface_fit.pca_normals(support, support_tree)
-        candidates = _on_surface(candidates, support, normals, support_tree, radius, cell, settings, past_rim=False)
-        if settings.rim_votes:
-            strong = _voxel_average(voted[_consistent(voted, b[keep], vote_voxel, settings.rim_votes)], fuse_voxel)
-            strong = _on_surface(strong, support, normals, support_tree, radius, cell, settings, past_rim=True)
-            if len(candidates) and len(strong):
-                strong = strong[cKDTree(candidates).query(strong)[0] > fuse_voxel]
-            candidates = np.concatenate([candidates, strong])
+    votes = _votes(candidates, b, settings.vote_cells * cell)
+    keep = votes >= settings.min_votes
+    candidates, votes = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)), votes[keep])
+    strong = votes >= settings.rim_votes if settings.rim_votes else np.zeros(len(candidates), bool)
+    candidates = _on_surface(candidates, strong, support, support_tree, radius, cell, settings)
     if len(candidates):
         gap = max(cell / 2, settings.min_gap * spacing)
         candidates = candidates[input_tree.query(candidates, distance_upper_bound=gap)[0] >= gap]
@@ -253,27 +244,30 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     return candidates
 
 
-def _on_surface(candidates, support, normals, support_tree, radius, cell, settings, past_rim):
-    """Candidates snapped onto their observed sheet, kept where that sheet surrounds them or, with
-    ``past_rim``, where they continue a thin part whose two faces both end at the rim."""
+def _on_surface(candidates, strong, support, support_tree, radius, cell, settings):
+    """Candidates snapped onto their observed sheet, kept where that sheet surrounds them or, if
+    ``strong``ly voted, where they continue a thin part whose two faces both end at the rim."""
     if len(candidates) == 0:
         return candidates
+    normals = surface_fit.pca_normals(support, support_tree)
     candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree,
                                                  settings.fit_radius * radius, max_shift=settings.max_shift * cell,
                                                  band=settings.sheet_band * cell,
                                                  max_residual=settings.max_residual * cell,
-                                                 max_offset=settings.max_rim_offset,
-                                                 max_bend=settings.max_bend)
-    candidates, fitted = candidates[ok], fitted[ok]
-    if past_rim:
-        return candidates[surface_fit.two_sided(candidates, fitted, support, normals, support_tree, radius,
-                                                settings.sheet_band * cell)]
-    if settings.min_sectors and len(candidates):
-        coarse = support[descriptor.voxel_subsample(support, cell)]
-        inside = surface_fit.enclosed(candidates, fitted, coarse, cKDTree(coarse), settings.enclosure * radius,
-                                      settings.min_sectors)
-        candidates = candidates[inside]
-    return candidates
+                                                 max_offset=settings.max_rim_offset, max_bend=settings.max_bend)
+    candidates, fitted, strong = candidates[ok], fitted[ok], strong[ok]
+    if len(candidates) == 0 or not settings.min_sectors:
+        return candidates
+    # both tests look a level radius or more around each point: one support point per cell is enough
+    coarse = descriptor.voxel_subsample(support, cell)
+    tree = cKDTree(support[coarse])
+    keep = surface_fit.enclosed(candidates, fitted, support[coarse], tree, settings.enclosure * radius,
+                                settings.min_sectors)
+    rim = strong & ~keep
+    if rim.any():
+        keep[rim] = surface_fit.two_sided(candidates[rim], fitted[rim], support[coarse], normals[coarse], tree,
+                                          radius, settings.sheet_band * cell)
+    return candidates[keep]
 
 
 def _missing_cells(predicted, V_in, settings):
@@ -292,29 +286,33 @@ def _missing_cells(predicted, V_in, settings):
     return big[labels].reshape(B, k, n, n)
 
 
-def _consistent(candidates, source, voxel_size, min_votes):
-    """Candidates whose voxel also holds candidates of ``min_votes`` other sources (queries).
+def _votes(candidates, source, voxel_size):
+    """Per candidate, how many other sources (queries) have candidates in its voxel.
 
     Voxel hashing instead of a radius search keeps this linear in the number of candidates.
     """
     if len(candidates) == 0:
-        return np.zeros(0, bool)
+        return np.zeros(0, np.int64)
     voxel = descriptor.voxel_keys(candidates, voxel_size)
     _, voxel = np.unique(voxel, return_inverse=True)
     voxel = voxel.ravel()
     pairs = np.unique(voxel * (int(source.max()) + 1) + source)
     sources_per_voxel = np.bincount(pairs // (int(source.max()) + 1), minlength=int(voxel.max()) + 1)
-    return sources_per_voxel[voxel] - 1 >= min_votes
+    return sources_per_voxel[voxel] - 1
 
 
-def _voxel_average(points, voxel):
-    """One point per occupied voxel: the mean of the candidates in it (matches input density)."""
+def _voxel_average(points, voxel, votes):
+    """One point per occupied voxel: the mean of the candidates in it (matches input density), and
+    the most votes among them."""
     if len(points) == 0:
-        return np.zeros((0, 3), np.float32)
+        return np.zeros((0, 3), np.float32), np.zeros(0, np.int64)
     _, inverse, counts = np.unique(descriptor.voxel_keys(points, voxel), return_inverse=True, return_counts=True)
+    inverse = inverse.ravel()
     sums = np.zeros((len(counts), 3))
     np.add.at(sums, inverse, points)
-    return (sums / counts[:, None]).astype(np.float32)
+    most = np.zeros(len(counts), np.int64)
+    np.maximum.at(most, inverse, votes)
+    return (sums / counts[:, None]).astype(np.float32), most
 
 
 def _merge_levels(added, levels, cfg):

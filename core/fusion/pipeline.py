@@ -63,6 +63,36 @@ def surface_points(viewset: ViewSet, limit: int = _MAX_SURFACE_POINTS) -> np.nda
     return np.concatenate(out)
 
 
+def observed_bounds(surface: np.ndarray):
+    """(lo, hi) of the observed points without isolated depth outliers.
+
+    Outliers scattered along the rays stretch plain percentiles far beyond the scene (on the
+    benchmark city with 1 % outliers the 0.5 % quantile of z lay 28 m below the ground, doubling
+    the domain and coarsening every cell); the surface is dense, so points alone in their cell of
+    1/64 of the extent are dropped first. Then the 0.1 / 99.9 % quantiles keep the tallest roofs,
+    which the 99.5 % quantile cut off."""
+    lo, hi = np.percentile(surface, 0.5, 0), np.percentile(surface, 99.5, 0)
+    dense = fem.consistent_points(surface, float((hi - lo).max()) / 64, 3)
+    if len(dense) < 0.5 * len(surface):
+        return lo, hi
+    return np.percentile(dense, 0.1, 0), np.percentile(dense, 99.9, 0)
+
+
+def aligned_floor(lo: float, h: float, heights: np.ndarray, unknown_offset: float) -> float:
+    """The domain's lowest z at or just below ``lo`` that puts the horizontal layers of unknowns (at
+    floor + (i + ``unknown_offset``) h) a quarter cell above the height where the observed points
+    concentrate (the ground, flat roofs), on the planes' free side.
+
+    A layer lying on such a plane sits where depth noise flips the sign of the observed distance,
+    and the plane comes out rough and mislabelled. The points' circular mean height modulo h finds
+    the planes (scattered surfaces have no preferred phase). Measured with the layer on the ground /
+    a quarter cell above / half a cell above: benchmark city with the command line's defaults,
+    semantic accuracy@0.5 % 0.757 / 0.898 / 0.896; the box test's wall-foot labels (grid) 0.25 /
+    0.99 / 0.82. Vertical planes are not aligned: walls need not follow the axes."""
+    phase = float(np.angle(np.exp(2j * np.pi * heights / h).mean())) / (2 * np.pi) * h
+    return lo - float(np.mod(lo - (phase + (0.25 - unknown_offset) * h), h))
+
+
 def pixel_footprint(viewset: ViewSet) -> float:
     """Median size (metres) of a pixel's footprint on the observed surfaces: z-depth / focal length."""
     sizes = [v.depth[v.valid_depth()][::97] / np.sqrt(v.camera.K[0, 0] * v.camera.K[1, 1]) for v in viewset.views]
@@ -86,22 +116,25 @@ class FusionProblem:
             if not np.all(hi > lo):
                 raise InputError(f"bounds must have min < max on every axis, got {settings.bounds}")
         else:
-            lo, hi = np.percentile(self.surface, 0.5, 0), np.percentile(self.surface, 99.5, 0)
+            lo, hi = observed_bounds(self.surface)
         extent = np.maximum(hi - lo, 1e-6)
         h = settings.voxel_size or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
         if settings.voxel_size is None and settings.resolution is None:
             # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
             h = max(h, settings.min_cell_footprints * pixel_footprint(viewset))
         if settings.discretisation == "grid" and settings.max_elements:
-            cells = np.prod(np.ceil(extent / h + 2 * settings.margin_cells))
+            cells = np.prod(np.ceil(extent / h + 2 * settings.margin_cells + 1))
             h *= max(1.0, float(np.cbrt(cells / settings.max_elements)))
         self.h = h
-        # The grid's unknowns sit at cell centres, half a cell off the bounds; the FEM lattice gets the
-        # same offset. The bounds come from the lowest observed points, so an unshifted vertex layer
-        # would lie on the ground itself, where depth noise flips the sign of its observed distance.
-        offset = 0.5 * (settings.discretisation == "fem")
-        self.size = np.ceil((hi - lo) / h + 2 * settings.margin_cells) + 2 * offset
-        self.origin = lo - (settings.margin_cells + offset) * h
+        # The grid's unknowns sit at cell centres, half a cell off the bounds, and its vertical layers
+        # follow the dominant horizontal planes (aligned_floor). The FEM lattice keeps its vertices
+        # half a cell off the bounds: its small-object test (1.4-cell trees) lost 5 of 9 trees with the
+        # aligned floor, a shift of 0.1 cells, so its refinement is too sensitive to that phase yet.
+        fem_offset = 0.5 * (settings.discretisation == "fem")
+        self.origin = lo - (settings.margin_cells + fem_offset) * h
+        if settings.discretisation == "grid":
+            self.origin[2] = aligned_floor(self.origin[2], h, self.surface[:, 2], 0.5)
+        self.size = np.ceil((hi - self.origin) / h + settings.margin_cells + fem_offset)
         shapes = pair_shapes(self.labels, settings.priors, settings.regularisation)
         skip = redundant_pairs(shapes, self.L) if settings.prior_model == "metric" else []
         self.shapes = ShapeBank(shapes, device, skip=skip)

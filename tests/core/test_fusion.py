@@ -76,6 +76,20 @@ def test_faces_at_class_corners_are_labelled_by_their_orientation(box_meshes):
         assert _area_share(mesh, (c[:, 2] > 0.05) & (c[:, 2] < h) & (r > 0.9) & (r < 1.1), 2) > wall_foot
 
 
+@pytest.mark.parametrize("floor", [-0.5, -0.56, -0.625])
+def test_grid_labels_do_not_depend_on_where_the_bounds_put_the_ground(box_views, floor):
+    """The grid's vertical layers follow the ground (pipeline.aligned_floor): with the layers fixed
+    to the bounds, these floors gave wall-foot shares of 0.73 / 0.99 / 0.38 (a layer on the ground)."""
+    torch.set_num_threads(1)
+    mesh = fuse(box_views, FusionSettings(discretisation="grid", voxel_size=0.25, iterations=200,
+                                          bounds=((-2.2, -2.2, floor), (2.2, 2.2, 2.0))))
+    c, h = mesh.vertices[mesh.faces].mean(1), mesh.info["cell_size"]
+    r = np.abs(c[:, :2]).max(1)
+    assert _area_share(mesh, (c[:, 2] > 0.05) & (c[:, 2] < h) & (r > 0.9) & (r < 1.1), 2) > 0.95
+    centre_heights = mesh.info["domain_min"][2] + (np.arange(20) + 0.5) * h
+    assert np.min(np.abs(centre_heights - 0.25 * h)) < 0.05 * h     # a quarter cell above the ground
+
+
 def test_fem_and_grid_agree(box_meshes):
     from scipy.spatial import cKDTree
 

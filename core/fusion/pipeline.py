@@ -14,7 +14,7 @@ from .grid import extract_grid, grid_elements
 from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
-AUTO_RESOLUTION = 100_000
+AUTO_RESOLUTION = 200_000
 _GRID_ITERATIONS = 800
 _FEM_ITERATIONS = 400
 _FEM_COARSE_ITERATIONS = 75

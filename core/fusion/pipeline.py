@@ -78,10 +78,10 @@ def observed_bounds(surface: np.ndarray):
     return np.percentile(dense, 0.1, 0), np.percentile(dense, 99.9, 0)
 
 
-def aligned_floor(lo: float, h: float, heights: np.ndarray, unknown_offset: float) -> float:
-    """The domain's lowest z at or just below ``lo`` that puts the horizontal layers of unknowns (at
-    floor + (i + ``unknown_offset``) h) a quarter cell above the height where the observed points
-    concentrate (the ground, flat roofs), on the planes' free side.
+def aligned_floor(lo: float, h: float, heights: np.ndarray) -> float:
+    """The grid's lowest z at or just below ``lo`` that puts its horizontal layers of cell centres (at
+    floor + (i + 1/2) h) a quarter cell above the height where the observed points concentrate (the
+    ground, flat roofs), on the planes' free side.
 
     A layer lying on such a plane sits where depth noise flips the sign of the observed distance,
     and the plane comes out rough and mislabelled. The points' circular mean height modulo h finds
@@ -90,7 +90,7 @@ def aligned_floor(lo: float, h: float, heights: np.ndarray, unknown_offset: floa
     semantic accuracy@0.5 % 0.757 / 0.898 / 0.896; the box test's wall-foot labels (grid) 0.25 /
     0.99 / 0.82. Vertical planes are not aligned: walls need not follow the axes."""
     phase = float(np.angle(np.exp(2j * np.pi * heights / h).mean())) / (2 * np.pi) * h
-    return lo - float(np.mod(lo - (phase + (0.25 - unknown_offset) * h), h))
+    return lo - float(np.mod(lo - (phase - 0.25 * h), h))
 
 
 def pixel_footprint(viewset: ViewSet) -> float:
@@ -133,7 +133,7 @@ class FusionProblem:
         fem_offset = 0.5 * (settings.discretisation == "fem")
         self.origin = lo - (settings.margin_cells + fem_offset) * h
         if settings.discretisation == "grid":
-            self.origin[2] = aligned_floor(self.origin[2], h, self.surface[:, 2], 0.5)
+            self.origin[2] = aligned_floor(self.origin[2], h, self.surface[:, 2])
         self.size = np.ceil((hi - self.origin) / h + settings.margin_cells + fem_offset)
         shapes = pair_shapes(self.labels, settings.priors, settings.regularisation)
         skip = redundant_pairs(shapes, self.L) if settings.prior_model == "metric" else []

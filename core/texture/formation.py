@@ -52,19 +52,24 @@ def supersampled_camera(camera: Camera, q: int):
 
 
 def _depth_jumps(depth: np.ndarray, q: int) -> np.ndarray:
-    """LR pixels containing a jump between neighbouring HR samples of > DEPTH_JUMP · z.
+    """LR pixels containing an occlusion edge: a second difference of inverse depth of more than
+    DEPTH_JUMP / z between neighbouring HR samples.
 
-    Tested between neighbouring samples (not over the whole pixel) so that a slanted plane seen
-    at low resolution is not mistaken for an occlusion edge.
+    Inverse depth is affine in the image on any plane, so its second differences vanish there,
+    however slanted the plane and however coarse the sampling, stay small on curved surfaces, and
+    are large across a step of over 1 % of the depth. (First differences of depth also flag
+    slanted surfaces in small photos: a 47-pixel view of a sphere lost 30 % of its pixels at q = 2.)
     """
     jump = np.zeros(depth.shape, bool)
-    with np.errstate(invalid="ignore"):
-        dx = np.abs(np.diff(depth, axis=1)) > DEPTH_JUMP * np.minimum(depth[:, 1:], depth[:, :-1])
-        dy = np.abs(np.diff(depth, axis=0)) > DEPTH_JUMP * np.minimum(depth[1:], depth[:-1])
-    jump[:, 1:] |= dx
-    jump[:, :-1] |= dx
-    jump[1:] |= dy
-    jump[:-1] |= dy
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv = 1.0 / depth
+        for axis in (0, 1):
+            d = np.moveaxis(inv, axis, 0)
+            step = np.abs(d[:-2] - 2 * d[1:-1] + d[2:]) > DEPTH_JUMP * np.maximum(np.maximum(d[:-2], d[1:-1]), d[2:])
+            j = np.moveaxis(jump, axis, 0)
+            j[:-2] |= step
+            j[1:-1] |= step
+            j[2:] |= step
     H, W = depth.shape[0] // q, depth.shape[1] // q
     return jump.reshape(H, q, W, q).any(axis=(1, 3))
 

@@ -1,6 +1,7 @@
 """Texture SR core: rasteriser, operator adjoint, UV layout, super-resolution of a shifted-view quad."""
 import numpy as np
 import pytest
+from scipy.ndimage import binary_erosion
 
 torch = pytest.importorskip("torch")
 
@@ -63,6 +64,36 @@ def test_operator_orientation_and_adjoint(rng):
     y = rng.random(op.A.shape[0]).astype(np.float32)
     lhs, rhs = float((op.A @ x) @ y), float(x @ (op.A.T @ y))
     assert abs(lhs - rhs) <= 1e-5 * np.linalg.norm(op.A @ x) * np.linalg.norm(y)
+
+
+@pytest.mark.parametrize("q", [2, 4])
+def test_a_slanted_plane_keeps_its_pixels_but_an_occluding_step_is_cut(q):
+    # The quad turned 60 degrees about x, 20 pixels wide and 10 high in the photo: neighbouring
+    # samples differ in depth by over 1 % of z even at q = 4, yet no pixel inside is an occlusion edge.
+    tilt = np.radians(60)
+    rot = np.array([[1, 0, 0], [0, np.cos(tilt), -np.sin(tilt)], [0, np.sin(tilt), np.cos(tilt)]])
+    base = quad()
+    slanted = TriMesh(base.vertices @ rot.T.astype(np.float32), base.faces, base.uv)
+    cam = Camera(np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]]),
+                 look_at(np.array([0, 0, 2.0]), np.zeros(3), 0.0), 32, 32)
+    pc = cam.to_camera(slanted.vertices)
+    ras = rasterize((pc @ cam.K.T)[:, :2] / pc[:, 2:3], pc[:, 2], slanted.faces, 32, 32)
+    inside = binary_erosion(ras.hit, iterations=3)   # clear of the silhouette's own band
+    op = build_view_operator(slanted, cam, 64, q)
+    valid = np.zeros(32 * 32, bool)
+    valid[op.pixels] = True
+    assert inside.sum() > 40 and valid.reshape(32, 32)[inside].all()
+    # A small square 0.3 in front of the quad's middle: the pixels across its outline are dropped.
+    square = base.vertices * np.float32(0.3) + np.float32([0, 0, 0.3])
+    both = TriMesh(np.concatenate([base.vertices, square]), np.concatenate([base.faces, base.faces + 4]),
+                   np.concatenate([base.uv, base.uv]))
+    op = build_view_operator(both, frontal_camera(64, 2), 64, q)
+    valid = np.zeros(op.shape[0] * op.shape[1], bool)
+    valid[op.pixels] = True
+    valid = valid.reshape(op.shape)
+    c = op.shape[0] // 2
+    edge = int(c + 0.15 * 64 / 1.7)   # the square's outline at depth 1.7 (f = 64 pixels)
+    assert valid[c, c] and valid[c, c + 10] and not valid[c, edge] and not valid[c, 2 * c - edge]
 
 
 def test_uv_layout_gutter_and_push_pull():

@@ -1,5 +1,4 @@
-"""Realistic holes cut into a point cloud: spherical cut-outs, scan-like occlusion shadows, strips,
-and cut-off tips (the end of a part that rests on a support or sticks out farthest).
+"""Realistic holes cut into a point cloud: spherical cut-outs, scan-like occlusion shadows, strips.
 
 Each function returns a boolean *removed* mask over the points, so the ground truth of what is
 missing is always known. Occlusion uses hidden-point removal (Katz et al. 2007: spherical flipping
@@ -58,24 +57,14 @@ def strip_hole(points: np.ndarray, rng: np.random.Generator, width_range=(0.01, 
         (np.linalg.norm(rel, axis=1) < rng.uniform(*length_range) / 2)
 
 
-def tip_hole(points: np.ndarray, rng: np.random.Generator, radius_range=(0.03, 0.12)) -> np.ndarray:
-    """Remove a ball around the extreme point along a random direction: a leg's foot on the
-    turntable, a wing tip outside the scanner's range. Nothing surrounds such a hole, unlike a cut-out."""
-    direction = rng.normal(size=3)
-    centre = points[np.argmax(points @ direction)]
-    return ball_holes(points, rng, 1, radius_range, centres=centre[None])
-
-
 def random_holes(points: np.ndarray, rng: np.random.Generator, max_fraction: float = 0.3) -> np.ndarray:
     """1-5 holes of mixed kinds; retries smaller cuts if they would remove over ``max_fraction``."""
     for _ in range(10):
         removed = np.zeros(len(points), bool)
         for _ in range(rng.integers(1, 6)):
-            kind = rng.choice(["ball", "ball", "occlusion", "strip", "tip"])
+            kind = rng.choice(["ball", "ball", "occlusion", "strip"])
             if kind == "ball":
                 removed |= ball_holes(points, rng, 1)
-            elif kind == "tip":
-                removed |= tip_hole(points, rng)
             elif kind == "occlusion":
                 removed |= occlusion_hole(points, rng)
             else:

@@ -42,15 +42,6 @@ def test_ball_holes_remove_exactly_the_ball():
     assert np.array_equal(removed, np.linalg.norm(points - centre, axis=1) <= 0.3)
 
 
-def test_tip_hole_cuts_off_an_extremity():
-    rng = np.random.default_rng(3)
-    points = rng.uniform(-1, 1, (4000, 3)).astype(np.float32) * np.float32([1.0, 0.1, 0.1])   # a rod along x
-    removed = holes.tip_hole(points, rng, (0.2, 0.2))
-    assert removed.any()
-    ends = np.abs(points[removed, 0])
-    assert ends.min() > 0.75 and np.ptp(np.sign(points[removed, 0])) == 0   # one end only
-
-
 def test_visibility_sees_the_near_half_of_a_sphere():
     rng = np.random.default_rng(2)
     d = rng.normal(size=(3000, 3))

@@ -60,7 +60,7 @@ class CompletionSettings:
 
     device: str = "cpu"
     radii: tuple = (0.1, 0.05)           # level radii in units of the bounding-box diagonal
-    passes: tuple = (4, 2)               # passes per level (each grows about one ring into a wide hole)
+    passes: tuple = (4, 4)               # passes per level (each grows about one ring into a wide hole)
     min_cell: float = 1.3                # a level's cells must be at least this many input spacings wide
     sparse_radius: float = 0.2           # the one level of clouds too sparse for all of ``radii`` (a trained radius)
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid

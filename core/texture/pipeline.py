@@ -22,6 +22,11 @@ METHODS = ("learned", "variational", "blend")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 MIN_SCALE = 1.2
 MAX_SIZE = 8192
+# λ per scale, chosen in the spec's range [1e-3, 1e-2] on generated scenes rendered by Blender
+# (x4, 8 views, PSNR: 27.67 / 28.09 dB at 4e-3 / 1e-2 for TV alone, 29.29 / 29.36 with the
+# network; x2: 33.96 / 33.50 for TV alone). At x4 a texel gets a quarter of the x2 coverage, so
+# more of it is left to the prior.
+TV_WEIGHT = {2: 4e-3, 4: 1e-2}
 
 
 @dataclass
@@ -30,7 +35,7 @@ class TextureSettings:
 
     device: str = "cpu"
     scale: Optional[int] = None         # 2 or 4: network / virtual-sensor scale; None = from the photos
-    tv_weight: float = 4e-3             # λ relative to the mean coverage of observed texels
+    tv_weight: Optional[float] = None   # λ relative to the mean coverage of observed texels (None: TV_WEIGHT)
     iterations: int = 300               # variational primal-dual cap
     polish_iterations: int = 40         # learned: TV primal-dual iterations warm-started at the network's output
     tolerance: float = 1e-4
@@ -201,7 +206,8 @@ def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
         return model.refine(t_sip, views, mask, tile=tile)
 
 
-def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, iterations, device, progress, lipschitz=None):
+def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, iterations, device, progress,
+              lipschitz=None):
     """The variational energy (spec §3) from ``t0``; λ relative to the mean coverage of observed texels."""
     import torch
 
@@ -210,7 +216,8 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, iterations
     size = layout.mask.shape[0]
     D = ChartGradient(torch.from_numpy(layout.same_chart_right())[None, None].to(device),
                       torch.from_numpy(layout.same_chart_down())[None, None].to(device))
-    lam = settings.tv_weight * float(omega[observed].mean())
+    weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
+    lam = weight * float(omega[observed].mean())
     t0 = t0 if torch.is_tensor(t0) else torch.from_numpy(t0.reshape(size, size, 3)).permute(2, 0, 1)[None]
     return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress, lipschitz)
 
@@ -263,7 +270,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
     elif method == "variational":
         t0 = push_pull(stacked.back_project().reshape(size, size, 3), observed.reshape(size, size))
         texture = _to_image(_solve_tv(_torch_views(stacked, size, device), omega, observed, layout, t0, settings,
-                                      settings.iterations, device, progress.sub(0.5, 0.98)))
+                                      scale, settings.iterations, device, progress.sub(0.5, 0.98)))
     else:
         import torch
 
@@ -281,8 +288,8 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
             # prior has filled in detail, so the polish keeps that detail and removes what is
             # inconsistent with the photos: +0.3 to +0.6 dB over either alone on held-out content.
             progress(0.85, "learned super-resolution: variational polish")
-            t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, settings.polish_iterations, device,
-                          progress.sub(0.85, 0.98), lipschitz=float(omega.max()))
+            t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, scale, settings.polish_iterations,
+                          device, progress.sub(0.85, 0.98), lipschitz=float(omega.max()))
         texture = _to_image(t)
     progress(0.98, "padding charts")
     texture = push_pull(np.where(layout.mask[..., None], np.clip(texture, 0, 1), 0), layout.mask)

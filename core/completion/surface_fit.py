@@ -17,6 +17,8 @@ height.
 """
 from __future__ import annotations
 
+import itertools
+
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -31,11 +33,11 @@ def _neighbour_chunks(candidates, tree, points, radius, chunk):
     Flat (point, query) pairs within ``radius`` keep the per-candidate fits vectorised."""
     for s in range(0, len(candidates), chunk):
         x = candidates[s:s + chunk].astype(np.float64)
-        lists = tree.query_ball_point(x, radius)
+        lists = tree.query_ball_point(x, radius, workers=-1, return_sorted=False)
         lengths = np.fromiter((len(v) for v in lists), np.int64, count=len(x))
         if lengths.sum() == 0:
             continue
-        idx = np.concatenate([np.asarray(v, np.int64) for v in lists])
+        idx = np.fromiter(itertools.chain.from_iterable(lists), np.int64, count=int(lengths.sum()))
         ci = np.repeat(np.arange(len(x)), lengths)
         yield s, x, idx, ci, points[idx].astype(np.float64) - x[ci]
 

@@ -45,10 +45,10 @@ def bilinear_taps(x: np.ndarray, y: np.ndarray, size: int):
     return cols, weights
 
 
-def supersampled_camera(camera: Camera, q: int):
-    """K and size (height, width) of the virtual sensor q times finer than ``camera`` (spec §2.1)."""
-    fine = camera.scaled(q)
-    return fine.K, fine.height, fine.width
+def rasterize_view(mesh: TriMesh, camera: Camera):
+    """(raster, per-vertex pixel coordinates) of ``mesh`` seen by ``camera`` at its own resolution."""
+    xy, z = camera.project(mesh.vertices)
+    return rasterize(xy, z, mesh.faces, camera.height, camera.width), xy
 
 
 def _depth_jumps(depth: np.ndarray, q: int) -> np.ndarray:
@@ -93,12 +93,7 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
                         image: Optional[np.ndarray] = None) -> ViewOperator:
     """Sparse operator of one view for a ``size``² texture, sampled q×q per LR pixel."""
     H, W = camera.height, camera.width
-    K, Hq, Wq = supersampled_camera(camera, q)
-    pc = camera.to_camera(mesh.vertices)
-    z = pc[:, 2]
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xy = (pc @ K.T)[:, :2] / z[:, None]
-    ras = rasterize(xy, z, mesh.faces, Hq, Wq)
+    ras, _ = rasterize_view(mesh, camera.scaled(q))     # the virtual sensor q times finer (spec §2.1)
 
     all_hit = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
     valid = binary_erosion(all_hit & ~_depth_jumps(ras.depth, q), iterations=1, border_value=0)
@@ -180,11 +175,7 @@ def best_footprint(ops: List[ViewOperator]) -> np.ndarray:
 def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int) -> np.ndarray:
     """Our own renderer (Route A): area-sample a textured mesh q×q per pixel, black background."""
     H, W = camera.height, camera.width
-    K, Hq, Wq = supersampled_camera(camera, q)
-    pc = camera.to_camera(mesh.vertices)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xy = (pc @ K.T)[:, :2] / pc[:, 2:3]
-    ras = rasterize(xy, pc[:, 2], mesh.faces, Hq, Wq)
+    ras, _ = rasterize_view(mesh, camera.scaled(q))
     face = ras.face.reshape(-1)
     hit = face >= 0
     uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3)[hit], mesh.uv[face[hit]])
@@ -192,7 +183,7 @@ def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int) -> n
     x, y = texel_coords(uv, size)
     cols, wts = bilinear_taps(x, y, size)
     flat = texture.reshape(-1, texture.shape[-1])
-    out = np.zeros((Hq * Wq, texture.shape[-1]), np.float32)
+    out = np.zeros((face.size, texture.shape[-1]), np.float32)
     out[hit] = np.einsum("ij,ijk->ik", wts, flat[cols])
     return out.reshape(H, q, W, q, -1).mean(axis=(1, 3))
 
@@ -203,10 +194,7 @@ def face_footprints(mesh: TriMesh, camera: Camera, size: int) -> np.ndarray:
     Cheap native-scale probe (one rasterisation at the photo's resolution): projected triangle
     area over UV triangle area, for the faces that win the depth test somewhere.
     """
-    pc = camera.to_camera(mesh.vertices)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xy = (pc @ camera.K.T)[:, :2] / pc[:, 2:3]
-    ras = rasterize(xy, pc[:, 2], mesh.faces, camera.height, camera.width)
+    ras, xy = rasterize_view(mesh, camera)
     visible = np.bincount(ras.face[ras.hit], minlength=len(mesh.faces)) > 0
 
     def area(p):

@@ -9,7 +9,7 @@ from hifi3d.core.errors import InputError  # noqa: E402
 from hifi3d.core.colour import linear_to_srgb
 from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import super_resolve  # noqa: E402
-from hifi3d.core.texture.formation import build_view_operator, render_view  # noqa: E402
+from hifi3d.core.texture.formation import build_view_operator, rasterize_view, render_view  # noqa: E402
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
 from hifi3d.core.texture.patches import look_at  # noqa: E402
 from hifi3d.core.texture.raster import rasterize  # noqa: E402
@@ -76,8 +76,7 @@ def test_a_slanted_plane_keeps_its_pixels_but_an_occluding_step_is_cut(q):
     slanted = TriMesh(base.vertices @ rot.T.astype(np.float32), base.faces, base.uv)
     cam = Camera(np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]]),
                  look_at(np.array([0, 0, 2.0]), np.zeros(3), 0.0), 32, 32)
-    pc = cam.to_camera(slanted.vertices)
-    ras = rasterize((pc @ cam.K.T)[:, :2] / pc[:, 2:3], pc[:, 2], slanted.faces, 32, 32)
+    ras, _ = rasterize_view(slanted, cam)
     inside = binary_erosion(ras.hit, iterations=3)   # clear of the silhouette's own band
     op = build_view_operator(slanted, cam, 64, q)
     valid = np.zeros(32 * 32, bool)

@@ -15,6 +15,10 @@ from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pair
 
 _MAX_SURFACE_POINTS = 200_000
 AUTO_RESOLUTION = 200_000
+# The automatic domain's cells, margins included: a capture with a far horizon (ground seen to
+# hundreds of metres) otherwise filled 472k cells for six 80x60 views; the benchmark city's
+# automatic grid has 283k.
+AUTO_MAX_CELLS = 300_000
 _GRID_ITERATIONS = 800
 _FEM_ITERATIONS = 400
 _FEM_COARSE_ITERATIONS = 75
@@ -26,8 +30,8 @@ def check_viewset(viewset: ViewSet):
         raise InputError("the view set is empty: give a views folder, COLMAP workspace or cameras with depth maps")
     labels = viewset.labels
     n_classes = len(labels) - 1
-    if labels[0] != "free":
-        raise InputError(f"class_names must start with 'free' (index 0 = free space), got {labels}")
+    if "free" in labels[1:]:
+        raise InputError(f"class_names: index 0 is free space, so 'free' cannot name an occupied class, got {labels}")
     if not any(v.valid_depth().any() for v in viewset.views):
         raise InputError("no view has a valid depth measurement (all depth maps are missing, zero or NaN)")
     for v in viewset.views:
@@ -51,16 +55,33 @@ def check_viewset(viewset: ViewSet):
     return labels
 
 
-def surface_points(viewset: ViewSet, limit: int = _MAX_SURFACE_POINTS) -> np.ndarray:
-    """Observed 3D points (a regular subsample of every view's valid pixels)."""
+def surface_points(viewset: ViewSet, n_classes: int, limit: int = _MAX_SURFACE_POINTS):
+    """Observed 3D points (a regular subsample of every view's valid pixels) and their (N, n_classes)
+    class probabilities (uniform where a view has no class map)."""
     total = sum(int(v.valid_depth().sum()) for v in viewset.views)
     stride = max(1, int(np.ceil(total / limit)))
-    out = []
+    points, scores = [], []
     for v in viewset.views:
         valid = v.valid_depth()
         pix = v.camera.pixel_grid()[valid][::stride]
-        out.append(v.camera.unproject(pix, v.depth[valid][::stride]))
-    return np.concatenate(out)
+        points.append(v.camera.unproject(pix, v.depth[valid][::stride]))
+        scores.append(v.class_probabilities(n_classes)[valid][::stride])
+    return np.concatenate(points), np.concatenate(scores)
+
+
+def floor_class(labels, surface: np.ndarray, scores: np.ndarray):
+    """The class the domain's bottom is biased to: 'ground' when the class table names it; else, when
+    the lowest tenth of the observed points spans at least half of the scene's horizontal extent (a
+    floor, not the underside of an object), the occupied class most observed there; else None.
+
+    Without that bias a thin floor band of a class loses to the class under the rest of the scene
+    (with the box test's classes renamed from ground/building/... its ground came out 'building' on
+    the grid), while under a floating object it would grow a slab where no view looks."""
+    if "ground" in labels:
+        return labels.index("ground")
+    low = surface[:, 2] <= np.quantile(surface[:, 2], 0.1)
+    span = np.ptp(surface[low, :2], 0).prod() / max(np.ptp(surface[:, :2], 0).prod(), 1e-20)
+    return 1 + int(np.argmax(scores[low].sum(0))) if span >= 0.5 else None
 
 
 def observed_bounds(surface: np.ndarray):
@@ -105,12 +126,33 @@ def _mean_sdf(sdf_sum: np.ndarray, count: np.ndarray) -> np.ndarray:
         return np.where(count > 0, sdf_sum / count, np.nan)
 
 
+def grid_cell_size(extent: np.ndarray, h: float, margin: float, budget: int) -> float:
+    """The smallest cell size from ``h`` up whose grid, margins and floor alignment included, has at
+    most ``budget`` cells. The margin cells do not shrink with h, so one cube-root rescale
+    undershoots on flat domains (a 1,000-cell budget gave 2,268 cells); this repeats it."""
+    def cells(size):
+        return float(np.prod(np.ceil(extent / size + 2 * margin + 1)))
+    while cells(h) > budget:
+        h *= max(1.01, float(np.cbrt(cells(h) / budget)))
+    return h
+
+
+def views_with_depth(viewset: ViewSet) -> ViewSet:
+    """The views that carry a depth map. A COLMAP workspace often lacks some (images its stereo step
+    skipped or failed on); they hold no evidence, so they are left out rather than refused."""
+    return ViewSet([v for v in viewset.views if v.depth is not None], viewset.class_names)
+
+
 class FusionProblem:
     def __init__(self, viewset: ViewSet, settings, device):
+        # Index 0 is free space whatever the views call it; the prior table knows it as 'free'.
+        self.class_names = check_viewset(viewset)
+        self.labels = ["free"] + self.class_names[1:]
+        kept = views_with_depth(viewset)
+        skipped, viewset = len(viewset) - len(kept), kept
         self.viewset, self.settings, self.device = viewset, settings, device
-        self.labels = check_viewset(viewset)
         self.L = len(self.labels)
-        self.surface = surface_points(viewset)
+        self.surface, scores = surface_points(viewset, self.L - 1)
         if settings.bounds is not None:
             lo, hi = (np.asarray(b, float) for b in settings.bounds)
             if not np.all(hi > lo):
@@ -119,13 +161,14 @@ class FusionProblem:
             lo, hi = observed_bounds(self.surface)
         extent = np.maximum(hi - lo, 1e-6)
         h = settings.voxel_size or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
-        if settings.voxel_size is None and settings.resolution is None:
+        automatic = settings.voxel_size is None and settings.resolution is None
+        if automatic:
             # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
             h = max(h, settings.min_cell_footprints * pixel_footprint(viewset))
-        if settings.discretisation == "grid" and settings.max_elements:
-            cells = np.prod(np.ceil(extent / h + 2 * settings.margin_cells + 1))
-            h *= max(1.0, float(np.cbrt(cells / settings.max_elements)))
-        self.h = h
+        budget = settings.max_elements if settings.discretisation == "grid" else None
+        if automatic:
+            budget = min(budget or AUTO_MAX_CELLS, AUTO_MAX_CELLS)
+        self.h = h = grid_cell_size(extent, h, settings.margin_cells, budget) if budget else h
         # The grid's unknowns sit at cell centres, half a cell off the bounds, and its vertical layers
         # follow the dominant horizontal planes (aligned_floor). The FEM lattice keeps its vertices
         # half a cell off the bounds: its small-object test (1.4-cell trees) lost 5 of 9 trees with the
@@ -139,10 +182,10 @@ class FusionProblem:
         skip = redundant_pairs(shapes, self.L) if settings.prior_model == "metric" else []
         self.shapes = ShapeBank(shapes, device, skip=skip)
         self.P = len(self.shapes.order)
-        self.ground = self.labels.index("ground") if "ground" in self.labels else None
+        self.floor = floor_class(self.labels, self.surface, scores)
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
                      "domain_min": self.origin.round(4).tolist(),
-                     "domain_max": (self.origin + self.size * h).round(4).tolist()}
+                     "domain_max": (self.origin + self.size * h).round(4).tolist(), "views_without_depth": skipped}
 
     # -- shared pieces --------------------------------------------------------------------------
     def _costs(self, points_normalised, progress, spacing=None):
@@ -152,13 +195,13 @@ class FusionProblem:
         return rho, sdf, sdf_count
 
     def _boundary_bias(self, rho, points, mass):
-        """Weak prior where nothing is seen: free at the top of the domain, ground (if a class) at the bottom."""
+        """Weak prior where nothing is seen: free at the top of the domain, the floor class at the bottom."""
         b = self.settings.boundary_bias * mass
         top = points[:, 2] > self.size[2] - 1.5
         rho[top, 0] -= b[top]
-        if self.ground is not None:
+        if self.floor is not None:
             bottom = points[:, 2] < 1.5
-            rho[bottom, self.ground] -= b[bottom]
+            rho[bottom, self.floor] -= b[bottom]
         return rho
 
     @property
@@ -185,6 +228,7 @@ class FusionProblem:
         mesh = smooth(mesh, self.settings.smoothing_steps)
         mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
         mesh = decimate(mesh, self.settings.decimation)
+        mesh.class_names = list(self.class_names)
         undecided = float((x.max(1) < 0.9).mean())
         self.info.update(elements=int(n_elements), vertices=int(n_vertices),
                          unknowns=self._unknowns(n_vertices, n_elements), iterations=int(iterations),

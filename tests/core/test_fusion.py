@@ -156,6 +156,41 @@ def test_geometry_only_sphere():
     assert abs(volume / (4 / 3 * np.pi) - 1) < 0.1
 
 
+def test_classes_are_found_by_index_not_by_name(box_views):
+    """Any names: index 0 is free space whatever it is called, and the class seen lowest takes the
+    domain's floor (the grid labelled this ground 'b' when only a class named 'ground' got it)."""
+    torch.set_num_threads(1)
+    names = ["background", "a", "b", "c", "d"]
+    mesh = fuse(ViewSet(box_views.views, names), FusionSettings(discretisation="grid", **SMALL))
+    assert mesh.class_names == names and mesh.is_watertight()
+    c, roof, wall, ground = _regions(mesh)
+    for region, label in ((roof, 3), (wall, 2), (ground, 1)):
+        assert (mesh.face_labels[region] == label).mean() > 0.95
+    with pytest.raises(InputError, match="'free' cannot name an occupied class"):
+        fuse(ViewSet(box_views.views, ["sky", "free", "b", "c", "d"]), FusionSettings(**SMALL))
+
+
+def test_views_without_depth_are_left_out(box_views, box_meshes):
+    """A COLMAP workspace often lacks the depth maps of some images; those views carry no evidence."""
+    torch.set_num_threads(1)
+    photo_only = [View(v.name + "_photo", v.camera) for v in box_views.views[:2]]
+    mesh = fuse(ViewSet(box_views.views + photo_only, box_views.class_names),
+                FusionSettings(discretisation="grid", **SMALL))
+    assert mesh.info["views_without_depth"] == 2
+    assert np.array_equal(mesh.face_labels, box_meshes["grid"].face_labels)
+
+
+@pytest.mark.parametrize("budget", [1000, 5000])
+def test_the_grid_coarsens_to_fit_its_element_budget(box_views, budget):
+    """The margin cells do not shrink with the cell size: on this flat domain one cube-root rescale
+    gave 2,268 cells for a budget of 1,000 (pipeline.grid_cell_size)."""
+    torch.set_num_threads(1)
+    flat = ((-2.2, -2.2, -0.5), (2.2, 2.2, 0.5))
+    mesh = fuse(box_views, FusionSettings(discretisation="grid", resolution=50_000, bounds=flat, iterations=50,
+                                          max_elements=budget))
+    assert 0.3 * budget < mesh.info["elements"] <= budget
+
+
 def test_malformed_sources_are_input_errors(box_views):
     with pytest.raises(InputError, match="empty"):
         fuse(ViewSet([]), FusionSettings(**SMALL))

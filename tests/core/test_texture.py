@@ -160,6 +160,8 @@ def test_bad_input_raises_input_error():
         super_resolve(mesh, [View("a", views[0].camera, image=np.zeros((3, 3, 3), np.float32))], size, "blend")
     with pytest.raises(InputError, match="already resolve"):
         super_resolve(mesh, views, 16, "blend")
+    with pytest.raises(InputError, match=r"effective scale x16.*texture size of about 64"):   # 4 px -> 256 texels
+        super_resolve(mesh, views, 256, "blend")
     flat = TriMesh(np.zeros((3, 3)), np.array([[0, 1, 2]]))
     with pytest.raises(InputError, match="zero surface area"):
         super_resolve(flat, views, size, "blend")

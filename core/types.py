@@ -265,15 +265,21 @@ class SemanticMesh(TriMesh):
         self.class_names = list(self.class_names)
 
 
+def coordinate_dtype(points) -> np.dtype:
+    """float64 for coordinates given in float64, else float32. Geo-referenced clouds (UTM: 5e6 m)
+    keep millimetres only in double: in float32 their points fall onto a 0.5 m lattice."""
+    return np.dtype(np.float64) if np.asarray(points).dtype == np.float64 else np.dtype(np.float32)
+
+
 @dataclass
 class PointCloud:
-    """Points (N, 3) float32 with optional per-point attributes (normals, colours, is_new, ...)."""
+    """Points (N, 3), float32 or float64 (``coordinate_dtype``), with optional per-point attributes (normals, colours, is_new, ...)."""
 
     points: np.ndarray
     attributes: Dict[str, np.ndarray] = field(default_factory=dict)
 
     def __post_init__(self):
-        self.points = np.ascontiguousarray(self.points, np.float32).reshape(-1, 3)
+        self.points = np.ascontiguousarray(self.points, coordinate_dtype(self.points)).reshape(-1, 3)
         for k, a in self.attributes.items():
             if len(a) != len(self.points):
                 raise InputError(f"point attribute '{k}' has {len(a)} entries for {len(self.points)} points")

@@ -47,6 +47,7 @@ from ..device import torch_device
 from ..errors import InputError
 from ..memory import check_memory
 from ..progress import as_progress
+from ..types import coordinate_dtype
 from . import descriptor, surface_fit
 
 WEIGHTS = Path(__file__).parent / "weights" / "kaplan_unet.pt"
@@ -158,8 +159,8 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
                                 level_progress))
     new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     progress(1.0, f"added {len(new):,} points")
-    new_points = (new.astype(np.float64) * diag + centre).astype(np.float32)
-    out = np.concatenate([original.astype(np.float32, copy=False), new_points])
+    dtype = coordinate_dtype(original)        # float64 in, float64 out: the input stays bit-exact
+    out = np.concatenate([original.astype(dtype, copy=False), (new.astype(np.float64) * diag + centre).astype(dtype)])
     is_new = np.zeros(len(out), bool)
     is_new[count:] = True
     return out, is_new

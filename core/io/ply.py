@@ -15,7 +15,7 @@ import numpy as np
 from plyfile import PlyData, PlyElement
 
 from ..errors import InputError
-from ..types import PointCloud, SemanticMesh, TriMesh
+from ..types import PointCloud, SemanticMesh, TriMesh, coordinate_dtype
 from .atomic import atomic_write
 from .paths import is_file
 from .palette import class_colors
@@ -88,7 +88,8 @@ def _vertices(ply: PlyData, path) -> tuple:
         raise InputError(f"{path}: vertex x, y, z must be numbers") from err
     if not np.isfinite(xyz).all():
         raise InputError(f"{path}: vertex x/y/z contain NaN or infinite values")
-    return xyz.astype(np.float32), _scalar_props(vertex, skip=("x", "y", "z"))
+    double = any(vertex.data[c].dtype.kind == "f" and vertex.data[c].dtype.itemsize == 8 for c in "xyz")
+    return xyz.astype(np.float64 if double else np.float32), _scalar_props(vertex, skip=("x", "y", "z"))
 
 
 def read_point_cloud(path) -> PointCloud:
@@ -121,9 +122,10 @@ def _write(path, elements: List[PlyElement], comments=()) -> None:
 
 
 def write_point_cloud(path, points, vertex_props: Optional[Dict[str, np.ndarray]] = None) -> None:
-    """Write a binary little-endian PLY of points (N, 3) with one scalar property per entry of
-    ``vertex_props``, each keeping its dtype (bool is stored as uchar)."""
-    pts = np.asarray(points, np.float32)
+    """Write a binary little-endian PLY of points (N, 3), as double when given float64 (else float),
+    with one scalar property per entry of ``vertex_props``, each keeping its dtype (bool is stored
+    as uchar)."""
+    pts = np.asarray(points, coordinate_dtype(points))
     if pts.ndim != 2 or pts.shape[1] != 3:
         raise InputError(f"{path}: points must be an (N, 3) array, got shape {pts.shape}")
     fields = [("x", pts[:, 0]), ("y", pts[:, 1]), ("z", pts[:, 2])]

@@ -11,8 +11,10 @@ from .views_folder import VIEWS_JSON, read_views_folder
 
 
 def read_scene(path) -> ViewSet:
-    """Read ``path`` as a views folder if it holds ``views.json``, else as a COLMAP workspace."""
+    """Read ``path`` as a views folder if it holds ``views.json`` (or is that file), else as a COLMAP workspace."""
     path = Path(path)
+    if path.name == VIEWS_JSON and is_file(path):
+        path = path.parent
     if not is_dir(path):
         raise InputError(f"{path}: scene folder does not exist")
     if is_file(path / VIEWS_JSON):

@@ -63,6 +63,12 @@ class TextureResult:
     seconds: float
 
 
+def uv_areas(uv: np.ndarray) -> np.ndarray:
+    """(F,) area of each face in the UV square (``uv``: (F, 3, 2) corners)."""
+    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
+    return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+
+
 def _check_inputs(mesh: TriMesh, views: List[View], size: int, method: str) -> None:
     if method not in METHODS:
         raise InputError(f"texture method '{method}' is unknown; use one of {', '.join(METHODS)}")
@@ -85,6 +91,9 @@ def _check_inputs(mesh: TriMesh, views: List[View], size: int, method: str) -> N
         if not np.all(np.isfinite(mesh.uv)) or mesh.uv.min() < -1e-4 or mesh.uv.max() > 1 + 1e-4:
             raise InputError("the mesh's UVs leave the [0, 1] square (tiled/UDIM layouts are not supported); "
                              "pack the UV map into 0-1")
+        if float(uv_areas(mesh.uv).sum()) < 0.5 / MAX_SIZE ** 2:
+            raise InputError("the mesh's UV map has no area (its UVs coincide or lie on a line); unwrap it "
+                             "(UV > Unwrap), or drop the UVs so that xatlas unwraps the mesh")
 
 
 def _check_manifold(mesh: TriMesh) -> None:
@@ -107,7 +116,7 @@ def native_scale(mesh: TriMesh, cameras, size: int, progress=None) -> float:
         raise InputError(f"none of the {len(cameras)} views sees the mesh (check camera poses and that the photos "
                          "show the object)")
     # Median over texels, i.e. over faces weighted by their UV area.
-    uv_area = 0.5 * np.abs(np.cross(mesh.uv[:, 1] - mesh.uv[:, 0], mesh.uv[:, 2] - mesh.uv[:, 0]))[seen]
+    uv_area = uv_areas(mesh.uv)[seen]
     f = best[seen]
     order = np.argsort(f)
     cum = np.cumsum(uv_area[order])

@@ -118,6 +118,26 @@ def test_input_comes_first_bit_exact_at_any_scale_and_position(small_cloud):
     assert again.tobytes() == points.tobytes()     # deterministic
 
 
+def test_a_geo_referenced_float64_cloud_keeps_its_precision(tmp_path, small_cloud):
+    """In float32 a cloud at UTM coordinates (5e6 m) falls onto a 0.5 m lattice: 4,756 points gained
+    49,034 'new' ones. Double in, double out, input bit-exact, and the same fill as at the origin."""
+    from hifi3d.core import cli, io
+
+    offset = np.array([452301.25, 5411207.5, 430.0])
+    cloud = small_cloud.astype(np.float64) + offset
+    src, out = tmp_path / "utm.ply", tmp_path / "out.ply"
+    io.write_point_cloud(src, cloud)
+    assert "property double x" in src.read_bytes().split(b"end_header")[0].decode()
+    assert cli.main(["--quiet", "complete", str(src), "--output", str(out)]) == 0
+    result = io.read_point_cloud(out)
+    assert result.points.dtype == np.float64 and result.points[:len(cloud)].tobytes() == cloud.tobytes()
+    new = result.points[result.attributes["is_new"] == 1] - offset
+    points, is_new = complete(small_cloud)
+    reference = points[is_new]
+    assert abs(len(new) / len(reference) - 1) < 0.1
+    assert np.median(cKDTree(reference).query(new)[0]) < 1e-3 * np.linalg.norm(np.ptp(small_cloud, 0))
+
+
 @pytest.mark.parametrize("points, match", [
     (np.full((500, 3), np.nan, np.float32), "NaN"),
     (np.random.default_rng(0).random((99, 3)), "at least 100"),

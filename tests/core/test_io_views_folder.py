@@ -50,6 +50,12 @@ def test_round_trip_is_exact(tmp_path, soft):
     assert (tmp_path / "s" / ("classes/0000.npy" if soft else "classes/0000.png")).is_file()
 
 
+def test_the_views_json_file_itself_names_its_folder(folder):
+    a, b = read_scene(folder), read_scene(folder / "views.json")
+    assert [v.name for v in a] == [v.name for v in b] and a.class_names == b.class_names
+    np.testing.assert_array_equal(a[0].depth, b[0].depth)
+
+
 def test_reading_leaves_the_folder_untouched(folder):
     before = {p: (p.read_bytes(), p.stat().st_mtime_ns) for p in folder.rglob("*") if p.is_file()}
     read_views_folder(folder)

@@ -162,6 +162,9 @@ def test_bad_input_raises_input_error():
         super_resolve(mesh, views, 16, "blend")
     with pytest.raises(InputError, match=r"effective scale x16.*texture size of about 64"):   # 4 px -> 256 texels
         super_resolve(mesh, views, 256, "blend")
+    collapsed = TriMesh(mesh.vertices, mesh.faces, np.full_like(mesh.uv, 0.5))
+    with pytest.raises(InputError, match="UV map has no area"):
+        super_resolve(collapsed, views, size, "blend")
     flat = TriMesh(np.zeros((3, 3)), np.array([[0, 1, 2]]))
     with pytest.raises(InputError, match="zero surface area"):
         super_resolve(flat, views, size, "blend")

@@ -21,10 +21,9 @@ from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
 METHODS = ("learned", "variational", "blend")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 MIN_SCALE = 1.2
-# Past twice the largest trained scale the LR blend (size / 4) is itself far below what the photos
-# resolve and comes out mostly unobserved: on a quad 16 / 4 pixels wide in every photo (x16 / x64)
-# every method gave 11-12 dB or a black texture.
-MAX_SCALE = 8.0
+# Beyond this one photo pixel spans over a thousand texels: a quad 4 pixels wide in every photo
+# (x64) left the base texture unobserved and came out black.
+MAX_SCALE = 32.0
 MAX_SIZE = 8192
 # λ per scale, chosen in the spec's range [1e-3, 1e-2] on generated scenes rendered by Blender
 # (x4, 8 views, PSNR: 27.67 / 28.09 dB at 4e-3 / 1e-2 for TV alone, 29.29 / 29.36 with the
@@ -268,9 +267,9 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
                          f"x{MIN_SCALE}); choose a larger texture size (about {int(size * 2 / eff)}) or use "
                          "lower-resolution photos")
     if eff > MAX_SCALE:
-        raise InputError(f"the photos resolve too little of a {size}x{size} texture (effective scale x{eff:.0f}: "
-                         f"the mesh covers too few photo pixels); at most x{MAX_SCALE:.0f} is supported, so choose a "
-                         f"texture size of about {max(16, int(size * 4 / eff))} or closer / higher-resolution photos")
+        raise InputError(f"the photos see too little of the mesh for a {size}x{size} texture (effective scale "
+                         f"x{eff:.0f}, at most x{MAX_SCALE:.0f}); choose a texture size of about "
+                         f"{max(16, int(size * 4 / eff))} or closer / higher-resolution photos")
     scale = settings.scale or (4 if eff >= 3.0 else 2)
     if scale not in (2, 4):
         raise InputError(f"texture scale {scale} is not supported; use 2 or 4")

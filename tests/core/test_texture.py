@@ -160,8 +160,8 @@ def test_bad_input_raises_input_error():
         super_resolve(mesh, [View("a", views[0].camera, image=np.zeros((3, 3, 3), np.float32))], size, "blend")
     with pytest.raises(InputError, match="already resolve"):
         super_resolve(mesh, views, 16, "blend")
-    with pytest.raises(InputError, match=r"effective scale x16.*texture size of about 64"):   # 4 px -> 256 texels
-        super_resolve(mesh, views, 256, "blend")
+    with pytest.raises(InputError, match=r"see too little.*x64.*texture size of about 64"):   # a pixel spans 64² texels
+        super_resolve(mesh, views, 1024, "blend")
     collapsed = TriMesh(mesh.vertices, mesh.faces, np.full_like(mesh.uv, 0.5))
     with pytest.raises(InputError, match="UV map has no area"):
         super_resolve(collapsed, views, size, "blend")

@@ -272,6 +272,7 @@ def trimesh_to_object(name: str, mesh: TriMesh, collection, face_int_attributes:
         write_attribute(me.attributes, attr_name, 'FACE', values)
     me.update(calc_edges=True)
     obj = bpy.data.objects.new(name, me)
+    obj.location = mesh.offset.tolist()
     collection.objects.link(obj)
     return obj
 

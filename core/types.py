@@ -207,8 +207,12 @@ class TriMesh:
     uv: Optional[np.ndarray] = None
     vertex_attributes: Dict[str, np.ndarray] = field(default_factory=dict)
     face_attributes: Dict[str, np.ndarray] = field(default_factory=dict)
+    # World position of the vertex frame (float64): geo-referenced results keep float32 vertices
+    # near zero and their large coordinates here, as a Blender object keeps them in its location.
+    offset: np.ndarray = field(default_factory=lambda: np.zeros(3))
 
     def __post_init__(self):
+        self.offset = np.asarray(self.offset, np.float64).reshape(3)
         self.vertices = np.ascontiguousarray(self.vertices, np.float32).reshape(-1, 3)
         self.faces = np.ascontiguousarray(self.faces, np.int64).reshape(-1, 3)
         if self.faces.size and (self.faces.min() < 0 or self.faces.max() >= len(self.vertices)):
@@ -269,6 +273,15 @@ def coordinate_dtype(points) -> np.dtype:
     """float64 for coordinates given in float64, else float32. Geo-referenced clouds (UTM: 5e6 m)
     keep millimetres only in double: in float32 their points fall onto a 0.5 m lattice."""
     return np.dtype(np.float64) if np.asarray(points).dtype == np.float64 else np.dtype(np.float32)
+
+
+def local_origin(points: np.ndarray) -> np.ndarray:
+    """A frame origin for float32 work near ``points``: zero, unless float32 would lose more than
+    0.1 mm there (coordinates beyond about 1 km, e.g. UTM), then their centre rounded to 100 m."""
+    points = np.asarray(points, np.float64).reshape(-1, 3)
+    if len(points) == 0 or np.abs(points).max() < 1024.0:
+        return np.zeros(3)
+    return np.round((points.min(0) + points.max(0)) / 2, -2)
 
 
 @dataclass

@@ -6,7 +6,7 @@ import torch
 
 from ..errors import InputError
 from ..memory import check_memory
-from ..types import SemanticMesh, ViewSet
+from ..types import Camera, SemanticMesh, View, ViewSet, local_origin
 from . import fem, nonmetric, solver
 from .data_term import sample_costs
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
@@ -137,6 +137,19 @@ def grid_cell_size(extent: np.ndarray, h: float, margin: float, budget: int) -> 
     return h
 
 
+def shifted(viewset: ViewSet, origin: np.ndarray) -> ViewSet:
+    """The views with ``origin`` as the world's origin (a camera's world position minus ``origin``)."""
+    if not origin.any():
+        return viewset
+    views = []
+    for v in viewset.views:
+        pose = v.camera.world_from_camera.copy()
+        pose[:3, 3] -= origin
+        camera = Camera(v.camera.K, pose, v.camera.width, v.camera.height)
+        views.append(View(v.name, camera, depth=v.depth, classes=v.classes, image=v.image))
+    return ViewSet(views, viewset.class_names)
+
+
 def views_with_depth(viewset: ViewSet) -> ViewSet:
     """The views that carry a depth map. A COLMAP workspace often lacks some (images its stereo step
     skipped or failed on); they hold no evidence, so they are left out rather than refused."""
@@ -149,12 +162,15 @@ class FusionProblem:
         self.class_names = check_viewset(viewset)
         self.labels = ["free"] + self.class_names[1:]
         kept = views_with_depth(viewset)
-        skipped, viewset = len(viewset) - len(kept), kept
+        skipped = len(viewset) - len(kept)
+        # Geo-referenced scenes are solved near zero (the surface, cells and mesh are float32).
+        self.world_origin = local_origin(np.stack([v.camera.center for v in kept.views]))
+        viewset = shifted(kept, self.world_origin)
         self.viewset, self.settings, self.device = viewset, settings, device
         self.L = len(self.labels)
         self.surface, scores = surface_points(viewset, self.L - 1)
         if settings.bounds is not None:
-            lo, hi = (np.asarray(b, float) for b in settings.bounds)
+            lo, hi = (np.asarray(b, float) - self.world_origin for b in settings.bounds)
             if not np.all(hi > lo):
                 raise InputError(f"bounds must have min < max on every axis, got {settings.bounds}")
         else:
@@ -184,8 +200,9 @@ class FusionProblem:
         self.P = len(self.shapes.order)
         self.floor = floor_class(self.labels, self.surface, scores)
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
-                     "domain_min": self.origin.round(4).tolist(),
-                     "domain_max": (self.origin + self.size * h).round(4).tolist(), "views_without_depth": skipped}
+                     "domain_min": (self.world_origin + self.origin).round(4).tolist(),
+                     "domain_max": (self.world_origin + self.origin + self.size * h).round(4).tolist(),
+                     "views_without_depth": skipped}
 
     # -- shared pieces --------------------------------------------------------------------------
     def _costs(self, points_normalised, progress, spacing=None):
@@ -229,6 +246,7 @@ class FusionProblem:
         mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
         mesh = decimate(mesh, self.settings.decimation)
         mesh.class_names = list(self.class_names)
+        mesh.offset = self.world_origin
         undecided = float((x.max(1) < 0.9).mean())
         self.info.update(elements=int(n_elements), vertices=int(n_vertices),
                          unknowns=self._unknowns(n_vertices, n_elements), iterations=int(iterations),

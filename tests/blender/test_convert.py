@@ -150,6 +150,15 @@ def test_pointcloud_round_trip_with_attributes(scene, convert, rng):
     assert np.array_equal(convert.read_attribute(data, "label"), attributes["label"])
 
 
+def test_a_mesh_offset_becomes_the_object_location(scene, convert, rng):
+    """Geo-referenced results keep float32 vertices near zero; their world position is the location."""
+    vertices = rng.normal(size=(3, 3)).astype(np.float32)
+    obj = convert.trimesh_to_object("geo", TriMesh(vertices, [[0, 1, 2]], offset=(452300.0, 5411200.0, 400.0)),
+                                    scene.collection)
+    assert tuple(obj.location) == (452300.0, 5411200.0, 400.0)
+    assert np.allclose(np.array([v.co[:] for v in obj.data.vertices]), vertices)
+
+
 def test_points_from_mesh_vertices(scene, convert, rng):
     vertices = rng.normal(size=(12, 3)).astype(np.float32)
     obj = convert.trimesh_to_object("cloud", TriMesh(vertices, np.zeros((0, 3))), scene.collection)

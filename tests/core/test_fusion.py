@@ -191,6 +191,38 @@ def test_the_grid_coarsens_to_fit_its_element_budget(box_views, budget):
     assert 0.3 * budget < mesh.info["elements"] <= budget
 
 
+def test_a_geo_referenced_scene_is_solved_near_zero_and_written_in_double(tmp_path, box_views, box_meshes):
+    """In float32 a scene at UTM coordinates (5e6 m) lands on a 0.5 m lattice; the problem is solved
+    around a local origin and the mesh keeps its world position in ``offset``."""
+    from scipy.spatial import cKDTree
+
+    from hifi3d.core import io
+    from hifi3d.core.types import Camera
+
+    torch.set_num_threads(1)
+    utm = np.array([452301.25, 5411207.5, 430.0])
+    moved = []
+    for v in box_views.views:
+        pose = v.camera.world_from_camera.copy()
+        pose[:3, 3] += utm
+        moved.append(View(v.name, Camera(v.camera.K, pose, v.camera.width, v.camera.height), v.depth, v.classes))
+    settings = dict(SMALL, bounds=tuple(tuple(np.add(b, utm)) for b in BOX_BOUNDS))
+    mesh = fuse(ViewSet(moved, box_views.class_names), FusionSettings(discretisation="grid", **settings))
+    assert np.abs(mesh.offset - utm).max() < 100 and np.abs(mesh.vertices).max() < 200
+    reference = box_meshes["grid"]
+    d, nearest = cKDTree(reference.vertices).query(mesh.vertices.astype(np.float64) + mesh.offset - utm)
+    assert np.percentile(d, 99) < 1e-3
+    c = mesh.vertices[mesh.faces].mean(1) + mesh.offset - utm
+    _, face = cKDTree(reference.vertices[reference.faces].mean(1)).query(c)
+    assert (mesh.face_labels == reference.face_labels[face]).mean() > 0.99
+    io.write_semantic_mesh(tmp_path / "utm.ply", mesh)
+    assert b"property double x" in (tmp_path / "utm.ply").read_bytes()[:400]
+    from plyfile import PlyData
+    x = PlyData.read(str(tmp_path / "utm.ply"))["vertex"].data
+    world = np.stack([x[k] for k in "xyz"], 1)
+    assert np.abs(world - (mesh.vertices.astype(np.float64) + mesh.offset)).max() < 1e-9
+
+
 def test_malformed_sources_are_input_errors(box_views):
     with pytest.raises(InputError, match="empty"):
         fuse(ViewSet([]), FusionSettings(**SMALL))

@@ -38,7 +38,9 @@ class FusionSettings:
     break the triangle inequality act as their metric closure) or 'non-metric' (edge couplings: each
     pair pays its own cost; about 4x the memory per element); ``smoothing_steps``: label-preserving Taubin smoothing of the output
     (pymeshlab; 0 = raw marching tetrahedra); ``decimation``: share of the faces to keep after a
-    label-preserving quadric decimation (pymeshlab; 1 = none).
+    label-preserving quadric decimation (pymeshlab; 1 = none); ``up``: 'auto' solves scenes whose
+    upright cameras say that up is more than 30° from +z (a COLMAP frame, a y-up export) in a frame
+    rotated to z up (without ``bounds`` only), 'z' always takes +z as up.
     """
     discretisation: str = "grid"
     max_elements: Optional[int] = None
@@ -62,6 +64,7 @@ class FusionSettings:
     smoothing_steps: int = 10
     decimation: float = 1.0
     seed: int = 0
+    up: str = "auto"
 
     def validate(self):
         if self.discretisation not in DISCRETISATIONS:
@@ -78,6 +81,8 @@ class FusionSettings:
             raise InputError(f"smoothing_steps must be >= 0, got {self.smoothing_steps}")
         if not 0.0 < self.decimation <= 1.0:
             raise InputError(f"decimation is the share of faces to keep, in (0, 1], got {self.decimation}")
+        if self.up not in ("auto", "z"):
+            raise InputError(f"up must be 'auto' (from the cameras) or 'z', got '{self.up}'")
         if self.voxel_size is not None and not self.voxel_size > 0:
             raise InputError(f"voxel_size must be positive, got {self.voxel_size}")
 

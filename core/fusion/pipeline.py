@@ -137,14 +137,44 @@ def grid_cell_size(extent: np.ndarray, h: float, margin: float, budget: int) -> 
     return h
 
 
-def shifted(viewset: ViewSet, origin: np.ndarray) -> ViewSet:
-    """The views with ``origin`` as the world's origin (a camera's world position minus ``origin``)."""
-    if not origin.any():
+def estimated_up(viewset: ViewSet):
+    """World up from the cameras, or None when they do not tell.
+
+    Photos are taken upright (little roll), so every camera's x axis is horizontal and up is the
+    direction most orthogonal to all of them: the last right-singular vector of the stacked x
+    axes, signed like the images' up (camera -y). It needs several headings (three cameras or more,
+    the smallest singular value well below the middle one): cameras of one heading (a nadir
+    lawn-mower flight) leave a whole plane of candidates."""
+    if len(viewset) < 3:
+        return None
+    poses = np.stack([v.camera.world_from_camera[:3, :3] for v in viewset.views])
+    _, s, vt = np.linalg.svd(poses[:, :, 0])
+    if s[2] > 0.25 * s[1]:
+        return None
+    up = vt[2]
+    return up if (poses[:, :, 1] @ up).sum() <= 0 else -up
+
+
+def rotation_onto_z(up: np.ndarray) -> np.ndarray:
+    """The rotation (Rodrigues) that takes the unit vector ``up`` onto +z."""
+    axis, c = np.cross(up, [0.0, 0.0, 1.0]), float(up[2])
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+def to_local(viewset: ViewSet, origin: np.ndarray, rotation: np.ndarray) -> ViewSet:
+    """The views in the frame x' = rotation (x - origin)."""
+    if not origin.any() and np.array_equal(rotation, np.eye(3)):
         return viewset
     views = []
     for v in viewset.views:
         pose = v.camera.world_from_camera.copy()
-        pose[:3, 3] -= origin
+        pose[:3, :3] = rotation @ pose[:3, :3]
+        pose[:3, 3] = rotation @ (pose[:3, 3] - origin)
         camera = Camera(v.camera.K, pose, v.camera.width, v.camera.height)
         views.append(View(v.name, camera, depth=v.depth, classes=v.classes, image=v.image))
     return ViewSet(views, viewset.class_names)
@@ -163,9 +193,14 @@ class FusionProblem:
         self.labels = ["free"] + self.class_names[1:]
         kept = views_with_depth(viewset)
         skipped = len(viewset) - len(kept)
-        # Geo-referenced scenes are solved near zero (the surface, cells and mesh are float32).
+        # Geo-referenced scenes are solved near zero (the surface, cells and mesh are float32), and
+        # scenes whose cameras say that up is not +z (a COLMAP frame, a y-up export) with z up: the
+        # priors, the floor alignment and the boundary biases assume it.
         self.world_origin = local_origin(np.stack([v.camera.center for v in kept.views]))
-        viewset = shifted(kept, self.world_origin)
+        up = estimated_up(kept) if settings.up == "auto" and settings.bounds is None else None
+        tilted = up is not None and up[2] < np.cos(np.radians(30))
+        self.world_rotation = rotation_onto_z(up) if tilted else np.eye(3)
+        viewset = to_local(kept, self.world_origin, self.world_rotation)
         self.viewset, self.settings, self.device = viewset, settings, device
         self.L = len(self.labels)
         self.surface, scores = surface_points(viewset, self.L - 1)
@@ -202,7 +237,7 @@ class FusionProblem:
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
                      "domain_min": (self.world_origin + self.origin).round(4).tolist(),
                      "domain_max": (self.world_origin + self.origin + self.size * h).round(4).tolist(),
-                     "views_without_depth": skipped}
+                     "views_without_depth": skipped, "up": self.world_rotation[2].round(6).tolist()}
 
     # -- shared pieces --------------------------------------------------------------------------
     def _costs(self, points_normalised, progress, spacing=None):
@@ -246,6 +281,7 @@ class FusionProblem:
         mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
         mesh = decimate(mesh, self.settings.decimation)
         mesh.class_names = list(self.class_names)
+        mesh.vertices = (mesh.vertices @ self.world_rotation).astype(np.float32)   # R^T v, row-wise
         mesh.offset = self.world_origin
         undecided = float((x.max(1) < 0.9).mean())
         self.info.update(elements=int(n_elements), vertices=int(n_vertices),

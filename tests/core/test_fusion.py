@@ -4,7 +4,7 @@ import pytest
 
 torch = pytest.importorskip("torch")
 
-from hifi3d.core import InputError, View, ViewSet  # noqa: E402
+from hifi3d.core import InputError, SemanticMesh, View, ViewSet  # noqa: E402
 from hifi3d.core.fusion import FusionSettings, fuse  # noqa: E402
 from hifi3d.core.synth.primitive_views import (BOX_ON_GROUND, SPHERE, URBAN_CLASSES, GroundPlane,  # noqa: E402
                                                Sphere, box_on_ground, distance_to_surface, floating_sphere,
@@ -191,23 +191,29 @@ def test_the_grid_coarsens_to_fit_its_element_budget(box_views, budget):
     assert 0.3 * budget < mesh.info["elements"] <= budget
 
 
+def _moved(viewset, rotation, shift):
+    """The views of a world moved by x -> rotation x + shift."""
+    from hifi3d.core.types import Camera
+
+    views = []
+    for v in viewset.views:
+        pose = v.camera.world_from_camera.copy()
+        pose[:3, :3], pose[:3, 3] = rotation @ pose[:3, :3], rotation @ pose[:3, 3] + shift
+        views.append(View(v.name, Camera(v.camera.K, pose, v.camera.width, v.camera.height), v.depth, v.classes))
+    return ViewSet(views, viewset.class_names)
+
+
 def test_a_geo_referenced_scene_is_solved_near_zero_and_written_in_double(tmp_path, box_views, box_meshes):
     """In float32 a scene at UTM coordinates (5e6 m) lands on a 0.5 m lattice; the problem is solved
     around a local origin and the mesh keeps its world position in ``offset``."""
     from scipy.spatial import cKDTree
 
     from hifi3d.core import io
-    from hifi3d.core.types import Camera
 
     torch.set_num_threads(1)
     utm = np.array([452301.25, 5411207.5, 430.0])
-    moved = []
-    for v in box_views.views:
-        pose = v.camera.world_from_camera.copy()
-        pose[:3, 3] += utm
-        moved.append(View(v.name, Camera(v.camera.K, pose, v.camera.width, v.camera.height), v.depth, v.classes))
     settings = dict(SMALL, bounds=tuple(tuple(np.add(b, utm)) for b in BOX_BOUNDS))
-    mesh = fuse(ViewSet(moved, box_views.class_names), FusionSettings(discretisation="grid", **settings))
+    mesh = fuse(_moved(box_views, np.eye(3), utm), FusionSettings(discretisation="grid", **settings))
     assert np.abs(mesh.offset - utm).max() < 100 and np.abs(mesh.vertices).max() < 200
     reference = box_meshes["grid"]
     d, nearest = cKDTree(reference.vertices).query(mesh.vertices.astype(np.float64) + mesh.offset - utm)
@@ -221,6 +227,19 @@ def test_a_geo_referenced_scene_is_solved_near_zero_and_written_in_double(tmp_pa
     x = PlyData.read(str(tmp_path / "utm.ply"))["vertex"].data
     world = np.stack([x[k] for k in "xyz"], 1)
     assert np.abs(world - (mesh.vertices.astype(np.float64) + mesh.offset)).max() < 1e-9
+
+
+def test_a_y_up_scene_is_solved_with_its_up_from_the_cameras(box_views):
+    """The priors assume z up; a y-up export took ground 0.96 -> 0.83 and roofs 0.62 -> 0.54 (helper
+    scene). Solved in the frame the cameras give, it fuses exactly like the z-up original."""
+    torch.set_num_threads(1)
+    settings = FusionSettings(discretisation="grid", resolution=4000, iterations=200)
+    z_up = fuse(box_views, settings)
+    y_up = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])      # z -> y
+    mesh = fuse(_moved(box_views, y_up, np.zeros(3)), settings)
+    assert z_up.info["up"] == [0, 0, 1] and np.allclose(mesh.info["up"], [0, 1, 0], atol=1e-6)
+    assert mesh.is_watertight() and np.array_equal(mesh.face_labels, z_up.face_labels)
+    assert np.abs(mesh.vertices @ y_up - z_up.vertices).max() < 1e-4
 
 
 def test_malformed_sources_are_input_errors(box_views):

@@ -166,6 +166,19 @@ def rotation_onto_z(up: np.ndarray) -> np.ndarray:
     return np.eye(3) + s * K + (1 - c) * K @ K
 
 
+def solving_frame(viewset: ViewSet, settings):
+    """(origin, rotation) of the frame x' = rotation (x - origin) the problem is solved in.
+
+    Geo-referenced scenes are solved near zero (the surface, the cells and the mesh are float32),
+    and scenes whose cameras say that up is more than 30° from +z (a COLMAP frame, a y-up export)
+    with z up, which the priors, the floor alignment and the boundary biases assume. Explicit
+    bounds fix the frame's axes."""
+    origin = local_origin(np.stack([v.camera.center for v in viewset.views]))
+    up = estimated_up(viewset) if settings.up == "auto" and settings.bounds is None else None
+    tilted = up is not None and up[2] < np.cos(np.radians(30))
+    return origin, (rotation_onto_z(up) if tilted else np.eye(3))
+
+
 def to_local(viewset: ViewSet, origin: np.ndarray, rotation: np.ndarray) -> ViewSet:
     """The views in the frame x' = rotation (x - origin)."""
     if not origin.any() and np.array_equal(rotation, np.eye(3)):
@@ -193,13 +206,7 @@ class FusionProblem:
         self.labels = ["free"] + self.class_names[1:]
         kept = views_with_depth(viewset)
         skipped = len(viewset) - len(kept)
-        # Geo-referenced scenes are solved near zero (the surface, cells and mesh are float32), and
-        # scenes whose cameras say that up is not +z (a COLMAP frame, a y-up export) with z up: the
-        # priors, the floor alignment and the boundary biases assume it.
-        self.world_origin = local_origin(np.stack([v.camera.center for v in kept.views]))
-        up = estimated_up(kept) if settings.up == "auto" and settings.bounds is None else None
-        tilted = up is not None and up[2] < np.cos(np.radians(30))
-        self.world_rotation = rotation_onto_z(up) if tilted else np.eye(3)
+        self.world_origin, self.world_rotation = solving_frame(kept, settings)
         viewset = to_local(kept, self.world_origin, self.world_rotation)
         self.viewset, self.settings, self.device = viewset, settings, device
         self.L = len(self.labels)
@@ -234,6 +241,7 @@ class FusionProblem:
         self.shapes = ShapeBank(shapes, device, skip=skip)
         self.P = len(self.shapes.order)
         self.floor = floor_class(self.labels, self.surface, scores)
+        # The domain is that of the solving frame (axis-aligned there), placed at the world origin.
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
                      "domain_min": (self.world_origin + self.origin).round(4).tolist(),
                      "domain_max": (self.world_origin + self.origin + self.size * h).round(4).tolist(),

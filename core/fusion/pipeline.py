@@ -14,11 +14,13 @@ from .grid import extract_grid, grid_elements
 from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
-AUTO_RESOLUTION = 200_000
-# The automatic domain's cells, margins included: a capture with a far horizon (ground seen to
-# hundreds of metres) otherwise filled 472k cells for six 80x60 views; the benchmark city's
-# automatic grid has 283k.
-AUTO_MAX_CELLS = 300_000
+# Cells over the observed bounds when the caller sets no size. On two generated cities never used
+# for tuning (seeds 1, 2; the benchmark's degradations) 200k / 300k gave F@0.5 % 0.965 / 0.973 and
+# 0.961 / 0.970, semantic accuracy@0.5 % 0.938 / 0.950 and 0.938 / 0.948; 400k no more (0.971, 0.951).
+AUTO_RESOLUTION = 300_000
+# ... and at most this many, margins included: a capture with a far horizon (ground seen to hundreds
+# of metres) otherwise fills the domain far beyond it; a city's automatic grid has about 1.35x.
+AUTO_MAX_CELLS = 450_000
 _GRID_ITERATIONS = 800
 _FEM_ITERATIONS = 400
 _FEM_COARSE_ITERATIONS = 75

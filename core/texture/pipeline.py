@@ -30,6 +30,11 @@ MAX_SIZE = 8192
 # network; x2: 33.96 / 33.50 for TV alone). At x4 a texel gets a quarter of the x2 coverage, so
 # more of it is left to the prior.
 TV_WEIGHT = {2: 4e-3, 4: 1e-2}
+# Polish iterations per scale (learned), on the same generated scenes. x4, 8 views: 40 / 80 / 150
+# gave 29.50 / 29.48 / 29.46 dB. x2, 8 views: 40 / 120 / 200 / 300 gave 33.54 / 34.04 / 34.25 / 34.41
+# against 33.96 for TV alone (1 view: 30.54 at 40, 30.65 at 120; TV 29.96): the x2 network's
+# estimate is a better start than a finished result, so x2 runs the variational solver's full count.
+POLISH_ITERATIONS = {2: 300, 4: 40}
 
 
 @dataclass
@@ -40,7 +45,8 @@ class TextureSettings:
     scale: Optional[int] = None         # 2 or 4: network / virtual-sensor scale; None = from the photos
     tv_weight: Optional[float] = None   # λ relative to the mean coverage of observed texels (None: TV_WEIGHT)
     iterations: int = 300               # variational primal-dual cap
-    polish_iterations: int = 40         # learned: TV primal-dual iterations warm-started at the network's output
+    polish_iterations: Optional[int] = None  # learned: TV iterations warm-started at the network's output
+    #                                           (None: POLISH_ITERATIONS of the scale)
     tolerance: float = 1e-4
     weights_dir: Optional[str] = None   # folder with mvsr_x{2,4}.pt (default: the shipped weights)
     tile: int = 1024                    # texels per tile for the learned branches
@@ -298,14 +304,15 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
         mask_lr = torch.from_numpy(uv_layout(mesh, size_lr).mask.astype(np.float32))[None, None].to(device)
         x_lr = torch.from_numpy(t_lr).permute(2, 0, 1)[None].to(device)
         t = _learned(model, x_lr, mask_lr, mask, tv, settings.tile, sip_only)
-        if not sip_only and settings.polish_iterations > 0:
+        polish = POLISH_ITERATIONS[scale] if settings.polish_iterations is None else settings.polish_iterations
+        if not sip_only and polish > 0:
             # PROPOSAL: a short run of the variational solver from the network's estimate. TV alone
             # converges slowly in the directions the views leave undetermined, where the network's
             # prior has filled in detail, so the polish keeps that detail and removes what is
             # inconsistent with the photos: +0.3 to +0.6 dB over either alone on held-out content.
             progress(0.85, "learned super-resolution: variational polish")
-            t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, scale, settings.polish_iterations,
-                          device, progress.sub(0.85, 0.98), lipschitz=float(omega.max()))
+            t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, scale, polish, device,
+                          progress.sub(0.85, 0.98), lipschitz=float(omega.max()))
         texture = _to_image(t)
     progress(0.98, "padding charts")
     texture = push_pull(np.where(layout.mask[..., None], np.clip(texture, 0, 1), 0), layout.mask)

@@ -14,8 +14,8 @@ from .grid import extract_grid, grid_elements
 from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
-# Cells over the observed bounds when the caller sets no size. On two generated cities never used
-# for tuning (seeds 1, 2; the benchmark's degradations) 200k / 300k gave F@0.5 % 0.965 / 0.973 and
+# Cells over the observed bounds when the caller sets no size. On two generated cities other than
+# the benchmark's (seeds 1, 2; its degradations) 200k / 300k gave F@0.5 % 0.965 / 0.973 and
 # 0.961 / 0.970, semantic accuracy@0.5 % 0.938 / 0.950 and 0.938 / 0.948; 400k no more (0.971, 0.951).
 AUTO_RESOLUTION = 300_000
 # ... and at most this many, margins included: a capture with a far horizon (ground seen to hundreds

@@ -60,8 +60,11 @@ def _cmd_texture(args, progress) -> None:
         raise InputError(f"{args.mesh}: the mesh has no 'vt' texture coordinates; the texture is laid out in the "
                          "mesh's UVs, so unwrap it first (e.g. UV > Smart UV Project in Blender) and export with UVs")
     viewset = io.read_scene(args.scene_dir)
+    # Views without a photo (a COLMAP workspace missing some images) are left out; with none at all
+    # the pipeline names the first view that lacks one.
+    photos = [v for v in viewset.views if v.image is not None] or viewset.views
     settings = texture.TextureSettings(device=args.device)
-    result = texture.super_resolve(mesh, viewset.views, args.size, args.method, settings, progress)
+    result = texture.super_resolve(mesh, photos, args.size, args.method, settings, progress)
     io.write_texture_png(args.output, result.texture)
 
 

@@ -223,3 +223,22 @@ def test_dead_leaves_textures_have_a_natural_spectrum_and_keep_seeds():
     assert np.array_equal(images[0], procedural_texture(256, 0, "deadleaves"))
     assert all(-4.2 < spectrum_slope(im) < -1.8 for im in images)
     assert "deadleaves" not in FAMILIES   # seeds of earlier training runs keep their families
+
+
+def test_cli_leaves_out_views_without_a_photo(tmp_path):
+    from hifi3d.core import ViewSet, cli, io
+    from hifi3d.core.io.images import read_image
+
+    size, scale = 64, 4
+    gt = procedural_texture(size, 5)
+    mesh, views = _shifted_views(gt, size, scale)
+    io.write_obj(tmp_path / "quad.obj", mesh)
+    blank = np.zeros((views[0].camera.height, views[0].camera.width), np.float32)     # no depth measured
+    stored = [View(v.name, v.camera, depth=blank, image=v.image) for v in views]
+    io.write_views_folder(tmp_path / "views", ViewSet(stored + [View("no_photo", views[0].camera, depth=blank)]))
+    out = tmp_path / "t.png"
+    assert cli.main(["--quiet", "texture", str(tmp_path / "quad.obj"), str(tmp_path / "views"), "--size", str(size),
+                     "--method", "blend", "--output", str(out)]) == 0
+    alone = super_resolve(mesh, views, size, "blend").texture
+    back = read_image(out)[..., :3]
+    assert back.shape == alone.shape and np.abs(back - alone).mean() < 0.005

@@ -144,14 +144,15 @@ def estimated_up(viewset: ViewSet):
 
     Photos are taken upright (little roll), so every camera's x axis is horizontal and up is the
     direction most orthogonal to all of them: the last right-singular vector of the stacked x
-    axes, signed like the images' up (camera -y). It needs several headings (three cameras or more,
-    the smallest singular value well below the middle one): cameras of one heading (a nadir
-    lawn-mower flight) leave a whole plane of candidates."""
+    axes, signed like the images' up (camera -y). It needs headings spread over more than about
+    60° (three cameras or more; the x axes must span a plane, s1 > 0.3 s0, and nothing else, s2 <
+    0.25 s1): cameras of one heading (a forward-facing capture, a nadir lawn-mower flight) leave a
+    whole plane of candidates, chosen by noise."""
     if len(viewset) < 3:
         return None
     poses = np.stack([v.camera.world_from_camera[:3, :3] for v in viewset.views])
     _, s, vt = np.linalg.svd(poses[:, :, 0])
-    if s[2] > 0.25 * s[1]:
+    if s[1] < 0.3 * s[0] or s[2] > 0.25 * s[1]:
         return None
     up = vt[2]
     return up if (poses[:, :, 1] @ up).sum() <= 0 else -up

@@ -242,6 +242,24 @@ def test_a_y_up_scene_is_solved_with_its_up_from_the_cameras(box_views):
     assert np.abs(mesh.vertices @ y_up - z_up.vertices).max() < 1e-4
 
 
+def test_cameras_of_one_heading_do_not_tell_the_up_direction():
+    """Forward-facing hand-held cameras (one heading, a few degrees of roll) leave a plane of
+    candidates, and noise picks one (here 84° from +z): keep +z."""
+    from hifi3d.core.fusion.pipeline import estimated_up
+    from hifi3d.core.synth.primitive_views import look_at_camera
+    from hifi3d.core.types import Camera
+
+    rng = np.random.default_rng(3)
+    views = []
+    for i, x in enumerate(np.linspace(-2, 2, 8)):
+        cam = look_at_camera(np.array([x, -10.0, 2.0]), np.array([x, 0.0, 1.0]), 64, 48)
+        a = np.radians(rng.normal(0, 3))
+        pose = cam.world_from_camera.copy()
+        pose[:3, :3] = pose[:3, :3] @ np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+        views.append(View(str(i), Camera(cam.K, pose, 64, 48)))
+    assert estimated_up(ViewSet(views)) is None
+
+
 def test_malformed_sources_are_input_errors(box_views):
     with pytest.raises(InputError, match="empty"):
         fuse(ViewSet([]), FusionSettings(**SMALL))

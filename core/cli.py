@@ -32,7 +32,13 @@ class _StderrProgress:
 def _cmd_fuse(args, progress) -> None:
     from . import fusion, io
 
+    from .fusion.pipeline import check_viewset
+
     viewset = io.read_scene(args.scene_dir)
+    try:
+        check_viewset(viewset)
+    except InputError as err:
+        raise InputError(f"{args.scene_dir}: {err}") from None
     settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
                                      iterations=args.iterations, device=args.device)
     mesh = fusion.fuse(viewset, settings, progress)
@@ -59,6 +65,10 @@ def _cmd_texture(args, progress) -> None:
     if mesh.uv is None:
         raise InputError(f"{args.mesh}: the mesh has no 'vt' texture coordinates; the texture is laid out in the "
                          "mesh's UVs, so unwrap it first (e.g. UV > Smart UV Project in Blender) and export with UVs")
+    try:
+        texture.check_mesh(mesh)
+    except InputError as err:
+        raise InputError(f"{args.mesh}: {err}") from None
     viewset = io.read_scene(args.scene_dir)
     # Views without a photo (a COLMAP workspace missing some images) are left out; with none at all
     # the pipeline names the first view that lacks one.

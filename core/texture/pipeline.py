@@ -74,15 +74,27 @@ def uv_areas(uv: np.ndarray) -> np.ndarray:
     return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
 
 
+def check_mesh(mesh: TriMesh) -> None:
+    """InputError unless ``mesh`` can carry a texture (callers prefix the file or object it came from)."""
+    if len(mesh.faces) == 0:
+        raise InputError("the mesh has no faces; bake onto a triangle mesh")
+    if float(mesh.face_areas().sum()) <= 1e-20:
+        raise InputError("the mesh has zero surface area (all faces degenerate); nothing can be textured")
+    if mesh.uv is not None:
+        if not np.all(np.isfinite(mesh.uv)) or mesh.uv.min() < -1e-4 or mesh.uv.max() > 1 + 1e-4:
+            raise InputError("the mesh's UVs leave the [0, 1] square (tiled/UDIM layouts are not supported); "
+                             "pack the UV map into 0-1")
+        if float(uv_areas(mesh.uv).sum()) < 0.5 / MAX_SIZE ** 2:
+            raise InputError("the mesh's UV map has no area (its UVs coincide or lie on a line); unwrap it "
+                             "(UV > Unwrap), or drop the UVs so that xatlas unwraps the mesh")
+
+
 def _check_inputs(mesh: TriMesh, views: List[View], size: int, method: str) -> None:
     if method not in METHODS:
         raise InputError(f"texture method '{method}' is unknown; use one of {', '.join(METHODS)}")
     if not 16 <= int(size) <= MAX_SIZE:
         raise InputError(f"texture size {size} is out of range; choose 16 to {MAX_SIZE}")
-    if len(mesh.faces) == 0:
-        raise InputError("the mesh has no faces; bake onto a triangle mesh")
-    if float(mesh.face_areas().sum()) <= 1e-20:
-        raise InputError("the mesh has zero surface area (all faces degenerate); nothing can be textured")
+    check_mesh(mesh)
     if not views:
         raise InputError("no views given: a texture needs at least one calibrated photo")
     for v in views:
@@ -92,13 +104,6 @@ def _check_inputs(mesh: TriMesh, views: List[View], size: int, method: str) -> N
         if (h, w) != (v.camera.height, v.camera.width) or v.image.ndim != 3 or v.image.shape[2] < 3:
             raise InputError(f"view '{v.name}': photo is {w}x{h} (shape {v.image.shape}) but its camera is "
                              f"{v.camera.width}x{v.camera.height}; give an RGB photo of the camera's size")
-    if mesh.uv is not None:
-        if not np.all(np.isfinite(mesh.uv)) or mesh.uv.min() < -1e-4 or mesh.uv.max() > 1 + 1e-4:
-            raise InputError("the mesh's UVs leave the [0, 1] square (tiled/UDIM layouts are not supported); "
-                             "pack the UV map into 0-1")
-        if float(uv_areas(mesh.uv).sum()) < 0.5 / MAX_SIZE ** 2:
-            raise InputError("the mesh's UV map has no area (its UVs coincide or lie on a line); unwrap it "
-                             "(UV > Unwrap), or drop the UVs so that xatlas unwraps the mesh")
 
 
 def _check_manifold(mesh: TriMesh) -> None:

@@ -344,8 +344,8 @@ class FusionProblem:
         coarse_tets = 6.0 * float(np.prod(np.ceil(cells / 2.0 ** s.fem_coarse_level)))
         if s.max_elements and coarse_tets > s.max_elements:
             raise InputError(f"the coarsest tetrahedral mesh alone would have about {coarse_tets:,.0f} elements, over "
-                             f"the budget of {s.max_elements:,}; raise max_elements (--max-elements) or lower the resolution "
-                             "(a larger voxel size)")
+                             f"the budget of {s.max_elements:,}; raise max_elements (--max-elements) or lower the "
+                             "resolution (a larger voxel size)")
         fine_candidates = float(np.prod(np.ceil(cells / 2.0 ** s.fem_fine_level) + 1))
         check_memory(64.0 * fine_candidates, f"the adaptive FEM vertex search ({fine_candidates:,.0f} lattice points)",
                      "lower the resolution, or use a larger voxel size")

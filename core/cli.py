@@ -31,7 +31,6 @@ class _StderrProgress:
 
 def _cmd_fuse(args, progress) -> None:
     from . import fusion, io
-
     from .fusion.pipeline import check_viewset
 
     viewset = io.read_scene(args.scene_dir)

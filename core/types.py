@@ -286,7 +286,8 @@ def local_origin(points: np.ndarray) -> np.ndarray:
 
 @dataclass
 class PointCloud:
-    """Points (N, 3), float32 or float64 (``coordinate_dtype``), with optional per-point attributes (normals, colours, is_new, ...)."""
+    """Points (N, 3), float32 or float64 (``coordinate_dtype``), with optional per-point attributes
+    (normals, colours, is_new, ...)."""
 
     points: np.ndarray
     attributes: Dict[str, np.ndarray] = field(default_factory=dict)

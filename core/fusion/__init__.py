@@ -30,8 +30,9 @@ class FusionSettings:
     """Everything ``fuse`` needs besides the views.
 
     ``resolution``: number of finest cells the domain is divided into (sets the cell size unless
-    ``voxel_size`` is given); None = automatic: 300,000 cells (at most 450,000 with the margins), but at least ``min_cell_footprints``
-    median pixel footprints wide (finer cells than the depth maps resolve only cost time); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
+    ``voxel_size`` is given); None = automatic: 300,000 cells (at most 450,000 with the margins),
+    but at least ``min_cell_footprints`` median pixel footprints wide (finer cells than the depth
+    maps resolve only cost time); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
     ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
     of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
     class pair, by class name; ``prior_model``: 'metric' (jump fields, the fast default; priors that

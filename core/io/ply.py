@@ -217,9 +217,9 @@ def write_semantic_mesh(path, mesh: SemanticMesh) -> None:
         raise InputError(f"{path}: face labels must index the {len(names)} class names")
     # Vertices are float32 around ``mesh.offset``; a geo-referenced mesh (offset set) is written in
     # double so that its world coordinates keep their millimetres.
-    double = bool(mesh.offset.any())
-    vertex = np.empty(len(mesh.vertices), dtype=[(c, "<f8" if double else "<f4") for c in "xyz"])
-    vertex["x"], vertex["y"], vertex["z"] = (mesh.vertices.astype(np.float64) + mesh.offset).T if double else mesh.vertices.T
+    world = mesh.vertices + mesh.offset if mesh.offset.any() else mesh.vertices     # float64 / float32
+    vertex = np.empty(len(world), dtype=[(c, world.dtype.newbyteorder("<")) for c in "xyz"])
+    vertex["x"], vertex["y"], vertex["z"] = world.T
     face = np.empty(len(mesh.faces), dtype=[("vertex_indices", "<i4", (3,)), ("label", "<i4"),
                                             ("red", "u1"), ("green", "u1"), ("blue", "u1")])
     face["vertex_indices"] = mesh.faces

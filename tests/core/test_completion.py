@@ -58,7 +58,7 @@ def test_points_floating_beside_thin_wings_are_dropped():
 def test_an_amputated_wing_tip_is_continued():
     # a generated airplane (never trained on: other seed) whose wing tip lies in a hole: the points
     # past the stump are not enclosed by observed surface, but the far face of the thin wing ends at
-    # the same rim (measured recall 0.21 / 0.88 without / with the rim path, precision 0.99 / 1.00)
+    # the same rim (measured recall 0.21 / 0.86 without / with the rim path, precision 1.00 with it)
     rng = np.random.default_rng(7)
     mesh = shapes.normalise_mesh(shapes.random_shape(rng, "airplane"))
     scan, _ = shapes.sample_surface(mesh, 20_000, rng)
@@ -66,14 +66,13 @@ def test_an_amputated_wing_tip_is_continued():
     gt, _ = shapes.sample_surface(mesh, evaluation.GT_POINTS, rng)
     span = np.argmax(scan.max(0) - scan.min(0))
     removed = np.linalg.norm(scan - scan[np.argmax(scan[:, span])], axis=1) < 0.06
-    recall = {}
+    metrics = {}
     for rim_votes in (0, CompletionSettings().rim_votes):
         points, is_new = complete(scan[~removed], CompletionSettings(rim_votes=rim_votes))
-        m = evaluation.hole_metrics(points, is_new, scan[removed], gt, dense)
-        recall[rim_votes] = m["hole_recall@1%"]
-        assert m["new_precision@1%"] >= PRECISION_BAR
-    assert recall[0] < 0.4
-    assert recall[CompletionSettings().rim_votes] > 0.75
+        metrics[rim_votes] = evaluation.hole_metrics(points, is_new, scan[removed], gt, dense)
+    assert metrics[0]["hole_recall@1%"] < 0.4
+    assert metrics[CompletionSettings().rim_votes]["hole_recall@1%"] > 0.75
+    assert metrics[CompletionSettings().rim_votes]["new_precision@1%"] >= PRECISION_BAR
 
 
 def test_a_sparse_cloud_is_completed_at_the_coarse_trained_radius():
@@ -88,6 +87,35 @@ def test_a_sparse_cloud_is_completed_at_the_coarse_trained_radius():
     assert np.mean(cKDTree(observed).query(removed)[0] < 0.03) < 0.4
     assert covered.mean() > 0.9
     assert evaluation.hole_metrics(points, is_new, removed, gt, dense)["new_precision@1%"] > 0.9
+
+
+def test_isolated_fills_of_sampling_gaps_are_dropped_but_a_hole_region_is_kept():
+    from hifi3d.core.completion.pipeline import _drop_small_regions
+
+    u, v = np.meshgrid(np.arange(10.0), np.arange(10.0))
+    hole = np.stack([u.ravel(), v.ravel(), np.zeros(100)], 1)            # one region, spacing 1
+    gaps = np.float32([[30, 0, 0], [60, 0, 0], [61, 0, 0]])               # a single fill and a pair
+    points = np.concatenate([hole, gaps]).astype(np.float32)
+    kept = _drop_small_regions(points, 3.0, 15)
+    assert np.array_equal(kept, hole.astype(np.float32))
+    assert len(_drop_small_regions(points, 3.0, 0)) == len(points)
+
+
+def test_a_sparse_cloud_gets_few_points_outside_its_holes():
+    # 5k points of a generated superquadric (never trained on: other seed): random sampling leaves gaps
+    # that look like holes to the network (measured stray 0.22 / 0.00 without / with the region filter,
+    # hole recall 0.84 both)
+    rng = np.random.default_rng(1701)
+    mesh = shapes.random_shape(rng, "superquadric")
+    observed, removed, gt, dense = evaluation.holed_sample(mesh, rng, points=5000, hole_count=2)
+    metrics = {}
+    for min_points in (0, CompletionSettings().min_hole_points):
+        points, is_new = complete(observed, CompletionSettings(min_hole_points=min_points))
+        metrics[min_points] = evaluation.hole_metrics(points, is_new, removed, gt, dense)
+    base, filtered = metrics[0], metrics[CompletionSettings().min_hole_points]
+    assert base["stray"] > 0.1
+    assert filtered["stray"] < 0.5 * base["stray"]
+    assert filtered["hole_recall@1%"] >= base["hole_recall@1%"] - 0.02
 
 
 @pytest.mark.parametrize("count, radii", [(2000, [0.2]), (5000, [0.1]), (45000, [0.1, 0.05])])

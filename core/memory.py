@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import os
+from typing import Optional
 
 from .errors import InputError
 
@@ -31,3 +32,40 @@ def check_memory(estimate_bytes: float, what: str, how_to_reduce: str) -> None:
         raise InputError(
             f"{what} needs about {estimate_bytes / 2**20:,.0f} MiB but only "
             f"{avail / 2**20:,.0f} MiB is available; {how_to_reduce}")
+
+
+class PeakMemory:
+    """The process's peak resident memory over a ``with`` block, in MiB (``mb``; None if unknown).
+
+    Linux resets the high-water mark (VmHWM) on entry, so the peak is this block's even in a
+    long-lived process such as Blender; elsewhere it falls back to the lifetime peak (ru_maxrss).
+    """
+
+    def __enter__(self):
+        try:
+            with open("/proc/self/clear_refs", "w") as f:
+                f.write("5")
+        except OSError:
+            pass
+        return self
+
+    def __exit__(self, *exc):
+        return False
+
+    @property
+    def mb(self) -> Optional[float]:
+        try:
+            with open("/proc/self/status") as f:
+                for line in f:
+                    if line.startswith("VmHWM:"):
+                        return int(line.split()[1]) / 1024
+        except OSError:
+            pass
+        try:
+            import resource
+            import sys
+
+            peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss    # KiB (bytes on macOS)
+            return peak / (2**20 if sys.platform == "darwin" else 1024)
+        except (ImportError, OSError):
+            return None

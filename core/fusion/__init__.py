@@ -14,6 +14,7 @@ from dataclasses import dataclass, field
 from typing import Dict, Optional, Tuple
 
 from ..errors import InputError
+from ..memory import PeakMemory
 from ..progress import as_progress
 from ..types import SemanticMesh, ViewSet
 from .data_term import DataTermParameters
@@ -98,11 +99,14 @@ def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=N
     progress = as_progress(progress)
     device = torch_device(settings.device)
     start = time.perf_counter()
-    problem = FusionProblem(viewset, settings, device)
-    if settings.discretisation == "grid":
-        mesh = problem.solve_grid(progress)
-    else:
-        mesh = problem.solve_fem(progress)
+    with PeakMemory() as peak:
+        problem = FusionProblem(viewset, settings, device)
+        if settings.discretisation == "grid":
+            mesh = problem.solve_grid(progress)
+        else:
+            mesh = problem.solve_fem(progress)
     mesh.info["seconds"] = round(time.perf_counter() - start, 3)
+    # measured (the views already loaded included); state_memory_mb is the solver's own estimate
+    mesh.info["peak_memory_mb"] = round(peak.mb if peak.mb is not None else mesh.info["state_memory_mb"], 2)
     progress(1.0, "fusion done")
     return mesh

@@ -298,9 +298,9 @@ class FusionProblem:
         self.info.update(elements=int(n_elements), vertices=int(n_vertices),
                          unknowns=self._unknowns(n_vertices, n_elements), iterations=int(iterations),
                          gap=float(result.gap), energy=float(result.energy), undecided_fraction=round(undecided, 5),
-                         peak_memory_mb=round(est / 2**20, 2), watertight=bool(mesh.is_watertight()))
+                         state_memory_mb=round(est / 2**20, 2), watertight=bool(mesh.is_watertight()))
         if self.device.type == "cuda":
-            self.info["peak_memory_mb"] = round(torch.cuda.max_memory_allocated(self.device) / 2**20, 2)
+            self.info["peak_gpu_memory_mb"] = round(torch.cuda.max_memory_allocated(self.device) / 2**20, 2)
         mesh.info = self.info
         return mesh
 

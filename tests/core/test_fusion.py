@@ -55,8 +55,9 @@ def test_box_on_ground_is_watertight_labelled_and_close(box_meshes, disc):
     observed = c[:, 2] > -0.3
     d = distance_to_surface(c[observed], BOX_ON_GROUND)
     assert np.median(d) < 0.6 * h and np.percentile(d, 95) < 2 * h
-    for key in ("elements", "unknowns", "iterations", "gap", "seconds", "peak_memory_mb"):
+    for key in ("elements", "unknowns", "iterations", "gap", "seconds", "peak_memory_mb", "state_memory_mb"):
         assert key in mesh.info
+    assert mesh.info["peak_memory_mb"] > mesh.info["state_memory_mb"] > 0     # the process holds more than the state
     assert 0 < mesh.info["iterations"] and mesh.info["gap"] < 0.05
 
 

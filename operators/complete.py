@@ -2,9 +2,10 @@
 
 gather: the active object's points in world space. compute: ``core.completion.complete`` and,
 optionally, a screened Poisson mesh of the result. apply: a new point-cloud object next to the
-source with the BOOLEAN point attribute ``hifi3d_is_new`` and a material that colours new points
-differently (Material Preview / Rendered); optionally a second, meshed object. The source object
-is never modified.
+source with the BOOLEAN point attribute ``hifi3d_is_new``, the INT point attribute ``hifi3d_hole``
+(0 on input points, 1..K numbering the filled holes, largest first) and a material that colours
+new points differently (Material Preview / Rendered); optionally a second, meshed object. The
+source object is never modified.
 """
 from dataclasses import dataclass
 from typing import Optional
@@ -20,6 +21,7 @@ from ..core.errors import InputError
 from ..core.types import TriMesh
 
 IS_NEW = "hifi3d_is_new"
+HOLE = "hifi3d_hole"
 OBSERVED_COLOUR = (0.6, 0.6, 0.6, 1.0)
 NEW_COLOUR = (1.0, 0.25, 0.02, 1.0)
 
@@ -37,6 +39,7 @@ class CompleteResult:
     inputs: CompleteInputs
     points: np.ndarray
     is_new: np.ndarray
+    hole: np.ndarray
     mesh: Optional[TriMesh]
 
 
@@ -97,13 +100,14 @@ class HIFI3D_OT_complete_point_cloud(JobOperator, bpy.types.Operator):
 
         settings = completion.CompletionSettings(device=inputs.device)
         points, is_new = completion.complete(inputs.points, settings, progress.sub(0.0, 0.8 if inputs.also_mesh else 1))
+        hole = completion.hole_regions(points, is_new)
         mesh = None
         if inputs.also_mesh:
             from ..core.completion.meshing import poisson_mesh
 
             progress(0.8, "meshing (screened Poisson)")
             mesh = poisson_mesh(points)
-        return CompleteResult(inputs, points, is_new, mesh)
+        return CompleteResult(inputs, points, is_new, hole, mesh)
 
     def apply(self, context, result: CompleteResult):
         source = bpy.data.objects.get(result.inputs.object_name)
@@ -111,10 +115,13 @@ class HIFI3D_OT_complete_point_cloud(JobOperator, bpy.types.Operator):
             raise InputError(f"object '{result.inputs.object_name}' was removed while completing")
         collection = source.users_collection[0] if source.users_collection else context.scene.collection
         name = f"{source.name}_completed"
-        obj = convert.pointcloud_object(name, result.points, collection, {IS_NEW: result.is_new}, scene=context.scene)
+        obj = convert.pointcloud_object(name, result.points, collection, {IS_NEW: result.is_new, HOLE: result.hole},
+                                        scene=context.scene)
         obj.data.materials.append(_is_new_material(name))
         added = int(result.is_new.sum())
-        summary = f"added {added:,} points to {len(result.points) - added:,} in '{obj.name}'"
+        holes = int(result.hole.max(initial=0))
+        summary = (f"added {added:,} points in {holes:,} hole{'s' if holes != 1 else ''} to "
+                   f"{len(result.points) - added:,} in '{obj.name}'")
         if result.mesh is not None:
             mesh_obj = convert.trimesh_to_object(f"{name}_mesh", result.mesh, collection)
             summary += f"; meshed as '{mesh_obj.name}' ({len(result.mesh.faces):,} faces)"

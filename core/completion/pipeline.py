@@ -335,6 +335,33 @@ def _merge_levels(added, levels, cfg):
     return merged
 
 
+def hole_regions(points: np.ndarray, is_new: np.ndarray) -> np.ndarray:
+    """(N,) int32: 0 for input points, 1..K for the new points' connected regions (one per filled
+    hole, largest first), linked like the small-region filter: within ``HOLE_LINK`` spacings of the
+    input or of the fill, whichever is coarser. For display (the spec's ``hole_id`` side output)."""
+    ids = np.zeros(len(points), np.int32)
+    points = np.asarray(points, np.float64)
+    new, observed = points[is_new], points[~is_new]
+    if len(new) < 5 or len(observed) < 5:
+        ids[is_new] = 1
+        return ids
+    spacing = max(point_spacing(observed, cKDTree(observed)), point_spacing(new, cKDTree(new)))
+    region = _regions(new, HOLE_LINK * spacing)
+    by_size = np.argsort(-np.bincount(region), kind="stable")
+    rank = np.empty_like(by_size)
+    rank[by_size] = np.arange(len(by_size))
+    ids[is_new] = rank[region] + 1
+    return ids
+
+
+def _regions(points, link):
+    """Connected-component label per point, points linked within ``link``."""
+    from scipy.sparse.csgraph import connected_components
+
+    tree = cKDTree(points)
+    return connected_components(tree.sparse_distance_matrix(tree, link, output_type="coo_matrix"), directed=False)[1]
+
+
 def _drop_small_regions(points, link, min_points):
     """``points`` without the connected regions (points linked within ``link``) of fewer than ``min_points``.
 
@@ -345,9 +372,5 @@ def _drop_small_regions(points, link, min_points):
     linked within 4 lost recall on thin parts (0.46 -> 0.36 on a sweep)."""
     if min_points <= 1 or len(points) == 0:
         return points
-    from scipy.sparse.csgraph import connected_components
-
-    tree = cKDTree(points)
-    _, region = connected_components(tree.sparse_distance_matrix(tree, link, output_type="coo_matrix"),
-                                     directed=False)
+    region = _regions(points, link)
     return points[np.bincount(region)[region] >= min_points]

@@ -48,6 +48,11 @@ def test_completes_into_a_new_object_with_the_flag(scene, holed_points):
     points = convert.read_attribute(result.data.attributes, "position")
     n = len(holed_points)
     assert np.array_equal(points[:n], before) and not is_new[:n].any() and is_new[n:].all() and is_new.sum() > 10
+    hole = convert.read_attribute(result.data.attributes, "hifi3d_hole")
+    assert result.data.attributes["hifi3d_hole"].data_type == 'INT'
+    assert not hole[:n].any() and (hole[n:] >= 1).all()
+    assert np.mean(hole[n:] == 1) > 0.8                # one wide hole: most new points (measured 0.88) in region 1
+    assert set(np.unique(hole[n:])) == set(range(1, hole.max() + 1))
     mat = result.data.materials[0]
     assert any(node.type == 'ATTRIBUTE' and node.attribute_name == "hifi3d_is_new" for node in mat.node_tree.nodes)
 

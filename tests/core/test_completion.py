@@ -101,6 +101,20 @@ def test_isolated_fills_of_sampling_gaps_are_dropped_but_a_hole_region_is_kept()
     assert len(_drop_small_regions(points, 3.0, 0)) == len(points)
 
 
+def test_filled_holes_are_numbered_largest_first_and_input_points_are_zero():
+    from hifi3d.core.completion import hole_regions
+
+    u, v = np.meshgrid(np.arange(10.0), np.arange(10.0))
+    patch = np.stack([u.ravel(), v.ravel(), np.zeros(100)], 1)
+    observed = patch + [0, 0, 5]
+    small, large = patch[:30] + [50, 0, 0], patch                      # two fills, 30 and 100 points
+    points = np.concatenate([observed, small, large])
+    is_new = np.arange(len(points)) >= len(observed)
+    ids = hole_regions(points, is_new)
+    assert ids.dtype == np.int32 and not ids[~is_new].any()
+    assert set(ids[100:130]) == {2} and set(ids[130:]) == {1}
+
+
 def test_a_sparse_cloud_gets_few_points_outside_its_holes():
     # 5k points of a generated superquadric (never trained on: other seed): random sampling leaves gaps
     # that look like holes to the network (measured stray 0.22 / 0.00 without / with the region filter,

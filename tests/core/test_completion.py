@@ -12,12 +12,16 @@ from hifi3d.core.synth import shapes
 HOLE_RECALL_BAR, PRECISION_BAR, STRAY_BAR = 0.95, 0.95, 0.02
 
 
+def _holed(seed, family, **sample):
+    """evaluation.holed_sample of a generated shape of ``family``, all drawn from ``seed``."""
+    rng = np.random.default_rng(seed)
+    return evaluation.holed_sample(shapes.random_shape(rng, family), rng, **sample)
+
+
 @pytest.fixture(scope="module")
 def holed_blob():
     """A generated blob (never trained on: other seed) at 20k points with two holes of radius 0.05-0.06."""
-    rng = np.random.default_rng(11)
-    mesh = shapes.random_shape(rng, "blob")
-    return evaluation.holed_sample(mesh, rng, points=20_000, hole_count=2, radius_range=(0.05, 0.06))
+    return _holed(11, "blob", points=20_000, hole_count=2, radius_range=(0.05, 0.06))
 
 
 @pytest.fixture(scope="module")
@@ -28,6 +32,15 @@ def small_cloud():
     observed = evaluation.holed_sample(mesh, rng, points=4000, hole_count=1, radius_range=(0.12, 0.12))[0]
     cloud = observed[rng.permutation(len(observed))] * 37.0 + np.float32([1000, -20, 5])
     return cloud.astype(np.float32)
+
+
+def _ablation(setting, values, observed, removed, gt, dense):
+    """hole_metrics of the completion with ``setting`` at each of ``values``."""
+    metrics = {}
+    for value in values:
+        points, is_new = complete(observed, CompletionSettings(**{setting: value}))
+        metrics[value] = evaluation.hole_metrics(points, is_new, removed, gt, dense)
+    return metrics
 
 
 def test_known_hole_is_filled_on_the_surface(holed_blob):
@@ -44,15 +57,11 @@ def test_known_hole_is_filled_on_the_surface(holed_blob):
 def test_points_floating_beside_thin_wings_are_dropped():
     # a generated airplane (never trained on: other seed): without the floating test most new points
     # sit beside the thin wings (measured precision 0.17 / 0.79 without / with it)
-    rng = np.random.default_rng(5)
-    mesh = shapes.random_shape(rng, "airplane")
-    observed, removed, gt, dense = evaluation.holed_sample(mesh, rng, points=12_000, hole_count=3)
-    precision = {}
-    for max_float in (0.0, CompletionSettings().max_float):
-        points, is_new = complete(observed, CompletionSettings(max_float=max_float))
-        precision[max_float] = evaluation.hole_metrics(points, is_new, removed, gt, dense)["new_precision@1%"]
-    assert precision[0.0] < 0.4
-    assert precision[CompletionSettings().max_float] > 0.7
+    observed, removed, gt, dense = _holed(5, "airplane", points=12_000, hole_count=3)
+    default = CompletionSettings().max_float
+    metrics = _ablation("max_float", (0.0, default), observed, removed, gt, dense)
+    assert metrics[0.0]["new_precision@1%"] < 0.4
+    assert metrics[default]["new_precision@1%"] > 0.7
 
 
 def test_an_amputated_wing_tip_is_continued():
@@ -66,13 +75,11 @@ def test_an_amputated_wing_tip_is_continued():
     gt, _ = shapes.sample_surface(mesh, evaluation.GT_POINTS, rng)
     span = np.argmax(scan.max(0) - scan.min(0))
     removed = np.linalg.norm(scan - scan[np.argmax(scan[:, span])], axis=1) < 0.06
-    metrics = {}
-    for rim_votes in (0, CompletionSettings().rim_votes):
-        points, is_new = complete(scan[~removed], CompletionSettings(rim_votes=rim_votes))
-        metrics[rim_votes] = evaluation.hole_metrics(points, is_new, scan[removed], gt, dense)
+    default = CompletionSettings().rim_votes
+    metrics = _ablation("rim_votes", (0, default), scan[~removed], scan[removed], gt, dense)
     assert metrics[0]["hole_recall@1%"] < 0.4
-    assert metrics[CompletionSettings().rim_votes]["hole_recall@1%"] > 0.75
-    assert metrics[CompletionSettings().rim_votes]["new_precision@1%"] >= PRECISION_BAR
+    assert metrics[default]["hole_recall@1%"] > 0.75
+    assert metrics[default]["new_precision@1%"] >= PRECISION_BAR
 
 
 def test_a_sparse_cloud_is_completed_at_the_coarse_trained_radius():
@@ -119,14 +126,10 @@ def test_a_sparse_cloud_gets_few_points_outside_its_holes():
     # 5k points of a generated superquadric (never trained on: other seed): random sampling leaves gaps
     # that look like holes to the network (measured stray 0.22 / 0.00 without / with the region filter,
     # hole recall 0.84 both)
-    rng = np.random.default_rng(1701)
-    mesh = shapes.random_shape(rng, "superquadric")
-    observed, removed, gt, dense = evaluation.holed_sample(mesh, rng, points=5000, hole_count=2)
-    metrics = {}
-    for min_points in (0, CompletionSettings().min_hole_points):
-        points, is_new = complete(observed, CompletionSettings(min_hole_points=min_points))
-        metrics[min_points] = evaluation.hole_metrics(points, is_new, removed, gt, dense)
-    base, filtered = metrics[0], metrics[CompletionSettings().min_hole_points]
+    observed, removed, gt, dense = _holed(1701, "superquadric", points=5000, hole_count=2)
+    default = CompletionSettings().min_hole_points
+    metrics = _ablation("min_hole_points", (0, default), observed, removed, gt, dense)
+    base, filtered = metrics[0], metrics[default]
     assert base["stray"] > 0.1
     assert filtered["stray"] < 0.5 * base["stray"]
     assert filtered["hole_recall@1%"] >= base["hole_recall@1%"] - 0.02

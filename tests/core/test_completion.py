@@ -8,7 +8,7 @@ from hifi3d.core.completion import CompletionSettings, complete, evaluation
 from hifi3d.core.synth import shapes
 
 
-# Bars for the shipped weights and default settings (measured 1.00 / 1.00 / 0.00).
+# Bars for the shipped weights and default settings (measured 0.97 / 1.00 / 0.00).
 HOLE_RECALL_BAR, PRECISION_BAR, STRAY_BAR = 0.95, 0.95, 0.02
 
 

@@ -56,6 +56,9 @@ MAX_POINTS = 5_000_000
 # New points closer than this many fill spacings belong to one region (the fill is voxel-fused at
 # about one spacing, so a hole's points are linked and isolated sampling-gap fills are not).
 HOLE_LINK = 3.0
+# Where the local sampling spacing exceeds the cloud's by this factor, the sampling-gap test uses the
+# local one (random sampling varies by less; a partly thinned scan by more).
+UNEVEN = 1.4
 
 
 @dataclass
@@ -81,7 +84,7 @@ class CompletionSettings:
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
     min_sectors: int = 6                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
     rim_votes: int = 6                   # other queries agreeing on a point past the rim of a thin part (0: never)
-    min_gap: float = 1.5                 # new points are at least this many input spacings from every input point
+    min_gap: float = 1.5                 # new points are at least this many (local) input spacings from the input
     max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
     min_hole_points: int = 15            # a connected region of fewer new points is a sampling gap, not a hole
     batch_size: int = 256
@@ -154,13 +157,15 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
 
+    local_spacing = _local_spacing(cloud, input_tree)
+    local_spacing = np.where(local_spacing > UNEVEN * spacing, local_spacing, spacing)
     levels = _levels(settings, cfg, spacing)
     added = []                                   # per level: new points (normalised)
     for li, (radius, passes) in enumerate(levels):
         level_progress = progress.sub(li / len(levels), (li + 1) / len(levels))
         coarser = np.concatenate(added) if added else np.zeros((0, 3), np.float32)
-        added.append(_run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser,
-                                level_progress))
+        added.append(_run_level(model, cfg, settings, cloud, input_tree, (spacing, local_spacing), radius, passes,
+                                coarser, level_progress))
     new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     fill_spacing = max(spacing, max(radius for radius, _ in levels) / (2 * cfg.grid))
     new = _drop_small_regions(new, HOLE_LINK * fill_spacing, settings.min_hole_points)
@@ -170,6 +175,16 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     is_new = np.zeros(len(out), bool)
     is_new[count:] = True
     return out, is_new
+
+
+def _local_spacing(cloud, tree, k=16):
+    """(N,) sampling spacing around each point: the median over its ``k`` nearest points of their
+    own spacing (4th-neighbour distance), so a hole's rim, whose points lack neighbours on one side,
+    reads like the surface around it, while the sparse part of an unevenly sampled cloud reads sparse."""
+    chunks = range(0, len(cloud), 250_000)                        # bounds the (chunk, k) neighbour arrays
+    own = np.concatenate([tree.query(cloud[s:s + 250_000], k=5)[0][:, 4] for s in chunks]) / 1.13
+    return np.concatenate([np.median(own[tree.query(cloud[s:s + 250_000], k=k)[1]], axis=1)
+                           for s in chunks]).astype(np.float32)
 
 
 def _levels(settings, cfg, spacing):
@@ -192,7 +207,7 @@ def _levels(settings, cfg, spacing):
     return [(coarsest if 2 * coarsest / cfg.grid >= 0.8 * spacing else settings.sparse_radius, passes)]
 
 
-def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser, progress):
+def _run_level(model, cfg, settings, cloud, input_tree, spacings, radius, passes, coarser, progress):
     base = cloud[descriptor.voxel_subsample(cloud, descriptor.level_spacing(radius, cfg))]
     level_new = np.zeros((0, 3), np.float32)
     recent = None                                # points of the previous pass: where to look again
@@ -205,7 +220,7 @@ def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes,
             near = cKDTree(recent).query(queries, distance_upper_bound=radius)[0] < radius
             queries = queries[near]
         pass_progress = progress.sub(p / passes, (p + 1) / passes)
-        found = _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, pass_progress)
+        found = _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacings, pass_progress)
         if len(found) == 0:
             break
         level_new = np.concatenate([level_new, found])
@@ -213,9 +228,10 @@ def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes,
     return level_new
 
 
-def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, progress):
+def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacings, progress):
     import torch
 
+    spacing, local_spacing = spacings
     progress(0.0, f"descriptors at r={radius:g} ({len(queries)} queries)")
     support_tree = cKDTree(support)
     V_in, D_in = descriptor.compute(support, support_tree, queries, radius, cfg)
@@ -244,8 +260,8 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     strong = votes >= settings.rim_votes if settings.rim_votes else np.zeros(len(candidates), bool)
     candidates = _on_surface(candidates, strong, support, support_tree, radius, cell, settings)
     if len(candidates):
-        gap = max(cell / 2, settings.min_gap * spacing)
-        candidates = candidates[input_tree.query(candidates, distance_upper_bound=gap)[0] >= gap]
+        distance, nearest = input_tree.query(candidates)
+        candidates = candidates[distance >= np.maximum(cell / 2, settings.min_gap * local_spacing[nearest])]
     if len(candidates) and settings.max_float:
         candidates = candidates[~surface_fit.floating(candidates, input_tree.data, input_tree, settings.max_float)]
     return candidates

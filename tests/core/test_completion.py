@@ -108,6 +108,23 @@ def test_isolated_fills_of_sampling_gaps_are_dropped_but_a_hole_region_is_kept()
     assert len(_drop_small_regions(points, 3.0, 0)) == len(points)
 
 
+def test_the_sparse_half_of_an_unevenly_sampled_cloud_keeps_its_sampling_gaps(monkeypatch):
+    # a generated blob (never trained on: other seed) with 70 % of one half thinned away: measured by a
+    # cloud-wide spacing that half's sampling gaps look like holes (stray 0.71 / 0.27 with the global /
+    # local gap test)
+    from hifi3d.core.completion import pipeline
+
+    observed, removed, gt, dense = _holed(2101, "blob", points=20_000, hole_count=2)
+    thinned = (observed[:, 0] > np.median(observed[:, 0])) & (np.random.default_rng(0).random(len(observed)) > 0.3)
+    stray = {}
+    for uneven in (np.inf, pipeline.UNEVEN):
+        monkeypatch.setattr(pipeline, "UNEVEN", uneven)
+        points, is_new = complete(observed[~thinned])
+        stray[uneven] = evaluation.hole_metrics(points, is_new, removed, gt, dense)["stray"]
+    assert stray[np.inf] > 0.5
+    assert stray[pipeline.UNEVEN] < 0.5 * stray[np.inf]
+
+
 def test_filled_holes_are_numbered_largest_first_and_input_points_are_zero():
     from hifi3d.core.completion import hole_regions
 

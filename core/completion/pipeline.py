@@ -17,7 +17,8 @@ Per level (radius r, coarse to fine) and pass:
    a time, and sheets that bend round within the fit, thin tubes, are refused); points that
    observed surface does not surround in their tangent plane (``surface_fit.enclosed``: past a
    real boundary such as a shell's edge, not in a hole) are dropped, and so are those that then
-   sit on observed surface (nothing was missing there) or float above it (``surface_fit.floating``:
+   sit on observed surface (within ``min_gap`` sampling spacings of an input point, measured
+   locally where the cloud is sparser than elsewhere: nothing was missing there) or float above it (``surface_fit.floating``:
    off the plane of their nearest input points, as beside a thin plate or in a concave corner);
 6. the rim path: where a hole has cut off the end of a thin part (a wing tip), nothing surrounds
    the missing piece, so points that ``rim_votes`` other queries agree on skip the enclosure test
@@ -26,8 +27,9 @@ Per level (radius r, coarse to fine) and pass:
 
 Several passes per level grow a wide hole inward ring by ring, as each pass's points become
 support and queries of the next. Coarse points are kept only where no finer level added points,
-so fine levels refine what coarse levels found. Input points are never moved, removed or
-reordered. The default levels start at r = 0.1: with the shipped 16-cell grid a 0.2 level's
+so fine levels refine what coarse levels found. Connected regions of fewer than
+``min_hole_points`` new points are then dropped (sampling-gap fills, not holes). Input points are
+never moved, removed or reordered. The default levels start at r = 0.1: with the shipped 16-cell grid a 0.2 level's
 cells (0.025) are too coarse to place points (its candidates were almost all off the surface on
 the generated validation shapes), except for clouds so sparse (under about 4k points) that the
 finer levels cannot tell holes from sampling gaps (``_levels``).

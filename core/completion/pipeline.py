@@ -159,15 +159,13 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
 
-    local_spacing = _local_spacing(cloud, input_tree)
-    local_spacing = np.where(local_spacing > UNEVEN * spacing, local_spacing, spacing)
     levels = _levels(settings, cfg, spacing)
     added = []                                   # per level: new points (normalised)
     for li, (radius, passes) in enumerate(levels):
         level_progress = progress.sub(li / len(levels), (li + 1) / len(levels))
         coarser = np.concatenate(added) if added else np.zeros((0, 3), np.float32)
-        added.append(_run_level(model, cfg, settings, cloud, input_tree, (spacing, local_spacing), radius, passes,
-                                coarser, level_progress))
+        added.append(_run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser,
+                                level_progress))
     new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     fill_spacing = max(spacing, max(radius for radius, _ in levels) / (2 * cfg.grid))
     new = _drop_small_regions(new, HOLE_LINK * fill_spacing, settings.min_hole_points)
@@ -179,14 +177,15 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     return out, is_new
 
 
-def _local_spacing(cloud, tree, k=16):
-    """(N,) sampling spacing around each point: the median over its ``k`` nearest points of their
-    own spacing (4th-neighbour distance), so a hole's rim, whose points lack neighbours on one side,
-    reads like the surface around it, while the sparse part of an unevenly sampled cloud reads sparse."""
-    chunks = range(0, len(cloud), 250_000)                        # bounds the (chunk, k) neighbour arrays
-    own = np.concatenate([tree.query(cloud[s:s + 250_000], k=5)[0][:, 4] for s in chunks]) / 1.13
-    return np.concatenate([np.median(own[tree.query(cloud[s:s + 250_000], k=k)[1]], axis=1)
-                           for s in chunks]).astype(np.float32)
+def _local_spacing(tree, index, k=16):
+    """Sampling spacing around the tree's points ``index``: the median over each one's ``k`` nearest
+    points of their own spacing (4th-neighbour distance), so a hole's rim, whose points lack
+    neighbours on one side, reads like the surface around it, while the sparse part of an unevenly
+    sampled cloud reads sparse. Only for the points asked about: on a whole 1M-point cloud it takes 17 s."""
+    neighbours = tree.query(tree.data[index], k=k)[1]
+    ids, inverse = np.unique(neighbours, return_inverse=True)
+    own = tree.query(tree.data[ids], k=5)[0][:, 4] / 1.13
+    return np.median(own[inverse.reshape(neighbours.shape)], axis=1)
 
 
 def _levels(settings, cfg, spacing):
@@ -209,7 +208,7 @@ def _levels(settings, cfg, spacing):
     return [(coarsest if 2 * coarsest / cfg.grid >= 0.8 * spacing else settings.sparse_radius, passes)]
 
 
-def _run_level(model, cfg, settings, cloud, input_tree, spacings, radius, passes, coarser, progress):
+def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser, progress):
     base = cloud[descriptor.voxel_subsample(cloud, descriptor.level_spacing(radius, cfg))]
     level_new = np.zeros((0, 3), np.float32)
     recent = None                                # points of the previous pass: where to look again
@@ -222,7 +221,7 @@ def _run_level(model, cfg, settings, cloud, input_tree, spacings, radius, passes
             near = cKDTree(recent).query(queries, distance_upper_bound=radius)[0] < radius
             queries = queries[near]
         pass_progress = progress.sub(p / passes, (p + 1) / passes)
-        found = _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacings, pass_progress)
+        found = _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, pass_progress)
         if len(found) == 0:
             break
         level_new = np.concatenate([level_new, found])
@@ -230,10 +229,9 @@ def _run_level(model, cfg, settings, cloud, input_tree, spacings, radius, passes
     return level_new
 
 
-def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacings, progress):
+def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, progress):
     import torch
 
-    spacing, local_spacing = spacings
     progress(0.0, f"descriptors at r={radius:g} ({len(queries)} queries)")
     support_tree = cKDTree(support)
     V_in, D_in = descriptor.compute(support, support_tree, queries, radius, cfg)
@@ -263,7 +261,9 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     candidates = _on_surface(candidates, strong, support, support_tree, radius, cell, settings)
     if len(candidates):
         distance, nearest = input_tree.query(candidates)
-        candidates = candidates[distance >= np.maximum(cell / 2, settings.min_gap * local_spacing[nearest])]
+        local = _local_spacing(input_tree, nearest)
+        there = np.where(local > UNEVEN * spacing, local, spacing)
+        candidates = candidates[distance >= np.maximum(cell / 2, settings.min_gap * there)]
     if len(candidates) and settings.max_float:
         candidates = candidates[~surface_fit.floating(candidates, input_tree.data, input_tree, settings.max_float)]
     return candidates

@@ -107,6 +107,7 @@ def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=N
             mesh = problem.solve_fem(progress)
     mesh.info["seconds"] = round(time.perf_counter() - start, 3)
     # measured (the views already loaded included); state_memory_mb is the solver's own estimate
-    mesh.info["peak_memory_mb"] = round(peak.mb if peak.mb is not None else mesh.info["state_memory_mb"], 2)
+    measured = peak.mb
+    mesh.info["peak_memory_mb"] = round(measured if measured is not None else mesh.info["state_memory_mb"], 2)
     progress(1.0, "fusion done")
     return mesh

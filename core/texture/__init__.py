@@ -4,6 +4,6 @@ Methods: ``blend`` (weighted average of the photos at their own resolution, bicu
 ``variational`` (multi-view SR energy with a TV prior, primal-dual) and ``learned`` (MVSR:
 single-image prior + unrolled multi-view aggregation through the image-formation operator).
 """
-from .pipeline import METHODS, TextureResult, TextureSettings, check_mesh, super_resolve
+from .pipeline import METHODS, TextureResult, TextureSettings, check_mesh, super_resolve, unwrap
 
-__all__ = ["METHODS", "TextureResult", "TextureSettings", "check_mesh", "super_resolve"]
+__all__ = ["METHODS", "TextureResult", "TextureSettings", "check_mesh", "super_resolve", "unwrap"]

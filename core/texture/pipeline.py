@@ -76,6 +76,8 @@ def uv_areas(uv: np.ndarray) -> np.ndarray:
 
 def check_mesh(mesh: TriMesh) -> None:
     """InputError unless ``mesh`` can carry a texture (callers prefix the file or object it came from)."""
+    if not np.all(np.isfinite(mesh.vertices)):
+        raise InputError("the mesh has vertices with NaN or infinite coordinates; fix or delete them first")
     if len(mesh.faces) == 0:
         raise InputError("the mesh has no faces; bake onto a triangle mesh")
     if float(mesh.face_areas().sum()) <= 1e-20:
@@ -112,6 +114,12 @@ def _check_manifold(mesh: TriMesh) -> None:
     if bad:
         raise InputError(f"the mesh is non-manifold ({bad} edges shared by more than two faces) and has no UV "
                          "map, so it cannot be unwrapped; clean it up (Mesh > Clean Up) or add a UV map")
+
+
+def unwrap(mesh: TriMesh, size: int) -> TriMesh:
+    """The UV map a mesh without one gets for a ``size``² texture (xatlas; padding grows with the size)."""
+    _check_manifold(mesh)
+    return xatlas_unwrap(mesh, size, padding=max(8, size // 256))
 
 
 def native_scale(mesh: TriMesh, cameras, size: int, progress=None) -> float:
@@ -268,9 +276,8 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
 
     unwrapped = mesh.uv is None
     if unwrapped:
-        _check_manifold(mesh)
         progress(0.0, "unwrapping UVs (xatlas)")
-        mesh = xatlas_unwrap(mesh, size, padding=max(8, size // 256))
+        mesh = unwrap(mesh, size)
     layout = uv_layout(mesh, size)
     eff = native_scale(mesh, [v.camera for v in views], size, progress.sub(0.02, 0.1))
     if eff < MIN_SCALE:

@@ -1,8 +1,9 @@
 """Command line: ``python -m hifi3d fuse | complete | texture``.
 
 These subcommands, their options and their file formats are a contract that scripts and the
-independent checks rely on: keep them stable. Bad input exits with code 2 and one line on stderr;
-nothing is written unless the job succeeds (outputs are written atomically).
+independent checks rely on: keep them stable. Bad input exits with code 2 and one line on stderr,
+output paths are checked before any work; Ctrl-C exits with code 130 and one line. Nothing is
+written unless the job succeeds (outputs are written atomically).
 """
 from __future__ import annotations
 
@@ -29,8 +30,27 @@ class _StderrProgress:
         print(f"[{fraction * 100:3.0f}%] {message}", file=sys.stderr, flush=True)
 
 
+def _statistics(args) -> Path:
+    """The fusion statistics file beside the mesh."""
+    return Path(args.output).with_suffix(".json")
+
+
+# Each command's outputs as (path, accepted suffixes, what), checked before any input is read.
+def _fuse_outputs(args):
+    return [(args.output, (".ply",), "mesh"), (_statistics(args), (".json",), "statistics")]
+
+
+def _complete_outputs(args):
+    return [(args.output, (".ply",), "point cloud")]
+
+
+def _texture_outputs(args):
+    return [(args.output, (".png",), "texture")]
+
+
 def _cmd_fuse(args, progress) -> None:
     from . import fusion, io
+    from .io.atomic import atomic_writes
     from .fusion.pipeline import check_viewset
 
     viewset = io.read_scene(args.scene_dir)
@@ -41,11 +61,11 @@ def _cmd_fuse(args, progress) -> None:
     settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
                                      iterations=args.iterations, device=args.device)
     mesh = fusion.fuse(viewset, settings, progress)
-    # The mesh is renamed into place only after its statistics file was written, so a failed run
-    # never leaves a new mesh beside old statistics (or replaces a previous good output).
-    with io.atomic_write(args.output) as mesh_tmp:
+    # Mesh and statistics are renamed into place together, so a failed run never leaves a new mesh
+    # beside old statistics (or replaces a previous good output).
+    with atomic_writes(args.output, _statistics(args)) as (mesh_tmp, json_tmp):
         io.write_semantic_mesh(mesh_tmp, mesh)
-        io.write_json(Path(args.output).with_suffix(".json"), {"class_names": list(mesh.class_names), **mesh.info})
+        io.write_json(json_tmp, {"class_names": list(mesh.class_names), **mesh.info})
 
 
 def _cmd_complete(args, progress) -> None:
@@ -92,14 +112,14 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--max-elements", type=int, default=None, help="element budget (tetrahedra or voxels)")
     f.add_argument("--iterations", type=int, default=None, help="primal-dual iteration cap")
     f.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    f.set_defaults(run=_cmd_fuse)
+    f.set_defaults(run=_cmd_fuse, outputs=_fuse_outputs)
 
     c = sub.add_parser("complete", help="fill the holes of a point cloud (KAPLAN)")
     c.add_argument("input", help="input .ply (vertices are the cloud; faces are ignored)")
     c.add_argument("--output", required=True, help="output .ply: input vertices first, in order, then new "
                                                    "points; vertex property 'is_new' (uchar)")
     c.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    c.set_defaults(run=_cmd_complete)
+    c.set_defaults(run=_cmd_complete, outputs=_complete_outputs)
 
     t = sub.add_parser("texture", help="bake a super-resolved texture from calibrated photos")
     t.add_argument("mesh", help="input .obj with vt UVs")
@@ -108,7 +128,7 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--output", required=True, help="output .png, sRGB, OBJ UV convention")
     t.add_argument("--method", choices=("learned", "variational", "blend"), default="learned")
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
-    t.set_defaults(run=_cmd_texture)
+    t.set_defaults(run=_cmd_texture, outputs=_texture_outputs)
     return p
 
 
@@ -117,12 +137,16 @@ def main(argv=None) -> int:
     progress = _StderrProgress(args.quiet)
     start = time.perf_counter()
     try:
+        from .io.atomic import check_output
+
+        for path, suffixes, what in args.outputs(args):
+            check_output(path, suffixes, what)
         args.run(args, progress)
     except InputError as err:
         print(f"hifi3d {args.command}: error: {err}", file=sys.stderr)
         return 2
-    except Cancelled:
-        print(f"hifi3d {args.command}: cancelled", file=sys.stderr)
+    except (Cancelled, KeyboardInterrupt):
+        print(f"hifi3d {args.command}: interrupted; nothing was written", file=sys.stderr)
         return 130
     if not args.quiet:
         print(f"hifi3d {args.command}: done in {time.perf_counter() - start:.1f} s", file=sys.stderr)

@@ -11,37 +11,88 @@ import math
 import os
 import secrets
 from pathlib import Path
-from typing import Iterator
+from typing import Iterator, List
 
 import numpy as np
 
 from ..errors import InputError
+from .paths import is_dir
+
+
+def _temporary(target: Path) -> Path:
+    """A hidden sibling of ``target`` that keeps its suffix (``np.save`` and Pillow pick the format from it)."""
+    return target.with_name(f".{target.stem}.{secrets.token_hex(6)}.tmp{target.suffix}")
+
+
+def _existing_ancestor(folder: Path) -> Path:
+    while not os.path.lexists(folder) and folder != folder.parent:
+        folder = folder.parent
+    return folder
+
+
+def check_output(path, suffixes, what: str = "output") -> Path:
+    """Refuse an output path before any work: its suffix must be one of ``suffixes``, it must not be
+    a folder, and a file must be creatable beside it (a temporary file is made and removed again;
+    missing parent folders are left for the writer to create)."""
+    target, formats = Path(path), " or ".join(suffixes)
+    if is_dir(target):
+        raise InputError(f"{target}: is a folder; name a {formats} file for the {what}")
+    if target.suffix.lower() not in suffixes:
+        got = f"'{target.suffix}'" if target.suffix else "no extension"
+        raise InputError(f"{target}: the {what} is written as {formats}, so its name must end in {formats} (got {got})")
+    ancestor = _existing_ancestor(target.parent)
+    if not is_dir(ancestor):
+        raise InputError(f"{target}: cannot create the folder {target.parent}: {ancestor} is a file")
+    probe = ancestor / _temporary(target).name
+    try:
+        os.close(os.open(probe, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o600))
+    except OSError as err:
+        raise InputError(f"{target}: cannot create a file in the folder {ancestor}: {err.strerror or err}") from err
+    finally:
+        with contextlib.suppress(OSError):
+            os.unlink(probe)
+    return target
+
+
+@contextlib.contextmanager
+def atomic_writes(*paths) -> Iterator[List[Path]]:
+    """Yield temporary paths beside ``paths``; once the block succeeds all are renamed into place.
+
+    The renames run back to back after every file is complete and synced, so the outputs of one
+    job appear together. On any error, or an interrupt, the temporary files are removed and the
+    targets are left as they were. Missing parent folders are created.
+    """
+    targets = [Path(p) for p in paths]
+    for target in targets:
+        try:
+            target.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise InputError(f"{target}: cannot create the folder {target.parent}: {err.strerror or err}") from err
+    temps = [_temporary(t) for t in targets]
+    failed = targets  # which output an error concerns: all of them while the caller's block runs
+    try:
+        yield temps
+        for target, tmp in zip(targets, temps):
+            failed = [target]
+            with open(tmp, "rb") as f:
+                os.fsync(f.fileno())
+        for target, tmp in zip(targets, temps):
+            failed = [target]
+            os.replace(tmp, target)
+    except OSError as err:
+        files = "the file" if len(failed) == 1 else "the files"
+        raise InputError(f"{' and '.join(map(str, failed))}: cannot write {files}: {err.strerror or err}") from err
+    finally:
+        for tmp in temps:
+            with contextlib.suppress(FileNotFoundError):
+                os.unlink(tmp)
 
 
 @contextlib.contextmanager
 def atomic_write(path) -> Iterator[Path]:
-    """Yield a temporary path beside ``path``; on success it is renamed onto ``path``.
-
-    The temporary name keeps the target's suffix, because writers such as ``np.save`` and Pillow
-    pick the format from it. On any error the temporary file is removed and the target is left
-    as it was. Missing parent folders are created.
-    """
-    target = Path(path)
-    try:
-        target.parent.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise InputError(f"{target}: cannot create the folder {target.parent}: {err.strerror or err}") from err
-    tmp = target.with_name(f".{target.stem}.{secrets.token_hex(6)}.tmp{target.suffix}")
-    try:
+    """Yield a temporary path beside ``path``; on success it is renamed onto ``path`` (see atomic_writes)."""
+    with atomic_writes(path) as (tmp,):
         yield tmp
-        with open(tmp, "rb") as f:
-            os.fsync(f.fileno())
-        os.replace(tmp, target)
-    except OSError as err:
-        raise InputError(f"{target}: cannot write the file: {err.strerror or err}") from err
-    finally:
-        with contextlib.suppress(FileNotFoundError):
-            os.unlink(tmp)
 
 
 def _plain(obj):

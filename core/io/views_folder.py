@@ -4,7 +4,8 @@ Format (see the architecture document): ``views.json`` lists views with ``name``
 ``height``, ``K`` (3x3), ``world_from_camera`` (4x4, OpenCV axes), ``depth`` (float32 HxW .npy,
 0 or NaN = no measurement) and optionally ``classes`` (float32 HxWxC probabilities over
 ``class_names[1:]`` as .npy, or uint8 HxW labels as .npy/.png, 255 = unknown) and ``image``
-(8-bit sRGB photo). Every problem raises InputError naming the file and the field.
+(8-bit sRGB photo). Depth and class maps are needed only for fusion: a reader that imports
+cameras and photos skips them. Every problem raises InputError naming the file and the field.
 """
 from __future__ import annotations
 
@@ -174,7 +175,7 @@ def _load_classes(path: Path, where: str, height: int, width: int, class_names) 
     raise InputError(f"{path}: {where}: classes must be a .npy or .png file")
 
 
-def _read_view(folder: Path, jpath: Path, index: int, entry, class_names) -> View:
+def _read_view(folder: Path, jpath: Path, index: int, entry, class_names, with_maps: bool) -> View:
     where = f"{jpath}: views[{index}]"
     if not isinstance(entry, dict):
         raise InputError(f"{where}: must be an object with name, width, height, K, world_from_camera, depth")
@@ -190,21 +191,24 @@ def _read_view(folder: Path, jpath: Path, index: int, entry, class_names) -> Vie
     except InputError as err:
         raise InputError(f"{where}: {err}") from err
     field = f"views[{index}]"
-    depth_path = _file(folder, entry, "depth", where, required=True)
-    depth = read_npy(depth_path, f"{field}.depth", (height, width), "f")
-    depth = check_depth(depth, height, width, f"{depth_path}: {field}.depth")
-    classes = image = None
-    classes_path = _file(folder, entry, "classes", where, required=False)
-    if classes_path is not None:
-        classes = _load_classes(classes_path, f"{field}.classes", height, width, class_names)
+    depth = classes = image = None
+    if with_maps:
+        depth_path = _file(folder, entry, "depth", where, required=True)
+        depth = read_npy(depth_path, f"{field}.depth", (height, width), "f")
+        depth = check_depth(depth, height, width, f"{depth_path}: {field}.depth")
+        classes_path = _file(folder, entry, "classes", where, required=False)
+        if classes_path is not None:
+            classes = _load_classes(classes_path, f"{field}.classes", height, width, class_names)
     image_path = _file(folder, entry, "image", where, required=False)
     if image_path is not None:
         image = check_image(read_image(image_path, f"{field}.image"), height, width, f"{image_path}: {field}.image")
     return View(name=name, camera=camera, depth=depth, classes=classes, image=image)
 
 
-def read_views_folder(path) -> ViewSet:
-    """Read and validate a views folder; raises InputError naming the file and field of any problem."""
+def read_views_folder(path, with_maps: bool = True) -> ViewSet:
+    """Read and validate a views folder; raises InputError naming the file and field of any problem.
+
+    ``with_maps=False`` neither reads nor requires the depth and class maps (cameras and photos only)."""
     folder = Path(path)
     if not is_dir(folder):
         raise InputError(f"{folder}: views folder does not exist")
@@ -218,7 +222,7 @@ def read_views_folder(path) -> ViewSet:
         raise InputError(f"{jpath}: views: must be a non-empty list of views")
     views, seen = [], {}
     for i, entry in enumerate(entries):
-        view = _read_view(folder, jpath, i, entry, class_names)
+        view = _read_view(folder, jpath, i, entry, class_names, with_maps)
         if view.name in seen:
             raise InputError(f"{jpath}: views[{i}].name: {view.name!r} is already used by views[{seen[view.name]}]")
         seen[view.name] = i

@@ -3,7 +3,8 @@
 Every bad input to ``python -m hifi3d fuse|complete|texture`` must exit with code 2 and print
 exactly one line, ``hifi3d <cmd>: error: ...``, with no traceback; it must write no output (nor a
 temporary file, nor the statistics .json) and leave its input files byte for byte as they were.
-Inputs are tiny, so every row fails (or, for the output-path rows, finishes) in about a second.
+Output paths are refused before any input is read. Ctrl-C exits with code 130 and one line, and
+writes nothing. Inputs are tiny, so every row fails in about a second.
 """
 import hashlib
 import json
@@ -87,6 +88,7 @@ def inputs(tmp_path_factory):
     (root / "junk").mkdir()
     (root / "junk" / "notes.txt").write_text("holiday photos\n")
     (root / "notes.txt").write_text("not a mesh, not a point cloud\n")
+    (root / "taken" / "m.json").mkdir(parents=True)  # a folder where fusion's statistics file would go
     _colmap_text(root / "colmap_opencv", "1 OPENCV 16 12 20 20 8 6 0.1 0 0 0")
     _colmap_text(root / "colmap_fisheye", "1 OPENCV_FISHEYE 16 12 20 20 8 6 0.1 0 0 0")
 
@@ -117,7 +119,9 @@ FAST_FUSE = ["--discretisation", "grid", "--max-elements", "1000", "--iterations
 NOT_SHIPPED = "the KAPLAN weights and their card are not in core/completion/weights yet"
 
 # (id, argv with {in} = the inputs folder and {out} = an empty output folder, regex the message must match,
-#  needs): needs 'weights' = the completion network must load first; 'no-gpu' = the machine has no CUDA.
+#  needs): needs 'weights' = the completion network must load first; 'no-gpu' = the machine has no CUDA;
+#  'output' = the output is refused before any input is read (the readers fail the test if called);
+#  'proc' = the machine has a /proc file system (where no file can be created).
 ROWS = [
     # fuse
     ("fuse-missing-folder", ["fuse", "{in}/nowhere", "--output", "{out}/m.ply"],
@@ -144,8 +148,18 @@ ROWS = [
      r"iterations must be positive", ()),
     ("fuse-cuda", ["fuse", "{in}/box", "--device", "cuda", "--output", "{out}/m.ply"], r"cuda.*--device cpu",
      ("no-gpu",)),
+    ("fuse-output-is-a-folder", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{out}"],
+     r"out: is a folder; name a \.ply file for the mesh", ("output",)),
+    ("fuse-output-not-ply", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{out}/m.obj"],
+     r"m\.obj: the mesh is written as \.ply, so its name must end in \.ply \(got '\.obj'\)", ("output",)),
+    ("fuse-output-no-extension", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{out}/mesh"],
+     r"mesh: the mesh is written as \.ply.*\(got no extension\)", ("output",)),
     ("fuse-output-under-a-file", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{in}/notes.txt/m.ply"],
-     r"cannot create the folder", ()),
+     r"cannot create the folder .*notes\.txt: .*notes\.txt is a file", ("output",)),
+    ("fuse-output-under-proc", ["fuse", "{in}/box", *FAST_FUSE, "--output", "/proc/hifi3d/m.ply"],
+     r"/proc/hifi3d/m\.ply: cannot create a file in the folder /proc", ("output", "proc")),
+    ("fuse-statistics-is-a-folder", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{in}/taken/m.ply"],
+     r"taken/m\.json: is a folder; name a \.json file for the statistics", ("output",)),
     # complete
     ("complete-missing-file", ["complete", "{in}/nowhere.ply", "--output", "{out}/c.ply"],
      r"nowhere.ply: PLY file does not exist", ()),
@@ -159,8 +173,12 @@ ROWS = [
     ("complete-a-mesh-obj", ["complete", "{in}/quad.obj", "--output", "{out}/c.ply"], r"quad.obj: not a PLY file", ()),
     ("complete-cuda", ["complete", "{in}/cloud.ply", "--device", "cuda", "--output", "{out}/c.ply"],
      r"cuda.*--device cpu", ("no-gpu", "weights")),
+    ("complete-output-not-ply", ["complete", "{in}/cloud.ply", "--output", "{out}/c.xyz"],
+     r"c\.xyz: the point cloud is written as \.ply", ("output",)),
     ("complete-output-under-a-file", ["complete", "{in}/cloud.ply", "--output", "{in}/notes.txt/c.ply"],
-     r"cannot create the folder", ("weights",)),
+     r"cannot create the folder .*notes\.txt is a file", ("output",)),
+    ("complete-output-under-proc", ["complete", "{in}/cloud.ply", "--output", "/proc/c.ply"],
+     r"/proc/c\.ply: cannot create a file in the folder /proc", ("output", "proc")),
     # texture
     ("texture-missing-mesh", ["texture", "{in}/nowhere.obj", "{in}/quad_views", "--size", "256", "--output",
                               "{out}/t.png"], r"nowhere.obj: OBJ file does not exist", ()),
@@ -188,13 +206,21 @@ ROWS = [
                              "{out}/t.png"], r"texture size 100000 is out of range", ()),
     ("texture-cuda", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--device", "cuda",
                       "--output", "{out}/t.png"], r"cuda.*--device cpu", ("no-gpu",)),
+    ("texture-output-jpg", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method", "blend",
+                            "--output", "{out}/t.jpg"],
+     r"t\.jpg: the texture is written as \.png, so its name must end in \.png \(got '\.jpg'\)", ("output",)),
     ("texture-output-under-a-file", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method",
-                                     "blend", "--output", "{in}/notes.txt/t.png"], r"cannot create the folder", ()),
+                                     "blend", "--output", "{in}/notes.txt/t.png"],
+     r"cannot create the folder .*notes\.txt is a file", ("output",)),
     ("texture-output-is-a-folder", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method",
-                                    "blend", "--output", "{in}/junk"], r"junk: cannot write the file", ()),
+                                    "blend", "--output", "{in}/junk"], r"junk: is a folder; name a \.png file",
+     ("output",)),
+    ("texture-output-under-proc", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method",
+                                   "blend", "--output", "/proc/t.png"], r"cannot create a file in the folder /proc",
+     ("output", "proc")),
 ]
 # Rows that also run as ``python -m hifi3d`` subprocesses (without --quiet: they fail before any progress).
-SUBPROCESS_ROWS = ("fuse-nan-pose", "complete-nan", "texture-size-0")
+SUBPROCESS_ROWS = ("fuse-nan-pose", "complete-nan", "texture-size-0", "texture-output-jpg")
 
 
 def _argv(row_argv, inputs: Path, out: Path):
@@ -202,6 +228,8 @@ def _argv(row_argv, inputs: Path, out: Path):
 
 
 def _skip_unmet(needs):
+    if "proc" in needs and not Path("/proc/self").is_dir():
+        pytest.skip("no /proc file system")
     if "no-gpu" in needs and _cuda_available():
         pytest.skip("a CUDA GPU is present")
     if "weights" in needs and not (KAPLAN_WEIGHTS.exists() and KAPLAN_WEIGHTS.with_suffix(".json").exists()):
@@ -224,10 +252,16 @@ def _check_nothing_written(inputs: Path, before: dict, out: Path):
 
 
 @pytest.mark.parametrize("row_id, argv, pattern, needs", ROWS, ids=[r[0] for r in ROWS])
-def test_bad_cli_input_exits_2_with_one_line_and_writes_nothing(inputs, tmp_path, capfd, row_id, argv, pattern, needs):
-    from hifi3d.core import cli
+def test_bad_cli_input_exits_2_with_one_line_and_writes_nothing(inputs, tmp_path, capfd, monkeypatch, row_id, argv,
+                                                               pattern, needs):
+    from hifi3d.core import cli, io
 
     _skip_unmet(needs)
+    if "output" in needs:
+        def reader(*args, **kwargs):
+            raise AssertionError("an input was read before the output path was checked")
+        for name in ("read_scene", "read_point_cloud", "read_obj"):
+            monkeypatch.setattr(io, name, reader)
     out = tmp_path / "out"
     out.mkdir()
     before = _tree_digest(inputs)
@@ -256,17 +290,108 @@ def test_bad_input_through_python_m_hifi3d(inputs, tmp_path, row_id):
     _check_nothing_written(inputs, before, out)
 
 
-def test_a_failed_job_keeps_the_previous_output(inputs, tmp_path, capfd):
-    """Outputs are replaced only by a successful run. Here fusion succeeds but its statistics file
-    cannot be written (a folder holds its name): the previous mesh must still be there, unchanged."""
+def test_a_failed_job_keeps_the_previous_output(inputs, tmp_path, capfd, monkeypatch):
+    """Outputs are replaced only by a successful run. Here fusion succeeds but the disk fills up while
+    its statistics file is written: the previous mesh and statistics must still be there, unchanged."""
+    from hifi3d.core import cli, io
+
+    def disk_full(path, obj):
+        Path(path).write_bytes(b"half a file")
+        raise OSError(28, "No space left on device")
+    monkeypatch.setattr(io, "write_json", disk_full)
+    (tmp_path / "m.ply").write_bytes(b"the previous mesh")
+    (tmp_path / "m.json").write_bytes(b"the previous statistics")
+    rc = cli.main(["--quiet", "fuse", str(inputs / "box"), *FAST_FUSE, "--output", str(tmp_path / "m.ply")])
+    _check_error("fuse", rc, capfd.readouterr().err, r"m\.ply and .*m\.json: cannot write the files: No space left")
+    assert (tmp_path / "m.ply").read_bytes() == b"the previous mesh"
+    assert (tmp_path / "m.json").read_bytes() == b"the previous statistics"
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.ply"]
+
+
+def test_output_check_creates_nothing(tmp_path):
+    """The check accepts any case of the suffix and a folder that does not exist yet, and leaves no
+    probe file and no new folder behind."""
+    from hifi3d.core.io.atomic import check_output
+
+    check_output(tmp_path / "M.PLY", (".ply",))
+    check_output(tmp_path / "new" / "deeper" / "m.ply", (".ply",))
+    assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------------------------------------------------- Ctrl-C
+
+INTERRUPTED = r"interrupted; nothing was written"
+
+
+def _interrupt_midway(path, *args, **kwargs):
+    """A writer that writes half a file to the path it was given, then is interrupted."""
+    Path(path).write_bytes(b"half a file")
+    raise KeyboardInterrupt
+
+
+def _interrupt_now(*args, **kwargs):
+    raise KeyboardInterrupt
+
+
+# (id, argv, (module, attribute) replaced by an interrupted stand-in)
+INTERRUPT_ROWS = [
+    ("fuse-while-fusing", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{out}/m.ply"],
+     ("hifi3d.core.fusion", "fuse", _interrupt_now)),
+    ("fuse-while-writing-the-mesh", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{out}/m.ply"],
+     ("hifi3d.core.io", "write_semantic_mesh", _interrupt_midway)),
+    ("fuse-while-writing-the-statistics", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{out}/m.ply"],
+     ("hifi3d.core.io", "write_json", _interrupt_midway)),
+    ("texture-while-writing", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method", "blend",
+                               "--output", "{out}/t.png"],
+     ("PIL.Image", "Image.save", lambda self, fp, *a, **k: _interrupt_midway(fp))),
+]
+
+
+@pytest.mark.parametrize("row_id, argv, patch", INTERRUPT_ROWS, ids=[r[0] for r in INTERRUPT_ROWS])
+def test_interrupt_exits_130_with_one_line_and_writes_nothing(inputs, tmp_path, capfd, monkeypatch, row_id, argv,
+                                                              patch):
+    import importlib
+
     from hifi3d.core import cli
 
-    (tmp_path / "m.ply").write_bytes(b"the previous mesh")
-    (tmp_path / "m.json").mkdir()
-    rc = cli.main(["--quiet", "fuse", str(inputs / "box"), *FAST_FUSE, "--output", str(tmp_path / "m.ply")])
-    _check_error("fuse", rc, capfd.readouterr().err, r"m.json: cannot write the file")
-    assert (tmp_path / "m.ply").read_bytes() == b"the previous mesh"
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.ply"]
+    module, attribute, stand_in = patch
+    owner = importlib.import_module(module)
+    for part in attribute.split(".")[:-1]:
+        owner = getattr(owner, part)
+    monkeypatch.setattr(owner, attribute.split(".")[-1], stand_in)
+    out = tmp_path / "out"
+    out.mkdir()
+    before = _tree_digest(inputs)
+    capfd.readouterr()
+    try:
+        rc = cli.main(["--quiet", *_argv(argv, inputs, out)])
+    except KeyboardInterrupt:
+        pytest.fail("the interrupt escaped cli.main")
+    err = capfd.readouterr().err
+    assert rc == 130 and err.splitlines() == [f"hifi3d {argv[0]}: interrupted; nothing was written"], (rc, err)
+    _check_nothing_written(inputs, before, out)
+
+
+def test_ctrl_c_during_a_fusion_exits_130_without_a_traceback(tmp_path):
+    """SIGINT to a real ``python -m hifi3d fuse`` once its first progress line shows: exit code 130,
+    one line after the progress lines, and no output or temporary file in the output folder."""
+    scene, out = tmp_path / "scene", tmp_path / "out"
+    write_views_folder(scene, box_on_ground(4, 64, 48, seed=1))  # a few seconds of fusion after the data term
+    before = _tree_digest(scene)
+    proc = subprocess.Popen([sys.executable, "-m", "hifi3d", "fuse", str(scene), "--output", str(out / "m.ply")],
+                            cwd=tmp_path, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        first = proc.stderr.readline()
+        assert "data term" in first, first
+        proc.send_signal(signal.SIGINT)
+        stdout, rest = proc.communicate(timeout=60)
+    finally:
+        proc.kill()
+    lines = [line for line in rest.splitlines() if not re.match(r"\[\s*\d+%\] ", line)]
+    assert proc.returncode == 130, rest
+    assert stdout == "" and lines == ["hifi3d fuse: interrupted; nothing was written"], rest
+    assert not out.exists() or not list(out.rglob("*"))
+    assert _tree_digest(scene) == before
 
 
 # ------------------------------------------------------------------------------------- memory guards

@@ -5,7 +5,7 @@
 (a) generated validation shapes (seeds never used for training, including the held-out family
 ``torus_knot``); (b) the evaluation meshes that ship in pymeshlab (bunny, cow, airplane, bone)
 and Blender's Suzanne. Each is normalised (bounding-box diagonal 1), sampled at 20k points and
-given 3 spherical holes (radius 0.03-0.07). Metrics: see ``core/completion/evaluation.py``.
+given 3 spherical holes (radius 0.03-0.07). Metrics: see ``core/training/completion_eval.py``.
 Screened Poisson fills holes with samples of its mesh farther than 3 median input spacings from
 the input and within 0.1 of it. Torch runs on 2 threads ("2 CPU cores"). Prints one table.
 """
@@ -21,10 +21,11 @@ import bpy  # noqa: F401  (must precede pymeshlab)
 import numpy as np
 from scipy.spatial import cKDTree
 
-from hifi3d.core.completion import CompletionSettings, complete, evaluation
+from hifi3d.core.completion import CompletionSettings, complete
 from hifi3d.core.completion.descriptor import voxel_subsample
 from hifi3d.core.completion.meshing import poisson_mesh
 from hifi3d.core.synth import shapes
+from hifi3d.core.training import completion_eval
 from hifi3d.core.types import TriMesh
 
 EVAL_SEED = 2024
@@ -107,9 +108,9 @@ def main(argv=None):
     for set_name, meshes in sets.items():
         for i, (name, mesh) in enumerate(meshes):
             rng = np.random.default_rng([EVAL_SEED, i, len(set_name)])
-            observed, removed, gt, dense = evaluation.holed_sample(mesh, rng)
+            observed, removed, gt, dense = completion_eval.holed_sample(mesh, rng)
             for method, points, is_new, seconds in run_methods(observed, settings):
-                metrics = evaluation.hole_metrics(points, is_new, removed, gt, dense)
+                metrics = completion_eval.hole_metrics(points, is_new, removed, gt, dense)
                 metrics["seconds"] = seconds
                 rows.append((set_name, name, method, metrics))
                 means.setdefault((set_name, method), []).append(metrics)
@@ -119,10 +120,10 @@ def main(argv=None):
     bunny = dict(pymeshlab_meshes())["bunny"]
     for n in (int(s) for s in args.scaling.split(",") if s):
         rng = np.random.default_rng([EVAL_SEED, n])
-        observed, removed, gt, dense = evaluation.holed_sample(bunny, rng, points=n)
+        observed, removed, gt, dense = completion_eval.holed_sample(bunny, rng, points=n)
         t = time.perf_counter()
         points, is_new = complete(observed, settings)
-        metrics = evaluation.hole_metrics(points, is_new, removed, gt, dense)
+        metrics = completion_eval.hole_metrics(points, is_new, removed, gt, dense)
         metrics["seconds"] = time.perf_counter() - t
         scaling.append((f"scaling bunny N={n:,}", "kaplan", metrics))
 

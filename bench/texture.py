@@ -32,9 +32,9 @@ from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
 from hifi3d.core.texture.formation import render_view  # noqa: E402
 from hifi3d.core.texture.layout import uv_layout, xatlas_unwrap  # noqa: E402
-from hifi3d.core.texture.patches import look_at, relief_patch  # noqa: E402
 from hifi3d.core.texture.pipeline import WEIGHTS_DIR, native_scale  # noqa: E402
-from hifi3d.core.types import Camera, TriMesh, View  # noqa: E402
+from hifi3d.core.training.texture_scenes import PATCH_UP, PATCH_UP_FALLBACK, relief_patch  # noqa: E402
+from hifi3d.core.types import Camera, TriMesh, View, look_at  # noqa: E402
 
 METHODS = (("blend+bicubic", "blend", False), ("variational", "variational", False),
            ("learned", "learned", False), ("SIP only", "learned", True))
@@ -110,7 +110,8 @@ def orbit_cameras(mesh: TriMesh, n: int, width: int, seed: int, hemisphere=False
     for v in dirs:
         K = np.array([[f, 0, (width - 1) / 2 + rng.uniform(-.5, .5)], [0, f, (width - 1) / 2 + rng.uniform(-.5, .5)],
                       [0, 0, 1]])
-        cams.append(Camera(K, look_at(centre + d * v, centre, rng.uniform(-np.pi, np.pi)), width, width))
+        pose = look_at(centre + d * v, centre, PATCH_UP, rng.uniform(-np.pi, np.pi), PATCH_UP_FALLBACK)
+        cams.append(Camera(K, pose, width, width))
     return cams
 
 

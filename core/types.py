@@ -25,6 +25,27 @@ def _as_matrix(a, shape, name) -> np.ndarray:
     return m
 
 
+def look_at(eye, target, up=(0.0, 0.0, 1.0), roll: float = 0.0, fallback=None) -> np.ndarray:
+    """OpenCV ``world_from_camera`` at ``eye`` looking at ``target``, image up towards ``up``, then
+    turned by ``roll`` radians about the view axis. ``fallback = (other_up, cos)`` takes ``other_up``
+    where the view direction's |cos| to ``up`` reaches ``cos`` (near ``up`` the roll is arbitrary)."""
+    eye = np.asarray(eye, np.float64)
+    z = np.asarray(target, np.float64) - eye
+    z /= np.linalg.norm(z)
+    up = np.asarray(up, np.float64)
+    if fallback is not None and abs(float(z @ up)) >= fallback[1]:
+        up = np.asarray(fallback[0], np.float64)
+    x = np.cross(z, up)
+    x /= np.linalg.norm(x)
+    y = np.cross(z, x)
+    c, s = np.cos(roll), np.sin(roll)
+    x, y = c * x + s * y, -s * x + c * y
+    pose = np.eye(4)
+    pose[:3, :3] = np.stack([x, y, z], 1)
+    pose[:3, 3] = eye
+    return pose
+
+
 @dataclass
 class Camera:
     """A calibrated pinhole camera (no distortion)."""

@@ -157,7 +157,7 @@ class Demo:
         io = self.core(".io")
         shapes = self.core(".synth.shapes")
         holes = self.core(".synth.holes")
-        evaluation = self.core(".completion.evaluation")
+        evaluation = self.core(".training.completion_eval")
         bunny = io.read_mesh(os.path.join(os.path.dirname(pymeshlab.__file__), "tests", "sample_meshes", "bunny.obj"))
         bunny = shapes.normalise_mesh(bunny)
         bunny.vertices = bunny.vertices[:, [0, 2, 1]] * np.array([1, -1, 1], np.float32)  # y-up scan -> Blender's z-up

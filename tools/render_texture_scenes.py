@@ -2,11 +2,11 @@
 
     .venv/bin/python tools/render_texture_scenes.py OUT_DIR --scale 4 --texels 128 --scenes 150 --seed 200000
 
-The same generated scenes as Route A (core.texture.patches.patch_geometry: procedural texture,
+The same generated scenes as Route A (core.training.texture_scenes.patch_geometry: procedural texture,
 relief patch, N jittered cameras), but photographed by Cycles with the benchmark's emission setup,
 so that training also sees Cycles' sampling noise and pixel filter instead of only our own forward
 model (the spec's "inverse crime"). One ``scene_<seed>.npz`` per scene: ``texture`` and the
-``image_<i>`` photos (linear float32). ``core.texture.train --blender-scenes OUT_DIR`` rebuilds the
+``image_<i>`` photos (linear float32). ``core.training.texture --blender-scenes OUT_DIR`` rebuilds the
 geometry from the seed. Generated content only; never the evaluation meshes or images.
 """
 import argparse
@@ -21,7 +21,7 @@ import bpy  # noqa: E402,F401
 import numpy as np  # noqa: E402
 
 from emission_render import blender_render  # noqa: E402
-from hifi3d.core.texture.patches import patch_geometry  # noqa: E402
+from hifi3d.core.training.texture_scenes import patch_geometry  # noqa: E402
 
 
 def main(argv=None):

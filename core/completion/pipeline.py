@@ -103,7 +103,7 @@ def load_model(weights: str, device: str):
     path = Path(weights)
     if not path.exists():
         raise InputError(f"KAPLAN weights not found at {path}; reinstall the extension or train them with "
-                         "python -m hifi3d.core.completion.train")
+                         "python -m hifi3d.core.training.completion (in the source tree)")
     card_path = path.with_suffix(".json")
     try:
         card = json.loads(card_path.read_text())

@@ -14,7 +14,7 @@ import numpy as np
 from scipy.spatial import ConvexHull
 
 from ..errors import InputError
-from ..types import Camera, SemanticMesh, TriMesh
+from ..types import Camera, SemanticMesh, TriMesh, look_at
 
 CITY_CLASS_NAMES = ("free", "ground", "building", "roof", "vegetation")
 ROOF_SHAPES = ("flat", "gabled", "hipped")
@@ -247,20 +247,8 @@ def _random_tree(rng, center, spread, phases, lo, hi, index) -> CityObject:
 
 
 # -- cameras ----------------------------------------------------------------------------------------
-def look_at(center, target) -> np.ndarray:
-    """OpenCV ``world_from_camera`` at ``center`` looking at ``target``, image up towards world +z
-    (towards +y for a camera looking nearly straight down)."""
-    forward = np.asarray(target, np.float64) - center
-    forward /= np.linalg.norm(forward)
-    # Near-vertical views keep north up (world +z would give them an arbitrary roll).
-    up = np.array([0.0, 0.0, 1.0]) if abs(forward[2]) < 0.95 else np.array([0.0, 1.0, 0.0])
-    right = np.cross(forward, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(forward, right)
-    pose = np.eye(4)
-    pose[:3, :3] = np.column_stack([right, down, forward])
-    pose[:3, 3] = center
-    return pose
+# Near-vertical views keep north up (world +z would give them an arbitrary roll).
+_NADIR_UP = ((0.0, 1.0, 0.0), 0.95)
 
 
 def _frames(K, width, height, pose, corners, margin) -> bool:
@@ -277,7 +265,8 @@ def _closest_framing(K, width, height, target, direction, corners, margin) -> np
     """The pose on the ray ``target + t * direction`` closest to the target that still frames every
     corner (bisection on t: a camera looking at the target frames more the farther it stands)."""
     def frames(t):
-        return _frames(K, width, height, look_at(target + t * direction, target), corners, margin)
+        pose = look_at(target + t * direction, target, fallback=_NADIR_UP)
+        return _frames(K, width, height, pose, corners, margin)
 
     near, far = 0.0, 1.0
     while not frames(far):
@@ -285,7 +274,7 @@ def _closest_framing(K, width, height, target, direction, corners, margin) -> np
     for _ in range(30):
         mid = 0.5 * (near + far)
         near, far = (near, mid) if frames(mid) else (mid, far)
-    return look_at(target + far * direction, target)
+    return look_at(target + far * direction, target, fallback=_NADIR_UP)
 
 
 def aerial_cameras(n_views: int, width: int, height: int, bounds, seed: int = 0,

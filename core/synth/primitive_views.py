@@ -11,7 +11,7 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
-from ..types import Camera, View, ViewSet
+from ..types import Camera, View, ViewSet, look_at
 
 URBAN_CLASSES = ("free", "ground", "building", "roof", "vegetation")
 
@@ -41,17 +41,9 @@ class GroundPlane:
 
 def look_at_camera(eye, target, width: int, height: int, fov_deg: float = 60.0) -> Camera:
     """An OpenCV camera at ``eye`` looking at ``target`` with world +z up (image y down)."""
-    eye, target = np.asarray(eye, float), np.asarray(target, float)
-    z = target - eye
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    M = np.eye(4)
-    M[:3, 0], M[:3, 1], M[:3, 2], M[:3, 3] = x, y, z, eye
     f = 0.5 * width / np.tan(np.radians(fov_deg) / 2)
     K = [[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]]
-    return Camera(K, M, width, height)
+    return Camera(K, look_at(eye, target), width, height)
 
 
 def orbit_cameras(n: int, target, radius: float, elevation: float, width: int, height: int,

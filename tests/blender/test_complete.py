@@ -5,8 +5,8 @@ import bpy
 import numpy as np
 import pytest
 
-from hifi3d.core.completion import evaluation
 from hifi3d.core.synth import shapes
+from hifi3d.core.training import completion_eval
 
 ADDON = "bl_ext.hifi3d_test.hifi3d"
 
@@ -15,7 +15,7 @@ ADDON = "bl_ext.hifi3d_test.hifi3d"
 def holed_points():
     rng = np.random.default_rng(21)
     mesh = shapes.random_shape(rng, "superquadric")
-    observed = evaluation.holed_sample(mesh, rng, points=4000, hole_count=1, radius_range=(0.12, 0.12))[0]
+    observed = completion_eval.holed_sample(mesh, rng, points=4000, hole_count=1, radius_range=(0.12, 0.12))[0]
     return observed * 2.0 + np.float32([3, 0, 1])
 
 

@@ -18,8 +18,7 @@ import pytest
 
 from hifi3d.core.io import write_views_folder
 from hifi3d.core.synth.primitive_views import box_on_ground
-from hifi3d.core.texture.patches import look_at
-from hifi3d.core.types import Camera
+from hifi3d.core.types import Camera, look_at
 
 from scene_digest import digest, file_hashes
 
@@ -89,7 +88,7 @@ def _photo_camera(name="Cam0", kind='PERSP'):
     convert = sys.modules[f"{ADDON}.addon.convert"]
     scene = bpy.context.scene
     cam = Camera(np.array([[128.0, 0, 35.5], [0, 128.0, 35.5], [0, 0, 1]]),
-                 look_at(np.array([0.0, 0.0, 2.0]), np.zeros(3), 0.0), PHOTO, PHOTO)
+                 look_at(np.array([0.0, 0.0, 2.0]), np.zeros(3), up=(0, 1, 0)), PHOTO, PHOTO)
     convert.match_scene_to_camera(scene, cam)
     obj = convert.camera_from_core(cam, name, scene.collection, scene)
     obj.data.type = kind

@@ -5,7 +5,7 @@ import sys
 
 import numpy as np
 
-from hifi3d.core.texture.train import photo_textures
+from hifi3d.core.training.texture import photo_textures
 
 TOOL = pathlib.Path(__file__).resolve().parents[2] / "tools" / "render_photo_textures.py"
 

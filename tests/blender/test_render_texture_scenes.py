@@ -5,7 +5,7 @@ import sys
 
 import numpy as np
 
-from hifi3d.core.texture.train import load_blender_scenes
+from hifi3d.core.training.texture import load_blender_scenes
 
 TOOL = pathlib.Path(__file__).resolve().parents[2] / "tools" / "render_texture_scenes.py"
 

@@ -7,8 +7,7 @@ import pytest
 
 from hifi3d.core.synth.textures import procedural_texture
 from hifi3d.core.texture.formation import render_view
-from hifi3d.core.texture.patches import look_at
-from hifi3d.core.types import Camera, TriMesh
+from hifi3d.core.types import Camera, TriMesh, look_at
 
 ADDON = "bl_ext.hifi3d_test.hifi3d"
 TEXELS, SCALE = 1024, 16     # photos of 64 px across the quad: effective scale x16 at 1K
@@ -37,7 +36,7 @@ def _photo_cameras(scene, n=2, size=None, seed=0):
     for i in range(n):
         fpx = 2.0 * TEXELS / SCALE
         cam = Camera(np.array([[fpx, 0, (w - 1) / 2 + 0.5 * i], [0, fpx, (w - 1) / 2], [0, 0, 1]]),
-                     look_at(np.array([0.05 * i, 0, 2.0]), np.zeros(3), 0.0), w, w)
+                     look_at(np.array([0.05 * i, 0, 2.0]), np.zeros(3), up=(0, 1, 0)), w, w)
         convert.match_scene_to_camera(scene, cam)
         obj = convert.camera_from_core(cam, f"Cam{i}", scene.collection, scene)
         photo = render_view(mesh, cam, gt, 4)

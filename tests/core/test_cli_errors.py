@@ -25,8 +25,7 @@ from hifi3d.core.io import write_obj, write_point_cloud, write_texture_png, writ
 from hifi3d.core.synth.primitive_views import box_on_ground
 from hifi3d.core.synth.textures import procedural_texture
 from hifi3d.core.texture.formation import render_view
-from hifi3d.core.texture.patches import look_at
-from hifi3d.core.types import Camera, TriMesh, View, ViewSet
+from hifi3d.core.types import Camera, TriMesh, View, ViewSet, look_at
 
 QUAD_V = np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0]], np.float32)
 QUAD_F = np.array([[0, 1, 2], [0, 2, 3]])
@@ -48,7 +47,7 @@ def _quad_views(n: int) -> ViewSet:
     views = []
     for i in range(n):
         cam = Camera(np.array([[f, 0, (PHOTO - 1) / 2 + 0.4 * i], [0, f, (PHOTO - 1) / 2], [0, 0, 1]]),
-                     look_at(np.array([0.04 * i, 0.0, 2.0]), np.zeros(3), 0.0), PHOTO, PHOTO)
+                     look_at(np.array([0.04 * i, 0.0, 2.0]), np.zeros(3), up=(0, 1, 0)), PHOTO, PHOTO)
         views.append(View(f"q{i}", cam, depth=np.zeros((PHOTO, PHOTO), np.float32),
                           image=render_view(mesh, cam, gt, 2)))
     return ViewSet(views)

@@ -4,8 +4,9 @@ import pytest
 from scipy.spatial import cKDTree
 
 from hifi3d.core import InputError
-from hifi3d.core.completion import CompletionSettings, complete, evaluation
+from hifi3d.core.completion import CompletionSettings, complete
 from hifi3d.core.synth import shapes
+from hifi3d.core.training import completion_eval
 
 
 # Bars for the shipped weights and default settings (measured 0.97 / 1.00 / 0.00).
@@ -13,9 +14,9 @@ HOLE_RECALL_BAR, PRECISION_BAR, STRAY_BAR = 0.95, 0.95, 0.02
 
 
 def _holed(seed, family, **sample):
-    """evaluation.holed_sample of a generated shape of ``family``, all drawn from ``seed``."""
+    """completion_eval.holed_sample of a generated shape of ``family``, all drawn from ``seed``."""
     rng = np.random.default_rng(seed)
-    return evaluation.holed_sample(shapes.random_shape(rng, family), rng, **sample)
+    return completion_eval.holed_sample(shapes.random_shape(rng, family), rng, **sample)
 
 
 @pytest.fixture(scope="module")
@@ -29,7 +30,7 @@ def small_cloud():
     """4k points of a superquadric with one wide hole, at an arbitrary scale and position."""
     rng = np.random.default_rng(21)
     mesh = shapes.random_shape(rng, "superquadric")
-    observed = evaluation.holed_sample(mesh, rng, points=4000, hole_count=1, radius_range=(0.12, 0.12))[0]
+    observed = completion_eval.holed_sample(mesh, rng, points=4000, hole_count=1, radius_range=(0.12, 0.12))[0]
     cloud = observed[rng.permutation(len(observed))] * 37.0 + np.float32([1000, -20, 5])
     return cloud.astype(np.float32)
 
@@ -39,15 +40,15 @@ def _ablation(setting, values, observed, removed, gt, dense):
     metrics = {}
     for value in values:
         points, is_new = complete(observed, CompletionSettings(**{setting: value}))
-        metrics[value] = evaluation.hole_metrics(points, is_new, removed, gt, dense)
+        metrics[value] = completion_eval.hole_metrics(points, is_new, removed, gt, dense)
     return metrics
 
 
 def test_known_hole_is_filled_on_the_surface(holed_blob):
     observed, removed, gt, dense = holed_blob
     points, is_new = complete(observed, CompletionSettings())
-    m = evaluation.hole_metrics(points, is_new, removed, gt, dense)
-    before = evaluation.hole_metrics(observed, np.zeros(len(observed), bool), removed, gt, dense)
+    m = completion_eval.hole_metrics(points, is_new, removed, gt, dense)
+    before = completion_eval.hole_metrics(observed, np.zeros(len(observed), bool), removed, gt, dense)
     assert before["hole_recall@1%"] < 0.4
     assert m["hole_recall@1%"] >= HOLE_RECALL_BAR
     assert m["new_precision@1%"] >= PRECISION_BAR
@@ -71,8 +72,8 @@ def test_an_amputated_wing_tip_is_continued():
     rng = np.random.default_rng(7)
     mesh = shapes.normalise_mesh(shapes.random_shape(rng, "airplane"))
     scan, _ = shapes.sample_surface(mesh, 20_000, rng)
-    dense, _ = shapes.sample_surface(mesh, evaluation.DENSE_POINTS, rng)
-    gt, _ = shapes.sample_surface(mesh, evaluation.GT_POINTS, rng)
+    dense, _ = shapes.sample_surface(mesh, completion_eval.DENSE_POINTS, rng)
+    gt, _ = shapes.sample_surface(mesh, completion_eval.GT_POINTS, rng)
     span = np.argmax(scan.max(0) - scan.min(0))
     removed = np.linalg.norm(scan - scan[np.argmax(scan[:, span])], axis=1) < 0.06
     default = CompletionSettings().rim_votes
@@ -87,13 +88,13 @@ def test_a_sparse_cloud_is_completed_at_the_coarse_trained_radius():
     # the holes (measured: output within 3 % of 99.5 % of the removed surface, from 25 %; precision 1.00)
     rng = np.random.default_rng(5)
     mesh = shapes.random_shape(rng, "superquadric")
-    observed, removed, gt, dense = evaluation.holed_sample(mesh, np.random.default_rng(6), points=2000,
-                                                           radius_range=(0.1, 0.15))
+    observed, removed, gt, dense = completion_eval.holed_sample(mesh, np.random.default_rng(6), points=2000,
+                                                                radius_range=(0.1, 0.15))
     points, is_new = complete(observed, CompletionSettings())
     covered = cKDTree(points).query(removed)[0] < 0.03
     assert np.mean(cKDTree(observed).query(removed)[0] < 0.03) < 0.4
     assert covered.mean() > 0.9
-    assert evaluation.hole_metrics(points, is_new, removed, gt, dense)["new_precision@1%"] > 0.9
+    assert completion_eval.hole_metrics(points, is_new, removed, gt, dense)["new_precision@1%"] > 0.9
 
 
 def test_isolated_fills_of_sampling_gaps_are_dropped_but_a_hole_region_is_kept():
@@ -120,7 +121,7 @@ def test_the_sparse_half_of_an_unevenly_sampled_cloud_keeps_its_sampling_gaps(mo
     for uneven in (np.inf, pipeline.UNEVEN):
         monkeypatch.setattr(pipeline, "UNEVEN", uneven)
         points, is_new = complete(observed[~thinned])
-        stray[uneven] = evaluation.hole_metrics(points, is_new, removed, gt, dense)["stray"]
+        stray[uneven] = completion_eval.hole_metrics(points, is_new, removed, gt, dense)["stray"]
     assert stray[np.inf] > 0.5
     assert stray[pipeline.UNEVEN] < 0.5 * stray[np.inf]
 

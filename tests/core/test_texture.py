@@ -11,9 +11,8 @@ from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import super_resolve  # noqa: E402
 from hifi3d.core.texture.formation import build_view_operator, rasterize_view, render_view  # noqa: E402
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
-from hifi3d.core.texture.patches import look_at  # noqa: E402
 from hifi3d.core.texture.raster import rasterize  # noqa: E402
-from hifi3d.core.types import Camera, TriMesh, View  # noqa: E402
+from hifi3d.core.types import Camera, TriMesh, View, look_at  # noqa: E402
 
 
 def quad(uv=True) -> TriMesh:
@@ -27,7 +26,7 @@ def frontal_camera(texels: int, scale: int, dx=0.0, dy=0.0) -> Camera:
     w = texels // scale + 4
     f = 2.0 * texels / scale
     return Camera(np.array([[f, 0, (w - 1) / 2 + dx], [0, f, (w - 1) / 2 + dy], [0, 0, 1]]),
-                  look_at(np.array([0, 0, 2.0]), np.zeros(3), 0.0), w, w)
+                  look_at(np.array([0, 0, 2.0]), np.zeros(3), up=(0, 1, 0)), w, w)
 
 
 def psnr(a, b, mask):
@@ -75,7 +74,7 @@ def test_a_slanted_plane_keeps_its_pixels_but_an_occluding_step_is_cut(q):
     base = quad()
     slanted = TriMesh(base.vertices @ rot.T.astype(np.float32), base.faces, base.uv)
     cam = Camera(np.array([[40.0, 0, 15.5], [0, 40.0, 15.5], [0, 0, 1]]),
-                 look_at(np.array([0, 0, 2.0]), np.zeros(3), 0.0), 32, 32)
+                 look_at(np.array([0, 0, 2.0]), np.zeros(3), up=(0, 1, 0)), 32, 32)
     ras, _ = rasterize_view(slanted, cam)
     inside = binary_erosion(ras.hit, iterations=3)   # clear of the silhouette's own band
     op = build_view_operator(slanted, cam, 64, q)
@@ -172,8 +171,9 @@ def test_bad_input_raises_input_error():
                   np.array([[0, 1, 2], [0, 1, 3], [0, 1, 4]]))
     with pytest.raises(InputError, match="non-manifold"):
         super_resolve(fan, views, size, "blend")
-    away = View("away", Camera(views[0].camera.K, look_at(np.array([0, 0, 2.0]), np.array([0, 0, 4.0]), 0.0),
-                               views[0].camera.width, views[0].camera.height), image=views[0].image)
+    pose = look_at(np.array([0, 0, 2.0]), np.array([0, 0, 4.0]), up=(0, 1, 0))
+    away = View("away", Camera(views[0].camera.K, pose, views[0].camera.width, views[0].camera.height),
+                image=views[0].image)
     with pytest.raises(InputError, match="none of the 1 views sees"):
         super_resolve(mesh, [away], size, "blend")
 

@@ -8,19 +8,7 @@ import pytest
 from hifi3d.core import Camera, InputError, SemanticMesh, TriMesh, View
 from hifi3d.core.progress import Progress
 from hifi3d.core.errors import Cancelled
-
-
-def look_at(eye, target, up=(0, 0, 1)):
-    eye, target, up = map(np.asarray, (eye, target, up))
-    z = target - eye
-    z = z / np.linalg.norm(z)
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = eye
-    return T
+from hifi3d.core.types import look_at
 
 
 def make_camera():
@@ -109,3 +97,22 @@ def test_core_imports_without_blender():
     code = ("import sys, hifi3d.core, hifi3d.core.io, hifi3d.core.cli;"
             "assert 'bpy' not in sys.modules, 'core imported bpy'")
     subprocess.run([sys.executable, "-c", code], check=True)
+
+
+def test_look_at_frames_the_target_with_image_up_along_up():
+    K = [[300.0, 0, 159.5], [0, 310.0, 119.5], [0, 0, 1]]
+    eye = np.array([3.0, -2.0, 2.0])
+    cam = Camera(K, look_at(eye, [0, 0, 0]), 320, 240)
+    (uv, above), z = cam.project(np.array([[0.0, 0, 0], [0, 0, 1]]))
+    np.testing.assert_allclose(uv, [159.5, 119.5], atol=1e-9)
+    assert z[0] == pytest.approx(np.linalg.norm(eye))
+    assert above[0] == pytest.approx(159.5) and above[1] < 119.5  # world up is image up
+    turned = look_at(eye, [0, 0, 0], roll=np.pi / 2)[:3, :3]
+    np.testing.assert_allclose(turned[:, :2], cam.world_from_camera[:3, [1, 0]] * [1, -1], atol=1e-12)
+
+
+def test_look_at_takes_the_fallback_up_along_up():
+    with np.errstate(invalid="ignore"):
+        assert np.isnan(look_at([0, 0, 5], [0, 0, 0])).any()  # looking straight down: +z gives no roll
+    pose = look_at([0, 0, 5], [0, 0, 0], fallback=((0, 1, 0), 0.95))
+    np.testing.assert_allclose(pose[:3, :3], [[1, 0, 0], [0, -1, 0], [0, 0, -1]], atol=1e-12)

@@ -15,8 +15,12 @@ import numpy as np
 
 from ..colour import linear_to_srgb, srgb_to_linear
 from ..synth.textures import procedural_texture
-from ..types import Camera, TriMesh
-from .formation import ViewOperator, build_view_operator, render_view
+from ..texture.formation import ViewOperator, build_view_operator, render_view
+from ..types import Camera, TriMesh, look_at
+
+
+# The patch lies in z = 0: image up follows +y (+x for a view along y).
+PATCH_UP, PATCH_UP_FALLBACK = (0.0, 1.0, 0.0), ((1.0, 0.0, 0.0), 0.9)
 
 
 def relief_patch(rng, grid: int = 17, amplitude: float = 0.0) -> TriMesh:
@@ -36,22 +40,6 @@ def relief_patch(rng, grid: int = 17, amplitude: float = 0.0) -> TriMesh:
     return TriMesh(V, faces, uv)
 
 
-def look_at(centre: np.ndarray, target: np.ndarray, roll: float) -> np.ndarray:
-    """OpenCV world_from_camera looking from ``centre`` at ``target`` (z forward, y down)."""
-    z = target - centre
-    z /= np.linalg.norm(z)
-    up = np.array([0.0, 1.0, 0.0]) if abs(z[1]) < 0.9 else np.array([1.0, 0.0, 0.0])
-    x = np.cross(z, up)
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    c, s = np.cos(roll), np.sin(roll)
-    x, y = c * x + s * y, -s * x + c * y
-    T = np.eye(4)
-    T[:3, :3] = np.stack([x, y, z], 1)
-    T[:3, 3] = centre
-    return T
-
-
 def patch_cameras(rng, n: int, texels: int, scale: int, max_tilt_deg: float = 55.0) -> List[Camera]:
     """Views of the unit patch whose LR pixel covers ≈ ``scale`` texels (±20 %), sub-pixel jitter."""
     cams = []
@@ -65,7 +53,8 @@ def patch_cameras(rng, n: int, texels: int, scale: int, max_tilt_deg: float = 55
         size = int(np.ceil(texels / scale * rng.uniform(0.85, 1.25))) + 4
         cx, cy = (size - 1) / 2 + rng.uniform(-0.5, 0.5, 2)
         K = np.array([[f, 0, cx], [0, f, cy], [0, 0, 1]])
-        cams.append(Camera(K, look_at(centre, target, rng.uniform(-np.pi, np.pi)), size, size))
+        pose = look_at(centre, target, PATCH_UP, rng.uniform(-np.pi, np.pi), PATCH_UP_FALLBACK)
+        cams.append(Camera(K, pose, size, size))
     return cams
 
 

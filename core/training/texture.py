@@ -1,6 +1,6 @@
-"""Train the MVSR network on Route A patch scenes and write ``weights/mvsr_x{s}.pt`` + its card.
+"""Train the MVSR network on Route A patch scenes and write ``core/texture/weights/mvsr_x{s}.pt`` + its card.
 
-    python -m hifi3d.core.texture.train --scale 4 --sip-steps 1500 --joint-steps 1500
+    python -m hifi3d.core.training.texture --scale 4 --sip-steps 1500 --joint-steps 1500
 
 Stage A trains the single-image prior alone on LR blends (cheap); stage B trains SIP + MVA
 jointly with random view subsets N ∈ {1, 2, 4, 8}; stage C (``--prior-steps``) trains the HR
@@ -23,12 +23,12 @@ import numpy as np
 import scipy.sparse as sp
 import torch
 
-from .layout import push_pull
-from .network import MVSR, SparseViews, n_parameters, srgb_encode
 from ..synth.textures import procedural_texture
-from .patches import PatchScene, make_patch_scene, patch_geometry, patch_scene
+from ..texture.layout import push_pull
+from ..texture.network import MVSR, SparseViews, n_parameters, srgb_encode
+from ..texture.pipeline import WEIGHTS_DIR
+from .texture_scenes import PatchScene, make_patch_scene, patch_geometry, patch_scene
 
-WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 VIEW_COUNTS = (1, 2, 4, 8)
 VAL_SEED = 10000
 
@@ -259,7 +259,7 @@ def train(args) -> dict:
                   f"{args.threads} thread(s), shared 2-core machine",
         "validation_route_a": log[-1] if log else None,
         "validation_log": log,
-        "command": "python -m hifi3d.core.texture.train " + " ".join(sys.argv[1:]),
+        "command": "python -m hifi3d.core.training.texture " + " ".join(sys.argv[1:]),
     }
     if init_card is not None:  # stage C resumed from a stage-A/B checkpoint: keep how that was made
         card["init"] = {k: init_card.get(k) for k in ("command", "data", "steps", "best_checkpoint",

@@ -13,8 +13,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ..completion import descriptor
 from ..synth import holes, shapes
-from . import descriptor
 
 RADII = (0.2, 0.1, 0.05)
 GT_POINTS = 60_000

@@ -1,6 +1,6 @@
 """Train the KAPLAN U-Net on generated shapes and write the weights plus their JSON card.
 
-    nice -n 10 python -m hifi3d.core.completion.train --seed 0 --shapes 200 --val-shapes 20 \
+    nice -n 10 python -m hifi3d.core.training.completion --seed 0 --shapes 200 --val-shapes 20 \
         --steps 6000 --workers 2 --out core/completion/weights
 
 Fully determined by the command: shape i of the training set uses child i of
@@ -21,9 +21,11 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from ..completion import descriptor
+from ..completion.network import KaplanUNet
+from ..completion.pipeline import WEIGHTS
 from ..synth import shapes
-from . import dataset, descriptor
-from .network import KaplanUNet
+from . import completion_data
 
 MISSING_WEIGHT = 2.0
 
@@ -83,7 +85,7 @@ def main(argv=None):
     p.add_argument("--width", type=int, default=16)
     p.add_argument("--workers", type=int, default=1, help="processes for data generation")
     p.add_argument("--eval-every", type=int, default=500)
-    p.add_argument("--out", default=str(Path(__file__).parent / "weights"))
+    p.add_argument("--out", default=str(WEIGHTS.parent))
     args = p.parse_args(argv)
     torch.set_num_threads(1)
     torch.manual_seed(args.seed)
@@ -91,10 +93,10 @@ def main(argv=None):
     started = time.time()
     log = lambda msg: print(f"[{time.time() - started:7.1f}s] {msg}", flush=True)
 
-    dcfg, gcfg = descriptor.DescriptorConfig(), dataset.GeneratorConfig()
-    train = dataset.generate(args.seed, args.shapes, gcfg, dcfg, workers=args.workers,
+    dcfg, gcfg = descriptor.DescriptorConfig(), completion_data.GeneratorConfig()
+    train = completion_data.generate(args.seed, args.shapes, gcfg, dcfg, workers=args.workers,
                              progress=lambda f, m: log(f"train data {m}") if m.endswith("0/" + str(args.shapes)) else None)
-    val = dataset.generate(args.seed + 1, args.val_shapes, gcfg, dcfg,
+    val = completion_data.generate(args.seed + 1, args.val_shapes, gcfg, dcfg,
                            families=shapes.TRAIN_FAMILIES + shapes.HELD_OUT_FAMILIES, workers=args.workers)
     gen_seconds = time.time() - started
     disk_np = descriptor.disk_mask(dcfg.grid)
@@ -127,11 +129,11 @@ def main(argv=None):
                 best = {"step": step, **metrics}
                 torch.save({k: v.detach().clone() for k, v in model.state_dict().items()}, out / "kaplan_unet.pt")
     card = {
-        "model": "KaplanUNet", "width": args.width, "descriptor": asdict(dcfg), "radii": list(dataset.RADII),
+        "model": "KaplanUNet", "width": args.width, "descriptor": asdict(dcfg), "radii": list(completion_data.RADII),
         "generator": {"seed": args.seed, "train_shapes": args.shapes, "val_shapes": args.val_shapes,
                       "train_families": list(shapes.TRAIN_FAMILIES),
                       "val_families": list(shapes.TRAIN_FAMILIES + shapes.HELD_OUT_FAMILIES),
-                      **asdict(gcfg), "gt_points": dataset.GT_POINTS},
+                      **asdict(gcfg), "gt_points": completion_data.GT_POINTS},
         "data": {"train_pairs": int(len(train["V_in"])), "val_pairs": int(len(val["V_in"])),
                  "generation_seconds": round(gen_seconds, 1)},
         "training": {"steps": args.steps, "batch": args.batch, "lr": args.lr, "optimizer": "Adam + cosine",
@@ -139,7 +141,7 @@ def main(argv=None):
                      "device": f"{device} ({torch.get_num_threads()} thread)", "torch": torch.__version__},
         "best_checkpoint": best, "validation_history": history,
         "trained_only_on": "procedurally generated shapes (core.synth.shapes); no pymeshlab or Blender meshes",
-        "command": "python -m hifi3d.core.completion.train " + " ".join(shlex.quote(a) for a in
+        "command": "python -m hifi3d.core.training.completion " + " ".join(shlex.quote(a) for a in
                                                                        (argv if argv is not None else sys.argv[1:])),
     }
     (out / "kaplan_unet.json").write_text(json.dumps(card, indent=2) + "\n")

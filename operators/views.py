@@ -161,7 +161,7 @@ class HIFI3D_OT_import_views(JobOperator, bpy.types.Operator):
         from ..core.io import read_scene  # lazy: core.io pulls in scipy
 
         progress(0.0, "reading views")
-        viewset = read_scene(folder)
+        viewset = read_scene(folder, with_maps=False)  # cameras and photos only: depth is for fusion
         progress(1.0, f"read {len(viewset)} views")
         return folder, viewset
 

@@ -191,8 +191,6 @@ ROWS = [
         r"junk: neither a views folder"),
     Row("import-nan-pose", IV, _nothing, lambda p: ops.import_views(directory=str(p.inputs / "box_nan_pose")),
         r"box_nan_pose/views.json: views\[2\]\.world_from_camera: contains NaN"),
-    Row("import-wrong-depth", IV, _nothing, lambda p: ops.import_views(directory=str(p.inputs / "box_bad_depth")),
-        r"0001.npy: views\[1\]\.depth must have shape 12x16"),
     Row("import-colmap-distortion", IV, _nothing,
         lambda p: ops.import_views(directory=str(p.inputs / "colmap_opencv")),
         r"cameras.txt: camera 1 \(OPENCV\): has non-zero distortion"),

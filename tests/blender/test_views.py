@@ -2,14 +2,19 @@
 import importlib
 import json
 import math
+import re
 
 import bpy
 import numpy as np
 import pytest
 from mathutils import Vector
 
-from hifi3d.core.io import read_views_folder, write_colmap
-from hifi3d.core.types import ViewSet
+from hifi3d.core import InputError
+from hifi3d.core.io import read_scene, read_views_folder, write_colmap, write_views_folder
+from hifi3d.core.synth.primitive_views import box_on_ground
+from hifi3d.core.types import View, ViewSet
+
+from scene_digest import digest, file_hashes
 
 BOX_HALF = 0.2  # cube of side 0.4 standing on the ground plane
 BALL_CENTRE, BALL_RADIUS = (0.45, 0.25, 0.1), 0.1
@@ -201,6 +206,95 @@ def test_import_views_bad_inputs(scene, tmp_path):
     with pytest.raises(RuntimeError, match="neither a views folder"):
         bpy.ops.hifi3d.import_views(directory=str(tmp_path))
     assert not bpy.data.objects and not bpy.data.collections
+
+
+@pytest.fixture
+def photo_views(tmp_path):
+    """A views folder of three 16 x 12 views with depth, class labels and a photo each."""
+    base = box_on_ground(3, 16, 12, seed=1)
+    rng = np.random.default_rng(5)
+    views = [View(v.name, v.camera, depth=v.depth, classes=v.classes, image=rng.random((12, 16, 3), np.float32))
+             for v in base]
+    write_views_folder(tmp_path / "views", ViewSet(views, base.class_names))
+    return tmp_path / "views", views
+
+
+def _edit_views_json(folder, edit):
+    doc = json.loads((folder / "views.json").read_text())
+    edit(doc)
+    (folder / "views.json").write_text(json.dumps(doc))
+
+
+def test_import_views_needs_only_cameras_and_photos(scene, convert, photo_views):
+    """Depth and class maps are for fusion: missing, broken or unnamed ones do not stop Import Views."""
+    folder, views = photo_views
+    (folder / "depth" / "0000.npy").unlink()
+    np.save(folder / "depth" / "0001.npy", np.ones((5, 5), np.float32))
+    (folder / "classes" / "0001.png").write_text("not a png")
+
+    def drop_maps(doc):
+        del doc["views"][2]["depth"], doc["views"][2]["classes"]
+    _edit_views_json(folder, drop_maps)
+    with pytest.raises(InputError, match=r"views\[0\]\.depth: file 'depth/0000.npy' does not exist"):
+        read_scene(folder)  # fusion still needs every depth map
+    assert bpy.ops.hifi3d.import_views(directory=str(folder)) == {'FINISHED'}
+    assert sorted(bpy.data.collections["views"].objects.keys()) == ["0000", "0001", "0002"]
+    for view in views:
+        obj = bpy.data.objects[view.name]
+        cam = convert.camera_to_core(obj, scene)
+        assert np.allclose(cam.K, view.camera.K, atol=1e-4)
+        assert np.allclose(cam.world_from_camera, view.camera.world_from_camera, atol=1e-5)
+        photo = convert.image_to_linear(obj.data.background_images[0].image)
+        assert np.abs(photo - view.image).max() < 0.01  # 8-bit sRGB round trip
+
+
+def _replace_photo(name, content):
+    def break_folder(folder):
+        (folder / "images" / name).write_bytes(content)
+    return break_folder
+
+
+def _small_png():
+    import io as _io
+
+    from PIL import Image
+    buffer = _io.BytesIO()
+    Image.new("RGB", (8, 8)).save(buffer, format="PNG")
+    return buffer.getvalue()
+
+
+# (id, how the folder is broken, regex the message must match): what Import Views does need.
+IMPORT_BAD_FOLDERS = [
+    ("photo-missing", lambda f: (f / "images" / "0001.png").unlink(),
+     r"views\[1\]\.image: file 'images/0001.png' does not exist"),
+    ("photo-wrong-size", lambda f: _replace_photo("0000.png", _small_png())(f),
+     r"0000.png: views\[0\]\.image: image must be 16x12 pixels"),
+    ("photo-not-an-image", _replace_photo("0002.png", b"holiday notes"), r"0002.png: cannot read the views\[2\]\.image"),
+    ("camera-without-K", lambda f: _edit_views_json(f, lambda d: d["views"][0].pop("K")),
+     r"views.json: views\[0\]\.K: must be 3x3 numbers"),
+    ("camera-nan-pose", lambda f: _edit_views_json(f, lambda d: d["views"][2]["world_from_camera"][0].__setitem__(
+        3, float("nan"))), r"views\[2\]\.world_from_camera: contains NaN"),
+    ("no-views", lambda f: _edit_views_json(f, lambda d: d.__setitem__("views", [])),
+     r"views.json: views: must be a non-empty list"),
+    ("views-json-not-json", lambda f: (f / "views.json").write_text("{"), r"views.json: invalid JSON at line 1"),
+]
+
+
+@pytest.mark.parametrize("row_id, break_folder, pattern", IMPORT_BAD_FOLDERS, ids=[r[0] for r in IMPORT_BAD_FOLDERS])
+def test_import_views_refuses_a_bad_folder_and_changes_nothing(scene, photo_views, row_id, break_folder, pattern):
+    """One line naming the file and field; bpy.data and the folder exactly as before."""
+    folder, _ = photo_views
+    bpy.ops.mesh.primitive_cube_add()
+    _add_camera(scene, "Existing", (0.0, 0.0, 3.0), (0.0, 0.0, 0.0))
+    break_folder(folder)
+    bpy.context.view_layer.update()  # world matrices settled before the digest
+    before, files = digest(), file_hashes(folder)
+    with pytest.raises(RuntimeError) as refused:
+        bpy.ops.hifi3d.import_views(directory=str(folder))
+    message = str(refused.value).strip()
+    assert re.search(pattern, message) and "Traceback" not in message and len(message.splitlines()) == 1, message
+    assert digest() == before
+    assert file_hashes(folder) == files
 
 
 def test_import_views_of_different_sizes_keeps_the_field_of_view(scene, convert, tmp_path):

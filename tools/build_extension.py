@@ -1,14 +1,13 @@
 """Validate and build the HiFi 3D extension zips with the extension CLI that ships in the bpy wheel.
 
-    .venv/bin/python tools/build_extension.py [--output-dir dist] [--wheels [--find-links DIR]]
-                                              [--platform linux-x64 ...]
+    .venv/bin/python tools/build_extension.py [--output-dir dist] [--find-links DIR] [--platform linux-x64 ...]
 
-The build runs on a staging copy of the source tree (the files git tracks or would track, so caches
-and virtual environments never leak in). With ``--wheels`` the pinned scipy, xatlas and pymeshlab
-wheels (cp311, one set per manifest platform) are downloaded into ./wheels/ and listed in the
-staging copy's manifest only: the committed manifest never references wheels that are not in the
-repository (``--find-links DIR`` takes them from a local folder instead of the index). numpy is not bundled (Blender ships it) and torch is installed on demand from the
-preferences. Exits non-zero if validation or the build fails.
+One zip per manifest platform, each with the cp311 wheels of every runtime dependency except torch
+(``BUNDLED``; numpy comes with Blender, torch is installed on demand from the preferences). The
+pinned wheels are pip-downloaded into ./wheels/ (``--find-links DIR``: from that folder only, offline)
+and listed in the manifest of a staging copy of the source tree (the files git tracks or would
+track, so caches and virtual environments never leak in): the committed manifest never references
+wheels that are not in the repository. Exits non-zero if a download, validation or the build fails.
 """
 from __future__ import annotations
 
@@ -22,7 +21,8 @@ import sys
 import tempfile
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
-BUNDLED = ("scipy", "xatlas", "pymeshlab")
+# Distribution -> the top-level module the runtime imports from it.
+BUNDLED = {"scipy": "scipy", "xatlas": "xatlas", "pymeshlab": "pymeshlab", "pillow": "PIL", "plyfile": "plyfile"}
 PYTHON_TAG = "311"
 # pip --platform needs exact wheel tags; these cover the tags the pinned releases publish.
 PIP_PLATFORM_TAGS = {
@@ -117,7 +117,7 @@ def download_wheels(platforms, wheel_dir: pathlib.Path, find_links=None) -> list
             command += ["--platform", tag]
         if find_links is not None:
             command += ["--no-index", "--find-links", str(find_links)]
-        command += [pinned(p) for p in BUNDLED]
+        command += [pinned(p) for p in sorted(BUNDLED)]
         print("$", " ".join(command), flush=True)
         if subprocess.run(command).returncode != 0:
             sys.exit(f"downloading wheels for {platform} failed (see pip's message above)")
@@ -126,15 +126,18 @@ def download_wheels(platforms, wheel_dir: pathlib.Path, find_links=None) -> list
 
 
 def _wheel_matches(filename: str, platform: str) -> bool:
-    """Whether a downloaded wheel is one of ours, for cp311 and this platform."""
+    """Whether a downloaded wheel is one of ours, for cp311 (or pure Python) and this platform."""
     parts = filename[:-4].split("-")
-    return (parts[0].lower() in BUNDLED and f"cp{PYTHON_TAG}" in parts[-3].split(".")
-            and bool(set(parts[-1].split(".")) & set(PIP_PLATFORM_TAGS[platform])))
+    python, platforms = set(parts[-3].split(".")), set(parts[-1].split("."))
+    return (parts[0].lower() in BUNDLED and bool(python & {f"cp{PYTHON_TAG}", "py3"})
+            and bool(platforms & {"any", *PIP_PLATFORM_TAGS[platform]}))
 
 
-def build(output_dir: pathlib.Path, with_wheels: bool, platforms=None, find_links=None,
-          wheel_dir: pathlib.Path = REPO_ROOT / "wheels") -> list:
-    """Stage, validate and build; returns the zip paths. Wheels are downloaded into ``wheel_dir``."""
+def build(output_dir: pathlib.Path, platforms=None, find_links=None, wheel_dir: pathlib.Path = REPO_ROOT / "wheels",
+          bundle_wheels: bool = True) -> list:
+    """Stage, validate and build; returns the zip paths. Wheels are downloaded into ``wheel_dir``.
+    ``bundle_wheels=False`` (fast tests only, no command-line flag) gives zips that work only where
+    the dependencies are already installed: never ship them."""
     output_dir.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(prefix="hifi3d-build-") as tmp:
         stage = pathlib.Path(tmp) / "hifi3d"
@@ -147,7 +150,7 @@ def build(output_dir: pathlib.Path, with_wheels: bool, platforms=None, find_link
             sys.exit(f"platforms {sorted(set(chosen) - set(manifest_platforms))} are not in the manifest")
         if chosen != manifest_platforms:
             manifest = set_manifest_list(manifest, "platforms", chosen)
-        if with_wheels:
+        if bundle_wheels:
             wheels = download_wheels(chosen, wheel_dir, find_links)
             (stage / "wheels").mkdir()
             for name in wheels:
@@ -166,14 +169,12 @@ def build(output_dir: pathlib.Path, with_wheels: bool, platforms=None, find_link
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--output-dir", type=pathlib.Path, default=REPO_ROOT / "dist")
-    parser.add_argument("--wheels", action="store_true",
-                        help="bundle scipy, xatlas and pymeshlab wheels (downloaded into ./wheels/)")
     parser.add_argument("--find-links", type=pathlib.Path, default=None,
-                        help="with --wheels: take the wheels from this folder only (offline builds)")
+                        help="take the wheels from this folder only (offline builds); default: the package index")
     parser.add_argument("--platform", action="append", dest="platforms",
                         help="build only these manifest platforms (repeatable); default: all of them")
     args = parser.parse_args(argv)
-    for path in build(args.output_dir, args.wheels, args.platforms, args.find_links):
+    for path in build(args.output_dir, args.platforms, args.find_links):
         print(f"built {path} ({path.stat().st_size / 2**20:.1f} MiB)")
     return 0
 

@@ -86,7 +86,7 @@ _CHILD = textwrap.dedent(r'''
 @pytest.fixture(scope="module")
 def built_zip(tmp_path_factory):
     out = tmp_path_factory.mktemp("dist")
-    zips = build_extension.build(out, with_wheels=False, platforms=[PLATFORM])
+    zips = build_extension.build(out, platforms=[PLATFORM], bundle_wheels=False)  # the venv has the deps
     assert [z.name for z in zips] == [f"hifi3d-0.1.0-{PLATFORM.replace('-', '_')}.zip"]
     return zips[0]
 
@@ -169,19 +169,20 @@ def test_root_package_imports_without_blender(built_zip, tmp_path):
 
 
 def test_wheels_are_bundled_per_platform_without_touching_the_manifest(tmp_path, monkeypatch):
-    """--wheels with a local folder of (dummy) wheels: each platform zip ships its own wheels."""
+    """A local folder of (dummy) wheels: each platform zip ships its own wheels, one per bundled package."""
     for key in [k for k in os.environ if k.startswith("PIP_")]:
         monkeypatch.delenv(key)
     monkeypatch.setenv("PIP_CONFIG_FILE", os.devnull)
     links = tmp_path / "links"
     links.mkdir()
     tags = {"linux-x64": "manylinux_2_17_x86_64", "windows-x64": "win_amd64"}
+    pure = "plyfile"  # one pure-Python wheel, shared by every platform zip
     for package in build_extension.BUNDLED:
         version = build_extension.pinned(package).split("==")[1]
-        for tag in tags.values():
-            make_wheel(links, package, version, tag=f"cp311-cp311-{tag}")
+        for tag in ["py3-none-any"] if package == pure else [f"cp311-cp311-{t}" for t in tags.values()]:
+            make_wheel(links, package, version, tag=tag)
     manifest_before = (build_extension.REPO_ROOT / "blender_manifest.toml").read_text()
-    zips = build_extension.build(tmp_path / "dist", with_wheels=True, platforms=list(tags), find_links=links,
+    zips = build_extension.build(tmp_path / "dist", platforms=list(tags), find_links=links,
                                  wheel_dir=tmp_path / "wheels")
     assert (build_extension.REPO_ROOT / "blender_manifest.toml").read_text() == manifest_before
     assert build_extension.manifest_list(manifest_before, "wheels") == []
@@ -189,6 +190,7 @@ def test_wheels_are_bundled_per_platform_without_touching_the_manifest(tmp_path,
         archive = zipfile.ZipFile(zip_path)
         shipped = sorted(n for n in archive.namelist() if n.endswith(".whl"))
         assert [n.split("/")[1].split("-")[0] for n in shipped] == sorted(build_extension.BUNDLED)
-        assert all(n.endswith(f"-{tag}.whl") for n in shipped), shipped
+        assert all(n.endswith(f"-{tag}.whl") or n.startswith(f"wheels/{pure}-") and n.endswith("-any.whl")
+                   for n in shipped), shipped
         manifest = archive.read("blender_manifest.toml").decode()
         assert all(f'"./{n}"' in manifest for n in shipped)

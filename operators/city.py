@@ -8,6 +8,7 @@ from bpy.props import EnumProperty, IntProperty
 
 from ..addon import convert
 from ..addon.jobs import JobOperator
+from ..addon.materials import principled_material
 from ..core.errors import InputError
 from ..core.synth import city
 
@@ -27,13 +28,7 @@ def class_material(class_name: str):
     material = bpy.data.materials.get(name)
     if material is not None:
         return material
-    material = bpy.data.materials.new(name)
-    color = (*CLASS_COLORS[class_name], 1.0)
-    material.diffuse_color = color
-    bsdf = material.node_tree.nodes.get("Principled BSDF") if material.node_tree else None
-    if bsdf is not None:
-        bsdf.inputs["Base Color"].default_value = color
-        bsdf.inputs["Roughness"].default_value = 0.8
+    material = principled_material(name, (*CLASS_COLORS[class_name], 1.0), roughness=0.8)
     material["hifi3d_class"] = class_name
     return material
 
@@ -66,8 +61,9 @@ class HIFI3D_OT_add_procedural_city(JobOperator, bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
     job_label = "Add Procedural City"
 
-    seed: IntProperty(name="Seed", default=0, min=0, description="Same seed, same city")
-    size: EnumProperty(name="Size", default='SMALL', items=(
+    seed: IntProperty(name="Seed", default=0, min=0,
+                      description="Random seed of the city and its cameras: the same seed gives the same scene")
+    size: EnumProperty(name="Size", default='SMALL', description="How many building lots the block has", items=(
         ('SMALL', "Small", "2 x 2 lots: a smoke-test scene (4 views are enough)"),
         ('MEDIUM', "Medium", "3 x 3 lots (about 20 views)"),
         ('LARGE', "Large", "6 x 5 lots: a city block for about 60 views")))

@@ -18,7 +18,6 @@ import logging
 import os
 import subprocess
 import sys
-import tempfile
 import threading
 from collections import deque
 
@@ -119,20 +118,24 @@ class _Installer:
         self.thread = None
         self.returncode = None
         self.summary = ""
+        self.source = ""
 
     @property
     def running(self) -> bool:
         return self.thread is not None and self.thread.is_alive()
 
-    def start(self, command, env) -> None:
+    def start(self, command, env, source: str = "", remove_after: str | None = None) -> None:
+        """Run ``command``; ``source`` names where the wheels come from (for the messages) and the
+        file ``remove_after`` is deleted once the command has ended, however it ended."""
         self.lines.clear()
         self.returncode = None
         self.summary = ""
+        self.source = source
         self.lines.append("$ " + " ".join(command))
-        self.thread = threading.Thread(target=self._run, args=(command, env), daemon=True)
+        self.thread = threading.Thread(target=self._run, args=(command, env, remove_after), daemon=True)
         self.thread.start()
 
-    def _run(self, command, env) -> None:
+    def _run(self, command, env, remove_after) -> None:
         try:
             proc = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, env=env,
                                     text=True, bufsize=1)
@@ -142,19 +145,27 @@ class _Installer:
         except OSError as err:
             self.lines.append(f"could not start pip: {err}")
             self.returncode = -1
+        finally:
+            if remove_after is not None and os.path.exists(remove_after):
+                os.remove(remove_after)
 
 
 _installer = _Installer()
 
 
-def _numpy_constraints_file() -> str:
-    """A pip constraints file pinning numpy to the running version (Blender's numpy must not change)."""
+def _numpy_constraints_file(folder: str) -> str:
+    """pip constraints pinning numpy to the running version (Blender's numpy must not change); in the
+    extension's user folder, not the temp folder, so that a quit during an install leaves no stray file."""
     import numpy
 
-    fd, path = tempfile.mkstemp(prefix="hifi3d-constraints-", suffix=".txt")
-    with os.fdopen(fd, "w") as f:
+    path = os.path.join(folder, "pip-constraints.txt")
+    with open(path, "w") as f:
         f.write(f"numpy=={numpy.__version__}\n")
     return path
+
+
+def _is_url(wheel_source: str) -> bool:
+    return "://" in wheel_source
 
 
 def pip_command(target: str, build: str, wheel_source: str, constraints: str) -> list:
@@ -162,12 +173,10 @@ def pip_command(target: str, build: str, wheel_source: str, constraints: str) ->
     PyTorch index for ``build``)."""
     cmd = [sys.executable, "-m", "pip", "install", "--upgrade", "--no-input", "--disable-pip-version-check",
            "--target", target, "--constraint", constraints]
-    if wheel_source and os.path.isdir(wheel_source):
+    if wheel_source and not _is_url(wheel_source):
         cmd += ["--no-index", "--find-links", wheel_source]
-    elif wheel_source:
-        cmd += ["--index-url", wheel_source, "--extra-index-url", "https://pypi.org/simple"]
     else:
-        cmd += ["--index-url", TORCH_INDEX_URLS[build], "--extra-index-url", "https://pypi.org/simple"]
+        cmd += ["--index-url", wheel_source or TORCH_INDEX_URLS[build], "--extra-index-url", "https://pypi.org/simple"]
     return cmd + [TORCH_REQUIREMENT]
 
 
@@ -179,11 +188,27 @@ def _install_problem(wheel_source: str) -> str | None:
         return "HiFi 3D is enabled as a legacy add-on, which has no extension user folder; install it as an extension"
     if importlib.util.find_spec("pip") is None:
         return f"pip is not available for {sys.executable}; run '{sys.executable} -m ensurepip' and try again"
-    local = bool(wheel_source) and os.path.isdir(wheel_source)
-    if not local and not bpy.app.online_access:
+    if wheel_source and not _is_url(wheel_source):
+        if not os.path.isdir(wheel_source):
+            return (f"Wheel Source folder '{wheel_source}' does not exist; set Wheel Source to a folder holding "
+                    "the torch wheel and the wheels it requires, or clear it to download PyTorch")
+    elif not bpy.app.online_access:
         return ("Online access is disabled: allow it in Preferences > System > Network, or set Wheel Source "
-                "to a local folder holding the torch wheels")
+                "to a local folder holding the torch wheel and the wheels it requires")
     return None
+
+
+def _failure_summary() -> str:
+    """What went wrong, from pip's last line, and what to check for this kind of wheel source."""
+    last = next((line.strip() for line in reversed(_installer.lines) if line.strip()), "no output")
+    reason = last.removeprefix("ERROR: ").rstrip(".")
+    source = _installer.source
+    if source and not _is_url(source):
+        where, check = f"folder '{source}'", "the folder must hold the torch wheel and the wheels it requires"
+    else:
+        where, check = source, "check the network connection, or set Wheel Source to a local folder of wheels"
+    return (f"Installing PyTorch from {where} failed (pip exit code {_installer.returncode}): {reason}; "
+            f"{check} (the log is in the preferences)")
 
 
 def _finish_install(operator=None) -> bool:
@@ -199,9 +224,7 @@ def _finish_install(operator=None) -> bool:
             ok = False
             _installer.summary = "pip finished but torch still cannot be found; see the log in the preferences"
     else:
-        last = next((line for line in reversed(_installer.lines) if line.strip()), "no output")
-        _installer.summary = (f"Installing PyTorch failed (pip exit code {_installer.returncode}): {last}. "
-                              "Check the log in the preferences, the network, or set Wheel Source to a local folder")
+        _installer.summary = _failure_summary()
     _installer.lines.append(_installer.summary)
     (log.info if ok else log.error)(_installer.summary)
     if operator is not None:
@@ -247,7 +270,9 @@ class HIFI3D_OT_install_dependencies(bpy.types.Operator):
             return False
         env = dict(os.environ, PYTHONNOUSERSITE="1", PIP_NO_INPUT="1")
         target = user_site_packages(create=True)
-        _installer.start(pip_command(target, build, source, _numpy_constraints_file()), env)
+        constraints = _numpy_constraints_file(os.path.dirname(target))
+        command = pip_command(target, build, source, constraints)
+        _installer.start(command, env, source or TORCH_INDEX_URLS[build], remove_after=constraints)
         return True
 
     def execute(self, context):
@@ -280,7 +305,7 @@ class HIFI3D_AP_preferences(bpy.types.AddonPreferences):
         description="Which PyTorch build Install Dependencies downloads")
     wheel_source: StringProperty(
         name="Wheel Source", default="", subtype='NONE',
-        description="Optional: a local folder with wheels (installs offline) or a package index URL")
+        description="Optional: a local folder of wheels (installs offline) or a package index URL (https://...)")
 
     def draw(self, context):
         layout = self.layout

@@ -141,7 +141,7 @@ def test_every_operator_runs_headless_without_crashing(fresh_process):
     assert out["calls"]["add_procedural_city"]["result"] == ["FINISHED"]
     # No wheel in the offline folder: the installer fails with a message saying what to do.
     message = out["calls"]["install_dependencies"]["runtime_error"]
-    assert "Installing PyTorch failed" in message and "local folder" in message
+    assert message.startswith("Error: Installing PyTorch from folder '") and "must hold the torch wheel" in message
 
 
 def test_disable_enable_cycles_leave_nothing_behind(fresh_process):

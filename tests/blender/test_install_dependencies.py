@@ -18,7 +18,7 @@ DUMMY_VERSION = "2.13.0"
 
 _CHILD = textwrap.dedent(r'''
     import importlib.util, json, os, sys
-    site_copy, tools, wheels, empty = sys.argv[1:5]
+    site_copy, tools, wheels, empty, missing = sys.argv[1:6]
     sys.path.append(site_copy)
     sys.path.insert(0, tools)
     import blender_dev
@@ -44,11 +44,22 @@ _CHILD = textwrap.dedent(r'''
         except RuntimeError as err:
             return str(err)
 
+    def leftovers(before=set(os.listdir(os.environ["TMPDIR"]))):  # Blender's own temp folders are there already
+        """Files an attempt left in the temp folder or the extension's user folder."""
+        user = os.path.dirname(prefs_mod.user_site_packages())
+        kept = set(os.listdir(user)) - {"site-packages"} if os.path.isdir(user) else set()
+        return sorted(set(os.listdir(os.environ["TMPDIR"])) - before) + sorted(kept)
+
+    def attempt(name, **kw):
+        out[name] = call(bpy.ops.hifi3d.install_dependencies, **kw)
+        out[name + "_leftovers"] = leftovers()
+
     out["available_before"] = prefs_mod.torch_available()
     out["poll_before"] = call(bpy.ops.hifi3d_test.needs_torch)
-    out["offline_index"] = call(bpy.ops.hifi3d.install_dependencies)
-    out["no_wheel"] = call(bpy.ops.hifi3d.install_dependencies, wheel_source=empty)
-    out["install"] = call(bpy.ops.hifi3d.install_dependencies, wheel_source=wheels)
+    attempt("offline_index")
+    attempt("missing_folder", wheel_source=missing)
+    attempt("no_wheel", wheel_source=empty)
+    attempt("install", wheel_source=wheels)
     out["log"] = list(prefs_mod._installer.lines)
     out["target"] = prefs_mod.user_site_packages()
     out["target_on_path"] = out["target"] in sys.path
@@ -66,6 +77,13 @@ _CHILD = textwrap.dedent(r'''
     while prefs_mod._poll_installer() is not None:
         time.sleep(0.05)
     out["ui_log"] = list(prefs_mod._installer.lines)
+    # A pip run killed half-way still removes its constraints file.
+    stray = os.path.join(os.environ["TMPDIR"], "constraints.txt")
+    open(stray, "w").close()
+    prefs_mod._installer.start([sys.executable, "-c", "import os; os.kill(os.getpid(), 9)"], dict(os.environ),
+                               remove_after=stray)
+    prefs_mod._installer.thread.join()
+    out["killed"] = [prefs_mod._installer.returncode, leftovers()]
     bpy.utils.unregister_class(HIFI3D_TEST_OT_needs_torch)
     disable()
     print("RESULT " + json.dumps(out))
@@ -83,17 +101,18 @@ def site_packages_without_torch(folder: pathlib.Path) -> pathlib.Path:
 
 
 def test_installs_from_a_local_wheel_folder_and_poll_turns_true(tmp_path):
-    (tmp_path / "wheels").mkdir()
-    (tmp_path / "empty").mkdir()
+    for name in ("wheels", "empty", "tmp"):
+        (tmp_path / name).mkdir()
     make_wheel(tmp_path / "wheels", "torch", DUMMY_VERSION,
                files={"torch/__init__.py": f'__version__ = "{DUMMY_VERSION}"\nHIFI3D_DUMMY = True\n'})
     site = site_packages_without_torch(tmp_path / "site")
     script = tmp_path / "child.py"
     script.write_text(_CHILD)
     env = {k: v for k, v in os.environ.items() if not k.startswith(("PIP_", "PYTHON"))}
-    env.update(BLENDER_USER_RESOURCES=str(tmp_path / "user"), PIP_CONFIG_FILE=os.devnull, PIP_NO_INDEX="1")
+    env.update(BLENDER_USER_RESOURCES=str(tmp_path / "user"), PIP_CONFIG_FILE=os.devnull, PIP_NO_INDEX="1",
+               TMPDIR=str(tmp_path / "tmp"))
     proc = subprocess.run([sys.executable, "-S", str(script), str(site), str(REPO_ROOT / "tools"),
-                           str(tmp_path / "wheels"), str(tmp_path / "empty")],
+                           str(tmp_path / "wheels"), str(tmp_path / "empty"), str(tmp_path / "missing")],
                           env=env, capture_output=True, text=True, timeout=240)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-3000:] + proc.stderr[-3000:]
@@ -105,8 +124,14 @@ def test_installs_from_a_local_wheel_folder_and_poll_turns_true(tmp_path):
     # bpy runs with online access off: the default (index) install says how to proceed.
     assert out["offline_index"].startswith("Error: Online access is disabled: allow it in Preferences > System > "
                                            "Network, or set Wheel Source to a local folder")
-    assert out["no_wheel"].startswith("Error: Installing PyTorch failed (pip exit code 1): ")
-    assert "No matching distribution found for torch" in out["no_wheel"] and "local folder" in out["no_wheel"]
+    assert out["missing_folder"].startswith(f"Error: Wheel Source folder '{tmp_path / 'missing'}' does not exist; ")
+    assert out["no_wheel"].startswith(f"Error: Installing PyTorch from folder '{tmp_path / 'empty'}' failed "
+                                      "(pip exit code 1): No matching distribution found for torch>=2.4; the folder "
+                                      "must hold the torch wheel and the wheels it requires")
+    # No attempt (refused, failed, succeeded, killed) leaves a file behind.
+    assert [out[name + "_leftovers"] for name in ("offline_index", "missing_folder", "no_wheel", "install")] \
+        == [[], [], [], []]
+    assert out["killed"] == [-9, []]
 
     assert out["install"] == ["FINISHED"], out["log"][-10:]
     assert any(f"Successfully installed torch-{DUMMY_VERSION}" in line for line in out["log"])

@@ -17,6 +17,7 @@ import numpy as np
 
 from ..errors import InputError
 from .atomic import atomic_write
+from .binary import ByteReader
 from .paths import is_file
 
 # model id -> (name, number of parameters), as COLMAP numbers them.
@@ -50,52 +51,14 @@ class ColmapImage:
 # --------------------------------------------------------------------------------------- binary
 
 
-class _Bytes:
-    """A cursor over a file's bytes whose reads fail with InputError past the end."""
-
-    def __init__(self, path: Path):
-        self.path = path
-        try:
-            self.data = path.read_bytes()
-        except OSError as err:
-            raise InputError(f"{path}: cannot read the file ({err.strerror or err})") from err
-        self.pos = 0
-
-    def need(self, n: int, what: str) -> None:
-        if self.pos + n > len(self.data):
-            raise InputError(f"{self.path}: file is truncated (needs {n} more bytes for {what} at byte "
-                             f"{self.pos}, has {len(self.data) - self.pos})")
-
-    def unpack(self, fmt: str, what: str) -> tuple:
-        size = struct.calcsize("<" + fmt)
-        self.need(size, what)
-        values = struct.unpack_from("<" + fmt, self.data, self.pos)
-        self.pos += size
-        return values
-
-    def skip(self, n: int, what: str) -> None:
-        self.need(n, what)
-        self.pos += n
-
-    def cstring(self, what: str) -> str:
-        end = self.data.find(b"\x00", self.pos)
-        if end < 0:
-            raise InputError(f"{self.path}: file is truncated (unterminated {what} at byte {self.pos})")
-        raw, self.pos = self.data[self.pos:end], end + 1
-        try:
-            return raw.decode("utf-8")
-        except UnicodeDecodeError as err:
-            raise InputError(f"{self.path}: {what} at byte {end - len(raw)} is not UTF-8") from err
-
-
-def _count(buf: _Bytes, min_record: int, what: str) -> int:
+def _count(buf: ByteReader, min_record: int, what: str) -> int:
     (n,) = buf.unpack("Q", f"the number of {what}")
     buf.need(n * min_record, f"{n} {what}")
     return n
 
 
 def _read_cameras_bin(path: Path) -> Dict[int, ColmapCamera]:
-    buf, cameras = _Bytes(path), {}
+    buf, cameras = ByteReader(path), {}
     for i in range(_count(buf, 24, "cameras")):
         cam_id, model_id, width, height = buf.unpack("iiQQ", f"camera {i}")
         if model_id not in CAMERA_MODELS:
@@ -107,7 +70,7 @@ def _read_cameras_bin(path: Path) -> Dict[int, ColmapCamera]:
 
 
 def _read_images_bin(path: Path) -> Dict[int, ColmapImage]:
-    buf, images = _Bytes(path), {}
+    buf, images = ByteReader(path), {}
     for i in range(_count(buf, 64 + 1 + 8, "images")):
         values = buf.unpack("idddddddi", f"image {i}")
         name = buf.cstring(f"image {values[0]} name")

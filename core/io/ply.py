@@ -14,11 +14,11 @@ from typing import Dict, List, Optional
 import numpy as np
 from plyfile import PlyData, PlyElement
 
+from ..classes import class_colors
 from ..errors import InputError
 from ..types import PointCloud, SemanticMesh, TriMesh, coordinate_dtype
 from .atomic import atomic_write
 from .paths import is_file
-from .palette import class_colors
 
 _MAX_HEADER = 1 << 20
 _FACE_LISTS = ("vertex_indices", "vertex_index")

@@ -1,4 +1,4 @@
 """Procedural data for tests, training, benchmarks and the demo (pure numpy/scipy, seeded)."""
-from .city import CITY_CLASS_NAMES, CITY_SIZES, City, CityObject, aerial_cameras, generate_city
+from .city import CITY_SIZES, City, CityObject, aerial_cameras, generate_city
 
-__all__ = ["CITY_CLASS_NAMES", "CITY_SIZES", "City", "CityObject", "aerial_cameras", "generate_city"]
+__all__ = ["CITY_SIZES", "City", "CityObject", "aerial_cameras", "generate_city"]

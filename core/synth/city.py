@@ -13,10 +13,10 @@ from typing import List, NamedTuple, Sequence, Tuple
 import numpy as np
 from scipy.spatial import ConvexHull
 
+from ..classes import URBAN_CLASS_NAMES
 from ..errors import InputError
 from ..types import Camera, SemanticMesh, TriMesh, look_at
 
-CITY_CLASS_NAMES = ("free", "ground", "building", "roof", "vegetation")
 ROOF_SHAPES = ("flat", "gabled", "hipped")
 
 
@@ -63,15 +63,15 @@ class City:
         return self.bounds.mean(axis=0)
 
     def as_semantic_mesh(self) -> SemanticMesh:
-        """All objects in one mesh whose face labels index :data:`CITY_CLASS_NAMES`."""
+        """All objects in one mesh whose face labels index :data:`URBAN_CLASS_NAMES`."""
         vertices, faces, labels, offset = [], [], [], 0
         for obj in self.objects:
             vertices.append(obj.mesh.vertices)
             faces.append(obj.mesh.faces + offset)
-            labels.append(np.full(len(obj.mesh.faces), CITY_CLASS_NAMES.index(obj.class_name), np.int32))
+            labels.append(np.full(len(obj.mesh.faces), URBAN_CLASS_NAMES.index(obj.class_name), np.int32))
             offset += len(obj.mesh.vertices)
         return SemanticMesh(np.concatenate(vertices), np.concatenate(faces), face_labels=np.concatenate(labels),
-                            class_names=CITY_CLASS_NAMES)
+                            class_names=URBAN_CLASS_NAMES)
 
 
 # -- solids -----------------------------------------------------------------------------------------

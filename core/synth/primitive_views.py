@@ -11,9 +11,8 @@ from typing import List, Optional, Sequence
 
 import numpy as np
 
+from ..classes import URBAN_CLASS_NAMES
 from ..types import Camera, View, ViewSet, look_at
-
-URBAN_CLASSES = ("free", "ground", "building", "roof", "vegetation")
 
 
 @dataclass
@@ -128,8 +127,9 @@ def noisy_probabilities(labels: np.ndarray, n_classes: int, wrong_fraction: floa
     return p.astype(np.float32)
 
 
-def primitive_viewset(primitives, cameras: Sequence[Camera], class_names: Optional[Sequence[str]] = URBAN_CLASSES,
-                      depth_noise: float = 0.0, outlier_fraction: float = 0.0, wrong_class_fraction: float = 0.0,
+def primitive_viewset(primitives, cameras: Sequence[Camera],
+                      class_names: Optional[Sequence[str]] = URBAN_CLASS_NAMES, depth_noise: float = 0.0,
+                      outlier_fraction: float = 0.0, wrong_class_fraction: float = 0.0,
                       soft: bool = False, confidence: float = 0.8, seed: int = 0) -> ViewSet:
     """Views of ``primitives`` from ``cameras``.
 
@@ -169,7 +169,7 @@ def box_on_ground(n_views: int = 8, width: int = 64, height: int = 48, **kwargs)
     """A 2 x 2 x 1.5 m building (roof on top) on a ground plane, seen from ``n_views`` orbiting cameras."""
     prims = BOX_ON_GROUND
     cams = orbit_cameras(n_views, (0, 0, 0.5), 5.0, 3.5, width, height, fov_deg=55.0, phase=0.3)
-    return primitive_viewset(prims, cams, URBAN_CLASSES, **kwargs)
+    return primitive_viewset(prims, cams, URBAN_CLASS_NAMES, **kwargs)
 
 
 def floating_sphere(n_views: int = 8, width: int = 64, height: int = 48, **kwargs) -> ViewSet:

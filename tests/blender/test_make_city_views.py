@@ -8,7 +8,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from hifi3d.core.io import read_semantic_mesh, read_views_folder
-from hifi3d.core.synth import CITY_CLASS_NAMES
+from hifi3d.core.classes import URBAN_CLASS_NAMES
 
 TOOL = pathlib.Path(__file__).resolve().parents[2] / "tools" / "make_city_views.py"
 
@@ -33,8 +33,8 @@ def test_renders_degrades_and_writes_ground_truth(tmp_path):
     clean, noisy = read_views_folder(out / "views_clean"), read_views_folder(out / "views")
     gt = read_semantic_mesh(out / "ground_truth.ply")
     info = json.loads((out / "ground_truth.json").read_text())
-    assert len(clean) == len(noisy) == 2 and clean.class_names == list(CITY_CLASS_NAMES)
-    assert gt.class_names == list(CITY_CLASS_NAMES) and info["size"] == "SMALL" and info["seed"] == 3
+    assert len(clean) == len(noisy) == 2 and clean.class_names == list(URBAN_CLASS_NAMES)
+    assert gt.class_names == list(URBAN_CLASS_NAMES) and info["size"] == "SMALL" and info["seed"] == 3
     assert sum(o["faces"] for o in info["objects"]) == len(gt.faces)
 
     # The clean render is the ground truth seen through the cameras: depth on the surface, same classes.

@@ -3,7 +3,8 @@ import numpy as np
 import pytest
 
 from hifi3d.core import InputError
-from hifi3d.core.synth import CITY_CLASS_NAMES, CITY_SIZES, aerial_cameras, generate_city
+from hifi3d.core.classes import URBAN_CLASS_NAMES
+from hifi3d.core.synth import CITY_SIZES, aerial_cameras, generate_city
 from hifi3d.core.synth.city import convex_solid, roof_points
 
 
@@ -26,7 +27,7 @@ def test_same_seed_same_city_other_seed_differs():
 @pytest.mark.parametrize("size", sorted(CITY_SIZES))
 def test_meshes_are_closed_outward_and_every_class_is_present(size):
     city = generate_city(3, size)
-    assert {o.class_name for o in city.objects} == set(CITY_CLASS_NAMES[1:])
+    assert {o.class_name for o in city.objects} == set(URBAN_CLASS_NAMES[1:])
     for obj in city.objects:
         assert obj.mesh.is_watertight(), obj.name
         assert signed_volume(obj.mesh) > 0.01, obj.name  # positive volume = normals point outward
@@ -67,10 +68,10 @@ def test_roof_shapes_have_the_expected_volume():
 def test_semantic_mesh_labels_follow_object_classes():
     city = generate_city(1, "SMALL")
     mesh = city.as_semantic_mesh()
-    assert mesh.class_names == list(CITY_CLASS_NAMES)
+    assert mesh.class_names == list(URBAN_CLASS_NAMES)
     expected = {name: sum(len(o.mesh.faces) for o in city.objects if o.class_name == name)
-                for name in CITY_CLASS_NAMES[1:]}
-    assert {name: int((mesh.face_labels == i).sum()) for i, name in enumerate(CITY_CLASS_NAMES) if i} == expected
+                for name in URBAN_CLASS_NAMES[1:]}
+    assert {name: int((mesh.face_labels == i).sum()) for i, name in enumerate(URBAN_CLASS_NAMES) if i} == expected
     assert (mesh.face_labels > 0).all()
 
 

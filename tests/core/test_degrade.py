@@ -3,7 +3,7 @@ import numpy as np
 import pytest
 
 from hifi3d.core import Camera, InputError, View, ViewSet
-from hifi3d.core.synth.city import CITY_CLASS_NAMES
+from hifi3d.core.classes import URBAN_CLASS_NAMES
 from hifi3d.core.synth.degrade import degrade_views
 
 H, W = 120, 160
@@ -19,7 +19,7 @@ def clean_viewset(n_views=2):
         labels = rng.integers(1, 5, (H, W)).astype(np.uint8)
         labels[:10] = 0
         views.append(View(f"{i:04d}", Camera(K, np.eye(4), W, H), depth=depth, classes=labels))
-    return ViewSet(views, list(CITY_CLASS_NAMES))
+    return ViewSet(views, list(URBAN_CLASS_NAMES))
 
 
 def test_no_degradation_is_the_identity():

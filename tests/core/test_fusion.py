@@ -5,10 +5,11 @@ import pytest
 torch = pytest.importorskip("torch")
 
 from hifi3d.core import InputError, SemanticMesh, View, ViewSet  # noqa: E402
+from hifi3d.core.classes import URBAN_CLASS_NAMES  # noqa: E402
 from hifi3d.core.fusion import FusionSettings, fuse  # noqa: E402
-from hifi3d.core.synth.primitive_views import (BOX_ON_GROUND, SPHERE, URBAN_CLASSES, GroundPlane,  # noqa: E402
-                                               Sphere, box_on_ground, distance_to_surface, floating_sphere,
-                                               orbit_cameras, primitive_viewset)
+from hifi3d.core.synth.primitive_views import (BOX_ON_GROUND, SPHERE, GroundPlane, Sphere, box_on_ground,  # noqa: E402
+                                               distance_to_surface, floating_sphere, orbit_cameras,
+                                               primitive_viewset)
 
 BOX_BOUNDS = ((-2.2, -2.2, -0.5), (2.2, 2.2, 2.0))
 SMALL = dict(resolution=4000, bounds=BOX_BOUNDS, iterations=200, fem_refinements=1)
@@ -116,7 +117,7 @@ def test_fem_keeps_objects_smaller_than_two_cells():
     centres = np.array([(x, y, 0.3) for x in (-1.2, 0.0, 1.2) for y in (-1.2, 0.0, 1.2)])
     prims = (GroundPlane(0.0, 1),) + tuple(Sphere(tuple(c), 0.15, 4) for c in centres)
     cams = orbit_cameras(8, (0, 0, 0.3), 5.0, 3.5, 64, 48, fov_deg=55.0, phase=0.3)
-    views = primitive_viewset(prims, cams, URBAN_CLASSES, depth_noise=0.005, wrong_class_fraction=0.1, seed=1)
+    views = primitive_viewset(prims, cams, URBAN_CLASS_NAMES, depth_noise=0.005, wrong_class_fraction=0.1, seed=1)
     mesh = fuse(views, FusionSettings(discretisation="fem", resolution=4000, iterations=200, fem_refinements=1,
                                       bounds=((-2.2, -2.2, -0.5), (2.2, 2.2, 1.5))))
     assert mesh.info["cell_size"] > 0.2

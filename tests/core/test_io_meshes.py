@@ -6,7 +6,8 @@ import pytest
 from plyfile import PlyData
 
 from hifi3d.core import InputError, SemanticMesh, TriMesh
-from hifi3d.core.io import (class_colors, read_mesh, read_obj, read_point_cloud, read_semantic_mesh,
+from hifi3d.core.classes import class_colors
+from hifi3d.core.io import (read_mesh, read_obj, read_point_cloud, read_semantic_mesh,
                             write_obj, write_point_cloud, write_semantic_mesh)
 
 URBAN = ["free", "ground", "building", "roof", "vegetation"]

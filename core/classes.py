@@ -1,11 +1,18 @@
-"""The fixed colours given to class indices in files (PLY face colours) and previews."""
+"""Semantic classes: the urban class names and the fixed colours of class indices.
+
+One table for the generated scenes (``synth``), Blender's class passes (``addon``) and the files
+(``io``: PLY face colours), so a class keeps its index and colour everywhere. Pure numpy.
+"""
 from __future__ import annotations
 
 import colorsys
 
 import numpy as np
 
-# Index 0 is free space; 1-4 follow the urban classes (ground, building, roof, vegetation).
+# Index 0 is free space; the occupied classes of the urban priors (core.fusion.wulff) follow.
+URBAN_CLASS_NAMES = ("free", "ground", "building", "roof", "vegetation")
+
+# Colours 1-4 follow URBAN_CLASS_NAMES.
 _BASE = np.array([
     (0, 0, 0), (150, 120, 90), (190, 190, 190), (200, 70, 60), (60, 160, 60),
     (70, 110, 200), (230, 180, 40), (150, 80, 190), (60, 190, 190), (230, 120, 170),

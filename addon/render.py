@@ -17,13 +17,13 @@ from __future__ import annotations
 
 import os
 import shutil
-import struct
 import tempfile
 from typing import Dict, List, Optional
 
 import bpy
 import numpy as np
 
+from ..core.classes import URBAN_CLASS_NAMES
 from ..core.errors import InputError
 from ..core.memory import check_memory
 from ..core.progress import as_progress
@@ -81,13 +81,11 @@ def object_classes(scene) -> Dict["bpy.types.Object", Optional[str]]:
 
 def class_names_for(classes) -> Optional[List[str]]:
     """``["free"]`` + the classes found (the urban list when they all belong to it); None without classes."""
-    from ..core.synth.city import CITY_CLASS_NAMES  # the urban list; lazy: it pulls in scipy
-
     found = sorted({c for c in classes if c is not None})
     if not found:
         return None
-    if set(found) <= set(CITY_CLASS_NAMES[1:]):
-        return list(CITY_CLASS_NAMES)
+    if set(found) <= set(URBAN_CLASS_NAMES[1:]):
+        return list(URBAN_CLASS_NAMES)
     if "free" in found:
         found.remove("free")
     names = ["free", *found]
@@ -95,57 +93,6 @@ def class_names_for(classes) -> Optional[List[str]]:
         raise InputError(f"the scene uses {len(names) - 1} classes in '{CLASS_PROPERTY}'; at most "
                          f"{UNKNOWN_LABEL - 1} are supported")
     return names
-
-
-# -- EXR ---------------------------------------------------------------------------------------
-
-_EXR_PIXEL_TYPES = {0: np.uint32, 1: np.float16, 2: np.float32}
-
-
-def _cstring(data: bytes, pos: int):
-    end = data.index(b"\0", pos)
-    return data[pos:end].decode(), end + 1
-
-
-def read_exr_channels(path) -> Dict[str, np.ndarray]:
-    """Every channel of an uncompressed single-part scanline EXR as (H, W) arrays, row 0 on top.
-
-    Hand-written because bpy cannot read the passes of a multilayer EXR back (its pixels are empty,
-    checked in bpy 5.0.1) and Blender's Python ships no EXR library; the renderer writes these files
-    uncompressed and interleaved (single-part), for which the format is a header, an offset table
-    and raw scanlines.
-    """
-    with open(path, "rb") as f:
-        data = f.read()
-    magic, version = struct.unpack_from("<ii", data, 0)
-    if magic != 20000630 or version & 0x1A00:  # tiled, deep or multi-part
-        raise InputError(f"{path}: not a single-part scanline OpenEXR file")
-    pos, header = 8, {}
-    while data[pos] != 0:
-        name, pos = _cstring(data, pos)
-        _, pos = _cstring(data, pos)
-        size, = struct.unpack_from("<i", data, pos)
-        header[name] = data[pos + 4:pos + 4 + size]
-        pos += 4 + size
-    pos += 1
-    if header["compression"][0] != 0:
-        raise InputError(f"{path}: compressed EXR (codec {header['compression'][0]}) cannot be read here")
-    x0, y0, x1, y1 = struct.unpack("<iiii", header["dataWindow"])
-    width, height = x1 - x0 + 1, y1 - y0 + 1
-    chlist, p, layout = header["channels"], 0, []
-    while chlist[p] != 0:
-        name, p = _cstring(chlist, p)
-        pixel_type, = struct.unpack_from("<i", chlist, p)
-        layout.append((name, np.dtype(_EXR_PIXEL_TYPES[pixel_type]).newbyteorder("<")))
-        p += 16
-    channels = {name: np.empty((height, width), dtype) for name, dtype in layout}
-    for offset in np.frombuffer(data, "<u8", height, pos).astype(np.int64):  # one scanline per chunk
-        y, _ = struct.unpack_from("<ii", data, offset)
-        offset += 8
-        for name, dtype in layout:
-            channels[name][y - y0] = np.frombuffer(data, dtype, width, offset)
-            offset += width * dtype.itemsize
-    return channels
 
 
 # -- rendering ---------------------------------------------------------------------------------
@@ -240,6 +187,8 @@ class ViewRenderer:
             bpy.data.images.remove(result)
 
     def _render(self, cam_obj, samples: int, filter_width: float) -> Dict[str, np.ndarray]:
+        from ..core.io.exr import read_exr_channels  # lazy: core.io pulls in scipy
+
         copy = self._copy
         copy.camera = cam_obj
         copy.cycles.samples = samples

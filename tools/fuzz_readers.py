@@ -1,10 +1,11 @@
 #!/usr/bin/env python
-"""Fuzz the views-folder, COLMAP, PLY and OBJ readers: no exception but InputError, and no hang.
+"""Fuzz the views-folder, COLMAP, PLY, OBJ and EXR readers: no exception but InputError, and no hang.
 
-Each reader gets valid seed files (written by our own writers from a synthetic scene); every
-example mutates one of them -- random byte edits, insertions, truncations and "interesting"
-values (huge counts, -1, NaN), token swaps in text files, or structural edits of views.json
-that keep it valid JSON -- runs the reader, and restores the file. Generation is driven by
+Each reader gets valid seed files (written by our own writers from a synthetic scene; EXR files
+by ``write_exr``, in the layout Render Views has Cycles write); every example mutates one of them
+-- random byte edits, insertions, truncations and "interesting" values (huge counts, -1, NaN),
+token swaps in text files, or structural edits of views.json that keep it valid JSON -- runs the
+reader, and restores the file. Generation is driven by
 hypothesis with a fixed seed, so a run is reproducible and a failure is shrunk to a minimal case.
 
     .venv/bin/python tools/fuzz_readers.py --examples 10000      # the long run
@@ -33,6 +34,7 @@ from hypothesis import strategies as st
 from hifi3d.core import InputError, SemanticMesh, TriMesh
 from hifi3d.core import io
 from hifi3d.core.io import srgb_to_linear
+from hifi3d.core.io.exr import PIXEL_TYPES, read_exr_channels
 from hifi3d.core.synth.primitive_views import box_on_ground
 
 HANG_SECONDS = 10.0
@@ -123,7 +125,51 @@ def obj_target(root: Path) -> Target:
     return Target("OBJ", [root / "uv.obj", root / "forms.obj"], [io.read_obj, io.read_mesh])
 
 
-TARGETS = {"views": views_target, "colmap": colmap_target, "ply": ply_target, "obj": obj_target}
+def write_exr(path: Path, channels: Dict[str, np.ndarray], origin=(0, 0)) -> None:
+    """An uncompressed single-part scanline OpenEXR of (H, W) ``channels`` (uint32, float16 or
+    float32), channels in alphabetical order, one scanline per chunk, data window at ``origin``."""
+    def attribute(name, kind, value):
+        return name.encode() + b"\0" + kind.encode() + b"\0" + struct.pack("<i", len(value)) + value
+    names = sorted(channels)
+    pixel_type = {dtype: code for code, dtype in PIXEL_TYPES.items()}
+    arrays = [np.asarray(channels[n]) for n in names]
+    arrays = [a.astype(a.dtype.newbyteorder("<")) for a in arrays]
+    height, width = arrays[0].shape
+    (x0, y0), x1, y1 = origin, origin[0] + width - 1, origin[1] + height - 1
+    chlist = b"".join(n.encode() + b"\0" + struct.pack("<iB3xii", pixel_type[a.dtype], 0, 1, 1)
+                      for n, a in zip(names, arrays)) + b"\0"
+    window = struct.pack("<iiii", x0, y0, x1, y1)
+    header = (struct.pack("<ii", 20000630, 2) + attribute("channels", "chlist", chlist)
+              + attribute("compression", "compression", b"\0") + attribute("dataWindow", "box2i", window)
+              + attribute("displayWindow", "box2i", window) + attribute("lineOrder", "lineOrder", b"\0")
+              + attribute("pixelAspectRatio", "float", struct.pack("<f", 1.0))
+              + attribute("screenWindowCenter", "v2f", struct.pack("<ff", 0, 0))
+              + attribute("screenWindowWidth", "float", struct.pack("<f", 1.0)) + b"\0")
+    rows = [b"".join(a[y].tobytes() for a in arrays) for y in range(height)]
+    start = len(header) + 8 * height
+    offsets = np.cumsum([start] + [8 + len(r) for r in rows[:-1]]).astype("<u8")
+    chunks = b"".join(struct.pack("<ii", y0 + y, len(r)) + r for y, r in enumerate(rows))
+    path.write_bytes(header + offsets.tobytes() + chunks)
+
+
+def sample_exr_channels(seed: int = 0) -> Dict[str, np.ndarray]:
+    """Render Views' passes of a 5x4 view (float32), plus a float16 and a uint32 channel."""
+    rng = np.random.default_rng(seed)
+    passes = {f"ViewLayer.Combined.{c}": rng.random((4, 5), np.float32) for c in "RGBA"}
+    passes["ViewLayer.Depth.Z"] = rng.uniform(1, 1e10, (4, 5)).astype(np.float32)
+    passes["ViewLayer.Object Index.X"] = rng.integers(0, 5, (4, 5)).astype(np.float32)
+    passes["half"] = rng.random((4, 5)).astype(np.float16)
+    passes["uint"] = rng.integers(0, 2 ** 32, (4, 5), dtype=np.uint32)
+    return passes
+
+
+def exr_target(root: Path) -> Target:
+    write_exr(root / "passes.exr", sample_exr_channels())
+    write_exr(root / "offset.exr", {"Z": np.arange(6, dtype=np.float32).reshape(2, 3)}, origin=(-2, 7))
+    return Target("EXR", [root / "passes.exr", root / "offset.exr"], [read_exr_channels])
+
+
+TARGETS = {"views": views_target, "colmap": colmap_target, "ply": ply_target, "obj": obj_target, "exr": exr_target}
 
 
 # ------------------------------------------------------------------------------------ mutations
@@ -262,7 +308,7 @@ def fuzz_test(target: Target, stats: Stats, examples: int):
 
 
 def fuzz(name: str, examples: int, workdir: Path, stats: Stats) -> None:
-    """Fuzz one reader (``views``, ``colmap`` or ``ply``), counting into ``stats``; raises (after
+    """Fuzz one reader (a key of ``TARGETS``), counting into ``stats``; raises (after
     hypothesis shrank it) on the first exception other than InputError."""
     workdir.mkdir(parents=True, exist_ok=True)
     fuzz_test(TARGETS[name](workdir), stats, examples)()
@@ -271,7 +317,7 @@ def fuzz(name: str, examples: int, workdir: Path, stats: Stats) -> None:
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--examples", type=int, default=10_000, help="generated inputs per reader (default 10000)")
-    p.add_argument("--readers", nargs="+", choices=sorted(TARGETS), default=["views", "colmap", "ply", "obj"])
+    p.add_argument("--readers", nargs="+", choices=sorted(TARGETS), default=list(TARGETS))
     args = p.parse_args(argv)
     failed = []
     print(f"{'reader':<8} {'examples':>8} {'InputError':>10} {'accepted':>8} {'mean ms':>8} {'slowest s':>9} {'(file)':<22} result")

@@ -53,6 +53,7 @@ def main(argv=None) -> int:
     _, module, disable = blender_dev.enable_extension("hifi3d_city_views")
     core_io = importlib.import_module(module + ".core.io")
     synth = importlib.import_module(module + ".core.synth")
+    classes = importlib.import_module(module + ".core.classes")
     degrade = importlib.import_module(module + ".core.synth.degrade")
     size = args.size or next((s for s in SIZES if synth.CITY_SIZES[s].recommended_views >= args.views), "LARGE")
     degraded = bool(args.depth_noise or args.outliers or args.wrong_class or args.soft_classes)
@@ -77,7 +78,7 @@ def main(argv=None) -> int:
         city = synth.generate_city(args.seed, size)
         core_io.write_semantic_mesh(out / "ground_truth.ply", city.as_semantic_mesh())
         core_io.write_json(out / "ground_truth.json", {
-            "seed": args.seed, "size": size, "class_names": list(synth.CITY_CLASS_NAMES),
+            "seed": args.seed, "size": size, "class_names": list(classes.URBAN_CLASS_NAMES),
             "bounds": city.bounds.tolist(), "focus_bounds": city.focus_bounds.tolist(), "views": args.views, "width": args.width, "height": args.height,
             "degradation": {"depth_noise": args.depth_noise, "outliers": args.outliers,
                             "wrong_class": args.wrong_class, "soft_classes": args.soft_classes},

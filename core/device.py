@@ -13,5 +13,5 @@ def torch_device(name: str = "cpu"):
     if name not in DEVICES:
         raise InputError(f"device '{name}' is not supported; use one of {', '.join(DEVICES)}")
     if name == "cuda" and not torch.cuda.is_available():
-        raise InputError("device 'cuda' was requested but no CUDA GPU is available to PyTorch; use --device cpu")
+        raise InputError("device 'cuda' was requested but no CUDA GPU is available to PyTorch; set device to 'cpu'")
     return torch.device(name)

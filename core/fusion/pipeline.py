@@ -1,29 +1,50 @@
-"""One fusion job: input checks, the domain, and the grid and FEM drivers around the shared solver."""
+"""One fusion job: ``fuse``, its input checks, and the grid and FEM drivers around the shared solver."""
 from __future__ import annotations
+
+import time
+from typing import Optional
 
 import numpy as np
 import torch
 
+from ..device import torch_device
 from ..errors import InputError
-from ..memory import check_memory
-from ..types import Camera, SemanticMesh, View, ViewSet, local_origin
+from ..memory import PeakMemory, check_memory
+from ..progress import as_progress
+from ..types import SemanticMesh, ViewSet
 from . import fem, nonmetric, solver
 from .data_term import sample_costs
+from .domain import aligned_floor, cell_size, observed_bounds, solving_frame, to_local
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
+from .settings import FusionSettings
 from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
-# Cells over the observed bounds when the caller sets no size. On two generated cities other than
-# the benchmark's (seeds 1, 2; its degradations) 200k / 300k gave F@0.5 % 0.965 / 0.973 and
-# 0.961 / 0.970, semantic accuracy@0.5 % 0.938 / 0.950 and 0.938 / 0.948; 400k no more (0.971, 0.951).
-AUTO_RESOLUTION = 300_000
-# ... and at most this many, margins included: a capture with a far horizon (ground seen to hundreds
-# of metres) otherwise fills the domain far beyond it; a city's automatic grid has about 1.35x.
-AUTO_MAX_CELLS = 450_000
 _GRID_ITERATIONS = 800
 _FEM_ITERATIONS = 400
 _FEM_COARSE_ITERATIONS = 75
+
+
+def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=None) -> SemanticMesh:
+    """Fuse the views' depth (and class) maps into a watertight, labelled, outward-oriented mesh."""
+    settings = settings or FusionSettings()
+    settings.validate()
+    progress = as_progress(progress)
+    device = torch_device(settings.device)
+    start = time.perf_counter()
+    with PeakMemory() as peak:
+        problem = FusionProblem(viewset, settings, device)
+        if settings.discretisation == "grid":
+            mesh = problem.solve_grid(progress)
+        else:
+            mesh = problem.solve_fem(progress)
+    mesh.info["seconds"] = round(time.perf_counter() - start, 3)
+    # measured (the views already loaded included); state_memory_mb is the solver's own estimate
+    measured = peak.mb
+    mesh.info["peak_memory_mb"] = round(measured if measured is not None else mesh.info["state_memory_mb"], 2)
+    progress(1.0, "fusion done")
+    return mesh
 
 
 def check_viewset(viewset: ViewSet):
@@ -86,114 +107,10 @@ def floor_class(labels, surface: np.ndarray, scores: np.ndarray):
     return 1 + int(np.argmax(scores[low].sum(0))) if span >= 0.5 else None
 
 
-def observed_bounds(surface: np.ndarray):
-    """(lo, hi) of the observed points without isolated depth outliers.
-
-    Outliers scattered along the rays stretch plain percentiles far beyond the scene (on the
-    benchmark city with 1 % outliers the 0.5 % quantile of z lay 28 m below the ground, doubling
-    the domain and coarsening every cell); the surface is dense, so points alone in their cell of
-    1/64 of the extent are dropped first. Then the 0.1 / 99.9 % quantiles keep the tallest roofs,
-    which the 99.5 % quantile cut off."""
-    lo, hi = np.percentile(surface, 0.5, 0), np.percentile(surface, 99.5, 0)
-    dense = fem.consistent_points(surface, float((hi - lo).max()) / 64, 3)
-    if len(dense) < 0.5 * len(surface):
-        return lo, hi
-    return np.percentile(dense, 0.1, 0), np.percentile(dense, 99.9, 0)
-
-
-def aligned_floor(lo: float, h: float, heights: np.ndarray) -> float:
-    """The grid's lowest z at or just below ``lo`` that puts its horizontal layers of cell centres (at
-    floor + (i + 1/2) h) a quarter cell above the height where the observed points concentrate (the
-    ground, flat roofs), on the planes' free side.
-
-    A layer lying on such a plane sits where depth noise flips the sign of the observed distance,
-    and the plane comes out rough and mislabelled. The points' circular mean height modulo h finds
-    the planes (scattered surfaces have no preferred phase). Measured with the layer on the ground /
-    a quarter cell above / half a cell above: benchmark city with the command line's defaults,
-    semantic accuracy@0.5 % 0.757 / 0.898 / 0.896; the box test's wall-foot labels (grid) 0.25 /
-    0.99 / 0.82. Vertical planes are not aligned: walls need not follow the axes."""
-    phase = float(np.angle(np.exp(2j * np.pi * heights / h).mean())) / (2 * np.pi) * h
-    return lo - float(np.mod(lo - (phase - 0.25 * h), h))
-
-
-def pixel_footprint(viewset: ViewSet) -> float:
-    """Median size (metres) of a pixel's footprint on the observed surfaces: z-depth / focal length."""
-    sizes = [v.depth[v.valid_depth()][::97] / np.sqrt(v.camera.K[0, 0] * v.camera.K[1, 1]) for v in viewset.views]
-    return float(np.median(np.concatenate(sizes)))
-
-
 def _mean_sdf(sdf_sum: np.ndarray, count: np.ndarray) -> np.ndarray:
     """Mean of the views' truncated signed distances, NaN where no view's band holds the sample."""
     with np.errstate(invalid="ignore", divide="ignore"):
         return np.where(count > 0, sdf_sum / count, np.nan)
-
-
-def grid_cell_size(extent: np.ndarray, h: float, margin: float, budget: int) -> float:
-    """The smallest cell size from ``h`` up whose grid, margins and floor alignment included, has at
-    most ``budget`` cells. The margin cells do not shrink with h, so one cube-root rescale
-    undershoots on flat domains (a 1,000-cell budget gave 2,268 cells); this repeats it."""
-    def cells(size):
-        return float(np.prod(np.ceil(extent / size + 2 * margin + 1)))
-    while cells(h) > budget:
-        h *= max(1.01, float(np.cbrt(cells(h) / budget)))
-    return h
-
-
-def estimated_up(viewset: ViewSet):
-    """World up from the cameras, or None when they do not tell.
-
-    Photos are taken upright (little roll), so every camera's x axis is horizontal and up is the
-    direction most orthogonal to all of them: the last right-singular vector of the stacked x
-    axes, signed like the images' up (camera -y). It needs headings spread over more than about
-    60° (three cameras or more; the x axes must span a plane, s1 > 0.3 s0, and nothing else, s2 <
-    0.25 s1): cameras of one heading (a forward-facing capture, a nadir lawn-mower flight) leave a
-    whole plane of candidates, chosen by noise."""
-    if len(viewset) < 3:
-        return None
-    poses = np.stack([v.camera.world_from_camera[:3, :3] for v in viewset.views])
-    _, s, vt = np.linalg.svd(poses[:, :, 0])
-    if s[1] < 0.3 * s[0] or s[2] > 0.25 * s[1]:
-        return None
-    up = vt[2]
-    return up if (poses[:, :, 1] @ up).sum() <= 0 else -up
-
-
-def rotation_onto_z(up: np.ndarray) -> np.ndarray:
-    """The rotation (Rodrigues) that takes the unit vector ``up`` onto +z."""
-    axis, c = np.cross(up, [0.0, 0.0, 1.0]), float(up[2])
-    s = float(np.linalg.norm(axis))
-    if s < 1e-12:
-        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
-    k = axis / s
-    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
-    return np.eye(3) + s * K + (1 - c) * K @ K
-
-
-def solving_frame(viewset: ViewSet, settings):
-    """(origin, rotation) of the frame x' = rotation (x - origin) the problem is solved in.
-
-    Geo-referenced scenes are solved near zero (the surface, the cells and the mesh are float32),
-    and scenes whose cameras say that up is more than 30° from +z (a COLMAP frame, a y-up export)
-    with z up, which the priors, the floor alignment and the boundary biases assume. Explicit
-    bounds fix the frame's axes."""
-    origin = local_origin(np.stack([v.camera.center for v in viewset.views]))
-    up = estimated_up(viewset) if settings.up == "auto" and settings.bounds is None else None
-    tilted = up is not None and up[2] < np.cos(np.radians(30))
-    return origin, (rotation_onto_z(up) if tilted else np.eye(3))
-
-
-def to_local(viewset: ViewSet, origin: np.ndarray, rotation: np.ndarray) -> ViewSet:
-    """The views in the frame x' = rotation (x - origin)."""
-    if not origin.any() and np.array_equal(rotation, np.eye(3)):
-        return viewset
-    views = []
-    for v in viewset.views:
-        pose = v.camera.world_from_camera.copy()
-        pose[:3, :3] = rotation @ pose[:3, :3]
-        pose[:3, 3] = rotation @ (pose[:3, 3] - origin)
-        camera = Camera(v.camera.K, pose, v.camera.width, v.camera.height)
-        views.append(View(v.name, camera, depth=v.depth, classes=v.classes, image=v.image))
-    return ViewSet(views, viewset.class_names)
 
 
 def views_with_depth(viewset: ViewSet) -> ViewSet:
@@ -220,16 +137,7 @@ class FusionProblem:
                 raise InputError(f"bounds must have min < max on every axis, got {settings.bounds}")
         else:
             lo, hi = observed_bounds(self.surface)
-        extent = np.maximum(hi - lo, 1e-6)
-        h = settings.voxel_size or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
-        automatic = settings.voxel_size is None and settings.resolution is None
-        if automatic:
-            # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
-            h = max(h, settings.min_cell_footprints * pixel_footprint(viewset))
-        budget = settings.max_elements if settings.discretisation == "grid" else None
-        if automatic:
-            budget = min(budget or AUTO_MAX_CELLS, AUTO_MAX_CELLS)
-        self.h = h = grid_cell_size(extent, h, settings.margin_cells, budget) if budget else h
+        self.h = h = cell_size(np.maximum(hi - lo, 1e-6), viewset, settings)
         # The grid's unknowns sit at cell centres, half a cell off the bounds, and its vertical layers
         # follow the dominant horizontal planes (aligned_floor). The FEM lattice keeps its vertices
         # half a cell off the bounds: its small-object test (1.4-cell trees) lost 5 of 9 trees with the
@@ -274,7 +182,7 @@ class FusionProblem:
     def _check_memory(self, n_vertices, n_elements):
         est = self._solver.state_bytes(n_vertices, n_elements, self.L, self.P)
         check_memory(est, f"semantic fusion ({n_elements:,} elements, {self.L} labels)",
-                     "lower --max-elements, the resolution, or use a larger voxel size")
+                     "lower max_elements or resolution, or use a larger voxel_size")
         return est
 
     def _solve(self, el, rho, state, cap, progress):
@@ -344,11 +252,11 @@ class FusionProblem:
         coarse_tets = 6.0 * float(np.prod(np.ceil(cells / 2.0 ** s.fem_coarse_level)))
         if s.max_elements and coarse_tets > s.max_elements:
             raise InputError(f"the coarsest tetrahedral mesh alone would have about {coarse_tets:,.0f} elements, over "
-                             f"the budget of {s.max_elements:,}; raise max_elements (--max-elements) or lower the "
-                             "resolution (a larger voxel size)")
+                             f"the budget of {s.max_elements:,}; raise max_elements or lower resolution (a larger "
+                             "voxel_size)")
         fine_candidates = float(np.prod(np.ceil(cells / 2.0 ** s.fem_fine_level) + 1))
         check_memory(64.0 * fine_candidates, f"the adaptive FEM vertex search ({fine_candidates:,.0f} lattice points)",
-                     "lower the resolution, or use a larger voxel size")
+                     "lower resolution, or use a larger voxel_size")
         verts = fem.adaptive_vertices(self.size, surf, s.fem_coarse_level, s.fem_fine_level)
         mesh = fem.triangulate(verts, rng, np.ones(len(verts)))
         cap = s.iterations or _FEM_ITERATIONS
@@ -357,7 +265,7 @@ class FusionProblem:
         for level in range(levels):
             if s.max_elements and len(mesh.tets) > s.max_elements:
                 raise InputError(f"the initial tetrahedral mesh has {len(mesh.tets):,} elements, over the budget "
-                                 f"of {s.max_elements:,}; raise max_elements (--max-elements) or lower the resolution")
+                                 f"of {s.max_elements:,}; raise max_elements or lower resolution")
             est = max(est, self._check_memory(len(mesh.vertices), len(mesh.tets)))
             stage = progress.sub(0.97 * level / levels, 0.97 * (level + 1) / levels)
             rho, sdf = self._nodal_costs(mesh, stage.sub(0.0, 0.3))

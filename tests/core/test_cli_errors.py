@@ -145,7 +145,7 @@ ROWS = [
      r"max_elements must be at least 1000, got -5", ()),
     ("fuse-iterations-0", ["fuse", "{in}/box", "--iterations", "0", "--output", "{out}/m.ply"],
      r"iterations must be positive", ()),
-    ("fuse-cuda", ["fuse", "{in}/box", "--device", "cuda", "--output", "{out}/m.ply"], r"cuda.*--device cpu",
+    ("fuse-cuda", ["fuse", "{in}/box", "--device", "cuda", "--output", "{out}/m.ply"], r"cuda.*device to 'cpu'",
      ("no-gpu",)),
     ("fuse-output-is-a-folder", ["fuse", "{in}/box", *FAST_FUSE, "--output", "{out}"],
      r"out: is a folder; name a \.ply file for the mesh", ("output",)),
@@ -171,7 +171,7 @@ ROWS = [
      r"all points are identical", ()),
     ("complete-a-mesh-obj", ["complete", "{in}/quad.obj", "--output", "{out}/c.ply"], r"quad.obj: not a PLY file", ()),
     ("complete-cuda", ["complete", "{in}/cloud.ply", "--device", "cuda", "--output", "{out}/c.ply"],
-     r"cuda.*--device cpu", ("no-gpu", "weights")),
+     r"cuda.*device to 'cpu'", ("no-gpu", "weights")),
     ("complete-output-not-ply", ["complete", "{in}/cloud.ply", "--output", "{out}/c.xyz"],
      r"c\.xyz: the point cloud is written as \.ply", ("output",)),
     ("complete-output-under-a-file", ["complete", "{in}/cloud.ply", "--output", "{in}/notes.txt/c.ply"],
@@ -204,7 +204,7 @@ ROWS = [
     ("texture-size-100000", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "100000", "--output",
                              "{out}/t.png"], r"texture size 100000 is out of range", ()),
     ("texture-cuda", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--device", "cuda",
-                      "--output", "{out}/t.png"], r"cuda.*--device cpu", ("no-gpu",)),
+                      "--output", "{out}/t.png"], r"cuda.*device to 'cpu'", ("no-gpu",)),
     ("texture-output-jpg", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--method", "blend",
                             "--output", "{out}/t.jpg"],
      r"t\.jpg: the texture is written as \.png, so its name must end in \.png \(got '\.jpg'\)", ("output",)),
@@ -430,7 +430,7 @@ def test_grid_fusion_too_fine_is_refused_before_allocating():
 
     views = box_on_ground(3, 16, 12, seed=1)
     _assert_refused(lambda: fuse(views, FusionSettings(discretisation="grid", resolution=10**11)),
-                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "lower --max-elements, the resolution")
+                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "lower max_elements or resolution")
 
 
 def test_fem_fusion_over_memory_is_refused_with_the_estimate(monkeypatch):
@@ -439,7 +439,7 @@ def test_fem_fusion_over_memory_is_refused_with_the_estimate(monkeypatch):
     views = box_on_ground(3, 16, 12, seed=1)
     _small_memory(monkeypatch, 1)
     _assert_refused(lambda: fuse(views, FusionSettings(discretisation="fem", resolution=3000)),
-                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "or use a larger voxel size")
+                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "or use a larger voxel_size")
 
 
 FEM_ABSURD = """

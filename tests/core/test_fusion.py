@@ -80,7 +80,7 @@ def test_faces_at_class_corners_are_labelled_by_their_orientation(box_meshes):
 
 @pytest.mark.parametrize("floor", [-0.5, -0.56, -0.625])
 def test_grid_labels_do_not_depend_on_where_the_bounds_put_the_ground(box_views, floor):
-    """The grid's vertical layers follow the ground (pipeline.aligned_floor): with the layers fixed
+    """The grid's vertical layers follow the ground (domain.aligned_floor): with the layers fixed
     to the bounds, these floors gave wall-foot shares of 0.73 / 0.99 / 0.38 (a layer on the ground)."""
     torch.set_num_threads(1)
     mesh = fuse(box_views, FusionSettings(discretisation="grid", voxel_size=0.25, iterations=200,
@@ -185,7 +185,7 @@ def test_views_without_depth_are_left_out(box_views, box_meshes):
 @pytest.mark.parametrize("budget", [1000, 5000])
 def test_the_grid_coarsens_to_fit_its_element_budget(box_views, budget):
     """The margin cells do not shrink with the cell size: on this flat domain one cube-root rescale
-    gave 2,268 cells for a budget of 1,000 (pipeline.grid_cell_size)."""
+    gave 2,268 cells for a budget of 1,000 (domain.grid_cell_size)."""
     torch.set_num_threads(1)
     flat = ((-2.2, -2.2, -0.5), (2.2, 2.2, 0.5))
     mesh = fuse(box_views, FusionSettings(discretisation="grid", resolution=50_000, bounds=flat, iterations=50,
@@ -247,7 +247,7 @@ def test_a_y_up_scene_is_solved_with_its_up_from_the_cameras(box_views):
 def test_cameras_of_one_heading_do_not_tell_the_up_direction():
     """Forward-facing hand-held cameras (one heading, a few degrees of roll) leave a plane of
     candidates, and noise picks one (here 84° from +z): keep +z."""
-    from hifi3d.core.fusion.pipeline import estimated_up
+    from hifi3d.core.fusion.domain import estimated_up
     from hifi3d.core.synth.primitive_views import look_at_camera
     from hifi3d.core.types import Camera
 

@@ -1,0 +1,135 @@
+"""The fusion domain: the frame the problem is solved in, the bounds of the observed surface, and
+the cell size, all decided from the views and the settings before any data term is computed."""
+from __future__ import annotations
+
+import numpy as np
+
+from ..types import Camera, View, ViewSet, local_origin
+from . import fem
+
+# Cells over the observed bounds when the caller sets no size. On two generated cities other than
+# the benchmark's (seeds 1, 2; its degradations) 200k / 300k gave F@0.5 % 0.965 / 0.973 and
+# 0.961 / 0.970, semantic accuracy@0.5 % 0.938 / 0.950 and 0.938 / 0.948; 400k no more (0.971, 0.951).
+AUTO_RESOLUTION = 300_000
+# ... and at most this many, margins included: a capture with a far horizon (ground seen to hundreds
+# of metres) otherwise fills the domain far beyond it; a city's automatic grid has about 1.35x.
+AUTO_MAX_CELLS = 450_000
+
+
+def estimated_up(viewset: ViewSet):
+    """World up from the cameras, or None when they do not tell.
+
+    Photos are taken upright (little roll), so every camera's x axis is horizontal and up is the
+    direction most orthogonal to all of them: the last right-singular vector of the stacked x
+    axes, signed like the images' up (camera -y). It needs headings spread over more than about
+    60° (three cameras or more; the x axes must span a plane, s1 > 0.3 s0, and nothing else, s2 <
+    0.25 s1): cameras of one heading (a forward-facing capture, a nadir lawn-mower flight) leave a
+    whole plane of candidates, chosen by noise."""
+    if len(viewset) < 3:
+        return None
+    poses = np.stack([v.camera.world_from_camera[:3, :3] for v in viewset.views])
+    _, s, vt = np.linalg.svd(poses[:, :, 0])
+    if s[1] < 0.3 * s[0] or s[2] > 0.25 * s[1]:
+        return None
+    up = vt[2]
+    return up if (poses[:, :, 1] @ up).sum() <= 0 else -up
+
+
+def rotation_onto_z(up: np.ndarray) -> np.ndarray:
+    """The rotation (Rodrigues) that takes the unit vector ``up`` onto +z."""
+    axis, c = np.cross(up, [0.0, 0.0, 1.0]), float(up[2])
+    s = float(np.linalg.norm(axis))
+    if s < 1e-12:
+        return np.eye(3) if c > 0 else np.diag([1.0, -1.0, -1.0])
+    k = axis / s
+    K = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + s * K + (1 - c) * K @ K
+
+
+def solving_frame(viewset: ViewSet, settings):
+    """(origin, rotation) of the frame x' = rotation (x - origin) the problem is solved in.
+
+    Geo-referenced scenes are solved near zero (the surface, the cells and the mesh are float32),
+    and scenes whose cameras say that up is more than 30° from +z (a COLMAP frame, a y-up export)
+    with z up, which the priors, the floor alignment and the boundary biases assume. Explicit
+    bounds fix the frame's axes."""
+    origin = local_origin(np.stack([v.camera.center for v in viewset.views]))
+    up = estimated_up(viewset) if settings.up == "auto" and settings.bounds is None else None
+    tilted = up is not None and up[2] < np.cos(np.radians(30))
+    return origin, (rotation_onto_z(up) if tilted else np.eye(3))
+
+
+def to_local(viewset: ViewSet, origin: np.ndarray, rotation: np.ndarray) -> ViewSet:
+    """The views in the frame x' = rotation (x - origin)."""
+    if not origin.any() and np.array_equal(rotation, np.eye(3)):
+        return viewset
+    views = []
+    for v in viewset.views:
+        pose = v.camera.world_from_camera.copy()
+        pose[:3, :3] = rotation @ pose[:3, :3]
+        pose[:3, 3] = rotation @ (pose[:3, 3] - origin)
+        camera = Camera(v.camera.K, pose, v.camera.width, v.camera.height)
+        views.append(View(v.name, camera, depth=v.depth, classes=v.classes, image=v.image))
+    return ViewSet(views, viewset.class_names)
+
+
+def observed_bounds(surface: np.ndarray):
+    """(lo, hi) of the observed points without isolated depth outliers.
+
+    Outliers scattered along the rays stretch plain percentiles far beyond the scene (on the
+    benchmark city with 1 % outliers the 0.5 % quantile of z lay 28 m below the ground, doubling
+    the domain and coarsening every cell); the surface is dense, so points alone in their cell of
+    1/64 of the extent are dropped first. Then the 0.1 / 99.9 % quantiles keep the tallest roofs,
+    which the 99.5 % quantile cut off."""
+    lo, hi = np.percentile(surface, 0.5, 0), np.percentile(surface, 99.5, 0)
+    dense = fem.consistent_points(surface, float((hi - lo).max()) / 64, 3)
+    if len(dense) < 0.5 * len(surface):
+        return lo, hi
+    return np.percentile(dense, 0.1, 0), np.percentile(dense, 99.9, 0)
+
+
+def aligned_floor(lo: float, h: float, heights: np.ndarray) -> float:
+    """The grid's lowest z at or just below ``lo`` that puts its horizontal layers of cell centres (at
+    floor + (i + 1/2) h) a quarter cell above the height where the observed points concentrate (the
+    ground, flat roofs), on the planes' free side.
+
+    A layer lying on such a plane sits where depth noise flips the sign of the observed distance,
+    and the plane comes out rough and mislabelled. The points' circular mean height modulo h finds
+    the planes (scattered surfaces have no preferred phase). Measured with the layer on the ground /
+    a quarter cell above / half a cell above: benchmark city with the command line's defaults,
+    semantic accuracy@0.5 % 0.757 / 0.898 / 0.896; the box test's wall-foot labels (grid) 0.25 /
+    0.99 / 0.82. Vertical planes are not aligned: walls need not follow the axes."""
+    phase = float(np.angle(np.exp(2j * np.pi * heights / h).mean())) / (2 * np.pi) * h
+    return lo - float(np.mod(lo - (phase - 0.25 * h), h))
+
+
+def pixel_footprint(viewset: ViewSet) -> float:
+    """Median size (metres) of a pixel's footprint on the observed surfaces: z-depth / focal length."""
+    sizes = [v.depth[v.valid_depth()][::97] / np.sqrt(v.camera.K[0, 0] * v.camera.K[1, 1]) for v in viewset.views]
+    return float(np.median(np.concatenate(sizes)))
+
+
+def cell_size(extent: np.ndarray, viewset: ViewSet, settings) -> float:
+    """The finest cell size: ``voxel_size``, else the one dividing the domain into ``resolution``
+    cells (automatic: AUTO_RESOLUTION, at least ``min_cell_footprints`` pixel footprints, and at
+    most AUTO_MAX_CELLS with the margins); a grid also keeps within ``max_elements``."""
+    h = settings.voxel_size or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
+    automatic = settings.voxel_size is None and settings.resolution is None
+    if automatic:
+        # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
+        h = max(h, settings.min_cell_footprints * pixel_footprint(viewset))
+    budget = settings.max_elements if settings.discretisation == "grid" else None
+    if automatic:
+        budget = min(budget or AUTO_MAX_CELLS, AUTO_MAX_CELLS)
+    return grid_cell_size(extent, h, settings.margin_cells, budget) if budget else h
+
+
+def grid_cell_size(extent: np.ndarray, h: float, margin: float, budget: int) -> float:
+    """The smallest cell size from ``h`` up whose grid, margins and floor alignment included, has at
+    most ``budget`` cells. The margin cells do not shrink with h, so one cube-root rescale
+    undershoots on flat domains (a 1,000-cell budget gave 2,268 cells); this repeats it."""
+    def cells(size):
+        return float(np.prod(np.ceil(extent / size + 2 * margin + 1)))
+    while cells(h) > budget:
+        h *= max(1.01, float(np.cbrt(cells(h) / budget)))
+    return h

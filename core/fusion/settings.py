@@ -1,0 +1,75 @@
+"""The settings of one fusion job, checked before any work (``FusionSettings.validate``)."""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Dict, Optional, Tuple
+
+from ..errors import InputError
+from .data_term import DataTermParameters
+from .wulff import URBAN_PRIORS, WulffShape
+
+DISCRETISATIONS = ("fem", "grid")
+PRIOR_MODELS = ("metric", "non-metric")
+
+
+@dataclass
+class FusionSettings:
+    """Everything ``fuse`` needs besides the views.
+
+    ``resolution``: number of finest cells the domain is divided into (sets the cell size unless
+    ``voxel_size`` is given); None = automatic: 300,000 cells (at most 450,000 with the margins),
+    but at least ``min_cell_footprints`` median pixel footprints wide (finer cells than the depth
+    maps resolve only cost time); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
+    ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
+    of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
+    class pair, by class name; ``prior_model``: 'metric' (jump fields, the fast default; priors that
+    break the triangle inequality act as their metric closure) or 'non-metric' (edge couplings: each
+    pair pays its own cost; about 4x the memory per element); ``smoothing_steps``: label-preserving Taubin smoothing of the output
+    (pymeshlab; 0 = raw marching tetrahedra); ``decimation``: share of the faces to keep after a
+    label-preserving quadric decimation (pymeshlab; 1 = none); ``up``: 'auto' solves scenes whose
+    upright cameras say that up is more than 30° from +z (a COLMAP frame, a y-up export) in a frame
+    rotated to z up (without ``bounds`` only), 'z' always takes +z as up.
+    """
+    discretisation: str = "grid"
+    max_elements: Optional[int] = None
+    iterations: Optional[int] = None
+    device: str = "cpu"
+    resolution: Optional[int] = None
+    min_cell_footprints: float = 2.0
+    voxel_size: Optional[float] = None
+    bounds: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
+    regularisation: float = 0.3
+    priors: Dict[Tuple[str, str], WulffShape] = field(default_factory=lambda: dict(URBAN_PRIORS))
+    prior_model: str = "metric"
+    data: DataTermParameters = field(default_factory=DataTermParameters)
+    boundary_bias: float = 0.3
+    margin_cells: float = 2.0
+    fem_coarse_level: int = 3
+    fem_fine_level: int = 1
+    fem_refinements: int = 2
+    tol_gap: float = 1e-3
+    tol_energy: float = 2e-4
+    smoothing_steps: int = 10
+    decimation: float = 1.0
+    seed: int = 0
+    up: str = "auto"
+
+    def validate(self):
+        if self.discretisation not in DISCRETISATIONS:
+            raise InputError(f"discretisation must be one of {DISCRETISATIONS}, got '{self.discretisation}'")
+        if self.prior_model not in PRIOR_MODELS:
+            raise InputError(f"prior_model must be one of {PRIOR_MODELS}, got '{self.prior_model}'")
+        if self.max_elements is not None and self.max_elements < 1000:
+            raise InputError(f"max_elements must be at least 1000, got {self.max_elements}")
+        if self.resolution is not None and self.resolution < 1:
+            raise InputError(f"resolution must be a positive number of cells, got {self.resolution}")
+        if self.iterations is not None and self.iterations < 1:
+            raise InputError(f"iterations must be positive, got {self.iterations}")
+        if self.smoothing_steps < 0:
+            raise InputError(f"smoothing_steps must be >= 0, got {self.smoothing_steps}")
+        if not 0.0 < self.decimation <= 1.0:
+            raise InputError(f"decimation is the share of faces to keep, in (0, 1], got {self.decimation}")
+        if self.up not in ("auto", "z"):
+            raise InputError(f"up must be 'auto' (from the cameras) or 'z', got '{self.up}'")
+        if self.voxel_size is not None and not self.voxel_size > 0:
+            raise InputError(f"voxel_size must be positive, got {self.voxel_size}")

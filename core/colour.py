@@ -1,6 +1,23 @@
 """The sRGB transfer curves (IEC 61966-2-1): colour is linear inside ``core``; files and Blender's
-byte images are sRGB-encoded. Pure numpy, so the Blender layer can use it without heavy imports."""
+byte images are sRGB-encoded. Pure numpy, so the Blender layer can use it without heavy imports.
+
+The curves are written once on any array type with arithmetic operators and a ``where``: numpy
+arrays here, torch tensors (``torch.where``, differentiable) in the texture network.
+"""
 import numpy as np
+
+_ENCODE_KNEE, _DECODE_KNEE = 0.0031308, 0.04045
+
+
+def encode_curve(c, where=np.where):
+    """Linear light to sRGB-encoded values, in ``c``'s own type and precision. The power's base is
+    held at the knee on the linear side, so its gradient stays finite there."""
+    return where(c <= _ENCODE_KNEE, c * 12.92, 1.055 * where(c <= _ENCODE_KNEE, _ENCODE_KNEE, c) ** (1 / 2.4) - 0.055)
+
+
+def decode_curve(c, where=np.where):
+    """sRGB-encoded values to linear light, in ``c``'s own type and precision."""
+    return where(c <= _DECODE_KNEE, c / 12.92, ((where(c <= _DECODE_KNEE, _DECODE_KNEE, c) + 0.055) / 1.055) ** 2.4)
 
 
 def srgb_to_linear(srgb, clip: bool = False) -> np.ndarray:
@@ -9,8 +26,7 @@ def srgb_to_linear(srgb, clip: bool = False) -> np.ndarray:
     c = np.asarray(srgb, np.float64)
     if clip:
         c = np.clip(c, 0.0, 1.0)
-    out = np.where(c <= 0.04045, c / 12.92, ((np.maximum(c, 0.04045) + 0.055) / 1.055) ** 2.4)
-    return out.astype(np.float32)
+    return decode_curve(c).astype(np.float32)
 
 
 def linear_to_srgb(linear, clip: bool = False) -> np.ndarray:
@@ -19,5 +35,4 @@ def linear_to_srgb(linear, clip: bool = False) -> np.ndarray:
     c = np.asarray(linear, np.float64)
     if clip:
         c = np.clip(c, 0.0, 1.0)
-    out = np.where(c <= 0.0031308, c * 12.92, 1.055 * np.maximum(c, 0.0031308) ** (1 / 2.4) - 0.055)
-    return out.astype(np.float32)
+    return encode_curve(c).astype(np.float32)

@@ -17,14 +17,16 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from ..colour import decode_curve, encode_curve
+
 
 def srgb_encode(x: torch.Tensor) -> torch.Tensor:
-    x = x.clamp(0.0, 1.0)
-    return torch.where(x <= 0.0031308, 12.92 * x, 1.055 * (x.clamp_min(0.0031308) ** (1 / 2.4)) - 0.055)
+    """Linear to sRGB (the network sees and is judged on display values), clamped to [0, 1] first."""
+    return encode_curve(x.clamp(0.0, 1.0), torch.where)
 
 
 def srgb_decode(x: torch.Tensor) -> torch.Tensor:
-    return torch.where(x <= 0.04045, x / 12.92, ((x.clamp_min(0.04045) + 0.055) / 1.055) ** 2.4)
+    return decode_curve(x, torch.where)
 
 
 class ResBlock(nn.Module):

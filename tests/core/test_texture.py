@@ -6,11 +6,12 @@ from scipy.ndimage import binary_erosion
 torch = pytest.importorskip("torch")
 
 from hifi3d.core.errors import InputError  # noqa: E402
-from hifi3d.core.colour import linear_to_srgb
+from hifi3d.core.colour import decode_curve, encode_curve, linear_to_srgb  # noqa: E402
 from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import super_resolve  # noqa: E402
 from hifi3d.core.texture.formation import build_view_operator, rasterize_view, render_view  # noqa: E402
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
+from hifi3d.core.texture.network import srgb_decode, srgb_encode  # noqa: E402
 from hifi3d.core.texture.raster import rasterize  # noqa: E402
 from hifi3d.core.types import Camera, TriMesh, View, look_at  # noqa: E402
 
@@ -242,3 +243,16 @@ def test_cli_leaves_out_views_without_a_photo(tmp_path):
     alone = super_resolve(mesh, views, size, "blend").texture
     back = read_image(out)[..., :3]
     assert back.shape == alone.shape and np.abs(back - alone).mean() < 0.005
+
+
+def test_network_srgb_is_the_colour_module_curve():
+    """The network's differentiable sRGB pair is core.colour's curve on tensors, with finite gradients."""
+    x = np.linspace(-0.1, 1.1, 1201)
+    t = torch.tensor(x, dtype=torch.float64, requires_grad=True)
+    encoded = srgb_encode(t)
+    np.testing.assert_allclose(encoded.detach().numpy(), encode_curve(np.clip(x, 0.0, 1.0)), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(srgb_decode(t).detach().numpy(), decode_curve(x), rtol=1e-12, atol=0)
+    np.testing.assert_allclose(linear_to_srgb(x, clip=True), encoded.detach().numpy(), rtol=1e-6)
+    encoded.sum().backward()
+    assert torch.isfinite(t.grad).all()
+    assert float(t.grad[np.searchsorted(x, 0.5)]) == pytest.approx((0.5 ** (1 / 2.4 - 1)) * 1.055 / 2.4, rel=1e-3)

@@ -252,10 +252,6 @@ def conjugate_gradient(H, b, x, m_inv, iterations: int):
     return x
 
 
-def n_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
-
 def tiled(fn, x: torch.Tensor, tile: int, halo: int, scale: int = 1) -> torch.Tensor:
     """Apply a convolutional ``fn`` (output ``scale``× the input size) tile by tile with a halo.
 

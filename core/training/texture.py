@@ -25,7 +25,7 @@ import torch
 
 from ..synth.textures import procedural_texture
 from ..texture.layout import push_pull
-from ..texture.network import MVSR, SparseViews, n_parameters, srgb_encode
+from ..texture.network import MVSR, SparseViews, srgb_encode
 from ..texture.pipeline import WEIGHTS_DIR
 from .texture_scenes import PatchScene, make_patch_scene, patch_geometry, patch_scene
 
@@ -238,7 +238,7 @@ def train(args) -> dict:
     card = {
         "model": f"MVSR (SIP-S + {model.steps}-step MVA{' + HR Refiner' if model.prior is not None else ''}), "
                  f"x{args.scale}",
-        "parameters": n_parameters(model),
+        "parameters": sum(p.numel() for p in model.parameters()),
         "data": (f"Route A: {args.scenes} training scenes (seeds {args.seed * 100000}..), procedural textures "
                  f"{P}x{P} (core.synth.textures, all families) on relief patches, 8 views each rendered by our "
                  f"area-sampling renderer (q={args.scale + 2}) + sRGB noise 1/255"

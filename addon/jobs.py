@@ -11,10 +11,11 @@ An operator mixes in :class:`JobOperator` and supplies three steps:
 
 Scripts, tests and ``--background`` go through ``execute()`` (timers never fire there). In the
 interactive UI ``invoke()`` runs ``compute`` in a thread, shows progress in the status bar and the
-panel, cancels on Esc, and applies the result on the main thread in one undoable step. If anything
-fails, or the user cancels, every data-block that ``apply`` created is removed again, so the scene
-is left exactly as it was; ``apply`` must make any change to *existing* data (a new UV layer, a
-material slot) only after everything that can fail has succeeded.
+panel, cancels on Esc, and applies the result on the main thread in one undoable step. Ctrl-C in the
+console (``KeyboardInterrupt``) is a cancel too, on either path. If anything fails, or the user
+cancels, every data-block that ``apply`` created is removed again, so the scene is left exactly as it
+was; ``apply`` must make any change to *existing* data (a new UV layer, a material slot) only after
+everything that can fail has succeeded.
 """
 from __future__ import annotations
 
@@ -29,6 +30,9 @@ from ..core.errors import Cancelled, InputError
 from ..core.progress import Progress
 
 log = logging.getLogger(__name__)
+
+# What the user stopped: Esc / the cancel flag inside a pipeline, or Ctrl-C in the console.
+_CANCELS = (Cancelled, KeyboardInterrupt)
 
 # bpy.data collections whose new members a failed apply() must remove again.
 _TRACKED = ("objects", "meshes", "pointclouds", "materials", "images", "collections", "cameras", "node_groups",
@@ -49,6 +53,11 @@ _active: dict = {}
 def active_job(idname: str):
     """The running JobState of operator ``idname`` (for panels), or None."""
     return _active.get(idname)
+
+
+def modal_available(context) -> bool:
+    """Whether ``invoke()`` may go modal: timer events fire only in a UI with a window."""
+    return not bpy.app.background and context.window is not None
 
 
 class _DataSnapshot:
@@ -107,7 +116,7 @@ class JobOperator:
 
     # -- interactive path ----------------------------------------------------------------------
     def invoke(self, context, event):
-        if bpy.app.background or context.window is None:
+        if not modal_available(context):
             return self.execute(context)
         inputs = self._gather_or_report(context)
         if inputs is None:
@@ -123,11 +132,14 @@ class JobOperator:
         return {'RUNNING_MODAL'}
 
     def modal(self, context, event):
+        try:
+            return self._modal_event(context, event)
+        except KeyboardInterrupt:  # Ctrl-C while this ran on the main thread
+            return self._cancel_modal(context)
+
+    def _modal_event(self, context, event):
         if event.type in {'ESC', 'RIGHTMOUSE'} and event.value == 'PRESS':
-            self._worker.cancel_event.set()
-            self._finish_modal(context)
-            self.report({'WARNING'}, f"{self.job_label} cancelled; nothing was changed")
-            return {'CANCELLED'}
+            return self._cancel_modal(context)
         if event.type != 'TIMER':
             return {'PASS_THROUGH'}
         state = self._state
@@ -142,6 +154,12 @@ class JobOperator:
             return self._report_failure(self._worker.error, self._worker.trace)
         return self._apply_or_rollback(context, self._worker.result)
 
+    def _cancel_modal(self, context):
+        """Stop the worker at its next progress call and drop whatever it computes."""
+        self._worker.cancel_event.set()
+        self._finish_modal(context)
+        return self._report_failure(Cancelled("stopped by the user"), None)
+
     def _finish_modal(self, context):
         wm = context.window_manager
         wm.event_timer_remove(self._timer)
@@ -155,12 +173,12 @@ class JobOperator:
     def _gather_or_report(self, context):
         try:
             return self.gather(context)
-        except InputError as err:
-            self.report({'ERROR'}, str(err))
+        except (InputError, *_CANCELS) as err:
+            self._report_failure(err, None)
             return None
 
     def _report_failure(self, err, trace):
-        if isinstance(err, Cancelled):
+        if isinstance(err, _CANCELS):
             self.report({'WARNING'}, f"{self.job_label} cancelled; nothing was changed")
         elif isinstance(err, InputError):
             self.report({'ERROR'}, str(err))

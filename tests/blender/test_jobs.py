@@ -1,10 +1,13 @@
-"""addon/jobs.py JobOperator: failures in gather, compute or apply leave bpy.data exactly as it was."""
+"""addon/jobs.py JobOperator: failures or cancels (Esc, Ctrl-C) in gather, compute or apply leave bpy.data exactly
+as it was."""
 import sys
 import threading
 
 import bpy
 import numpy as np
 import pytest
+
+from scene_digest import digest
 
 ADDON = "bl_ext.hifi3d_test.hifi3d"
 
@@ -13,17 +16,6 @@ def addon_module(name):
     """A module of the enabled extension. Its jobs.py catches the exceptions of *its* core, which are
     other classes than those of the editable ``hifi3d`` install."""
     return sys.modules[f"{ADDON}.{name}"]
-DIGESTED = ("objects", "meshes", "materials", "images", "pointclouds", "collections", "cameras", "lights", "worlds")
-
-
-def digest():
-    """Names (and so counts) of the data-blocks a job may create, plus what the scene links."""
-    out = {name: sorted(i.name for i in getattr(bpy.data, name)) for name in DIGESTED}
-    scene = bpy.context.scene
-    out["scene_objects"] = sorted(o.name for o in scene.collection.objects)
-    out["scene_children"] = sorted(c.name for c in scene.collection.children)
-    out["scene_world"] = scene.world.name if scene.world else None
-    return out
 
 
 @pytest.fixture(scope="module")
@@ -37,11 +29,14 @@ def probe(hifi3d_addon):
         bl_options = {'REGISTER', 'UNDO'}
         job_label = "Job Probe"
         mode: bpy.props.EnumProperty(items=[(m, m, "") for m in (
-            'OK', 'GATHER_INPUT', 'CANCEL', 'INPUT', 'CRASH', 'APPLY_CRASH', 'APPLY_INPUT')])
+            'OK', 'GATHER_INPUT', 'GATHER_INTERRUPT', 'CANCEL', 'INTERRUPT', 'INPUT', 'CRASH', 'APPLY_CRASH',
+            'APPLY_INPUT', 'APPLY_INTERRUPT')])
 
         def gather(self, context):
             if self.mode == 'GATHER_INPUT':
                 raise errors.InputError("object 'Probe' has no field 'depth'; add it and try again")
+            if self.mode == 'GATHER_INTERRUPT':
+                raise KeyboardInterrupt
             return {"mode": self.mode, "n": 5}
 
         @staticmethod
@@ -50,6 +45,8 @@ def probe(hifi3d_addon):
             mode = inputs["mode"]
             if mode == 'CANCEL':
                 raise errors.Cancelled("stopped by the user")
+            if mode == 'INTERRUPT':
+                raise KeyboardInterrupt  # Ctrl-C in the console during the computation
             if mode == 'INPUT':
                 raise errors.InputError("views folder '/nowhere' has no views.json; pick another folder")
             if mode == 'CRASH':
@@ -76,6 +73,8 @@ def probe(hifi3d_addon):
                 raise KeyError("attribute 'missing' in apply")
             if self.mode == 'APPLY_INPUT':
                 raise errors.InputError("mesh 'Probe Mesh' has no UV map 'hifi3d_uv'; unwrap it first")
+            if self.mode == 'APPLY_INTERRUPT':
+                raise KeyboardInterrupt
             return f"Probe added {len(mesh.vertices)} points"
 
     bpy.utils.register_class(HIFI3D_TEST_OT_job_probe)
@@ -98,9 +97,9 @@ def test_success_applies_the_result(probe, populated, capfd):
     assert probe(mode='OK') == {'FINISHED'}
     after = digest()
     assert "Probe added 5 points" in capfd.readouterr().out
-    assert set(after["objects"]) - set(before["objects"]) == {"Probe Object", "Probe Empty", "Probe Camera",
-                                                              "Probe Sun"}
-    assert set(after["scene_children"]) - set(before["scene_children"]) == {"Probe Collection"}
+    assert set(after["objects"]) - set(before["objects"]) == {("Probe Object", 'MESH'), ("Probe Empty", 'EMPTY'),
+                                                              ("Probe Camera", 'CAMERA'), ("Probe Sun", 'LIGHT')}
+    assert set(after["scene"]["children"]) - set(before["scene"]["children"]) == {"Probe Collection"}
     mesh = bpy.data.objects["Probe Object"].data
     co = np.empty(len(mesh.vertices) * 3, np.float32)
     mesh.vertices.foreach_get("co", co)
@@ -122,9 +121,10 @@ def test_errors_report_clearly_and_leave_data_untouched(probe, populated, mode, 
     assert digest() == before
 
 
-def test_cancel_warns_and_leaves_data_untouched(probe, populated, capfd):
+@pytest.mark.parametrize("mode", ['CANCEL', 'INTERRUPT', 'GATHER_INTERRUPT', 'APPLY_INTERRUPT'])
+def test_cancel_and_ctrl_c_warn_and_leave_data_untouched(probe, populated, capfd, mode):
     before = digest()
-    assert probe(mode='CANCEL') == {'CANCELLED'}
+    assert probe(mode=mode) == {'CANCELLED'}
     assert "Job Probe cancelled; nothing was changed" in capfd.readouterr().out
     assert digest() == before
 

@@ -12,7 +12,7 @@ import bpy
 from bpy.props import BoolProperty, IntProperty, StringProperty
 
 from ..addon import convert, render
-from ..addon.jobs import JobOperator
+from ..addon.jobs import JobOperator, modal_available
 from ..core.errors import InputError
 
 
@@ -58,6 +58,10 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
             raise InputError(f"Render Views: '{folder}' is a file; choose a folder")
         return folder, render.scene_cameras(context.scene, context.view_layer, self.selected_only)
 
+    def _cancelled(self):
+        self.report({'WARNING'}, "Render Views cancelled; nothing was written")
+        return {'CANCELLED'}
+
     def _failed(self, err):
         self.report({'ERROR'}, str(err) if isinstance(err, InputError)
                     else f"Render Views failed: {type(err).__name__}: {err}")
@@ -71,6 +75,8 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
             viewset = render.render_viewset(context.scene, context.view_layer, cameras, self.photo_samples,
                                             self.photos, lambda f, m: wm.progress_update(100 * f))
             self.report({'INFO'}, _write(folder, viewset))
+        except KeyboardInterrupt:  # Ctrl-C: a cancel; the renderer has restored the scene
+            return self._cancelled()
         except Exception as err:  # reported; the renderer has restored the scene
             return self._failed(err)
         finally:
@@ -83,7 +89,7 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
             self.directory = settings.folder
         if not self.properties.is_property_set("selected_only"):
             self.selected_only = settings.selected_only
-        if bpy.app.background or context.window is None:
+        if not modal_available(context):
             return self.execute(context)
         try:
             self._folder, cameras = self._prepare(context)
@@ -112,12 +118,14 @@ class HIFI3D_OT_render_views(bpy.types.Operator):
         renderer = self._renderer
         if event.type in {'ESC', 'RIGHTMOUSE'} and event.value == 'PRESS':
             self._end_modal(context)
-            self.report({'WARNING'}, "Render Views cancelled; nothing was written")
-            return {'CANCELLED'}
+            return self._cancelled()
         if event.type != 'TIMER':
             return {'RUNNING_MODAL'}  # no edits (or undo) while the renderer holds the scene's objects
         try:
             renderer.render_next()
+        except KeyboardInterrupt:  # Ctrl-C during a render: as Esc
+            self._end_modal(context)
+            return self._cancelled()
         except Exception as err:  # reported; the scene is restored either way
             self._end_modal(context)
             return self._failed(err)

@@ -62,7 +62,7 @@ def _scan(folders):
     _link(bpy.data.objects.new("Scan", me))
 
 
-def _box_scene(folders):
+def box_scene(folders):
     """Two cameras over a cube at a tiny render size (the scene source renders them first)."""
     r = bpy.context.scene.render
     r.resolution_x, r.resolution_y, r.resolution_percentage = 24, 18, 100
@@ -83,10 +83,10 @@ JOBS = [
     ("fuse_depth-folder-fem", "fuse_depth", _nothing, lambda f: dict(source='FOLDER', folder=str(f / "box"),
                                                                      discretisation='fem', resolution=1000,
                                                                      iterations=5)),
-    ("fuse_depth-scene", "fuse_depth", _box_scene, lambda f: dict(source='SCENE', **FAST_FUSE)),
+    ("fuse_depth-scene", "fuse_depth", box_scene, lambda f: dict(source='SCENE', **FAST_FUSE)),
     ("complete_point_cloud", "complete_point_cloud", _scan, lambda f: {}),
     ("bake_texture-folder", "bake_texture", _quad_with_uvs, _bake_arguments),
-    ("run_pipeline", "run_pipeline", _box_scene, lambda f: dict(discretisation='grid', resolution=1000,
+    ("run_pipeline", "run_pipeline", box_scene, lambda f: dict(discretisation='grid', resolution=1000,
                                                                 complete=False, texture=False)),
 ]
 IDS = [job[0] for job in JOBS]

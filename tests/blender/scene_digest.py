@@ -48,7 +48,7 @@ def _object(obj) -> dict:
                 matrix=tuple(round(x, 7) for row in obj.matrix_world for x in row),
                 parent=obj.parent.name if obj.parent else None,
                 slots=[(s.link, s.material.name if s.material else None) for s in obj.material_slots],
-                collections=sorted(c.name for c in obj.users_collection),
+                collections=sorted(c.name for c in obj.users_collection), pass_index=obj.pass_index,
                 properties=sorted(obj.keys()))
 
 

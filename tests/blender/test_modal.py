@@ -13,6 +13,7 @@ FINISHED operator earns, as when a modal handler finishes.
 A gate on the job's Progress holds the worker at each progress call until the loop lets it go on,
 so every step gets a timer event and Esc lands at an exact progress call.
 """
+import json
 import re
 import signal
 import sys
@@ -24,7 +25,8 @@ from dataclasses import dataclass, field
 import bpy
 import pytest
 
-from job_cases import ADDON, IDS, JOBS, folders, fresh, quick_fusion, skip_unless_ready  # noqa: F401 (fixtures)
+from job_cases import (ADDON, IDS, JOBS, box_scene, folders, fresh, quick_fusion,  # noqa: F401 (fixtures)
+                       skip_unless_ready)
 from scene_digest import digest, file_hashes
 
 TIMEOUT = 120  # seconds a worker may take for one step before the test gives up
@@ -36,6 +38,10 @@ CLICK, TIMER, ESC, MOVE = (Event('LEFTMOUSE', 'PRESS'), Event('TIMER', 'NOTHING'
 
 def _jobs():
     return sys.modules[f"{ADDON}.addon.jobs"]
+
+
+def _operator_class(name):
+    return getattr(bpy.types, f"HIFI3D_OT_{name}")
 
 
 def _job_operators():
@@ -182,16 +188,36 @@ def _play(op, context):
         run.worker_error = worker.error
 
 
+def _play_render(op, context):
+    """Stands in for Render Views' execute(): a click, then a timer event per camera (Esc where the run says,
+    counted in cameras rendered)."""
+    run = _run
+    run.operator = op
+    ui = UIContext(run.wm, run.workspace)
+    result = _send(op, ui, CLICK, run)
+    if result != {'RUNNING_MODAL'}:
+        return result
+    assert _send(op, ui, MOVE, run) == {'RUNNING_MODAL'}  # the renderer holds the scene: nothing else meanwhile
+    while True:
+        if run.esc_at == len(op._renderer.views):
+            return _send(op, ui, ESC, run)
+        result = _send(op, ui, TIMER, run)
+        if result != {'RUNNING_MODAL'}:
+            return result
+
+
 @pytest.fixture
 def ui(hifi3d_addon, monkeypatch):
-    """``ui(name, run)``: ``bpy.ops.hifi3d.<name>``, whose calls play ``run`` (see the module doc).
+    """``ui(name, run)``: ``bpy.ops.hifi3d.<name>``, whose calls play ``run`` (see the module doc) with
+    ``play`` in place of its execute().
 
     A registered subclass cannot stand in: registering it detaches the operator's own class."""
     jobs = _jobs()
-    monkeypatch.setattr(jobs, "modal_available", lambda context: True)
+    for module in (jobs, sys.modules[f"{ADDON}.operators.views"]):  # Render Views has its own invoke()
+        monkeypatch.setattr(module, "modal_available", lambda context: True)
     progress = jobs.Progress
 
-    def start(name, run):
+    def start(name, run, play=_play):
         global _run
         _run = run
 
@@ -203,7 +229,7 @@ def ui(hifi3d_addon, monkeypatch):
                 super().__init__(callback, gated, start, end)
 
         monkeypatch.setattr(jobs, "Progress", GatedProgress)
-        monkeypatch.setattr(_job_operators()[name], "execute", _play)
+        monkeypatch.setattr(_operator_class(name), "execute", play)
         return getattr(bpy.ops.hifi3d, name)
 
     yield start
@@ -212,7 +238,7 @@ def ui(hifi3d_addon, monkeypatch):
 
 
 def _label(name):
-    return _job_operators()[name].job_label
+    return _operator_class(name).job_label
 
 
 def _window_manager_was_left_clean(run, name):
@@ -343,3 +369,79 @@ def test_ctrl_c_while_modal_runs_is_a_cancel(ui, quick_fusion, private_tmp, fold
     assert isinstance(run.worker_error, sys.modules[f"{ADDON}.core.errors"].Cancelled)
     _window_manager_was_left_clean(run, "fuse_depth")
     assert digest() == before
+
+
+RENDER = dict(photos=True, photo_samples=1)
+
+
+def _three_cameras(folders):
+    box_scene(folders)
+    cam = bpy.data.objects.new("C", bpy.data.cameras.new("C"))
+    cam.location, cam.rotation_euler = (0.0, -3.2, 2.6), (0.95, 0.0, 0.0)
+    bpy.context.scene.collection.objects.link(cam)
+
+
+def test_render_views_shows_progress_and_esc_at_first_middle_and_last_camera_writes_nothing(ui, private_tmp, tmp_path,
+                                                                                            folders, capfd):
+    """Render Views has its own modal(): one camera per timer event on the main thread (Cycles), the folder
+    written only at the end; Esc before the first, the middle and the last camera writes nothing."""
+    fresh(_three_cameras, folders)
+    before = digest()
+    out = tmp_path / "views"
+    for esc_at in (0, 1, 2):
+        run = Run(esc_at=esc_at)
+        capfd.readouterr()
+        assert ui("render_views", run, _play_render)(directory=str(out), **RENDER) == {'CANCELLED'}
+        assert "Render Views cancelled; nothing was written" in capfd.readouterr().out
+        assert run.wm.progress == list(range(1, esc_at + 1))
+        assert not out.exists() and digest() == before
+        _window_manager_was_left_clean(run, "render_views")
+
+    run = Run()
+    assert ui("render_views", run, _play_render)(directory=str(out), **RENDER) == {'FINISHED'}
+    assert [(event, result) for event, result, _ in run.returns] == (
+        [('LEFTMOUSE', {'RUNNING_MODAL'}), ('MOUSEMOVE', {'RUNNING_MODAL'})] + [('TIMER', {'RUNNING_MODAL'})] * 2
+        + [('TIMER', {'FINISHED'})])
+    assert run.wm.progress == [1, 2]
+    assert run.workspace.status == [f"Render Views: {k}/3 cameras - Esc to cancel" for k in (1, 2)] + [None]
+    assert [v["name"] for v in json.loads((out / "views.json").read_text())["views"]] == ["A", "B", "C"]
+    assert digest() == before, "the scene was not restored after rendering"
+    _window_manager_was_left_clean(run, "render_views")
+    assert not list(private_tmp.iterdir()), "a temporary file or folder was left behind"
+
+
+@pytest.mark.parametrize("path", ["execute", "modal"])
+@pytest.mark.parametrize("interrupt", [False, True], ids=["exception", "ctrl-c"])
+def test_render_views_failure_or_ctrl_c_mid_render_writes_nothing(ui, private_tmp, tmp_path, folders, capfd,
+                                                                  monkeypatch, path, interrupt):
+    """The third render (the second camera's depth) fails, or Ctrl-C arrives while Cycles renders it (Python
+    raises KeyboardInterrupt as soon as the render returns): a report or a cancel, the scene restored."""
+    exr = sys.modules[f"{ADDON}.core.io.exr"]
+    read, reads = exr.read_exr_channels, []
+
+    def failing_read(path_):
+        reads.append(path_)
+        if len(reads) == 3:
+            if interrupt:
+                signal.raise_signal(signal.SIGINT)
+            raise ZeroDivisionError("division by zero in the EXR reader")
+        return read(path_)
+
+    monkeypatch.setattr(exr, "read_exr_channels", failing_read)
+    fresh(_three_cameras, folders)
+    before = digest()
+    out = tmp_path / "views"
+    run = Run()
+    call = ui("render_views", run, _play_render) if path == "modal" else bpy.ops.hifi3d.render_views
+    capfd.readouterr()
+    if interrupt:
+        assert call(directory=str(out), **RENDER) == {'CANCELLED'}
+        assert "Render Views cancelled; nothing was written" in capfd.readouterr().out
+    else:
+        with pytest.raises(RuntimeError, match=r"^Error: Render Views failed: ZeroDivisionError: division by zero"):
+            call(directory=str(out), **RENDER)
+    assert len(reads) == 3 and not out.exists() and digest() == before
+    if path == "modal":
+        assert run.returns[-1][:2] == ('TIMER', {'CANCELLED'})
+        _window_manager_was_left_clean(run, "render_views")
+    assert not list(private_tmp.iterdir()), "a temporary file or folder was left behind"

@@ -1,14 +1,15 @@
-"""The interactive path of every job operator, driven by synthetic timer and Esc events.
+"""The interactive path of every job operator and of Render Views, driven by synthetic timer and Esc events.
 
 The bpy module has no event loop: Blender never calls ``invoke()`` there (INVOKE_DEFAULT runs
 ``execute()``) and timers never fire. So for one call the operator's ``execute()`` is swapped for an
 event loop, which Blender then runs on the operator instance it made: the loop calls the operator's
 own ``invoke()`` and ``modal()`` with synthetic click, TIMER and ESC events. Only the window manager
 and the workspace in the context are recorders, since ``event_timer_add``, ``modal_handler_add``,
-``progress_*`` and ``status_text_set`` do nothing headless, and ``jobs.modal_available`` is made true
-(it is false in the background). Everything else is real: the worker thread runs the pipeline,
-reports go through Blender, and the call is made with undo on, so Blender pushes the undo step that a
-FINISHED operator earns, as when a modal handler finishes.
+``progress_*`` and ``status_text_set`` do nothing headless, and ``modal_available`` is made true (it
+is false in the background). Everything else is real: the worker thread runs the pipeline (Render
+Views renders with Cycles on the main thread), reports go through Blender, and the call is made with
+undo on, so Blender pushes the undo step that a FINISHED operator earns, as when a modal handler
+finishes.
 
 A gate on the job's Progress holds the worker at each progress call until the loop lets it go on,
 so every step gets a timer event and Esc lands at an exact progress call.

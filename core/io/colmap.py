@@ -20,7 +20,8 @@ from .paths import is_dir, is_file
 from .images import image_size, read_image, resize_image, write_texture_png
 from .views_folder import check_depth, check_image
 
-# The parameters that must be zero for each accepted model (fusion needs undistorted images).
+# The parameters that must be zero for each accepted model (depth maps and photos are used as
+# pinhole images, by fusion and by texturing alike).
 _DISTORTION = {"SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (3,), "OPENCV": (4, 5, 6, 7)}
 _UNDISTORT_HINT = "run colmap image_undistorter first and use its output workspace"
 
@@ -29,13 +30,13 @@ def find_colmap_workspace(path) -> Optional[Tuple[Path, Path]]:
     """(workspace root, sparse model folder) for ``path``, or None if it is not a COLMAP workspace.
 
     Accepts the workspace itself (``sparse/`` + ``stereo/``), a project whose ``dense/`` or
-    ``dense/<n>/`` holds it, and ``sparse/0`` models; a bare model folder is its own root.
+    ``dense/<n>/`` holds it, the ``dense/`` folder itself, and ``sparse/0`` models; a bare model
+    folder is its own root. In a project (``images/`` + ``sparse/0`` + ``dense/0``) the undistorted
+    dense workspace comes first: the project's own ``sparse/0`` holds the distorted SfM cameras.
     """
     path = Path(path)
     dense = path / "dense"
-    roots = [path, dense]
-    if is_dir(dense):
-        roots += sorted((p for p in dense.iterdir() if is_dir(p) and p.name.isdigit()), key=lambda p: int(p.name))
+    roots = [*_numbered(dense), dense, path, *_numbered(path)]
     for root in roots:
         for model in (root / "sparse", root / "sparse" / "0"):
             if has_model(model):
@@ -45,12 +46,19 @@ def find_colmap_workspace(path) -> Optional[Tuple[Path, Path]]:
     return None
 
 
+def _numbered(folder: Path) -> list:
+    """The sub-folders of ``folder`` named 0, 1, ... in numeric order (COLMAP's reconstructions)."""
+    if not is_dir(folder):
+        return []
+    return sorted((p for p in folder.iterdir() if is_dir(p) and p.name.isdigit()), key=lambda p: int(p.name))
+
+
 def _intrinsics(cam: ColmapCamera, cam_file: Path) -> np.ndarray:
     """Our K (pixel centres at integers) from an undistorted COLMAP camera."""
     where = f"{cam_file}: camera {cam.id} ({cam.model})"
     if cam.model not in _DISTORTION:
-        raise InputError(f"{where}: distorted camera models cannot be fused; {_UNDISTORT_HINT} "
-                         f"(supported: {', '.join(_DISTORTION)})")
+        raise InputError(f"{where}: distorted camera models are not supported (the views must be undistorted "
+                         f"pinhole images); {_UNDISTORT_HINT} (supported: {', '.join(_DISTORTION)})")
     distortion = cam.params[list(_DISTORTION[cam.model])]
     if np.any(distortion != 0):
         raise InputError(f"{where}: has non-zero distortion {distortion.tolist()}; {_UNDISTORT_HINT}")

@@ -140,6 +140,31 @@ def test_project_folders_with_dense_workspaces(tmp_path, layout):
     assert len(vs) == 3 and vs[0].depth is not None
 
 
+@pytest.mark.parametrize("binary", [True, False])
+def test_colmap_project_layout_reads_the_undistorted_dense_workspace(tmp_path, binary):
+    """``images/`` + ``sparse/0`` (distorted SIMPLE_RADIAL, as SfM leaves it) + ``dense/0`` (undistorted)."""
+    project = tmp_path / "project"
+    vs = sample_viewset()
+    write_colmap(project / "dense" / "0", vs, binary=binary)
+    (project / "images").mkdir()
+    for i in range(3):
+        Image.fromarray(np.zeros((H + 2, W + 2, 3), np.uint8)).save(project / "images" / f"{i:04d}.png")
+    (project / "sparse/0").mkdir(parents=True)
+    (project / "sparse/0/cameras.txt").write_text(f"1 SIMPLE_RADIAL {W + 2} {H + 2} 41 9 7 -0.08\n")
+    (project / "sparse/0/images.txt").write_text(
+        "".join(f"{i + 1} 1 0 0 0 0 0 {i} 1 {i:04d}.png\n\n" for i in range(3)))
+    for scene in (project, project / "dense", project / "dense" / "0"):
+        back = read_scene(scene)
+        assert [v.name for v in back] == ["0000", "0001", "0002"]
+        np.testing.assert_allclose(back[1].camera.K, vs[1].camera.K, atol=1e-12)
+        np.testing.assert_array_equal(back[1].depth, vs[1].depth)
+        np.testing.assert_allclose(back[2].image, vs[2].image, atol=1e-6)
+    # Without the dense workspace the project's distorted model is what there is, and it is refused.
+    shutil.rmtree(project / "dense")
+    with pytest.raises(InputError, match=r"sparse/0/cameras.txt: camera 1 \(SIMPLE_RADIAL\): has non-zero distortion"):
+        read_scene(project)
+
+
 def test_reduced_resolution_depth_rescales_camera_and_photo(tmp_path):
     vs = sample_viewset()
     write_colmap(tmp_path / "ws", vs)
@@ -175,7 +200,8 @@ BAD = [
     ("opencv-distorted", dict(cameras=_cameras_bin((1, 4, W, H, (40, 40, 8, 6, 0, 0, 0.01, 0)))),
      "camera 1 (OPENCV): has non-zero distortion [0.0, 0.0, 0.01, 0.0]; run colmap image_undistorter first"),
     ("fisheye-model", dict(cameras=_cameras_bin((1, 5, W, H, (40, 40, 8, 6, 0, 0, 0, 0)))),
-     "camera 1 (OPENCV_FISHEYE): distorted camera models cannot be fused; run colmap image_undistorter first"),
+     "camera 1 (OPENCV_FISHEYE): distorted camera models are not supported (the views must be undistorted pinhole "
+     "images); run colmap image_undistorter first"),
     ("unknown-model-id", dict(cameras=_cameras_bin((1, 42, W, H, ()))), "cameras.bin: camera 1: unknown camera model id 42"),
     ("cameras-truncated", dict(cameras=_cameras_bin((1, 1, W, H, (40.0, 40.0, 8.0, 6.0)))[:-3]),
      "cameras.bin: file is truncated (needs 32 more bytes for camera 1 parameters at byte 32, has 29)"),

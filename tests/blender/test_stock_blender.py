@@ -27,6 +27,8 @@ PLATFORM = "linux-x64"
 SITE = pathlib.Path(sysconfig.get_paths()["purelib"])
 # Blender's own Python carries bpy's requirements and pip (Install Dependencies runs it).
 BLENDER_DISTRIBUTIONS = ("bpy", "pip")
+OPERATORS = {"install_dependencies", "add_procedural_city", "render_views", "fuse_depth", "import_views",
+             "bake_texture", "complete_point_cloud", "run_pipeline"}
 
 _CHILD = textwrap.dedent(r'''
     import json, os, sys
@@ -45,6 +47,9 @@ _CHILD = textwrap.dedent(r'''
     call("install", bpy.ops.extensions.package_install_files, filepath=zip_path, repo="user_default",
          enable_on_install=True)
     out["operators"] = sorted(dir(bpy.ops.hifi3d))
+    if "fuse_depth" not in out["operators"]:  # the extension did not register (its message is on stderr)
+        print("\nRESULT " + json.dumps(out))
+        sys.exit(0)
     out["fuse_poll_before_torch"] = bpy.ops.hifi3d.fuse_depth.poll()
     call("install_dependencies", bpy.ops.hifi3d.install_dependencies, wheel_source=torch_wheels)
     import torch
@@ -158,7 +163,7 @@ _CHILD = textwrap.dedent(r'''
     out["bundled_from"] = {name: getattr(sys.modules.get(name), "__file__", None) for name in bundled.split(",")}
     out["sys_path"] = list(sys.path)
     out["module_files"] = sorted({getattr(m, "__file__", None) or "" for m in list(sys.modules.values())})
-    print("RESULT " + json.dumps(out))
+    print("\nRESULT " + json.dumps(out))  # on a line of its own: Blender's reports may not end theirs
 ''')
 
 
@@ -274,37 +279,35 @@ def stock(tmp_path_factory):
                           env=env, capture_output=True, text=True, timeout=600)
     lines = [line for line in proc.stdout.splitlines() if line.startswith("RESULT ")]
     assert proc.returncode == 0 and lines, proc.stdout[-4000:] + proc.stderr[-4000:]
-    return json.loads(lines[-1][len("RESULT "):]), tmp, zip_path
+    return json.loads(lines[-1][len("RESULT "):]), tmp, zip_path, proc.stderr
 
 
 def test_the_process_sees_only_blender_the_wheels_and_torch(stock):
-    out, tmp, zip_path = stock
+    out, tmp, zip_path, log = stock
     shipped = sorted(n.split("/")[1].split("-")[0] for n in zipfile.ZipFile(zip_path).namelist() if n.endswith(".whl"))
     assert shipped == sorted(build_extension.BUNDLED)
-    assert out["install"] == ["FINISHED"]
-    wheels_site = str(tmp / "user" / "extensions" / ".local")  # where Blender unpacks the manifest's wheels
-    assert {m: f.startswith(wheels_site) for m, f in out["bundled_from"].items()} == dict.fromkeys(
-        build_extension.BUNDLED.values(), True), out["bundled_from"]
+    assert out["install"] == ["FINISHED"] and set(out["operators"]) == OPERATORS, log[-3000:]
     outside = [p for p in out["sys_path"] + out["module_files"]
-               if p.startswith(str(SITE)) or "site-packages" in p and not p.startswith(str(tmp))]
+               if p.startswith(str(SITE)) or ("site-packages" in p and not p.startswith(str(tmp)))]
     assert outside == []
     assert out["fuse_poll_before_torch"] is False
     assert out["install_dependencies"] == ["FINISHED"]
     assert out["torch"][1].startswith(str(tmp / "user")), out["torch"]
+    wheels_site = str(tmp / "user" / "extensions" / ".local")  # where Blender unpacks the manifest's wheels
+    assert {m: (f or "").startswith(wheels_site) for m, f in out["bundled_from"].items()} == dict.fromkeys(
+        build_extension.BUNDLED.values(), True), out["bundled_from"]
 
 
 def test_every_operator_ran(stock):
     out = stock[0]
-    ran = {"install_dependencies", "add_procedural_city", "render_views", "fuse_depth", "import_views",
-           "bake_texture", "complete_point_cloud", "run_pipeline"}
-    assert set(out["operators"]) == ran
-    assert {name: out[name] for name in ran} == {name: ["FINISHED"] for name in ran}
+    assert set(out["operators"]) == OPERATORS
+    assert {name: out[name] for name in OPERATORS} == dict.fromkeys(OPERATORS, ["FINISHED"])
 
 
 def test_city_render_fuse_import_bake(stock):
     out = stock[0]
     assert out["city"]["cameras"] == 2 and out["city"]["classed"] > 3
-    assert [len(out["rendered"][sub]) for sub in ("depth", "classes", "images")] == [4, 4, 4]
+    assert [len(out["rendered"][sub] or ()) for sub in ("depth", "classes", "images")] == [4, 4, 4]
     assert out["fused"]["count"] == 1 and out["fused"]["faces"] > 100
     assert {1, 2} <= set(out["fused"]["labels"])  # ground and building
     assert out["imported"] == {"cameras": 4, "with_photo": 4}

@@ -173,8 +173,8 @@ class JobOperator:
     def _gather_or_report(self, context):
         try:
             return self.gather(context)
-        except (InputError, *_CANCELS) as err:
-            self._report_failure(err, None)
+        except BaseException as err:  # gather only reads bpy: nothing to roll back
+            self._report_failure(err, traceback.format_exc())
             return None
 
     def _report_failure(self, err, trace):
@@ -182,6 +182,12 @@ class JobOperator:
             self.report({'WARNING'}, f"{self.job_label} cancelled; nothing was changed")
         elif isinstance(err, InputError):
             self.report({'ERROR'}, str(err))
+        elif isinstance(err, ModuleNotFoundError):
+            log.error("%s failed:\n%s", self.job_label, trace)
+            fix = ("install it with Install Dependencies in the HiFi 3D preferences" if (err.name or "").startswith("torch")
+                   else "reinstall the HiFi 3D zip built for your platform, which bundles it")
+            self.report({'ERROR'}, f"{self.job_label} needs the Python module '{err.name}', which this Blender "
+                                   f"lacks; {fix}")
         else:
             log.error("%s failed:\n%s", self.job_label, trace)
             self.report({'ERROR'}, f"{self.job_label} failed: {type(err).__name__}: {err} (details in the console)")

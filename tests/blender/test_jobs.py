@@ -29,7 +29,7 @@ def probe(hifi3d_addon):
         bl_options = {'REGISTER', 'UNDO'}
         job_label = "Job Probe"
         mode: bpy.props.EnumProperty(items=[(m, m, "") for m in (
-            'OK', 'GATHER_INPUT', 'GATHER_INTERRUPT', 'CANCEL', 'INTERRUPT', 'INPUT', 'CRASH', 'APPLY_CRASH',
+            'OK', 'GATHER_INPUT', 'GATHER_INTERRUPT', 'GATHER_CRASH', 'GATHER_NO_MODULE', 'NO_TORCH', 'CANCEL', 'INTERRUPT', 'INPUT', 'CRASH', 'APPLY_CRASH',
             'APPLY_INPUT', 'APPLY_INTERRUPT')])
 
         def gather(self, context):
@@ -37,6 +37,10 @@ def probe(hifi3d_addon):
                 raise errors.InputError("object 'Probe' has no field 'depth'; add it and try again")
             if self.mode == 'GATHER_INTERRUPT':
                 raise KeyboardInterrupt
+            if self.mode == 'GATHER_CRASH':
+                raise ValueError("unexpected state while reading the scene")
+            if self.mode == 'GATHER_NO_MODULE':
+                import hifi3d_no_such_bundled_module  # noqa: F401  (a wheel missing from the zip)
             return {"mode": self.mode, "n": 5}
 
         @staticmethod
@@ -47,6 +51,8 @@ def probe(hifi3d_addon):
                 raise errors.Cancelled("stopped by the user")
             if mode == 'INTERRUPT':
                 raise KeyboardInterrupt  # Ctrl-C in the console during the computation
+            if mode == 'NO_TORCH':
+                raise ModuleNotFoundError("No module named 'torch'", name="torch")
             if mode == 'INPUT':
                 raise errors.InputError("views folder '/nowhere' has no views.json; pick another folder")
             if mode == 'CRASH':
@@ -113,6 +119,11 @@ def test_success_applies_the_result(probe, populated, capfd):
     ('CRASH', r"^Error: Job Probe failed: ZeroDivisionError: division by zero in the solver \(details in the console\)"),
     ('APPLY_CRASH', r"^Error: Job Probe failed: KeyError: .attribute 'missing' in apply. \(details in the console\)"),
     ('APPLY_INPUT', r"^Error: mesh 'Probe Mesh' has no UV map 'hifi3d_uv'; unwrap it first"),
+    ('GATHER_CRASH', r"^Error: Job Probe failed: ValueError: unexpected state while reading the scene \(details in"),
+    ('GATHER_NO_MODULE', r"^Error: Job Probe needs the Python module 'hifi3d_no_such_bundled_module', which this "
+                         r"Blender lacks; reinstall the HiFi 3D zip built for your platform"),
+    ('NO_TORCH', r"^Error: Job Probe needs the Python module 'torch', which this Blender lacks; install it with "
+                 r"Install Dependencies"),
 ])
 def test_errors_report_clearly_and_leave_data_untouched(probe, populated, mode, message):
     before = digest()

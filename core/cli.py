@@ -8,6 +8,7 @@ written unless the job succeeds (outputs are written atomically).
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 import time
 from pathlib import Path
@@ -48,6 +49,11 @@ def _texture_outputs(args):
     return [(args.output, (".png",), "texture")]
 
 
+# The core names its settings; on the command line they read as the flags that set them.
+_FUSE_FLAGS = {"cell_size": "--cell-size", "max_elements": "--max-elements"}
+_FUSE_SETTING = re.compile(r"\b(" + "|".join(_FUSE_FLAGS) + r")\b")
+
+
 def _cmd_fuse(args, progress) -> None:
     from . import fusion, io
     from .io.atomic import atomic_writes
@@ -59,8 +65,11 @@ def _cmd_fuse(args, progress) -> None:
     except InputError as err:
         raise InputError(f"{args.scene_dir}: {err}") from None
     settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
-                                     iterations=args.iterations, device=args.device)
-    mesh = fusion.fuse(viewset, settings, progress)
+                                     iterations=args.iterations, device=args.device, cell_size=args.cell_size)
+    try:
+        mesh = fusion.fuse(viewset, settings, progress)
+    except InputError as err:
+        raise InputError(_FUSE_SETTING.sub(lambda m: _FUSE_FLAGS[m.group(0)], str(err))) from None
     # Mesh and statistics are renamed into place together, so a failed run never leaves a new mesh
     # beside old statistics (or replaces a previous good output).
     with atomic_writes(args.output, _statistics(args)) as (mesh_tmp, json_tmp):
@@ -109,7 +118,12 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--output", required=True, help="output .ply (face property 'label'); a .json with "
                                                    "statistics is written beside it")
     f.add_argument("--discretisation", choices=("fem", "grid"), default="grid")
-    f.add_argument("--max-elements", type=int, default=None, help="element budget (tetrahedra or voxels)")
+    f.add_argument("--cell-size", type=float, default=None, metavar="METRES",
+                   help="finest cell or element size h_min (default: automatic, from the element target and "
+                        "the views' pixel footprint)")
+    f.add_argument("--max-elements", type=int, default=None,
+                   help="element budget (tetrahedra or voxels): the automatic cell size coarsens to fit it, a "
+                        "grid at --cell-size over it is refused")
     f.add_argument("--iterations", type=int, default=None, help="primal-dual iteration cap")
     f.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     f.set_defaults(run=_cmd_fuse, outputs=_fuse_outputs)

@@ -25,6 +25,11 @@ def available_bytes() -> int:
         return 8 << 30
 
 
+def usable_bytes() -> float:
+    """The most a job may allocate: the available memory less the headroom."""
+    return _HEADROOM * available_bytes()
+
+
 def check_memory(estimate_bytes: float, what: str, how_to_reduce: str) -> None:
     """Raise InputError if ``estimate_bytes`` would not fit in the available memory."""
     avail = available_bytes()

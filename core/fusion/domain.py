@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from ..errors import InputError
 from ..types import Camera, View, ViewSet, local_origin
 from . import fem
 
@@ -109,27 +110,50 @@ def pixel_footprint(viewset: ViewSet) -> float:
     return float(np.median(np.concatenate(sizes)))
 
 
-def cell_size(extent: np.ndarray, viewset: ViewSet, settings) -> float:
-    """The finest cell size: ``voxel_size``, else the one dividing the domain into ``resolution``
-    cells (automatic: AUTO_RESOLUTION, at least ``min_cell_footprints`` pixel footprints, and at
-    most AUTO_MAX_CELLS with the margins); a grid also keeps within ``max_elements``."""
-    h = settings.voxel_size or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
-    automatic = settings.voxel_size is None and settings.resolution is None
-    if automatic:
-        # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
-        h = max(h, settings.min_cell_footprints * pixel_footprint(viewset))
+def cell_size(extent: np.ndarray, footprint: float, settings) -> float:
+    """The finest cell size: ``cell_size`` (or its earlier name ``voxel_size``), else the one dividing
+    the domain into ``resolution`` cells, else automatic: AUTO_RESOLUTION cells, at least
+    ``min_cell_footprints`` pixel footprints (``footprint``) and at most AUTO_MAX_CELLS or
+    ``max_elements`` with the margins. A grid at a chosen size over ``max_elements`` is refused
+    here, before anything is allocated, with the size that fits."""
+    chosen = settings.chosen_cell_size
+    h = chosen or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
     budget = settings.max_elements if settings.discretisation == "grid" else None
-    if automatic:
-        budget = min(budget or AUTO_MAX_CELLS, AUTO_MAX_CELLS)
-    return grid_cell_size(extent, h, settings.margin_cells, budget) if budget else h
-
-
-def grid_cell_size(extent: np.ndarray, h: float, margin: float, budget: int) -> float:
-    """The smallest cell size from ``h`` up whose grid, margins and floor alignment included, has at
-    most ``budget`` cells. The margin cells do not shrink with h, so one cube-root rescale
-    undershoots on flat domains (a 1,000-cell budget gave 2,268 cells); this repeats it."""
-    def cells(size):
-        return float(np.prod(np.ceil(extent / size + 2 * margin + 1)))
-    while cells(h) > budget:
-        h *= max(1.01, float(np.cbrt(cells(h) / budget)))
+    if chosen is None and settings.resolution is None:
+        # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
+        h = max(h, settings.min_cell_footprints * footprint)
+        return grid_cell_size(extent, h, settings.margin_cells, min(budget or AUTO_MAX_CELLS, AUTO_MAX_CELLS))
+    cells = float(np.prod(domain_cells(extent, h, settings.margin_cells)))
+    if budget and cells > budget:
+        asked = f"cell_size {h:.4g} m" if chosen else f"resolution {settings.resolution:,} (cell size {h:.4g} m)"
+        fit = grid_cell_size(extent, h, settings.margin_cells, budget)
+        raise InputError(f"{asked} gives {cells:,.0f} grid cells, over max_elements ({budget:,}); a cell_size of "
+                         f"{round_up(fit)} m or more fits, or raise max_elements")
     return h
+
+
+def domain_cells(extent: np.ndarray, h: float, margin: float) -> np.ndarray:
+    """Cells per axis of a domain of cell size ``h`` over ``extent``: ``margin`` cells on either side
+    and one more for the grid's floor alignment or the FEM lattice's half-cell offset."""
+    return np.ceil(extent / h + 2 * margin + 1)
+
+
+def fitting_size(count, h: float, limit: float) -> float:
+    """The smallest size from ``h`` up at which ``count(size)`` (falling about as size^-3, like a
+    cell count) is at most ``limit``. Margins do not shrink with the size, so one cube-root rescale
+    undershoots on flat domains (a 1,000-cell budget gave 2,268 cells); this repeats it."""
+    while count(h) > limit:
+        h *= max(1.01, float(np.cbrt(count(h) / limit)))
+    return h
+
+
+def grid_cell_size(extent: np.ndarray, h: float, margin: float, budget: float) -> float:
+    """The smallest cell size from ``h`` up whose grid, margins and floor alignment included, has at
+    most ``budget`` cells."""
+    return fitting_size(lambda size: float(np.prod(domain_cells(extent, size, margin))), h, budget)
+
+
+def round_up(size: float) -> str:
+    """``size`` rounded up to 3 significant digits, so that a size quoted in a message fits as typed."""
+    digits = 2 - int(np.floor(np.log10(size)))
+    return f"{np.ceil(size * 10.0 ** digits) / 10.0 ** digits:.{max(digits, 0)}f}"

@@ -9,12 +9,13 @@ import torch
 
 from ..device import torch_device
 from ..errors import InputError
-from ..memory import PeakMemory, check_memory
+from ..memory import PeakMemory, check_memory, usable_bytes
 from ..progress import as_progress
 from ..types import SemanticMesh, ViewSet
 from . import fem, nonmetric, solver
 from .data_term import sample_costs
-from .domain import aligned_floor, cell_size, observed_bounds, solving_frame, to_local
+from .domain import (aligned_floor, cell_size, domain_cells, fitting_size, grid_cell_size, observed_bounds,
+                     pixel_footprint, round_up, solving_frame, to_local)
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
 from .settings import FusionSettings
@@ -119,6 +120,11 @@ def views_with_depth(viewset: ViewSet) -> ViewSet:
     return ViewSet([v for v in viewset.views if v.depth is not None], viewset.class_names)
 
 
+def _lumped_mass(mesh) -> np.ndarray:
+    """Each vertex's share of the volume (sum of |T|/4 over its tets): s^3 on a lattice of spacing s."""
+    return np.bincount(mesh.tets.reshape(-1), np.repeat(mesh.vol / 4, 4), len(mesh.vertices))
+
+
 class FusionProblem:
     def __init__(self, viewset: ViewSet, settings, device):
         # Index 0 is free space whatever the views call it; the prior table knows it as 'free'.
@@ -137,7 +143,9 @@ class FusionProblem:
                 raise InputError(f"bounds must have min < max on every axis, got {settings.bounds}")
         else:
             lo, hi = observed_bounds(self.surface)
-        self.h = h = cell_size(np.maximum(hi - lo, 1e-6), viewset, settings)
+        self.extent = np.maximum(hi - lo, 1e-6)
+        footprint = pixel_footprint(viewset)
+        self.h = h = cell_size(self.extent, footprint, settings)
         # The grid's unknowns sit at cell centres, half a cell off the bounds, and its vertical layers
         # follow the dominant horizontal planes (aligned_floor). The FEM lattice keeps its vertices
         # half a cell off the bounds: its small-object test (1.4-cell trees) lost 5 of 9 trees with the
@@ -154,6 +162,7 @@ class FusionProblem:
         self.floor = floor_class(self.labels, self.surface, scores)
         # The domain is that of the solving frame (axis-aligned there), placed at the world origin.
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
+                     "pixel_footprint": round(footprint, 6),
                      "domain_min": (self.world_origin + self.origin).round(4).tolist(),
                      "domain_max": (self.world_origin + self.origin + self.size * h).round(4).tolist(),
                      "views_without_depth": skipped, "up": self.world_rotation[2].round(6).tolist()}
@@ -180,9 +189,17 @@ class FusionProblem:
         return nonmetric if self.settings.prior_model == "non-metric" else solver
 
     def _check_memory(self, n_vertices, n_elements):
+        """The solver's state estimate, refused over the memory with the cell size that fits: exact for
+        the grid (cells scale as h^-3); for the FEM, whose elements crowd near the surfaces (about
+        h^-2), an estimate from that scaling."""
         est = self._solver.state_bytes(n_vertices, n_elements, self.L, self.P)
+        if self.settings.discretisation == "grid":
+            cells = int(usable_bytes() // self._solver.state_bytes(1, 1, self.L, self.P))
+            fit = f"{round_up(grid_cell_size(self.extent, self.h, self.settings.margin_cells, max(cells, 1)))} m"
+        else:
+            fit = f"about {round_up(self.h * np.sqrt(max(est / usable_bytes(), 1.0)))} m"
         check_memory(est, f"semantic fusion ({n_elements:,} elements, {self.L} labels)",
-                     "lower max_elements or resolution, or use a larger voxel_size")
+                     f"a cell_size of {fit} or more fits")
         return est
 
     def _solve(self, el, rho, state, cap, progress):
@@ -225,7 +242,7 @@ class FusionProblem:
         result = self._solve(el, rho, None, cap, progress.sub(0.2, 0.95))
         x = result.state.x.cpu().numpy()
         mesh, shares = extract_grid(x, shape, self.labels, self.h, self.origin, _mean_sdf(sdf, sdf_count))
-        self.info["levels"] = 1
+        self.info.update(levels=1, h_min=round(self.h, 6), h_max=round(self.h, 6))
         return self._finish(mesh, shares, x, n, n, result.iterations, result, est)
 
     # -- adaptive FEM ---------------------------------------------------------------------------
@@ -238,7 +255,7 @@ class FusionProblem:
         there, with one data-term pass per level instead of two. A vertex's spacing (the cube root of
         its mass: s^3 on a lattice of spacing s) widens its class band, so coarse vertices still
         catch the class of a surface between them."""
-        mass = np.bincount(mesh.tets.reshape(-1), np.repeat(mesh.vol / 4, 4), len(mesh.vertices))
+        mass = _lumped_mass(mesh)
         rho, sdf, sdf_count = self._costs(mesh.vertices, progress, spacing=np.cbrt(mass))
         return self._boundary_bias(rho * mass[:, None], mesh.vertices, mass), _mean_sdf(sdf, sdf_count)
 
@@ -248,15 +265,23 @@ class FusionProblem:
         surf = (self.surface - self.origin) / self.h
         # Refuse before building anything: the coarse lattice alone has ~6 tets per coarse cell, and the
         # vertex search scans the finest lattice (about 64 bytes per candidate point).
-        cells = np.asarray(self.size, np.float64)
-        coarse_tets = 6.0 * float(np.prod(np.ceil(cells / 2.0 ** s.fem_coarse_level)))
-        if s.max_elements and coarse_tets > s.max_elements:
-            raise InputError(f"the coarsest tetrahedral mesh alone would have about {coarse_tets:,.0f} elements, over "
-                             f"the budget of {s.max_elements:,}; raise max_elements or lower resolution (a larger "
-                             "voxel_size)")
-        fine_candidates = float(np.prod(np.ceil(cells / 2.0 ** s.fem_fine_level) + 1))
-        check_memory(64.0 * fine_candidates, f"the adaptive FEM vertex search ({fine_candidates:,.0f} lattice points)",
-                     "lower resolution, or use a larger voxel_size")
+        def lattice(h, level):
+            return np.ceil(domain_cells(self.extent, h, s.margin_cells) / 2.0 ** level)
+
+        def coarse_tets(h):
+            return 6.0 * float(np.prod(lattice(h, s.fem_coarse_level)))
+
+        def fine_candidates(h):
+            return float(np.prod(lattice(h, s.fem_fine_level) + 1))
+        if s.max_elements and coarse_tets(self.h) > s.max_elements:
+            fit = round_up(fitting_size(coarse_tets, self.h, s.max_elements))
+            raise InputError(f"the coarsest tetrahedral mesh alone would have about {coarse_tets(self.h):,.0f} "
+                             f"elements, over max_elements ({s.max_elements:,}); a cell_size of {fit} m or more "
+                             "fits, or raise max_elements")
+        fit = round_up(fitting_size(lambda h: 64.0 * fine_candidates(h), self.h, usable_bytes()))
+        check_memory(64.0 * fine_candidates(self.h),
+                     f"the adaptive FEM vertex search ({fine_candidates(self.h):,.0f} lattice points)",
+                     f"a cell_size of {fit} m or more fits")
         verts = fem.adaptive_vertices(self.size, surf, s.fem_coarse_level, s.fem_fine_level)
         mesh = fem.triangulate(verts, rng, np.ones(len(verts)))
         cap = s.iterations or _FEM_ITERATIONS
@@ -264,8 +289,10 @@ class FusionProblem:
         levels = s.fem_refinements + 1
         for level in range(levels):
             if s.max_elements and len(mesh.tets) > s.max_elements:
-                raise InputError(f"the initial tetrahedral mesh has {len(mesh.tets):,} elements, over the budget "
-                                 f"of {s.max_elements:,}; raise max_elements or lower resolution")
+                fit = round_up(self.h * np.sqrt(len(mesh.tets) / s.max_elements))
+                raise InputError(f"the initial tetrahedral mesh has {len(mesh.tets):,} elements, over max_elements "
+                                 f"({s.max_elements:,}); a cell_size of about {fit} m or more fits, or raise "
+                                 "max_elements")
             est = max(est, self._check_memory(len(mesh.vertices), len(mesh.tets)))
             stage = progress.sub(0.97 * level / levels, 0.97 * (level + 1) / levels)
             rho, sdf = self._nodal_costs(mesh, stage.sub(0.0, 0.3))
@@ -292,5 +319,8 @@ class FusionProblem:
         occ[mesh.boundary_vertices] = 0.0
         out, shares = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h,
                                           self.origin, sdf=sdf)
-        self.info["levels"] = history
+        # Element sizes as the vertices' spacings (the 1st / 99th percentiles: the extremes are Delaunay
+        # slivers and the domain's corners).
+        spacing = np.percentile(np.cbrt(_lumped_mass(mesh)), [1, 99]) * self.h
+        self.info.update(levels=history, h_min=round(float(spacing[0]), 6), h_max=round(float(spacing[1]), 6))
         return self._finish(out, shares, x, len(mesh.vertices), len(mesh.tets), total_it, result, est)

@@ -1,6 +1,7 @@
 """The settings of one fusion job, checked before any work (``FusionSettings.validate``)."""
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 from typing import Dict, Optional, Tuple
 
@@ -16,10 +17,13 @@ PRIOR_MODELS = ("metric", "non-metric")
 class FusionSettings:
     """Everything ``fuse`` needs besides the views.
 
-    ``resolution``: number of finest cells the domain is divided into (sets the cell size unless
-    ``voxel_size`` is given); None = automatic: 300,000 cells (at most 450,000 with the margins),
-    but at least ``min_cell_footprints`` median pixel footprints wide (finer cells than the depth
-    maps resolve only cost time); ``max_elements``: budget of voxels (grid) or tetrahedra (FEM);
+    ``cell_size``: the finest cell or element size h_min in metres (``voxel_size`` is its earlier
+    name, still accepted); ``resolution``: number of finest cells the domain is divided into (sets
+    the cell size unless ``cell_size`` is given); both None = automatic: 300,000 cells (at most
+    450,000 with the margins), but at least ``min_cell_footprints`` median pixel footprints wide
+    (finer cells than the depth maps resolve only cost time); ``max_elements``: budget of voxels
+    (grid) or tetrahedra (FEM): the automatic cell size coarsens to fit it, a grid at a chosen
+    ``cell_size`` or ``resolution`` over it is refused with the cell size that fits;
     ``iterations``: primal-dual cap per solve (None = automatic); ``regularisation``: global weight
     of the class-pair surface costs (per finest-cell face); ``priors``: Wulff shape per (from, to)
     class pair, by class name; ``prior_model``: 'metric' (jump fields, the fast default; priors that
@@ -36,6 +40,7 @@ class FusionSettings:
     device: str = "cpu"
     resolution: Optional[int] = None
     min_cell_footprints: float = 2.0
+    cell_size: Optional[float] = None
     voxel_size: Optional[float] = None
     bounds: Optional[Tuple[Tuple[float, float, float], Tuple[float, float, float]]] = None
     regularisation: float = 0.3
@@ -54,6 +59,11 @@ class FusionSettings:
     seed: int = 0
     up: str = "auto"
 
+    @property
+    def chosen_cell_size(self) -> Optional[float]:
+        """The finest cell size the caller asked for, by either name (None = from ``resolution``/automatic)."""
+        return self.voxel_size if self.cell_size is None else self.cell_size
+
     def validate(self):
         if self.discretisation not in DISCRETISATIONS:
             raise InputError(f"discretisation must be one of {DISCRETISATIONS}, got '{self.discretisation}'")
@@ -71,5 +81,11 @@ class FusionSettings:
             raise InputError(f"decimation is the share of faces to keep, in (0, 1], got {self.decimation}")
         if self.up not in ("auto", "z"):
             raise InputError(f"up must be 'auto' (from the cameras) or 'z', got '{self.up}'")
-        if self.voxel_size is not None and not self.voxel_size > 0:
-            raise InputError(f"voxel_size must be positive, got {self.voxel_size}")
+        for name in ("cell_size", "voxel_size"):
+            size = getattr(self, name)
+            if size is not None and not (math.isfinite(size) and size > 0):
+                raise InputError(f"{name} must be a positive, finite size in metres, got {size}; leave it unset "
+                                 "for the automatic size")
+        if None not in (self.cell_size, self.voxel_size) and self.cell_size != self.voxel_size:
+            raise InputError(f"cell_size ({self.cell_size}) and voxel_size, its earlier name ({self.voxel_size}), "
+                             "differ: give one of them")

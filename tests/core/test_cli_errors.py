@@ -140,9 +140,30 @@ ROWS = [
     ("fuse-colmap-fisheye", ["fuse", "{in}/colmap_fisheye", "--output", "{out}/m.ply"],
      r"camera 1 \(OPENCV_FISHEYE\): distorted camera models cannot be fused", ()),
     ("fuse-max-elements-10", ["fuse", "{in}/box", "--max-elements", "10", "--output", "{out}/m.ply"],
-     r"max_elements must be at least 1000, got 10", ()),
+     r"--max-elements must be at least 1000, got 10", ()),
     ("fuse-max-elements-negative", ["fuse", "{in}/box", "--max-elements", "-5", "--output", "{out}/m.ply"],
-     r"max_elements must be at least 1000, got -5", ()),
+     r"--max-elements must be at least 1000, got -5", ()),
+    ("fuse-cell-size-0", ["fuse", "{in}/box", "--cell-size", "0", "--output", "{out}/m.ply"],
+     r"--cell-size must be a positive, finite size in metres, got 0.0; leave it unset for the automatic size", ()),
+    ("fuse-cell-size-negative", ["fuse", "{in}/box", "--cell-size=-0.5", "--output", "{out}/m.ply"],
+     r"--cell-size must be a positive, finite size in metres, got -0.5", ()),
+    ("fuse-cell-size-nan", ["fuse", "{in}/box", "--cell-size", "nan", "--output", "{out}/m.ply"],
+     r"--cell-size must be a positive, finite size in metres, got nan", ()),
+    ("fuse-cell-size-inf", ["fuse", "{in}/box", "--cell-size", "inf", "--output", "{out}/m.ply"],
+     r"--cell-size must be a positive, finite size in metres, got inf", ()),
+    ("fuse-cell-size-over-memory", ["fuse", "{in}/box", "--cell-size", "1e-4", "--output", "{out}/m.ply"],
+     r"semantic fusion \([\d,]+ elements, 5 labels\) needs about [\d,]+ MiB .*; a --cell-size of [\d.]+ m or more "
+     r"fits$", ()),
+    ("fuse-cell-size-over-budget", ["fuse", "{in}/box", "--cell-size", "0.01", "--max-elements", "1000", "--output",
+                                    "{out}/m.ply"],
+     r"--cell-size 0.01 m gives [\d,]+ grid cells, over --max-elements \(1,000\); a --cell-size of [\d.]+ m or "
+     r"more fits, or raise --max-elements", ()),
+    ("fuse-fem-cell-size-over-budget", ["fuse", "{in}/box", "--discretisation", "fem", "--cell-size", "0.01",
+                                        "--max-elements", "1000", "--output", "{out}/m.ply"],
+     r"coarsest tetrahedral mesh .* over --max-elements \(1,000\); a --cell-size of [\d.]+ m or more fits", ()),
+    ("fuse-fem-cell-size-over-memory", ["fuse", "{in}/box", "--discretisation", "fem", "--cell-size", "1e-4",
+                                        "--output", "{out}/m.ply"],
+     r"FEM vertex search .* needs about [\d,]+ MiB .*; a --cell-size of [\d.]+ m or more fits$", ()),
     ("fuse-iterations-0", ["fuse", "{in}/box", "--iterations", "0", "--output", "{out}/m.ply"],
      r"iterations must be positive", ()),
     ("fuse-cuda", ["fuse", "{in}/box", "--device", "cuda", "--output", "{out}/m.ply"], r"cuda.*device to 'cpu'",
@@ -307,6 +328,24 @@ def test_a_failed_job_keeps_the_previous_output(inputs, tmp_path, capfd, monkeyp
     assert sorted(p.name for p in tmp_path.iterdir()) == ["m.json", "m.ply"]
 
 
+def test_the_cell_size_a_refusal_quotes_fuses_and_is_recorded(inputs, tmp_path, capfd):
+    """``fuse --cell-size`` too fine for ``--max-elements`` names the size that fits; that size then fuses
+    within the budget, and OUT.json records it as cell_size = h_min = h_max with the pixel footprint."""
+    from hifi3d.core import cli
+
+    argv = ["--quiet", "fuse", str(inputs / "box"), "--max-elements", "1000", "--iterations", "10", "--output",
+            str(tmp_path / "m.ply")]
+    rc = cli.main([*argv, "--cell-size", "0.02"])
+    message = capfd.readouterr().err
+    _check_error("fuse", rc, message, r"a --cell-size of [\d.]+ m or more fits")
+    assert list(tmp_path.iterdir()) == []
+    fit = re.search(r"a --cell-size of ([\d.]+) m", message).group(1)
+    assert cli.main([*argv, "--cell-size", fit]) == 0
+    stats = json.loads((tmp_path / "m.json").read_text())
+    assert stats["cell_size"] == stats["h_min"] == stats["h_max"] == float(fit)
+    assert 500 < stats["elements"] <= 1000 and 0 < stats["pixel_footprint"] < float(fit)
+
+
 def test_output_check_creates_nothing(tmp_path):
     """The check accepts any case of the suffix and a folder that does not exist yet, and leaves no
     probe file and no new folder behind."""
@@ -430,7 +469,23 @@ def test_grid_fusion_too_fine_is_refused_before_allocating():
 
     views = box_on_ground(3, 16, 12, seed=1)
     _assert_refused(lambda: fuse(views, FusionSettings(discretisation="grid", resolution=10**11)),
-                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "lower max_elements or resolution")
+                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "or more fits")
+
+
+def test_the_cell_size_the_memory_guard_quotes_fits(monkeypatch):
+    """In 64 MiB the grid is refused below some cell size; the size the message quotes passes the guard
+    and 10 % less does not."""
+    from hifi3d.core.fusion import FusionSettings, fuse
+
+    views = box_on_ground(3, 16, 12, seed=1)
+    _small_memory(monkeypatch, 64)
+    settings = dict(discretisation="grid", iterations=2, smoothing_steps=0)
+    with pytest.raises(InputError, match="MiB") as refused:
+        fuse(views, FusionSettings(cell_size=0.01, **settings))
+    fit = float(re.search(r"a cell_size of ([\d.]+) m or more fits$", str(refused.value)).group(1))
+    assert fuse(views, FusionSettings(cell_size=fit, **settings)).info["cell_size"] == fit
+    with pytest.raises(InputError, match="MiB"):
+        fuse(views, FusionSettings(cell_size=0.9 * fit, **settings))
 
 
 def test_fem_fusion_over_memory_is_refused_with_the_estimate(monkeypatch):
@@ -439,7 +494,7 @@ def test_fem_fusion_over_memory_is_refused_with_the_estimate(monkeypatch):
     views = box_on_ground(3, 16, 12, seed=1)
     _small_memory(monkeypatch, 1)
     _assert_refused(lambda: fuse(views, FusionSettings(discretisation="fem", resolution=3000)),
-                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "or use a larger voxel_size")
+                    r"semantic fusion \([\d,]+ elements, 5 labels\)", "m or more fits")
 
 
 FEM_ABSURD = """

@@ -182,15 +182,48 @@ def test_views_without_depth_are_left_out(box_views, box_meshes):
     assert np.array_equal(mesh.face_labels, box_meshes["grid"].face_labels)
 
 
+def test_element_sizes_and_the_pixel_footprint_are_reported(box_views, box_meshes):
+    """h_min = h_max = cell_size on the grid; the FEM's spacings run from about the cell size near the
+    surface to its coarse lattice (2^fem_coarse_level cells) away from it."""
+    from hifi3d.core.fusion.domain import pixel_footprint
+
+    grid, fem = box_meshes["grid"].info, box_meshes["fem"].info
+    assert grid["h_min"] == grid["h_max"] == grid["cell_size"]
+    h = fem["cell_size"]
+    assert 0.2 * h < fem["h_min"] < h and 2 * h < fem["h_max"] <= 8 * h
+    assert grid["pixel_footprint"] == fem["pixel_footprint"] == pytest.approx(pixel_footprint(box_views), abs=1e-6)
+    depth = np.concatenate([v.depth[v.valid_depth()] for v in box_views.views])     # one focal length for all
+    assert grid["pixel_footprint"] == pytest.approx(np.median(depth) / box_views.views[0].camera.K[0, 0], rel=0.15)
+
+
+FLAT = ((-2.2, -2.2, -0.5), (2.2, 2.2, 0.5))
+
+
 @pytest.mark.parametrize("budget", [1000, 5000])
-def test_the_grid_coarsens_to_fit_its_element_budget(box_views, budget):
+def test_the_automatic_grid_coarsens_to_fit_its_element_budget(box_views, budget):
     """The margin cells do not shrink with the cell size: on this flat domain one cube-root rescale
     gave 2,268 cells for a budget of 1,000 (domain.grid_cell_size)."""
     torch.set_num_threads(1)
-    flat = ((-2.2, -2.2, -0.5), (2.2, 2.2, 0.5))
-    mesh = fuse(box_views, FusionSettings(discretisation="grid", resolution=50_000, bounds=flat, iterations=50,
-                                          max_elements=budget))
+    mesh = fuse(box_views, FusionSettings(discretisation="grid", bounds=FLAT, iterations=50, max_elements=budget))
     assert 0.3 * budget < mesh.info["elements"] <= budget
+
+
+def test_a_chosen_cell_size_over_the_budget_is_refused_with_the_size_that_fits(box_views):
+    """max_elements guards a chosen cell size: refused before any work, and the size it quotes fits."""
+    import re
+
+    torch.set_num_threads(1)
+    settings = dict(discretisation="grid", bounds=FLAT, iterations=5, max_elements=2000)
+    with pytest.raises(InputError, match=r"cell_size 0.05 m gives [\d,]+ grid cells, over max_elements \(2,000\)") \
+            as refused:
+        fuse(box_views, FusionSettings(cell_size=0.05, **settings))
+    fit = float(re.search(r"a cell_size of ([\d.]+) m or more fits", str(refused.value)).group(1))
+    assert 0.1 < fit < 1.0
+    mesh = fuse(box_views, FusionSettings(cell_size=fit, **settings))
+    assert mesh.info["cell_size"] == mesh.info["h_min"] == mesh.info["h_max"] == fit
+    assert 1000 < mesh.info["elements"] <= 2000
+    with pytest.raises(InputError, match="max_elements"):
+        fuse(box_views, FusionSettings(cell_size=0.9 * fit, **settings))
 
 
 def _moved(viewset, rotation, shift):
@@ -276,7 +309,20 @@ def test_malformed_sources_are_input_errors(box_views):
     with pytest.raises(InputError, match="discretisation"):
         fuse(box_views, FusionSettings(discretisation="octree"))
     with pytest.raises(InputError, match="MiB"):
-        fuse(box_views, FusionSettings(discretisation="grid", voxel_size=1e-3, bounds=BOX_BOUNDS))
+        fuse(box_views, FusionSettings(discretisation="grid", cell_size=1e-3, bounds=BOX_BOUNDS))
+    for bad in (0.0, -0.3, float("nan"), float("inf")):
+        with pytest.raises(InputError, match=f"cell_size must be a positive, finite size in metres, got {bad}"):
+            fuse(box_views, FusionSettings(cell_size=bad))
+    with pytest.raises(InputError, match="voxel_size must be a positive"):
+        fuse(box_views, FusionSettings(voxel_size=float("nan")))
+    with pytest.raises(InputError, match=r"cell_size \(0.3\) and voxel_size, its earlier name \(0.2\), differ"):
+        fuse(box_views, FusionSettings(cell_size=0.3, voxel_size=0.2))
+
+
+def test_voxel_size_is_the_earlier_name_of_cell_size():
+    assert FusionSettings(voxel_size=0.25).chosen_cell_size == 0.25
+    assert FusionSettings(cell_size=0.25, voxel_size=0.25).chosen_cell_size == 0.25
+    assert FusionSettings().chosen_cell_size is None
 
 
 def test_label_preserving_decimation_keeps_the_surface_closed_labelled_and_close(box_views, box_meshes):

@@ -2,6 +2,7 @@
 
 One PropertyGroup per pipeline, all under ``HIFI3D_PG_settings`` (``bpy.types.Scene.hifi3d``).
 Operators copy these into their own properties in ``invoke()``; script calls pass keywords.
+A 0 in a count (Resolution, Iterations) leaves the choice to the core, which tunes it to the views.
 """
 import bpy
 from bpy.props import BoolProperty, EnumProperty, FloatProperty, IntProperty, PointerProperty, StringProperty
@@ -21,21 +22,26 @@ class HIFI3D_PG_views(bpy.types.PropertyGroup):
 
 
 class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
-    source: EnumProperty(name="Source", items=SOURCE_ITEMS, default='SCENE')
+    source: EnumProperty(name="Source", items=SOURCE_ITEMS, default='SCENE',
+                         description="Where the depth maps and cameras come from")
     folder: StringProperty(name="Folder", subtype='DIR_PATH',
-                           description="Views folder or COLMAP workspace to fuse")
-    discretisation: EnumProperty(name="Discretisation", default='grid', items=(
+                           description="Views folder or COLMAP workspace to fuse (Source 'Views Folder' or 'COLMAP')")
+    discretisation: EnumProperty(name="Discretisation", default='grid',
+                                 description="How the volume is divided into unknowns", items=(
         ('fem', "Adaptive FEM", "P1 finite elements on an adaptive tetrahedral mesh (slightly more accurate "
                                 "class borders, but several times slower than the grid unless most of the "
                                 "volume is far from surfaces)"),
         ('grid', "Voxel Grid", "Regular voxel grid with finite differences (the fast default)")))
     max_elements: IntProperty(name="Element Budget", default=400_000, min=1000,
-                              description="Upper bound on tetrahedra / voxels")
+                              description="Upper bound on tetrahedra / voxels (memory and time grow with it)")
     iterations: IntProperty(name="Iterations", default=0, min=0,
                             description="Primal-dual iteration cap (0 = automatic)")
-    resolution: IntProperty(name="Resolution", default=100_000, min=1000,
-                            description="Number of finest cells the scene's bounding box is divided into")
-    prior_model: EnumProperty(name="Class Priors", default='metric', items=(
+    resolution: IntProperty(name="Resolution", default=0, min=0,
+                            description="Number of finest cells the scene's bounding box is divided into, which sets "
+                                        "the cell size (0 = automatic: about 300,000, but no finer than the depth "
+                                        "maps resolve)")
+    prior_model: EnumProperty(name="Class Priors", default='metric',
+                              description="How the surface cost between two classes is modelled", items=(
         ('metric', "Metric", "Jump fields per class pair (fast); priors that break the triangle inequality "
                              "act as their cheapest chain of pairs"),
         ('non_metric', "Non-Metric", "Edge couplings: every class pair pays its own cost (about 4x the memory)")))
@@ -49,13 +55,17 @@ class HIFI3D_PG_completion(bpy.types.PropertyGroup):
 
 
 class HIFI3D_PG_texture(bpy.types.PropertyGroup):
-    source: EnumProperty(name="Source", default='SCENE', items=(
+    source: EnumProperty(name="Source", default='SCENE', description="Where the calibrated photos come from", items=(
         ('SCENE', "Scene Cameras", "Cameras that carry a background image"),
         ('FOLDER', "Views Folder", "A views folder whose views have an image")))
-    folder: StringProperty(name="Folder", subtype='DIR_PATH')
-    size: EnumProperty(name="Texture Size", default='2048', items=(
-        ('1024', "1K", ""), ('2048', "2K", ""), ('4096', "4K", ""), ('8192', "8K", "")))
-    method: EnumProperty(name="Method", default='learned', items=(
+    folder: StringProperty(name="Folder", subtype='DIR_PATH',
+                           description="Views folder (or COLMAP workspace) with the photos (Source 'Views Folder')")
+    size: EnumProperty(name="Texture Size", default='2048',
+                       description="Width and height of the new texture, in texels", items=(
+        ('1024', "1K", "1024 x 1024 texels"), ('2048', "2K", "2048 x 2048 texels"),
+        ('4096', "4K", "4096 x 4096 texels"), ('8192', "8K", "8192 x 8192 texels")))
+    method: EnumProperty(name="Method", default='learned', description="How the photos are combined into the texture",
+                         items=(
         ('learned', "Learned", "Multi-view aggregation with a learned single-image prior"),
         ('variational', "Variational", "Multi-view super-resolution with a total-variation prior"),
         ('blend', "Blend", "Weighted average of the photos (no super-resolution)")))
@@ -66,6 +76,13 @@ class HIFI3D_PG_settings(bpy.types.PropertyGroup):
     fusion: PointerProperty(type=HIFI3D_PG_fusion)
     completion: PointerProperty(type=HIFI3D_PG_completion)
     texture: PointerProperty(type=HIFI3D_PG_texture)
+
+
+def copy_unset(operator, group, names) -> None:
+    """Copy the panel's ``group`` settings ``names`` into the operator's properties the caller did not set."""
+    for name in names:
+        if not operator.properties.is_property_set(name):
+            setattr(operator, name, getattr(group, name))
 
 
 _classes = (HIFI3D_PG_views, HIFI3D_PG_fusion, HIFI3D_PG_completion, HIFI3D_PG_texture, HIFI3D_PG_settings)

@@ -10,33 +10,50 @@ import shutil
 import tempfile
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Optional
 
 import bpy
 import numpy as np
 
 from ..addon import convert
 from ..addon.jobs import JobOperator
+from ..addon.materials import principled_material
 from ..addon.preferences import compute_device, poll_requires_torch
-from ..addon.properties import HIFI3D_PG_fusion
+from ..addon.properties import HIFI3D_PG_fusion, copy_unset
+from ..core.classes import class_colors
+from ..core.colour import srgb_to_linear
 from ..core.errors import InputError
 
 CLASS_ATTRIBUTE = "hifi3d_class"
 _SETTINGS = HIFI3D_PG_fusion.__annotations__
+# The fusion settings a user chooses (panel and operator properties alike).
+FUSION_PROPERTIES = ("discretisation", "max_elements", "iterations", "resolution", "prior_model", "decimation")
+# Class Priors: Blender's identifiers (scripts pass them) -> the core's prior_model names.
+PRIOR_MODELS = {'metric': "metric", 'non_metric': "non-metric"}
 
 
 @dataclass
 class FuseInputs:
     source: str
     folder: str
-    temporary: bool
-    discretisation: str
-    max_elements: int
-    iterations: Optional[int]
-    resolution: int
-    device: str
-    prior_model: str = 'metric'
-    decimation: float = 1.0
+    temporary: bool          # the folder was rendered for this job and is removed after reading
+    settings: object         # core.fusion.FusionSettings, imported lazily (the core's fusion needs torch)
+
+
+def fusion_settings(values, device: str, **overrides):
+    """The core's FusionSettings from Blender values (an operator or ``scene.hifi3d.fusion``); 0 = automatic.
+
+    ``overrides`` replace single values by name, as Run Full Pipeline does with its own.
+    """
+    from ..core import fusion
+
+    chosen = {name: getattr(values, name) for name in FUSION_PROPERTIES}
+    chosen.update(overrides)
+    settings = fusion.FusionSettings(discretisation=chosen["discretisation"], max_elements=chosen["max_elements"],
+                                     iterations=chosen["iterations"] or None, resolution=chosen["resolution"] or None,
+                                     prior_model=PRIOR_MODELS[chosen["prior_model"]], decimation=chosen["decimation"],
+                                     device=device)
+    settings.validate()
+    return settings
 
 
 def _read_source(inputs: FuseInputs):
@@ -54,14 +71,54 @@ def _read_source(inputs: FuseInputs):
     return read_views_folder(path)
 
 
-def _class_material(name: str, colour_srgb):
-    mat = bpy.data.materials.new(name)
-    rgba = (*convert.srgb_to_linear(np.asarray(colour_srgb, np.float32) / 255.0).tolist(), 1.0)
-    mat.diffuse_color = rgba
-    bsdf = next((n for n in mat.node_tree.nodes if n.type == 'BSDF_PRINCIPLED'), None)
-    if bsdf is not None:
-        bsdf.inputs["Base Color"].default_value = rgba
-    return mat
+def gather_fuse(context, source: str, folder: str, settings) -> FuseInputs:
+    """Main thread: the views folder to read (rendered from the scene's cameras for source 'SCENE')."""
+    if source == 'SCENE':
+        folder = tempfile.mkdtemp(prefix="hifi3d-fuse-")
+        try:
+            bpy.ops.hifi3d.render_views(directory=folder, photos=False)
+        except RuntimeError as err:
+            shutil.rmtree(folder, ignore_errors=True)
+            raise InputError(f"Fuse Depth Maps: rendering the scene's cameras failed: "
+                             f"{str(err).removeprefix('Error: ').strip()}") from None
+        return FuseInputs(source, folder, True, settings)
+    if not folder:
+        raise InputError("Fuse Depth Maps: no Folder given; set it to a views folder or COLMAP workspace")
+    folder = bpy.path.abspath(folder)
+    if not Path(folder).is_dir():
+        raise InputError(f"Fuse Depth Maps: folder '{folder}' does not exist")
+    return FuseInputs(source, folder, False, settings)
+
+
+def compute_fuse(inputs: FuseInputs, progress):
+    """Worker thread: read the views and fuse them (no bpy)."""
+    from ..core import fusion
+
+    try:
+        viewset = _read_source(inputs)
+    finally:
+        if inputs.temporary:
+            shutil.rmtree(inputs.folder, ignore_errors=True)
+    return fusion.fuse(viewset, inputs.settings, progress)
+
+
+def apply_fuse(context, mesh) -> str:
+    """Main thread: a new object with one material per class; returns the summary."""
+    if len(mesh.faces) == 0:
+        raise InputError("Fuse Depth Maps: the fused volume has no occupied region (no surface was found); "
+                         "check the depth maps and camera poses")
+    names = list(mesh.class_names)
+    labels = mesh.face_labels.astype(np.int32)
+    obj = convert.trimesh_to_object(f"Fused ({mesh.info.get('discretisation', 'fusion')})", mesh,
+                                    context.scene.collection, face_int_attributes={CLASS_ATTRIBUTE: labels})
+    colours = srgb_to_linear(np.asarray(class_colors(len(names)), np.float32) / 255.0)
+    for k in range(1, len(names)):
+        obj.data.materials.append(principled_material(names[k], (*colours[k].tolist(), 1.0)))
+    obj.data.polygons.foreach_set("material_index", (labels - 1).astype(np.int32))
+    obj.data.update()
+    info = mesh.info
+    return (f"Fused {len(mesh.faces):,} faces, {len(names) - 1} classes: {info.get('elements', 0):,} elements, "
+            f"{info.get('iterations', 0)} iterations, gap {info.get('gap', 0):.1e}")
 
 
 class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
@@ -82,71 +139,21 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
     prior_model: _SETTINGS["prior_model"]
     decimation: _SETTINGS["decimation"]
 
+    compute = staticmethod(compute_fuse)
+
     @classmethod
     def poll(cls, context):
         return poll_requires_torch(cls)
 
     def invoke(self, context, event):
-        settings = context.scene.hifi3d.fusion
-        for name in ("source", "folder", "discretisation", "max_elements", "iterations", "resolution", "prior_model",
-                     "decimation"):
-            if not self.properties.is_property_set(name):
-                setattr(self, name, getattr(settings, name))
+        copy_unset(self, context.scene.hifi3d.fusion, ("source", "folder") + FUSION_PROPERTIES)
         return super().invoke(context, event)
 
     def gather(self, context):
-        temporary = self.source == 'SCENE'
-        if temporary:
-            folder = tempfile.mkdtemp(prefix="hifi3d-fuse-")
-            try:
-                bpy.ops.hifi3d.render_views(directory=folder, photos=False)
-            except RuntimeError as err:
-                shutil.rmtree(folder, ignore_errors=True)
-                raise InputError(f"Fuse Depth Maps: rendering the scene's cameras failed: "
-                                 f"{str(err).removeprefix('Error: ').strip()}") from None
-        else:
-            if not self.folder:
-                raise InputError("Fuse Depth Maps: no Folder given; set it to a views folder or COLMAP workspace")
-            folder = bpy.path.abspath(self.folder)
-            if not Path(folder).is_dir():
-                raise InputError(f"Fuse Depth Maps: folder '{folder}' does not exist")
-        return FuseInputs(self.source, folder, temporary, self.discretisation, self.max_elements,
-                          self.iterations or None, self.resolution, compute_device(context), self.prior_model,
-                          self.decimation)
-
-    @staticmethod
-    def compute(inputs: FuseInputs, progress):
-        from ..core import fusion
-
-        try:
-            viewset = _read_source(inputs)
-        finally:
-            if inputs.temporary:
-                shutil.rmtree(inputs.folder, ignore_errors=True)
-        settings = fusion.FusionSettings(discretisation=inputs.discretisation, max_elements=inputs.max_elements,
-                                         iterations=inputs.iterations, device=inputs.device,
-                                         resolution=inputs.resolution, prior_model=inputs.prior_model.replace("_", "-"),
-                                         decimation=inputs.decimation)
-        return fusion.fuse(viewset, settings, progress)
+        return gather_fuse(context, self.source, self.folder, fusion_settings(self, compute_device(context)))
 
     def apply(self, context, mesh):
-        from ..core.io.palette import class_colors
-
-        if len(mesh.faces) == 0:
-            raise InputError("Fuse Depth Maps: the fused volume has no occupied region (no surface was found); "
-                             "check the depth maps and camera poses")
-        names = list(mesh.class_names)
-        labels = mesh.face_labels.astype(np.int32)
-        obj = convert.trimesh_to_object(f"Fused ({mesh.info.get('discretisation', 'fusion')})", mesh,
-                                        context.scene.collection, face_int_attributes={CLASS_ATTRIBUTE: labels})
-        colours = class_colors(len(names))
-        for k in range(1, len(names)):
-            obj.data.materials.append(_class_material(names[k], colours[k]))
-        obj.data.polygons.foreach_set("material_index", (labels - 1).astype(np.int32))
-        obj.data.update()
-        info = mesh.info
-        return (f"Fused {len(mesh.faces):,} faces, {len(names) - 1} classes: {info.get('elements', 0):,} elements, "
-                f"{info.get('iterations', 0)} iterations, gap {info.get('gap', 0):.1e}")
+        return apply_fuse(context, mesh)
 
 
 classes = (HIFI3D_OT_fuse_depth,)

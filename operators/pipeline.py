@@ -2,33 +2,37 @@
 
 The thesis' three methods in one job, on the user's own scene: the scene's cameras are rendered
 and fused into a semantic mesh; every selected point cloud is completed; every selected mesh gets a
-super-resolved texture from the cameras that carry a photo (background image). Each stage reuses
-its own operator's gather / compute / apply, so the pipeline behaves exactly like running them one
-by one, but as one job: one progress bar, one Esc, one undo step, and nothing is applied unless
-every stage succeeded.
+super-resolved texture from the cameras that carry a photo (background image). Each stage runs its
+own operator's gather / compute / apply functions with the panel's settings (plus this operator's
+own choices), so the pipeline behaves exactly like running them one by one, but as one job: one
+progress bar, one Esc, one undo step, and nothing is applied unless every stage succeeded.
 """
-from types import SimpleNamespace
+from dataclasses import dataclass
+from typing import Any, Callable
 
 import bpy
-from bpy.props import BoolProperty, EnumProperty, IntProperty
+from bpy.props import BoolProperty
 
 from ..addon.jobs import JobOperator
-from ..addon.preferences import poll_requires_torch
-from ..addon.properties import HIFI3D_PG_texture
+from ..addon.preferences import compute_device, poll_requires_torch
+from ..addon.properties import HIFI3D_PG_fusion, HIFI3D_PG_texture, copy_unset
 from ..core.errors import InputError
-from .complete import HIFI3D_OT_complete_point_cloud as Complete
-from .fuse import HIFI3D_OT_fuse_depth as Fuse
-from .texture import HIFI3D_OT_bake_texture as Bake
+from ..core.progress import Progress
+from .complete import HIFI3D_OT_complete_point_cloud as Complete, apply_complete, compute_complete, gather_complete
+from .fuse import HIFI3D_OT_fuse_depth as Fuse, apply_fuse, compute_fuse, fusion_settings, gather_fuse
+from .texture import HIFI3D_OT_bake_texture as Bake, apply_bake, compute_bake, gather_bake
 
+_FUSION = HIFI3D_PG_fusion.__annotations__
 _TEXTURE = HIFI3D_PG_texture.__annotations__
 
 
-def _stage_settings(operator, **values):
-    """An operator's property defaults, overridden by ``values``: what its gather/apply read from self."""
-    settings = {name: prop.keywords["default"] for name, prop in operator.__annotations__.items()
-                if "default" in prop.keywords}
-    settings.update(values)
-    return SimpleNamespace(**settings)
+@dataclass
+class Stage:
+    """One operator's step of the job: its gathered inputs, its compute and its apply."""
+    label: str
+    inputs: Any
+    compute: Callable   # (inputs, progress) -> result; worker thread
+    apply: Callable     # (context, result) -> summary; main thread
 
 
 def _has_photos(scene) -> bool:
@@ -45,48 +49,42 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
     job_label = "Full Pipeline"
 
     fuse: BoolProperty(name="Fuse Scene", default=True, description="Render the scene's cameras and fuse them")
-    discretisation: EnumProperty(name="Discretisation", items=Fuse.__annotations__["discretisation"].keywords["items"],
-                                 default='grid')
-    resolution: IntProperty(name="Resolution", default=Fuse.__annotations__["resolution"].keywords["default"],
-                            min=1000, description="Number of finest cells the scene's bounding box is divided into")
-    complete: BoolProperty(name="Complete Selected Point Clouds", default=True)
+    # The panel's Fusion and Texture settings, except where these are set.
+    discretisation: _FUSION["discretisation"]
+    resolution: _FUSION["resolution"]
+    complete: BoolProperty(name="Complete Selected Point Clouds", default=True,
+                           description="Fill the holes of every selected point cloud (a new object each)")
     texture: BoolProperty(name="Texture Selected Meshes", default=True,
                           description="Bake a super-resolved texture from the cameras' photos")
-    size: EnumProperty(name="Texture Size", items=_TEXTURE["size"].keywords["items"], default='2048')
-    method: EnumProperty(name="Texture Method", items=_TEXTURE["method"].keywords["items"], default='learned')
+    size: _TEXTURE["size"]
+    method: _TEXTURE["method"]
 
     @classmethod
     def poll(cls, context):
         return poll_requires_torch(cls)
 
     def invoke(self, context, event):
-        settings = context.scene.hifi3d
-        for name, value in (("discretisation", settings.fusion.discretisation), ("size", settings.texture.size),
-                            ("method", settings.texture.method)):
-            if not self.properties.is_property_set(name):
-                setattr(self, name, value)
+        copy_unset(self, context.scene.hifi3d.fusion, ("discretisation", "resolution"))
+        copy_unset(self, context.scene.hifi3d.texture, ("size", "method"))
         return super().invoke(context, event)
 
     def gather(self, context):
-        """Each stage's own gather, in order: (operator, its settings, its inputs)."""
+        """Each stage's own gather; the fusion's, which renders the cameras, last so that the others refuse first."""
         scene = context.scene
         stages = []
-        if self.fuse:
-            scene_fusion = scene.hifi3d.fusion
-            fuse = _stage_settings(Fuse, source='SCENE', discretisation=self.discretisation, resolution=self.resolution,
-                                   max_elements=scene_fusion.max_elements, iterations=scene_fusion.iterations)
-            stages.append((Fuse, fuse, Fuse.gather(fuse, context)))
         selected = sorted(context.selected_objects, key=lambda o: o.name)
         if self.complete:
-            settings = _stage_settings(Complete, also_mesh=scene.hifi3d.completion.also_mesh)
-            for obj in (o for o in selected if o.type == 'POINTCLOUD'):
-                with context.temp_override(active_object=obj):
-                    stages.append((Complete, settings, Complete.gather(settings, context)))
+            also_mesh = scene.hifi3d.completion.also_mesh
+            stages += [Stage(Complete.job_label, gather_complete(context, obj, also_mesh), compute_complete,
+                             apply_complete) for obj in selected if obj.type == 'POINTCLOUD']
         if self.texture and _has_photos(scene):
-            settings = _stage_settings(Bake, source='SCENE', size=self.size, method=self.method)
-            for obj in (o for o in selected if o.type == 'MESH'):
-                with context.temp_override(active_object=obj):
-                    stages.append((Bake, settings, Bake.gather(settings, context)))
+            stages += [Stage(Bake.job_label, gather_bake(context, obj, 'SCENE', "", int(self.size), self.method),
+                             compute_bake, apply_bake) for obj in selected if obj.type == 'MESH']
+        if self.fuse:
+            settings = fusion_settings(scene.hifi3d.fusion, compute_device(context),
+                                       discretisation=self.discretisation, resolution=self.resolution)
+            stages.insert(0, Stage(Fuse.job_label, gather_fuse(context, 'SCENE', "", settings), compute_fuse,
+                                   apply_fuse))
         if not stages:
             raise InputError("Run Full Pipeline: nothing to do; the scene needs cameras to fuse, or select point "
                              "clouds to complete, or meshes to texture (with photos as camera background images)")
@@ -95,14 +93,16 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
     @staticmethod
     def compute(stages, progress):
         results = []
-        for k, (operator, settings, inputs) in enumerate(stages):
-            stage_progress = progress.sub(k / len(stages), (k + 1) / len(stages))
-            stage_progress(0.0, operator.job_label)
-            results.append((operator, settings, operator.compute(inputs, stage_progress)))
+        for k, stage in enumerate(stages):
+            span = progress.sub(k / len(stages), (k + 1) / len(stages))
+            # The stage makes the first progress call itself, so a cancel finds its inputs' clean-up in place.
+            stage_progress = Progress(lambda fraction, message, span=span, label=stage.label:
+                                      span(fraction, f"{label}: {message}"))
+            results.append((stage, stage.compute(stage.inputs, stage_progress)))
         return results
 
     def apply(self, context, results):
-        summaries = [operator.apply(settings, context, result) for operator, settings, result in results]
+        summaries = [stage.apply(context, result) for stage, result in results]
         return f"{len(results)} stages: " + "; ".join(s for s in summaries if s)
 
 

@@ -1,24 +1,25 @@
 """Bake Super-Resolved Texture: photos (camera background images or a views folder) -> a new image.
 
-gather: the active mesh (triangulated, world space), its UVs (or an xatlas unwrap when it has
-none: the per-loop UVs are fixed here so the texture matches what Blender will show), and the
+gather: the active mesh (triangulated, world space), its UVs (or the core's xatlas unwrap when it
+has none: the per-loop UVs are fixed here so the texture matches what Blender will show), and the
 calibrated photos. compute: ``core.texture.super_resolve``. apply: a packed float image
 ``<object>_hifi3d``, a new material that reads it on the UV map, the new UV map ``hifi3d_uv`` (only
 if the mesh had none) and the material in object-linked slots, so the user's materials, images
 and mesh material assignments stay untouched.
 """
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 from typing import List, Optional
 
 import bpy
 import numpy as np
-from bpy.props import EnumProperty, StringProperty
 
 from ..addon import convert
 from ..addon.jobs import JobOperator
+from ..addon.materials import add_input_node, link_base_colour, principled_material
 from ..addon.preferences import compute_device, poll_requires_torch
-from ..addon.properties import HIFI3D_PG_texture
+from ..addon.properties import HIFI3D_PG_texture, copy_unset
 from ..core.errors import InputError
 from ..core.types import TriMesh, View
 
@@ -76,9 +77,18 @@ def folder_views(folder: str) -> List[View]:
     return views
 
 
+@contextmanager
+def _about(obj):
+    """The core's refusals of a mesh name the object it came from."""
+    try:
+        yield
+    except InputError as err:
+        raise InputError(f"mesh '{obj.name}': {err}") from None
+
+
 def _unwrap(obj, mesh: TriMesh, size: int):
-    """xatlas UVs made per loop (Blender stores one UV per face corner of a polygon)."""
-    from ..core.texture.layout import xatlas_unwrap
+    """The core's unwrap made per loop (Blender stores one UV per face corner of a polygon)."""
+    from ..core.texture import unwrap
 
     me = obj.data
     me.calc_loop_triangles()
@@ -88,40 +98,74 @@ def _unwrap(obj, mesh: TriMesh, size: int):
     loops = np.empty(len(me.loop_triangles) * 3, np.int32)
     me.loop_triangles.foreach_get("loops", loops)
     loops = loops.reshape(-1, 3)
-    corner_uv = xatlas_unwrap(mesh, size, padding=max(8, size // 256)).uv
+    with _about(obj):
+        corner_uv = unwrap(mesh, size).uv
     per_loop = np.zeros((len(me.loops), 2), np.float32)
     per_loop[loops.reshape(-1)] = corner_uv.reshape(-1, 2)  # an n-gon's shared corners take one UV
     return TriMesh(mesh.vertices, mesh.faces, per_loop[loops]), loops
 
 
-def _check_mesh(obj, mesh: TriMesh) -> None:
-    if not np.all(np.isfinite(mesh.vertices)):
-        raise InputError(f"mesh '{obj.name}' has vertices with NaN or infinite coordinates; fix or delete them first")
-    if len(mesh.faces) == 0 or float(mesh.face_areas().sum()) <= 1e-20:
-        raise InputError(f"mesh '{obj.name}' has no faces with area; bake onto a mesh with surface")
-    if mesh.uv is None:
-        _, counts = mesh.edge_counts()
-        if (counts > 2).any():
-            raise InputError(f"mesh '{obj.name}' is non-manifold ({int((counts > 2).sum())} edges shared by more "
-                             "than two faces) and has no UV map; clean it up (Mesh > Clean Up) or add a UV map")
-
-
 def _material(name: str, image, uv_name: str):
-    mat = bpy.data.materials.new(name)
-    nodes, links = mat.node_tree.nodes, mat.node_tree.links
-    bsdf = next((n for n in nodes if n.type == 'BSDF_PRINCIPLED'), None) or nodes.new("ShaderNodeBsdfPrincipled")
-    if not bsdf.outputs[0].links:
-        out = next((n for n in nodes if n.type == 'OUTPUT_MATERIAL'), None) or nodes.new("ShaderNodeOutputMaterial")
-        links.new(bsdf.outputs[0], out.inputs["Surface"])
-    tex = nodes.new("ShaderNodeTexImage")
+    mat = principled_material(name)
+    tex = add_input_node(mat, "ShaderNodeTexImage", 1)
     tex.image, tex.interpolation, tex.extension = image, 'Linear', 'EXTEND'
-    tex.location = (bsdf.location.x - 320, bsdf.location.y)
-    uvmap = nodes.new("ShaderNodeUVMap")
+    uvmap = add_input_node(mat, "ShaderNodeUVMap", 2)
     uvmap.uv_map = uv_name
-    uvmap.location = (tex.location.x - 220, tex.location.y)
-    links.new(uvmap.outputs["UV"], tex.inputs["Vector"])
-    links.new(tex.outputs["Color"], bsdf.inputs["Base Color"])
+    mat.node_tree.links.new(uvmap.outputs["UV"], tex.inputs["Vector"])
+    link_base_colour(mat, tex.outputs["Color"])
     return mat
+
+
+def gather_bake(context, obj, source: str, folder: str, size: int, method: str) -> BakeInputs:
+    """Main thread: ``obj``'s triangles in world space with UVs (the core's unwrap if it has none), and the photos."""
+    from ..core.texture import check_mesh
+
+    if obj is None or obj.type != 'MESH':
+        raise InputError("Bake Texture: the active object must be a mesh")
+    mesh = convert.mesh_to_trimesh(obj, context.evaluated_depsgraph_get(), world=True, uv=True)
+    with _about(obj):
+        check_mesh(mesh)
+    views = camera_photo_views(context) if source == 'SCENE' else folder_views(folder)
+    loops, uv_name = None, UV_NAME
+    if mesh.uv is None:
+        mesh, loops = _unwrap(obj, mesh, size)
+    else:
+        uv_name = obj.data.uv_layers.active.name
+    return BakeInputs(obj.name, mesh, loops, uv_name, views, size, method, compute_device(context))
+
+
+def compute_bake(inputs: BakeInputs, progress):
+    """Worker thread: ``core.texture.super_resolve`` (no bpy)."""
+    from ..core import texture
+
+    settings = texture.TextureSettings(device=inputs.device)
+    return inputs, texture.super_resolve(inputs.mesh, inputs.views, inputs.size, inputs.method, settings, progress)
+
+
+def apply_bake(context, result) -> str:
+    """Main thread: the image, its material and (if new) the UV map on the object; returns the summary."""
+    inputs, res = result
+    obj = bpy.data.objects.get(inputs.object_name)
+    if obj is None:
+        raise InputError(f"object '{inputs.object_name}' was removed while baking")
+    name = f"{obj.name}_hifi3d"
+    image = convert.linear_to_image(name, res.texture, float_buffer=True)
+    mat = _material(name, image, inputs.uv_name)
+    # Changes to existing data last, once nothing can fail any more.
+    me = obj.data
+    if inputs.loops is not None:
+        per_loop = np.zeros((len(me.loops), 2), np.float32)
+        per_loop[inputs.loops.reshape(-1)] = inputs.mesh.uv.reshape(-1, 2)
+        layer = me.uv_layers.new(name=UV_NAME)
+        layer.uv.foreach_set("vector", per_loop.reshape(-1))
+    if len(obj.material_slots) == 0:
+        me.materials.append(mat)
+    else:
+        for slot in obj.material_slots:
+            slot.link = 'OBJECT'
+            slot.material = mat
+    return (f"baked a {inputs.size}x{inputs.size} texture ({res.method}, x{res.scale:.1f}, "
+            f"{res.observed.mean():.0%} observed) into image '{image.name}'")
 
 
 class HIFI3D_OT_bake_texture(JobOperator, bpy.types.Operator):
@@ -132,10 +176,13 @@ class HIFI3D_OT_bake_texture(JobOperator, bpy.types.Operator):
     bl_options = {'REGISTER', 'UNDO'}
     job_label = "Bake Texture"
 
-    source: EnumProperty(name="Source", items=_PG["source"].keywords["items"], default='SCENE')
-    folder: StringProperty(name="Folder", subtype='DIR_PATH')
-    size: EnumProperty(name="Texture Size", items=_PG["size"].keywords["items"], default='2048')
-    method: EnumProperty(name="Method", items=_PG["method"].keywords["items"], default='learned')
+    # The same settings as the panel's (scene.hifi3d.texture).
+    source: _PG["source"]
+    folder: _PG["folder"]
+    size: _PG["size"]
+    method: _PG["method"]
+
+    compute = staticmethod(compute_bake)
 
     @classmethod
     def poll(cls, context):
@@ -148,55 +195,14 @@ class HIFI3D_OT_bake_texture(JobOperator, bpy.types.Operator):
         return True
 
     def invoke(self, context, event):
-        pg = context.scene.hifi3d.texture
-        self.source, self.folder, self.size, self.method = pg.source, pg.folder, pg.size, pg.method
+        copy_unset(self, context.scene.hifi3d.texture, ("source", "folder", "size", "method"))
         return super().invoke(context, event)
 
     def gather(self, context) -> BakeInputs:
-        obj = context.active_object
-        if obj is None or obj.type != 'MESH':
-            raise InputError("Bake Texture: the active object must be a mesh")
-        size = int(self.size)
-        mesh = convert.mesh_to_trimesh(obj, context.evaluated_depsgraph_get(), world=True, uv=True)
-        _check_mesh(obj, mesh)
-        views = camera_photo_views(context) if self.source == 'SCENE' else folder_views(self.folder)
-        loops, uv_name = None, UV_NAME
-        if mesh.uv is None:
-            mesh, loops = _unwrap(obj, mesh, size)
-        else:
-            uv_name = obj.data.uv_layers.active.name
-        return BakeInputs(obj.name, mesh, loops, uv_name, views, size, self.method, compute_device(context))
-
-    @staticmethod
-    def compute(inputs: BakeInputs, progress):
-        from ..core import texture
-
-        settings = texture.TextureSettings(device=inputs.device)
-        return inputs, texture.super_resolve(inputs.mesh, inputs.views, inputs.size, inputs.method, settings, progress)
+        return gather_bake(context, context.active_object, self.source, self.folder, int(self.size), self.method)
 
     def apply(self, context, result):
-        inputs, res = result
-        obj = bpy.data.objects.get(inputs.object_name)
-        if obj is None:
-            raise InputError(f"object '{inputs.object_name}' was removed while baking")
-        name = f"{obj.name}_hifi3d"
-        image = convert.linear_to_image(name, res.texture, float_buffer=True)
-        mat = _material(name, image, inputs.uv_name)
-        # Changes to existing data last, once nothing can fail any more.
-        me = obj.data
-        if inputs.loops is not None:
-            per_loop = np.zeros((len(me.loops), 2), np.float32)
-            per_loop[inputs.loops.reshape(-1)] = inputs.mesh.uv.reshape(-1, 2)
-            layer = me.uv_layers.new(name=UV_NAME)
-            layer.uv.foreach_set("vector", per_loop.reshape(-1))
-        if len(obj.material_slots) == 0:
-            me.materials.append(mat)
-        else:
-            for slot in obj.material_slots:
-                slot.link = 'OBJECT'
-                slot.material = mat
-        return (f"baked a {inputs.size}x{inputs.size} texture ({res.method}, x{res.scale:.1f}, "
-                f"{res.observed.mean():.0%} observed) into image '{image.name}'")
+        return apply_bake(context, result)
 
 
 classes = (HIFI3D_OT_bake_texture,)

@@ -1,4 +1,5 @@
 """Fuse Depth Maps in Blender: the object, its class materials and face attribute; errors and cancel."""
+import importlib
 import sys
 
 import bpy
@@ -68,7 +69,8 @@ def test_cancel_leaves_the_scene_unchanged(scene, views_folder):
     op_module = sys.modules[f"{ADDON}.operators.fuse"]
     Cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled      # the enabled extension's own classes
     Progress = sys.modules[f"{ADDON}.core.progress"].Progress
-    inputs = op_module.FuseInputs('FOLDER', str(views_folder), False, 'grid', 100_000, 50, 3000, "cpu")
+    settings = sys.modules[f"{ADDON}.core.fusion"].FusionSettings(max_elements=100_000, iterations=50, resolution=3000)
+    inputs = op_module.FuseInputs('FOLDER', str(views_folder), False, settings)
     before = _counts()
     with pytest.raises(Cancelled):
         op_module.HIFI3D_OT_fuse_depth.compute(inputs, Progress(None, lambda: True))
@@ -108,3 +110,38 @@ def test_non_metric_priors_and_decimation_reach_the_core(scene, views_folder):
         faces[key] = len(me.polygons)
     assert faces["decimated"] < 0.45 * faces["plain"]
     assert abs(faces["non_metric"] / faces["plain"] - 1) < 0.2
+
+
+@pytest.fixture
+def core_settings(monkeypatch):
+    """The FusionSettings each run hands to the core; the run stops there, as a cancel would."""
+    fusion = importlib.import_module(f"{ADDON}.core.fusion")
+    cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled
+    seen = []
+
+    def fuse(viewset, settings, progress=None):
+        seen.append(settings)
+        raise cancelled("stopped by the test")
+
+    monkeypatch.setattr(fusion, "fuse", fuse)
+    return seen
+
+
+def test_panel_defaults_reach_the_core_as_its_automatic_choices(scene, views_folder, core_settings):
+    panel = scene.hifi3d.fusion
+    assert (panel.resolution, panel.iterations) == (0, 0)
+    assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder)) == {'CANCELLED'}
+    (settings,) = core_settings
+    assert settings.resolution is None and settings.iterations is None      # the core's tuned automatic values
+    assert (settings.discretisation, settings.max_elements, settings.prior_model, settings.decimation) == \
+        ("grid", 400_000, "metric", 1.0)
+
+
+def test_script_keywords_reach_the_core_under_its_names(scene, views_folder, core_settings):
+    assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), discretisation='fem', resolution=3000,
+                                     iterations=120, max_elements=50_000, prior_model='non_metric',
+                                     decimation=0.5) == {'CANCELLED'}
+    (settings,) = core_settings
+    assert (settings.discretisation, settings.resolution, settings.iterations, settings.max_elements,
+            settings.prior_model, settings.decimation, settings.device) == \
+        ("fem", 3000, 120, 50_000, "non-metric", 0.5, "cpu")

@@ -105,3 +105,31 @@ def test_running_job_shows_a_progress_bar_instead_of_its_button(scene, modules, 
     assert ("progress", 0.4, "Import Views: reading views") in log
     assert not any(e[:2] == ("operator", "hifi3d.import_views") for e in log)
     assert ("operator", "hifi3d.render_views", True) in log
+
+
+def _missing_descriptions(owner, properties):
+    missing = []
+    for prop in properties:
+        if prop.identifier in _UNDESCRIBED or prop.type == 'POINTER':
+            continue
+        if not prop.description:
+            missing.append(f"{owner}.{prop.identifier}")
+        if prop.type == 'ENUM':
+            missing += [f"{owner}.{prop.identifier}['{item.identifier}']" for item in prop.enum_items
+                        if not item.description]
+    return missing
+
+
+_UNDESCRIBED = {"rna_type", "name", "bl_idname"}
+
+
+def test_every_operator_property_and_setting_has_a_tooltip(scene):
+    missing = []
+    for name in dir(bpy.ops.hifi3d):
+        missing += _missing_descriptions(f"hifi3d.{name}", getattr(bpy.ops.hifi3d, name).get_rna_type().properties)
+    settings = scene.hifi3d
+    for group in (p.identifier for p in settings.bl_rna.properties if p.type == 'POINTER'):
+        missing += _missing_descriptions(f"scene.hifi3d.{group}", getattr(settings, group).bl_rna.properties)
+    preferences = bpy.context.preferences.addons[ADDON].preferences
+    missing += _missing_descriptions("preferences", preferences.bl_rna.properties)
+    assert not missing, f"no description (tooltip): {missing}"

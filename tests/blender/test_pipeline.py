@@ -1,4 +1,7 @@
 """Run Full Pipeline on a small scene: a fused semantic mesh and a completed point cloud in one job."""
+import importlib
+import sys
+
 import bpy
 import numpy as np
 import pytest
@@ -6,6 +9,8 @@ import pytest
 pytest.importorskip("torch")
 
 from hifi3d.core.synth import shapes  # noqa: E402
+
+ADDON = "bl_ext.hifi3d_test.hifi3d"
 
 
 def _box_scene():
@@ -64,3 +69,35 @@ def test_pipeline_with_nothing_to_do_changes_nothing(scene):
     with pytest.raises(RuntimeError, match="nothing to do"):
         bpy.ops.hifi3d.run_pipeline(fuse=False)
     assert len(bpy.data.objects) == before
+
+
+def test_fusion_stage_takes_the_panel_settings_and_the_operators_own(scene, monkeypatch):
+    _box_scene()
+    fusion = importlib.import_module(f"{ADDON}.core.fusion")
+    cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled
+    seen = []
+
+    def fuse(viewset, settings, progress=None):
+        seen.append(settings)
+        raise cancelled("stopped by the test")
+
+    monkeypatch.setattr(fusion, "fuse", fuse)
+    panel = scene.hifi3d.fusion
+    panel.max_elements, panel.iterations, panel.prior_model, panel.decimation = 50_000, 30, 'non_metric', 0.5
+    panel.resolution = 7000
+    assert bpy.ops.hifi3d.run_pipeline(resolution=3000, complete=False, texture=False) == {'CANCELLED'}
+    assert bpy.ops.hifi3d.run_pipeline(complete=False, texture=False) == {'CANCELLED'}
+    assert [(s.resolution, s.max_elements, s.iterations, s.prior_model, s.decimation) for s in seen] == \
+        [(3000, 50_000, 30, "non-metric", 0.5), (None, 50_000, 30, "non-metric", 0.5)]
+
+
+def test_a_refused_texture_stage_refuses_before_rendering(scene, private_tmp):
+    """The texture stage's refusal (a photo of the wrong size) comes before the cameras are rendered."""
+    _box_scene()
+    cam = next(o for o in scene.objects if o.type == 'CAMERA')
+    cam.data.background_images.new().image = bpy.data.images.new("photo", 8, 8)
+    bpy.ops.object.select_all(action='DESELECT')
+    scene.objects["Cube"].select_set(True)
+    with pytest.raises(RuntimeError, match="Resolution"):
+        bpy.ops.hifi3d.run_pipeline(complete=False)
+    assert not list(private_tmp.iterdir()), "the fusion stage rendered (or left a folder behind) before the refusal"

@@ -73,6 +73,14 @@ def test_bake_creates_image_uv_map_and_material_and_keeps_user_data(scene):
     uv = np.empty(len(obj.data.loops) * 2, np.float32)
     obj.data.uv_layers["hifi3d_uv"].uv.foreach_get("vector", uv)
     assert uv.min() >= 0 and uv.max() <= 1 and np.ptp(uv) > 0.5
+    # The new UV map is the core's unwrap of the mesh, per triangle corner.
+    core_mesh = sys.modules[f"{ADDON}.addon.convert"].mesh_to_trimesh(obj, bpy.context.evaluated_depsgraph_get(),
+                                                                       world=True, uv=False)
+    expected = sys.modules[f"{ADDON}.core.texture"].unwrap(core_mesh, 1024).uv
+    obj.data.calc_loop_triangles()
+    loops = np.empty(len(obj.data.loop_triangles) * 3, np.int32)
+    obj.data.loop_triangles.foreach_get("loops", loops)
+    np.testing.assert_allclose(uv.reshape(-1, 2)[loops].reshape(-1, 3, 2), expected, atol=1e-6)
     # The user's material stays on the mesh; the bake shows through an object-linked slot.
     assert obj.data.materials[0] == mat and bpy.data.images.get("UserImg") == img
     slot = obj.material_slots[0]
@@ -141,5 +149,5 @@ def test_non_manifold_and_zero_area_meshes_are_rejected(scene):
     flat = bpy.data.objects.new("Flat", me2)
     scene.collection.objects.link(flat)
     bpy.context.view_layer.objects.active = flat
-    with pytest.raises(RuntimeError, match="no faces with area"):
+    with pytest.raises(RuntimeError, match="mesh 'Flat': the mesh has zero surface area"):
         bpy.ops.hifi3d.bake_texture(size='1024', method='blend')

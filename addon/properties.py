@@ -40,6 +40,8 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
                             description="Number of finest cells the scene's bounding box is divided into, which sets "
                                         "the cell size (0 = automatic: about 300,000, but no finer than the depth "
                                         "maps resolve)")
+    cell_size: FloatProperty(name="Cell Size", default=0.0, min=0.0, subtype='DISTANCE', precision=4,
+                             description="Size of the finest cells; overrides Resolution (0 = set by Resolution)")
     prior_model: EnumProperty(name="Class Priors", default='metric',
                               description="How the surface cost between two classes is modelled", items=(
         ('metric', "Metric", "Jump fields per class pair (fast); priors that break the triangle inequality "

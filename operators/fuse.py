@@ -26,7 +26,8 @@ from ..core.errors import InputError
 CLASS_ATTRIBUTE = "hifi3d_class"
 _SETTINGS = HIFI3D_PG_fusion.__annotations__
 # The fusion settings a user chooses (panel and operator properties alike).
-FUSION_PROPERTIES = ("discretisation", "max_elements", "iterations", "resolution", "prior_model", "decimation")
+FUSION_PROPERTIES = ("discretisation", "max_elements", "iterations", "resolution", "cell_size", "prior_model",
+                     "decimation")
 # Class Priors: Blender's identifiers (scripts pass them) -> the core's prior_model names.
 PRIOR_MODELS = {'metric': "metric", 'non_metric': "non-metric"}
 
@@ -50,6 +51,7 @@ def fusion_settings(values, device: str, **overrides):
     chosen.update(overrides)
     settings = fusion.FusionSettings(discretisation=chosen["discretisation"], max_elements=chosen["max_elements"],
                                      iterations=chosen["iterations"] or None, resolution=chosen["resolution"] or None,
+                                     cell_size=chosen["cell_size"] or None,
                                      prior_model=PRIOR_MODELS[chosen["prior_model"]], decimation=chosen["decimation"],
                                      device=device)
     settings.validate()
@@ -136,6 +138,7 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
     max_elements: _SETTINGS["max_elements"]
     iterations: _SETTINGS["iterations"]
     resolution: _SETTINGS["resolution"]
+    cell_size: _SETTINGS["cell_size"]
     prior_model: _SETTINGS["prior_model"]
     decimation: _SETTINGS["decimation"]
 

@@ -52,6 +52,7 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
     # The panel's Fusion and Texture settings, except where these are set.
     discretisation: _FUSION["discretisation"]
     resolution: _FUSION["resolution"]
+    cell_size: _FUSION["cell_size"]
     complete: BoolProperty(name="Complete Selected Point Clouds", default=True,
                            description="Fill the holes of every selected point cloud (a new object each)")
     texture: BoolProperty(name="Texture Selected Meshes", default=True,
@@ -64,7 +65,7 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
         return poll_requires_torch(cls)
 
     def invoke(self, context, event):
-        copy_unset(self, context.scene.hifi3d.fusion, ("discretisation", "resolution"))
+        copy_unset(self, context.scene.hifi3d.fusion, ("discretisation", "resolution", "cell_size"))
         copy_unset(self, context.scene.hifi3d.texture, ("size", "method"))
         return super().invoke(context, event)
 
@@ -82,7 +83,8 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
                              compute_bake, apply_bake) for obj in selected if obj.type == 'MESH']
         if self.fuse:
             settings = fusion_settings(scene.hifi3d.fusion, compute_device(context),
-                                       discretisation=self.discretisation, resolution=self.resolution)
+                                       discretisation=self.discretisation, resolution=self.resolution,
+                                       cell_size=self.cell_size)
             stages.insert(0, Stage(Fuse.job_label, gather_fuse(context, 'SCENE', "", settings), compute_fuse,
                                    apply_fuse))
         if not stages:

@@ -129,10 +129,10 @@ def core_settings(monkeypatch):
 
 def test_panel_defaults_reach_the_core_as_its_automatic_choices(scene, views_folder, core_settings):
     panel = scene.hifi3d.fusion
-    assert (panel.resolution, panel.iterations) == (0, 0)
+    assert (panel.resolution, panel.cell_size, panel.iterations) == (0, 0.0, 0)
     assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder)) == {'CANCELLED'}
     (settings,) = core_settings
-    assert settings.resolution is None and settings.iterations is None      # the core's tuned automatic values
+    assert settings.resolution is None and settings.cell_size is None and settings.iterations is None  # automatic
     assert (settings.discretisation, settings.max_elements, settings.prior_model, settings.decimation) == \
         ("grid", 400_000, "metric", 1.0)
 
@@ -141,7 +141,8 @@ def test_script_keywords_reach_the_core_under_its_names(scene, views_folder, cor
     assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), discretisation='fem', resolution=3000,
                                      iterations=120, max_elements=50_000, prior_model='non_metric',
                                      decimation=0.5) == {'CANCELLED'}
-    (settings,) = core_settings
-    assert (settings.discretisation, settings.resolution, settings.iterations, settings.max_elements,
-            settings.prior_model, settings.decimation, settings.device) == \
-        ("fem", 3000, 120, 50_000, "non-metric", 0.5, "cpu")
+    assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), cell_size=0.05) == {'CANCELLED'}
+    first, second = core_settings
+    assert (first.discretisation, first.resolution, first.iterations, first.max_elements, first.prior_model,
+            first.decimation, first.device) == ("fem", 3000, 120, 50_000, "non-metric", 0.5, "cpu")
+    assert (second.cell_size, second.resolution) == (pytest.approx(0.05), None)

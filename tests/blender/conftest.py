@@ -1,7 +1,11 @@
 """Fixtures shared by the Blender tests (the extension fixtures live in tests/conftest.py)."""
+import importlib
+import sys
 import tempfile
 
 import pytest
+
+ADDON = "bl_ext.hifi3d_test.hifi3d"
 
 
 @pytest.fixture
@@ -11,3 +15,18 @@ def private_tmp(tmp_path, monkeypatch):
     folder.mkdir()
     monkeypatch.setattr(tempfile, "tempdir", str(folder))
     return folder
+
+
+@pytest.fixture
+def core_settings(hifi3d_addon, monkeypatch):
+    """The FusionSettings each run hands to the core; the run stops there, as a cancel would."""
+    fusion = importlib.import_module(f"{ADDON}.core.fusion")
+    cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled
+    seen = []
+
+    def fuse(viewset, settings, progress=None):
+        seen.append(settings)
+        raise cancelled("stopped by the test")
+
+    monkeypatch.setattr(fusion, "fuse", fuse)
+    return seen

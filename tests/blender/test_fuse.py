@@ -1,5 +1,4 @@
 """Fuse Depth Maps in Blender: the object, its class materials and face attribute; errors and cancel."""
-import importlib
 import sys
 
 import bpy
@@ -110,21 +109,6 @@ def test_non_metric_priors_and_decimation_reach_the_core(scene, views_folder):
         faces[key] = len(me.polygons)
     assert faces["decimated"] < 0.45 * faces["plain"]
     assert abs(faces["non_metric"] / faces["plain"] - 1) < 0.2
-
-
-@pytest.fixture
-def core_settings(monkeypatch):
-    """The FusionSettings each run hands to the core; the run stops there, as a cancel would."""
-    fusion = importlib.import_module(f"{ADDON}.core.fusion")
-    cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled
-    seen = []
-
-    def fuse(viewset, settings, progress=None):
-        seen.append(settings)
-        raise cancelled("stopped by the test")
-
-    monkeypatch.setattr(fusion, "fuse", fuse)
-    return seen
 
 
 def test_panel_defaults_reach_the_core_as_its_automatic_choices(scene, views_folder, core_settings):

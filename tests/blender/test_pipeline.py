@@ -1,6 +1,4 @@
 """Run Full Pipeline on a small scene: a fused semantic mesh and a completed point cloud in one job."""
-import importlib
-import sys
 
 import bpy
 import numpy as np
@@ -10,7 +8,6 @@ pytest.importorskip("torch")
 
 from hifi3d.core.synth import shapes  # noqa: E402
 
-ADDON = "bl_ext.hifi3d_test.hifi3d"
 
 
 def _box_scene():
@@ -71,17 +68,9 @@ def test_pipeline_with_nothing_to_do_changes_nothing(scene):
     assert len(bpy.data.objects) == before
 
 
-def test_fusion_stage_takes_the_panel_settings_and_the_operators_own(scene, monkeypatch):
+def test_fusion_stage_takes_the_panel_settings_and_the_operators_own(scene, core_settings):
     _box_scene()
-    fusion = importlib.import_module(f"{ADDON}.core.fusion")
-    cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled
-    seen = []
-
-    def fuse(viewset, settings, progress=None):
-        seen.append(settings)
-        raise cancelled("stopped by the test")
-
-    monkeypatch.setattr(fusion, "fuse", fuse)
+    seen = core_settings
     panel = scene.hifi3d.fusion
     panel.max_elements, panel.iterations, panel.prior_model, panel.decimation = 50_000, 30, 'non_metric', 0.5
     panel.resolution, panel.cell_size = 7000, 0.2

@@ -18,21 +18,22 @@ Per level (radius r, coarse to fine) and pass:
    observed surface does not surround in their tangent plane (``surface_fit.enclosed``: past a
    real boundary such as a shell's edge, not in a hole) are dropped, and so are those that then
    sit on observed surface (within ``min_gap`` sampling spacings of an input point, measured
-   locally where the cloud is sparser than elsewhere: nothing was missing there) or float above it (``surface_fit.floating``:
-   off the plane of their nearest input points, as beside a thin plate or in a concave corner);
+   locally where the cloud is sparser than elsewhere: nothing was missing there) or float above
+   it (``surface_fit.floating``: off the plane of their nearest input points, as beside a thin
+   plate or in a concave corner);
 6. the rim path: where a hole has cut off the end of a thin part (a wing tip), nothing surrounds
    the missing piece, so points that ``rim_votes`` other queries agree on skip the enclosure test
    if the thin part's far face also ends at the rim (``surface_fit.two_sided``; an open sheet's
-   edge has no far face). On the generated tuning shapes: recall 0.887 -> 0.892 at equal stray.
+   edge has no far face).
 
 Several passes per level grow a wide hole inward ring by ring, as each pass's points become
 support and queries of the next. Coarse points are kept only where no finer level added points,
 so fine levels refine what coarse levels found. Connected regions of fewer than
 ``min_hole_points`` new points are then dropped (sampling-gap fills, not holes). Input points are
-never moved, removed or reordered. The default levels start at r = 0.1: with the shipped 16-cell grid a 0.2 level's
-cells (0.025) are too coarse to place points (its candidates were almost all off the surface on
-the generated validation shapes), except for clouds so sparse (under about 4k points) that the
-finer levels cannot tell holes from sampling gaps (``_levels``).
+never moved, removed or reordered. The default levels start at r = 0.1: with the 16-cell grid a
+0.2 level's cells (0.025 of the diagonal) are too coarse to place points on the surface, except for
+clouds so sparse (under about 4k points) that the finer levels cannot tell holes from sampling
+gaps (``_levels``).
 """
 from __future__ import annotations
 
@@ -192,12 +193,9 @@ def _levels(settings, cfg, spacing):
     """(radius, passes) per level, coarse to fine, for a cloud of this sampling spacing.
 
     A level needs cells wider than the sampling gaps (``min_cell`` spacings), else sparsity looks
-    like holes (at 1.0 stray additions tripled on the generated tuning shapes; 1.3 lets the r = 0.05
-    level run on 20k-point clouds, which fills holes on thin parts: recall 0.882 -> 0.894 there).
-    A cloud too sparse for every level runs the coarsest one alone, or, when even its cells are
-    finer than 0.8 spacings (under about 4k points on a closed object), ``sparse_radius``: on
-    generated shapes at 2k-3k points r = 0.2 fills holes that r = 0.1 cannot see, while at 5k-9k
-    r = 0.1 is better.
+    like holes. A cloud too sparse for every level runs the coarsest one alone, or, when even its
+    cells are finer than 0.8 spacings (under about 4k points on a closed object), ``sparse_radius``,
+    whose wider cells see holes that the finer levels take for sampling gaps.
     """
     levels = [(r, p) for r, p in zip(settings.radii, settings.passes)
               if 2 * r / cfg.grid >= settings.min_cell * spacing]
@@ -385,9 +383,7 @@ def _drop_small_regions(points, link, min_points):
 
     Random sampling leaves gaps of up to about two spacings, which the network sees as missing
     surface; their fills are isolated points or short chains, while a hole's fill is one region of
-    many points. On generated shapes (5k / 20k points) 15 points linked within 3 spacings cut stray
-    additions from 25 % to 12 % / 8 % to 5 % at unchanged hole recall (0.734 / 0.978); 20 points
-    linked within 4 lost recall on thin parts (0.46 -> 0.36 on a sweep)."""
+    many points."""
     if min_points <= 1 or len(points) == 0:
         return points
     region = _regions(points, link)

@@ -160,10 +160,9 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tr
     of 8 angular sectors of its tangent plane.
 
     Only points near the tangent plane count (|height| <= ``belt`` x distance, a belt that follows
-    moderately curved surfaces). Also requiring the same normal there (only the continuing sheet
-    counts) lost recall at box edges and gained nothing on the generated validation shapes. Inside a
-    hole the rim surrounds the candidate; past a real boundary (a wing tip, a shell's edge, beside a
-    leg) one side is empty.
+    moderately curved surfaces); their normals are not compared, so a box's edge still encloses.
+    Inside a hole the rim surrounds the candidate; past a real boundary (a wing tip, a shell's edge,
+    beside a leg) one side is empty.
     """
     result = np.zeros(len(candidates), bool)
     for s, x, idx, ci, rel in _neighbour_chunks(candidates, tree, points, radius, chunk):
@@ -184,11 +183,9 @@ def floating(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, max_heig
     """(M,) bool: candidates that float above the plane of their ``neighbours`` nearest observed points.
 
     A point in a hole has observed points only round its rim, so it lies in their plane (height
-    near 0 in units of their RMS in-plane spread; under 0.73 for 90 % of correct additions on the
-    generated tuning shapes). A point that the snap left off the surface (beside a thin plate, in a
-    concave corner) sits above a patch of observed points that are all below it (median 5.0, over
-    2.2 for 90 %). Few neighbours keep the rim of a hole on a thin part's face nearer than the far
-    face (16 neighbours lost 0.03 of recall there and let more off-surface points through).
+    near 0 in units of their RMS in-plane spread). A point that the snap left off the surface
+    (beside a thin plate, in a concave corner) sits above a patch of observed points that are all
+    below it. Few neighbours keep the rim of a hole on a thin part's face nearer than the far face.
     """
     centre, eigval, eigvec = _nearest_pca(candidates, points, tree, neighbours)
     height = np.abs(np.einsum("nc,nc->n", candidates - centre, eigvec[:, :, 0]))
@@ -204,8 +201,7 @@ def two_sided(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, p
     at the rim; a point past the edge of an open sheet (a shell cut by a plane, a terrain's border)
     continues a single sheet. Other-sheet points are parallel (|cos| >= ALIGNED), farther than
     ``band`` along the normal and more above the candidate than beside it (a curved single sheet
-    rises only slowly with the in-plane distance). On the generated tuning shapes this cut the stray
-    additions past shell edges from 0.73 to 0.06 while keeping the filled tips of thin parts.
+    rises only slowly with the in-plane distance).
     """
     result = np.zeros(len(candidates), bool)
     for s, x, idx, ci, rel in _neighbour_chunks(candidates, tree, points, radius, 1024):

@@ -8,9 +8,8 @@ and cancel), and the camera's depth of field, off during its depth render only.
 
 Depth and classes come from a 1-sample render with a 0.01 px pixel filter: Cycles writes the Depth
 and Object Index passes from the first sample, and a wide filter would jitter that sample away from
-the pixel centre (measured: 3e-5 m median error on a slanted plane at 1.5 px, 3e-7 m at 0.01 px).
-Cycles' Depth pass is z-depth along the camera axis (measured: a plane facing the camera reads the
-same depth in every pixel), so no conversion is needed. The photo is a separate render with the
+the pixel centre. Cycles' Depth pass is z-depth along the camera axis (a plane facing the camera
+reads the same depth in every pixel), so no conversion is needed. The photo is a separate render with the
 user's pixel filter and its own sample count, read back as linear Combined.
 """
 from __future__ import annotations

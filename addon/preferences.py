@@ -218,7 +218,7 @@ def _finish_install(operator=None) -> bool:
         add_site_packages_to_path()
         if torch_available():
             _installer.summary = f"PyTorch {torch_version()} installed into {user_site_packages()}"
-            if "torch" in sys.modules:  # an older torch is already loaded in this session
+            if "torch" in sys.modules:  # an older torch is already loaded in this Blender process
                 _installer.summary += "; restart Blender to use it"
         else:
             ok = False

@@ -1,7 +1,7 @@
 """Cycles renders of a textured mesh with an emission shader (no lighting), for texture SR data.
 
 Shared by bench/texture.py (evaluation views) and tools/render_texture_scenes.py (Route B training
-views). Replaces the open file with an empty scene: for scripts, not for a user's session.
+views). Replaces the open file with an empty scene: for scripts, not inside a user's Blender.
 """
 from __future__ import annotations
 

@@ -1,12 +1,14 @@
-"""Semantic fusion benchmark: adaptive FEM vs voxel grid vs Open3D TSDF + per-face label voting.
+"""Semantic fusion benchmark: voxel grid and adaptive FEM vs Open3D TSDF + per-face label voting.
 
-    .venv/bin/python bench/fusion.py [--city DIR] [--city64 DIR] [--resolution N] [--no-scaling]
+    .venv/bin/python bench/fusion.py [--city DIR ...] [--seeds 23 24] [--no-fem] [--no-scaling]
 
 DIR is what tools/make_city_views.py writes (views/, views_clean/, ground_truth.ply/.json); without
---city the script renders one (32 views, 320x240, 0.5 % depth noise, 1 % outliers, 15 % wrong and
-soft classes). Every method runs in its own child process so its peak memory (RSS growth over the
-process after imports) is its own. Prints the main table, ratios, a scaling table and the solver
-iteration time against the machine's memory-bandwidth floor.
+--city the script renders one city per seed (MEDIUM, 32 views, 320x240, 0.5 % depth noise, 1 %
+outliers, 15 % wrong and soft classes). Per city: the grid and the FEM at the command line's
+defaults, and TSDF at its best: at 0.5x, 1x and 2x the views' pixel footprint and at the grid's
+cell size, each row with ratios to the best TSDF. Every method runs in its own child process so its
+peak memory (RSS growth over the process after imports) is its own. Then a scaling table and the
+solver iteration time against the machine's memory-bandwidth floor.
 
 Needs open3d-cpu (bench/requirements.txt; Debian's libusb-1.0-0). Open3D 0.20's legacy
 ScalableTSDFVolume returns empty meshes for float depth, so the baseline uses VoxelBlockGrid.
@@ -26,6 +28,7 @@ import time
 import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
+TSDF_FOOTPRINTS = (0.5, 1.0, 2.0)
 DEGRADE = ["--depth-noise", "0.005", "--outliers", "0.01", "--wrong-class", "0.15", "--soft-classes", "--no-photos"]
 
 
@@ -50,46 +53,73 @@ def _subset(viewset, count):
 
 # -- methods (child processes) ------------------------------------------------------------------
 
-def _tsdf(viewset, lo, hi, voxel, progress=None):
-    """Open3D TSDF fusion (VoxelBlockGrid) and per-face label voting over the views that see a face."""
+def _tsdf(viewset, lo, hi, voxel):
+    """Open3D TSDF fusion (VoxelBlockGrid) of every view, cropped to the focus box, with per-face label
+    voting (:func:`_vote_labels`)."""
     import open3d as o3d
     import open3d.core as o3c
 
     from hifi3d.core import SemanticMesh
+    from hifi3d.core.fusion.pipeline import surface_points
 
     dev = o3c.Device("CPU:0")
+    block = 8 * voxel
+    # Room for every block the truncation band touches: the observed points' blocks and their neighbours.
+    points, _ = surface_points(viewset, len(viewset.labels) - 1)
+    blocks = len(np.unique(np.floor(points / block).astype(np.int64), axis=0))
     grid = o3d.t.geometry.VoxelBlockGrid(attr_names=("tsdf", "weight"), attr_dtypes=(o3c.float32, o3c.float32),
                                          attr_channels=((1), (1)), voxel_size=voxel, block_resolution=8,
-                                         block_count=20_000, device=dev)
+                                         block_count=max(20_000, 4 * blocks), device=dev)
     depth_max = float(max(np.linalg.norm(v.camera.center - (lo + hi) / 2) for v in viewset.views) * 2)
     for v in viewset.views:
         depth = np.where(v.valid_depth(), v.depth, 0).astype(np.float32)
         img = o3d.t.geometry.Image(o3c.Tensor(depth))
         K = o3c.Tensor(v.camera.K, o3c.float64)
         T = o3c.Tensor(v.camera.camera_from_world, o3c.float64)
-        blocks = grid.compute_unique_block_coordinates(img, K, T, depth_scale=1.0, depth_max=depth_max,
+        coords = grid.compute_unique_block_coordinates(img, K, T, depth_scale=1.0, depth_max=depth_max,
                                                        trunc_voxel_multiplier=4.0)
-        grid.integrate(blocks, img, K, T, depth_scale=1.0, depth_max=depth_max, trunc_voxel_multiplier=4.0)
+        grid.integrate(coords, img, K, T, depth_scale=1.0, depth_max=depth_max, trunc_voxel_multiplier=4.0)
     legacy = grid.extract_triangle_mesh().to_legacy()
     verts, faces = np.asarray(legacy.vertices), np.asarray(legacy.triangles)
     keep = np.all((verts[faces].mean(1) > lo - voxel) & (verts[faces].mean(1) < hi + voxel), 1)
     faces = faces[keep]
-    n_classes = len(viewset.labels) - 1
+    mesh = SemanticMesh(verts, faces, face_labels=_vote_labels(viewset, verts, faces, voxel),
+                        class_names=viewset.labels)
+    voxels = int(grid.hashmap().size()) * 512
+    mesh.info = {"elements": voxels, "unknowns": 2 * voxels, "h_min": voxel}
+    return mesh
+
+
+def _vote_labels(viewset, verts, faces, voxel):
+    """Each face takes the class most probable over the views that see its centre: it projects into the
+    image no more than a voxel behind the mesh's own depth there (the mesh rendered by ray casting at
+    the image's resolution; the noisy depth maps would need a tolerance wider than the voxel). Faces no
+    view sees take the label of the nearest seen face."""
+    import open3d as o3d
+    from scipy.spatial import cKDTree
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
     centres = verts[faces].mean(1)
+    n_classes = len(viewset.labels) - 1
     votes = np.zeros((len(faces), n_classes))
     for v in viewset.views:
-        uv, z = v.camera.project(centres)
+        cam = v.camera
+        rays = scene.create_rays_pinhole(o3d.core.Tensor(cam.K), o3d.core.Tensor(cam.camera_from_world),
+                                         cam.width, cam.height)
+        depth = scene.cast_rays(rays)["t_hit"].numpy()    # (height, width); the rays' camera z is 1: t = depth
+        uv, z = cam.project(centres)
         c, r = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-        ok = (z > 0) & (c >= 0) & (c < v.camera.width) & (r >= 0) & (r < v.camera.height)
-        d = np.zeros(len(z))
-        d[ok] = v.depth[r[ok], c[ok]]
-        seen = ok & (np.abs(z - d) < 2 * voxel)
+        ok = (z > 0) & (c >= 0) & (c < cam.width) & (r >= 0) & (r < cam.height)
+        idx = np.nonzero(ok)[0]
+        seen = idx[z[idx] <= depth[r[idx], c[idx]] + voxel]
         votes[seen] += v.class_probabilities(n_classes)[r[seen], c[seen]]
     labels = 1 + votes.argmax(1)
-    mesh = SemanticMesh(verts, faces, face_labels=labels, class_names=viewset.labels)
-    blocks = int(grid.hashmap().size())
-    mesh.info = {"elements": blocks * 512, "unknowns": blocks * 512 * 2}
-    return mesh
+    seen = votes.sum(1) > 0
+    if seen.any() and not seen.all():
+        _, nearest = cKDTree(centres[seen]).query(centres[~seen])
+        labels[~seen] = labels[seen][nearest]
+    return labels
 
 
 def _run_method(args):
@@ -100,28 +130,29 @@ def _run_method(args):
     from hifi3d.core import metrics
     from hifi3d.core.fusion import FusionSettings, fuse
 
-    viewset, truth, lo, hi, _ = _load_city(pathlib.Path(args.city))
+    city = args.city[0]
+    viewset, truth, lo, hi, _ = _load_city(city)
     if args.views:
         viewset = _subset(viewset, args.views)
     base = _rss_mb()
     start = time.perf_counter()
     if args.method == "tsdf":
-        h = float(np.cbrt(np.prod(hi - lo) / args.resolution))
-        mesh = _tsdf(viewset, lo, hi, h)
-    else:
-        # --resolution 0: the command line's defaults (automatic domain and cell size)
+        mesh = _tsdf(viewset, lo, hi, args.cell_size)
+    elif args.resolution:       # the scaling table: a fixed number of cells over the focus box
         settings = FusionSettings(discretisation=args.method, resolution=args.resolution,
-                                  bounds=(lo.tolist(), hi.tolist()), iterations=args.iterations or None) \
-            if args.resolution else FusionSettings(discretisation=args.method)
+                                  bounds=(lo.tolist(), hi.tolist()), iterations=args.iterations or None)
         if args.iterations:
             settings.tol_gap = settings.tol_energy = 0.0
         mesh = fuse(viewset, settings)
+    else:                       # the command line's defaults (automatic domain), at --cell-size if given
+        mesh = fuse(viewset, FusionSettings(discretisation=args.method, cell_size=args.cell_size or None))
     seconds = time.perf_counter() - start
     out = {"method": args.method, "seconds": seconds, "peak_mb": _rss_mb() - base, "faces": len(mesh.faces),
            "watertight": bool(mesh.is_watertight()), **{k: mesh.info.get(k) for k in
-                                                        ("elements", "unknowns", "iterations", "gap")}}
+                                                        ("elements", "unknowns", "iterations", "gap", "h_min",
+                                                         "cell_size")}}
     if args.evaluate:
-        samples, labels = _truth_samples(pathlib.Path(args.city), truth, lo, hi)
+        samples, labels = _truth_samples(city, truth, lo, hi)
         diag = float(np.linalg.norm(hi - lo))
         rng = np.random.default_rng(0)
         pred, _ = metrics.sample_mesh(mesh, 300_000, rng)
@@ -130,6 +161,10 @@ def _run_method(args):
             th = pct / 100 * diag
             out[f"f@{pct}"] = metrics.fscore(pred, samples, th)["fscore"]
             out[f"sem@{pct}"] = metrics.semantic_accuracy(samples, labels, mesh, mesh.face_labels, th)
+            for c in np.unique(labels):        # per class: the same score over that class's truth samples
+                name, mask = viewset.labels[c], labels == c
+                out[f"{name}@{pct}"] = metrics.semantic_accuracy(samples[mask], labels[mask], mesh,
+                                                                 mesh.face_labels, th)
     print("RESULT " + json.dumps(out), flush=True)
 
 
@@ -163,8 +198,9 @@ def _truth_samples(city, truth, lo, hi, count=150_000):
     return pts[seen], labels[seen]
 
 
-def _child(city, method, resolution, views=None, iterations=None, evaluate=True):
-    cmd = [sys.executable, __file__, "--worker", method, "--city", str(city), "--resolution", str(resolution)]
+def _child(city, method, resolution=0, cell_size=0.0, views=None, iterations=None, evaluate=True):
+    cmd = [sys.executable, __file__, "--worker", method, "--city", str(city), "--resolution", str(resolution),
+           "--cell-size", repr(cell_size)]
     if views:
         cmd += ["--views", str(views)]
     if iterations:
@@ -220,8 +256,8 @@ def _iteration_floor(resolution: int):
 
 # -- main ---------------------------------------------------------------------------------------
 
-def _make_city(out: pathlib.Path, views: int):
-    cmd = [sys.executable, str(ROOT / "tools" / "make_city_views.py"), str(out), "--seed", "0", "--size", "LARGE",
+def _make_city(out: pathlib.Path, seed: int, size: str, views: int):
+    cmd = [sys.executable, str(ROOT / "tools" / "make_city_views.py"), str(out), "--seed", str(seed), "--size", size,
            "--views", str(views), "--width", "320", "--height", "240", *DEGRADE]
     subprocess.run(cmd, check=True, capture_output=True)
     return out
@@ -237,13 +273,65 @@ def _fmt(x, nd=3):
     return f"{x:.{nd}f}"
 
 
+COLUMNS = ["f@0.5", "f@1.0", "sem@0.5", "sem@1.0", "ground", "building", "roof", "vegetation", "h_min", "elements",
+           "unknowns", "peak_mb", "seconds"]
+CLASSES = ("ground", "building", "roof", "vegetation")
+
+
+def _cell(row, column):
+    """A table cell; per-class accuracy as '@0.5 % / @1 %'."""
+    if column in CLASSES:
+        return " / ".join(_fmt(row.get(f"{column}@{pct}")) for pct in (0.5, 1.0))
+    return _fmt(row.get(column), 1 if column == "seconds" else 3)
+
+
+def _ratio(a, b, column):
+    if column in CLASSES:
+        return " / ".join(_ratio(a, b, f"{column}@{pct}") for pct in (0.5, 1.0))
+    x, y = a.get(column), b.get(column)
+    return f"{x / y:.2f}" if isinstance(x, (int, float)) and isinstance(y, (int, float)) and y else "-"
+
+
+def city_table(city: pathlib.Path, fem: bool):
+    """Grid (and FEM) at the command line's defaults, TSDF at 0.5x, 1x, 2x the pixel footprint and at the
+    grid's cell size; the best TSDF (semantic accuracy @1 %, then F@0.5 %) is marked, and every other row
+    gets its ratios to it."""
+    from hifi3d.core.fusion.domain import pixel_footprint
+    from hifi3d.core.io import read_scene
+
+    meta = json.loads((city / "ground_truth.json").read_text())
+    footprint = pixel_footprint(read_scene(city / "views"))
+    rows = {"grid (defaults)": _child(city, "grid")}
+    if fem:
+        rows["fem (defaults)"] = _child(city, "fem")
+    grid_h = rows["grid (defaults)"]["cell_size"]
+    tsdf = {f"TSDF {k:g}x footprint": _child(city, "tsdf", cell_size=k * footprint) for k in TSDF_FOOTPRINTS}
+    tsdf["TSDF at the grid's cell size"] = _child(city, "tsdf", cell_size=grid_h)
+    best = max(tsdf, key=lambda k: (round(tsdf[k]["sem@1.0"], 3), tsdf[k]["f@0.5"]))
+    rows.update({(f"**{k} (best)**" if k == best else k): r for k, r in tsdf.items()})
+    print(f"\n{city.name}: seed {meta.get('seed')}, {meta['views']} views {meta['width']}x{meta['height']}, degradation "
+          f"{meta.get('degradation')}; pixel footprint (median GSD) {footprint:.3f} m; F and semantic accuracy at "
+          f"% of the focus-box diagonal, per class @0.5 % / @1 %; ratios to the best TSDF")
+    print("| method | " + " | ".join(COLUMNS) + " |")
+    print("|---" * (len(COLUMNS) + 1) + "|")
+    for name, r in rows.items():
+        print(f"| {name} | " + " | ".join(_cell(r, c) for c in COLUMNS) + " |")
+    for name, r in rows.items():
+        if not name.startswith("**"):
+            print(f"| {name} / best TSDF | " + " | ".join(_ratio(r, tsdf[best], c) for c in COLUMNS) + " |")
+    return rows
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--city", type=pathlib.Path, help="a make_city_views output folder (32 views)")
-    p.add_argument("--city64", type=pathlib.Path, help="the same city with 64 views (for the scaling table)")
-    p.add_argument("--resolution", type=int, default=30_000, help="finest cells over the focus box (0: automatic)")
+    p.add_argument("--city", type=pathlib.Path, action="append", help="a make_city_views output folder (repeatable)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[23, 24], help="cities to render without --city")
+    p.add_argument("--city64", type=pathlib.Path, help="a city with 64 views (for the scaling table)")
+    p.add_argument("--resolution", type=int, default=30_000, help="finest cells over the focus box (scaling table)")
+    p.add_argument("--no-fem", action="store_true", help="leave the FEM out of the main tables")
     p.add_argument("--no-scaling", action="store_true")
     p.add_argument("--worker", choices=("fem", "grid", "tsdf"), help=argparse.SUPPRESS)
+    p.add_argument("--cell-size", type=float, default=0.0, help=argparse.SUPPRESS)
     p.add_argument("--views", type=int, help=argparse.SUPPRESS)
     p.add_argument("--iterations", type=int, help=argparse.SUPPRESS)
     p.add_argument("--evaluate", action="store_true", help=argparse.SUPPRESS)
@@ -253,40 +341,21 @@ def main(argv=None):
         return _run_method(args)
 
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="hifi3d-bench-"))
-    city = args.city or _make_city(tmp / "city32", 32)
+    cities = args.city or [_make_city(tmp / f"city{seed}", seed, "MEDIUM", 32) for seed in args.seeds]
     import torch
 
     torch.set_num_threads(int(os.environ.get("HIFI3D_BENCH_THREADS", "2")))
 
     print(f"machine: {os.cpu_count()} CPU cores, {os.sysconf('SC_PHYS_PAGES') * os.sysconf('SC_PAGE_SIZE') / 2**30:.1f} "
           f"GiB RAM, torch {torch.__version__}, {os.environ.get('HIFI3D_BENCH_THREADS', '2')} threads per method")
-    t_all = time.perf_counter()
-    rows = {m: _child(city, m, args.resolution) for m in ("fem", "grid", "tsdf")}
-    total = time.perf_counter() - t_all
-    meta = json.loads((city / "ground_truth.json").read_text())
-    print(f"\ncity: {meta['views']} views {meta['width']}x{meta['height']}, degradation {meta.get('degradation')}, "
-          f"finest cells {args.resolution:,}; F and semantic accuracy at % of the focus-box diagonal")
-    cols = ["f@0.5", "f@1.0", "sem@0.5", "sem@1.0", "watertight", "elements", "unknowns", "iterations", "gap",
-            "peak_mb", "seconds"]
-    print("| method | " + " | ".join(cols) + " |")
-    print("|---" * (len(cols) + 1) + "|")
-    for m, r in rows.items():
-        print(f"| {m} | " + " | ".join(_fmt(r.get(c)) for c in cols) + " |")
-    for base in ("grid", "tsdf"):
-        ratio = []
-        for c in cols:
-            a, b = rows["fem"].get(c), rows[base].get(c)
-            ok = isinstance(a, (int, float)) and isinstance(b, (int, float)) and not isinstance(a, bool) and b
-            ratio.append(f"{a / b:.2f}" if ok else "-")
-        print(f"| fem/{base} | " + " | ".join(ratio) + " |")
-    print(f"\nmain table wall time (three child processes incl. evaluation): {total:.1f} s")
-    cli = _child(city, "grid", 0)
-    print(f"\n`python -m hifi3d fuse` defaults (grid, automatic domain and cell size): "
-          + ", ".join(f"{c} {_fmt(cli.get(c))}" for c in cols))
+    for city in cities:
+        t_city = time.perf_counter()
+        city_table(city, not args.no_fem)
+        print(f"\n{city.name}: {time.perf_counter() - t_city:.0f} s for its table (child processes incl. evaluation)")
 
     if args.no_scaling:
         return 0
-    city64 = args.city64 or _make_city(tmp / "city64", 64)
+    city64 = args.city64 or _make_city(tmp / "city64", 0, "LARGE", 64)
     print(f"\nscaling (fixed 60 iterations, no early stop; seconds / peak MB; views at {args.resolution // 2:,} cells, "
           f"cells with 32 views):")
     print("| method | 16 views | 32 views | 64 views | 1x cells | 2x cells | 4x cells | 8x cells |")

@@ -213,8 +213,11 @@ ROWS = [
     Row("fuse-scene-sees-nothing", FUSE, lambda: (_small_render(), _camera("Up", rotation=(3.14159, 0.0, 0.0))),
         _fuse('SCENE'), r"no view has a valid depth measurement"),
     Row("fuse-absurd-budget", FUSE, _nothing, _fuse('FOLDER', "{in}/box", max_elements=2**31 - 1,
-                                                    resolution=2**31 - 1),
-        r"needs about [\d,]+ MiB but only [\d,]+ MiB is available; lower"),
+                                                    resolution=2**30),
+        r"needs about [\d,]+ MiB but only [\d,]+ MiB is available; a cell_size of [\d.]+ m or more fits"),
+    Row("fuse-cells-over-budget", FUSE, _nothing, _fuse('FOLDER', "{in}/box", max_elements=2**31 - 1,
+                                                        resolution=2**31 - 1),
+        r"grid cells, over max_elements \([\d,]+\); a cell_size of [\d.]+ m or more fits"),
     # Complete Point Cloud
     Row("complete-no-active-object", COMPLETE, _nothing, lambda p: ops.complete_point_cloud(), r"no active object"),
     Row("complete-camera", COMPLETE, _activate_new_camera,

@@ -113,7 +113,7 @@ def test_zip_ships_the_package_and_nothing_else(built_zip):
     assert "addon/preferences.py" in names and "core/synth/city.py" in names
     leaked = [n for n in names if n.split("/")[0] in {"tests", "tools", "bench", "docs", ".venv", ".git",
                                                       ".pytest_cache", ".hypothesis", "wheels"}
-              or "__pycache__" in n or n.endswith(".zip")]
+              or n.startswith("core/training/") or "__pycache__" in n or n.endswith(".zip")]
     assert leaked == []
 
 

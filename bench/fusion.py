@@ -282,7 +282,7 @@ def _cell(row, column):
     """A table cell; per-class accuracy as '@0.5 % / @1 %'."""
     if column in CLASSES:
         return " / ".join(_fmt(row.get(f"{column}@{pct}")) for pct in (0.5, 1.0))
-    return _fmt(row.get(column), 1 if column == "seconds" else 3)
+    return _fmt(row.get(column), {"seconds": 1, "peak_mb": 0}.get(column, 3))
 
 
 def _ratio(a, b, column):

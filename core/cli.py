@@ -137,7 +137,8 @@ def build_parser() -> argparse.ArgumentParser:
 
     t = sub.add_parser("texture", help="bake a super-resolved texture from calibrated photos")
     t.add_argument("mesh", help="input .obj with vt UVs")
-    t.add_argument("scene_dir", help="views folder whose views have 'image'")
+    t.add_argument("scene_dir", help="views folder (views.json) or COLMAP workspace (a dense workspace or a "
+                                     "project with dense/0); views without a photo are left out")
     t.add_argument("--size", type=int, required=True, help="output texture size N (N x N)")
     t.add_argument("--output", required=True, help="output .png, sRGB, OBJ UV convention")
     t.add_argument("--method", choices=("learned", "variational", "blend"), default="learned")

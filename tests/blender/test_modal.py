@@ -162,12 +162,17 @@ def _send(op, context, event, run):
     return result
 
 
-def _play(op, context):
-    """Stands in for execute(): a click, then a timer event per progress step (Esc where the run says)."""
+def _click(op):
+    """The click that invokes ``op`` in a faked window: (the run, its context, invoke's result)."""
     run = _run
     run.operator = op
     ui = UIContext(run.wm, run.workspace)
-    result = _send(op, ui, CLICK, run)
+    return run, ui, _send(op, ui, CLICK, run)
+
+
+def _play(op, context):
+    """Stands in for execute(): a click, then a timer event per progress step (Esc where the run says)."""
+    run, ui, result = _click(op)
     if result != {'RUNNING_MODAL'}:
         return result
     worker = op._worker
@@ -192,10 +197,7 @@ def _play(op, context):
 def _play_render(op, context):
     """Stands in for Render Views' execute(): a click, then a timer event per camera (Esc where the run says,
     counted in cameras rendered)."""
-    run = _run
-    run.operator = op
-    ui = UIContext(run.wm, run.workspace)
-    result = _send(op, ui, CLICK, run)
+    run, ui, result = _click(op)
     if result != {'RUNNING_MODAL'}:
         return result
     assert _send(op, ui, MOVE, run) == {'RUNNING_MODAL'}  # the renderer holds the scene: nothing else meanwhile

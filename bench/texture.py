@@ -3,6 +3,7 @@
     python bench/texture.py                 # quality table (bunny, Suzanne, sphere; x2, x4; 1/8/16 views)
     python bench/texture.py --timing        # seconds vs texture size and number of views
     python bench/texture.py --validate      # Blender-rendered validation on generated content -> weight cards
+    python bench/texture.py --blur          # camera blur: estimates and PSNR with the box / estimated / true blur
 
 Evaluation data only: pymeshlab's bunny10k_textured.obj + TextureDouble_A.png (own UVs), Blender's
 Suzanne and UV sphere unwrapped by xatlas with textures cut from Blender's studio-light HDRIs.
@@ -277,12 +278,45 @@ def validate(seeds=(10100, 10101, 10102, 10103), n_views=8):
         card_path.write_text(json.dumps(card, indent=2))
 
 
+def blur_table(sigmas=(0.0, 0.5, 1.0, 1.5), seeds=(9301, 9302, 9303), methods=("variational",), texels=256):
+    """The camera blur model on generated views (relief patches at x4 seen by 8 views from varied
+    distances and angles, our renderer at 8×8 samples with box ⊛ Gaussian(sigma), 8-bit-like noise):
+    the estimate, and PSNR (observed texels, 4-texel border band removed) with the box model, the
+    estimated blur and the true one."""
+    from scipy.ndimage import binary_erosion
+
+    from hifi3d.core.training.texture_scenes import add_noise, patch_geometry
+
+    print("| method | sigma | seed | estimate | box | estimated | true |")
+    print("|---|---|---|---|---|---|---|")
+    for method in methods:
+        for sigma in sigmas:
+            rows = []
+            for seed in seeds:
+                gt, mesh, cams, rng = patch_geometry(seed, texels, 4, 8)
+                views = [View(str(k), c, image=add_noise(render_view(mesh, c, gt, 8, blur=sigma), rng))
+                         for k, c in enumerate(cams)]
+                cells, estimate = [], None
+                for blur in (0.0, "auto", sigma):
+                    res = super_resolve(mesh, views, texels, method,
+                                        TextureSettings(scale=4, blur=blur, weights_dir=WEIGHTS))
+                    mask = res.observed & binary_erosion(uv_layout(mesh, texels).inside, iterations=4)
+                    cells.append(psnr_ssim(res.texture, gt, mask)[0])
+                    estimate = res.blur if blur == "auto" else estimate
+                rows.append(cells)
+                print(f"| {method} | {sigma} | {seed} | {estimate:.2f} | " + " | ".join(f"{c:.2f}" for c in cells) +
+                      " |", flush=True)
+            mean = np.mean(rows, 0)
+            print(f"| {method} | {sigma} | **mean** | - | " + " | ".join(f"{c:.2f}" for c in mean) + " |", flush=True)
+
+
 def main():
     import torch
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--timing", action="store_true")
     p.add_argument("--validate", action="store_true")
+    p.add_argument("--blur", action="store_true", help="the camera blur table (generated views, our renderer)")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])
     p.add_argument("--scales", type=int, nargs="+", default=[2, 4])
@@ -294,6 +328,8 @@ def main():
     torch.set_num_threads(args.threads)
     if args.validate:
         validate()
+    elif args.blur:
+        blur_table()
     elif args.timing:
         timing()
     else:

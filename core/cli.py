@@ -32,7 +32,7 @@ class _StderrProgress:
 
 
 def _statistics(args) -> Path:
-    """The fusion statistics file beside the mesh."""
+    """The statistics file beside the output (fuse's mesh, texture's image)."""
     return Path(args.output).with_suffix(".json")
 
 
@@ -46,7 +46,7 @@ def _complete_outputs(args):
 
 
 def _texture_outputs(args):
-    return [(args.output, (".png",), "texture")]
+    return [(args.output, (".png",), "texture"), (_statistics(args), (".json",), "statistics")]
 
 
 # The core names its settings; on the command line they read as the flags that set them.
@@ -88,7 +88,9 @@ def _cmd_complete(args, progress) -> None:
 
 def _cmd_texture(args, progress) -> None:
     from . import io, texture
+    from .io.atomic import atomic_writes
 
+    blur = texture.parse_blur(args.blur)
     mesh = io.read_obj(args.mesh)
     if mesh.uv is None:
         raise InputError(f"{args.mesh}: the mesh has no 'vt' texture coordinates; the texture is laid out in the "
@@ -101,9 +103,19 @@ def _cmd_texture(args, progress) -> None:
     # Views without a photo (a COLMAP workspace missing some images) are left out; with none at all
     # the pipeline names the first view that lacks one.
     photos = [v for v in viewset.views if v.image is not None] or viewset.views
-    settings = texture.TextureSettings(device=args.device)
+    settings = texture.TextureSettings(device=args.device, blur=blur)
     result = texture.super_resolve(mesh, photos, args.size, args.method, settings, progress)
-    io.write_texture_png(args.output, result.texture)
+    for name, why in result.left_out.items():
+        print(f"hifi3d texture: warning: view '{name}' left out: {why}", file=sys.stderr)
+    if not args.quiet:
+        print(f"hifi3d texture: camera blur: Gaussian sigma {result.blur:.2f} px over the pixel's box "
+              f"({result.blur_how})", file=sys.stderr)
+    stats = {"method": result.method, "size": args.size, "scale": round(result.scale, 3),
+             "blur_sigma": round(result.blur, 3), "blur": result.blur_how, "views": len(photos) - len(result.left_out),
+             "views_left_out": result.left_out, "seconds": round(result.seconds, 2)}
+    with atomic_writes(args.output, _statistics(args)) as (png_tmp, json_tmp):
+        io.write_texture_png(png_tmp, result.texture)
+        io.write_json(json_tmp, stats)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -140,7 +152,11 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("scene_dir", help="views folder (views.json) or COLMAP workspace (a dense workspace or a "
                                      "project with dense/0); views without a photo are left out")
     t.add_argument("--size", type=int, required=True, help="output texture size N (N x N)")
-    t.add_argument("--output", required=True, help="output .png, sRGB, OBJ UV convention")
+    t.add_argument("--output", required=True, help="output .png, sRGB, OBJ UV convention; a .json with "
+                                                   "statistics (camera blur, views left out) is written beside it")
+    t.add_argument("--blur", default="auto", help="camera blur: auto (estimated from the views, the default), box "
+                                                 "(the pixel's area alone) or gaussian:SIGMA (a Gaussian of SIGMA "
+                                                 "photo pixels, 0 to 2, over the pixel's area)")
     t.add_argument("--method", choices=("learned", "variational", "blend"), default="learned")
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     t.set_defaults(run=_cmd_texture, outputs=_texture_outputs)

@@ -4,6 +4,8 @@ Methods: ``blend`` (weighted average of the photos at their own resolution, bicu
 ``variational`` (multi-view SR energy with a TV prior, primal-dual) and ``learned`` (MVSR:
 single-image prior + unrolled multi-view aggregation through the image-formation operator).
 """
+from .blur import check_blur, parse_blur
 from .pipeline import METHODS, TextureResult, TextureSettings, check_mesh, super_resolve, unwrap
 
-__all__ = ["METHODS", "TextureResult", "TextureSettings", "check_mesh", "super_resolve", "unwrap"]
+__all__ = ["METHODS", "TextureResult", "TextureSettings", "check_blur", "check_mesh", "parse_blur", "super_resolve",
+           "unwrap"]

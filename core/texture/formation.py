@@ -6,6 +6,12 @@ bilinearly at its perspective-correct UV (``W_i``), and each LR pixel averages i
 (``D_q``, pixel-area integration). Only LR pixels whose samples all hit the surface without a
 depth jump, away from silhouettes (eroded by one pixel) and not at grazing angles, get a row;
 their confidence ``c`` is ``|cos θ|^a``. The adjoint is the CSR transpose.
+
+Camera blur: the pixel's box convolved with a Gaussian of ``blur`` LR pixels (optics, the
+sensor's filter), shared by all views. ``A_i = K_y K_x S_i`` then: ``S_i`` averages the samples
+of cells 1/p of an LR pixel wide, and the separable kernel ``K`` weighs each cell by the integral
+of box ⊛ Gaussian over it. Cells are as fine as the samples (p = q) while the Gaussian is narrow
+and coarser once it is wide; pixels whose kernel reaches off the surface get no row.
 """
 from __future__ import annotations
 
@@ -15,6 +21,7 @@ from typing import List, Optional
 import numpy as np
 import scipy.sparse as sp
 from scipy.ndimage import binary_erosion
+from scipy.special import ndtr
 
 from ..types import Camera, TriMesh
 from .raster import rasterize
@@ -22,6 +29,8 @@ from .raster import rasterize
 GRAZING_DEG = 80.0
 WEIGHT_EXPONENT = 1.0
 DEPTH_JUMP = 0.01
+BLUR_SUPPORT = 2.5        # the Gaussian is cut at this many sigmas (1 % of its mass per side)
+MAX_BLUR = 2.0            # LR pixels: the widest camera blur modelled
 
 
 def texel_coords(uv: np.ndarray, size: int):
@@ -74,11 +83,73 @@ def _depth_jumps(depth: np.ndarray, q: int) -> np.ndarray:
     return jump.reshape(H, q, W, q).any(axis=(1, 3))
 
 
+def cells_per_pixel(blur: float, q: int) -> int:
+    """Cells per LR pixel and axis for a blur of ``blur`` LR pixels on a q×q sensor: the coarsest
+    divisor p of q with p·blur ≥ 2, else q (the samples themselves). A cell stands for its mean,
+    so coarse cells misweigh detail inside them: against views rendered at q = 8, p·blur = 1.5 left
+    3x the mean error of p = q (x4; at blur 0.3 the pixel box alone errs 2x more), p·blur ≥ 2 about 1.5x."""
+    if blur <= 0:
+        return 1
+    return next((p for p in range(1, q + 1) if q % p == 0 and p * blur >= 2.0), q)
+
+
+def blur_kernel(blur: float, p: int):
+    """(first cell offset, weights) along one axis: the integral of box ⊛ Gaussian(``blur``) over
+    each cell 1/p of an LR pixel wide, from ``first`` cells before the pixel's own; they sum to 1.
+    The Gaussian ends at ``BLUR_SUPPORT`` sigmas beyond the box."""
+    if blur <= 0:
+        return 0, np.full(p, 1.0 / p, np.float32)
+    reach = int(np.ceil(p * BLUR_SUPPORT * blur))
+    u = (np.arange(-reach, p + reach) + 0.5) / p - 0.5          # cell centres, LR pixels from the centre
+
+    def box_gauss_integral(x):   # ∫ (box ⊛ Gaussian) from −∞ to x, through ∫Φ(z) dz = zΦ(z) + φ(z)
+        def psi(z):
+            return z * ndtr(z) + np.exp(-0.5 * z * z) / np.sqrt(2 * np.pi)
+        return blur * (psi((x + 0.5) / blur) - psi((x - 0.5) / blur))
+
+    w = box_gauss_integral(u + 0.5 / p) - box_gauss_integral(u - 0.5 / p)
+    # Tapered to zero at the cut over half a sigma, so that the kernel changes continuously with
+    # ``blur`` as cells enter (a hard cut made the blur estimate's error jump by 1-2 % every 1/(2.5p) px).
+    cut = 0.5 + BLUR_SUPPORT * blur
+    w = w * np.clip((cut - np.abs(u)) / (0.5 * blur), 0.0, 1.0)
+    return -reach, (w / w.sum()).astype(np.float32)
+
+
+def blur_reach(blur: float) -> int:
+    """LR pixels beyond its own that a pixel's blur kernel reads."""
+    return int(np.ceil(BLUR_SUPPORT * blur)) if blur > 0 else 0
+
+
+class SparseChain:
+    """A product of sparse matrices applied right to left: the blurred operator ``K_y K_x S``."""
+
+    def __init__(self, factors):
+        self.factors = list(factors)
+
+    @property
+    def shape(self):
+        return self.factors[0].shape[0], self.factors[-1].shape[1]
+
+    @property
+    def nnz(self) -> int:
+        return sum(f.nnz for f in self.factors)
+
+    @property
+    def T(self) -> "SparseChain":
+        return SparseChain([f.T.tocsr() for f in reversed(self.factors)])
+
+    def __matmul__(self, x):
+        for f in reversed(self.factors):
+            x = f @ x
+        return x
+
+
 @dataclass
 class ViewOperator:
-    """Rows of ``A`` are the usable LR pixels of one view (``pixels`` = flat index y·W + x)."""
+    """Rows of ``A`` are the usable LR pixels of one view (``pixels`` = flat index y·W + x);
+    ``A`` is a CSR matrix, or a :class:`SparseChain` for a blurred camera."""
 
-    A: sp.csr_matrix          # (m, size²) float32
+    A: object
     pixels: np.ndarray        # (m,) int64
     weight: np.ndarray        # (m,) float32 confidence c
     shape: tuple              # (H, W) of the view
@@ -89,14 +160,54 @@ class ViewOperator:
         return self.A.shape[1]
 
 
-def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
-                        image: Optional[np.ndarray] = None) -> ViewOperator:
-    """Sparse operator of one view for a ``size``² texture, sampled q×q per LR pixel."""
-    H, W = camera.height, camera.width
-    ras, _ = rasterize_view(mesh, camera.scaled(q))     # the virtual sensor q times finer (spec §2.1)
+def cell_matrix(mesh: TriMesh, ras, cells: np.ndarray, grid: tuple, m: int, size: int) -> sp.csr_matrix:
+    """Rows = ``cells`` (flat indices into the cell ``grid``), each the mean of its m×m samples' bilinear taps."""
+    Hc, Wc = grid
+    cell_row = np.full(Hc * Wc, -1, np.int64)
+    cell_row[cells] = np.arange(len(cells))
+    sample_row = np.broadcast_to(cell_row.reshape(Hc, 1, Wc, 1), (Hc, m, Wc, m)).reshape(-1)
+    use = sample_row >= 0
+    face = ras.face.reshape(-1)[use]
+    b = ras.bary.reshape(-1, 3)[use]
+    uv = np.einsum("ij,ijk->ik", b, mesh.uv[face])
+    x, yv = texel_coords(uv, size)
+    cols, wts = bilinear_taps(x, yv, size)
+    rows = np.repeat(sample_row[use], 4)
+    S = sp.csr_matrix((wts.reshape(-1) / (m * m), (rows, cols.reshape(-1))), shape=(len(cells), size * size),
+                      dtype=np.float32)
+    S.sum_duplicates()
+    return S
 
+
+def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur: float):
+    """(K_y, K_x, cells): the separable blur from the cells (flat in the (H·p, W·p) grid) to ``pixels``."""
+    first, w = blur_kernel(blur, p)
+    taps = np.arange(len(w))
+    n = len(pixels)
+    py, px = np.divmod(pixels, W)
+    # K_y: pixel <- (cell row, pixel column) partial sums; K_x: partial sum <- cells of its row.
+    pairs = ((p * py)[:, None] + first + taps) * W + px[:, None]
+    strips, strip_of = np.unique(pairs, return_inverse=True)
+    Ky = sp.csr_matrix((np.tile(w, n), (np.repeat(np.arange(n), len(w)), strip_of.reshape(-1))),
+                       shape=(n, len(strips)), dtype=np.float32)
+    sy, sx = np.divmod(strips, W)
+    flat = sy[:, None] * (W * p) + (p * sx)[:, None] + first + taps
+    cells, cell_of = np.unique(flat, return_inverse=True)
+    Kx = sp.csr_matrix((np.tile(w, len(strips)), (np.repeat(np.arange(len(strips)), len(w)), cell_of.reshape(-1))),
+                       shape=(len(strips), len(cells)), dtype=np.float32)
+    return Ky, Kx, cells
+
+
+def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur: float = 0.0):
+    """(flat pixel indices, confidence c) of the LR pixels that get a row, from the q×q raster ``ras``
+    (the reach of a ``blur`` kernel must stay on the surface)."""
+    H, W = camera.height, camera.width
     all_hit = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
-    valid = binary_erosion(all_hit & ~_depth_jumps(ras.depth, q), iterations=1, border_value=0)
+    surface = all_hit & ~_depth_jumps(ras.depth, q)
+    valid = binary_erosion(surface, iterations=1, border_value=0)
+    reach = blur_reach(blur)
+    if reach:
+        valid &= binary_erosion(surface, structure=np.ones((2 * reach + 1,) * 2, bool), border_value=0)
 
     # Viewing angle per face (normal against the ray to its centroid; faces are small next to
     # their distance), averaged over each LR pixel's samples.
@@ -104,45 +215,59 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
     rays = mesh.vertices.astype(np.float64)[mesh.faces].mean(1) - camera.center
     rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-30)
     face_cos = np.append(np.abs(np.einsum("ij,ij->i", nf, rays)), 0.0).astype(np.float32)
-    face = ras.face.reshape(-1)
-    cos_lr = face_cos[face].reshape(H, q, W, q).mean(axis=(1, 3))   # face −1 reads the appended 0
+    cos_lr = face_cos[ras.face.reshape(-1)].reshape(H, q, W, q).mean(axis=(1, 3))   # face −1 reads the appended 0
     weight = np.where(cos_lr >= np.cos(np.radians(GRAZING_DEG)), cos_lr ** WEIGHT_EXPONENT, 0.0)
-    valid &= weight > 0
+    pixels = np.flatnonzero(valid & (weight > 0))
+    return pixels, weight.reshape(-1)[pixels].astype(np.float32)
 
-    lr_index = np.full((H, W), -1, np.int64)
-    pixels = np.flatnonzero(valid)
-    lr_index.reshape(-1)[pixels] = np.arange(len(pixels))
-    sample_row = np.broadcast_to(lr_index[:, None, :, None], (H, q, W, q)).reshape(-1)
-    use = sample_row >= 0
-    f_use = face[use]
-    b = ras.bary.reshape(-1, 3)[use]
-    uv = np.einsum("ij,ijk->ik", b, mesh.uv[f_use])
-    x, yv = texel_coords(uv, size)
-    cols, wts = bilinear_taps(x, yv, size)
-    rows = np.repeat(sample_row[use], 4)
-    A = sp.csr_matrix((wts.reshape(-1) / (q * q), (rows, cols.reshape(-1))), shape=(len(pixels), size * size),
-                      dtype=np.float32)
-    A.sum_duplicates()
+
+def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
+                        image: Optional[np.ndarray] = None, blur: float = 0.0) -> ViewOperator:
+    """Sparse operator of one view for a ``size``² texture, sampled q×q per LR pixel, with a camera
+    blur of ``blur`` LR pixels (0: the pixel's box alone)."""
+    H, W = camera.height, camera.width
+    ras, _ = rasterize_view(mesh, camera.scaled(q))     # the virtual sensor q times finer (spec §2.1)
+    pixels, weight = usable_pixels(mesh, camera, ras, q, blur)
+    if blur > 0:
+        p = cells_per_pixel(blur, q)
+        Ky, Kx, cells = kernel_matrices(pixels, W, p, blur)
+        A = SparseChain([Ky, Kx, cell_matrix(mesh, ras, cells, (H * p, W * p), q // p, size)])
+    else:
+        A = cell_matrix(mesh, ras, pixels, (H, W), q, size)
     y = None if image is None else np.asarray(image, np.float32).reshape(-1, image.shape[-1])[pixels, :3]
-    return ViewOperator(A, pixels, weight.reshape(-1)[pixels].astype(np.float32), (H, W), y)
+    return ViewOperator(A, pixels, weight, (H, W), y)
 
 
-def operator_nnz_estimate(cameras: List[Camera], q: int) -> int:
-    """Upper bound on the non-zeros of all views' operators (4 taps per sample)."""
-    return sum(4 * c.width * c.height * q * q for c in cameras)
+def operator_nnz_estimate(cameras: List[Camera], q: int, blur: float = 0.0) -> int:
+    """Upper bound on the non-zeros of all views' operators (4 taps per sample, plus the blur kernel)."""
+    per_pixel = 4 * q * q
+    if blur > 0:
+        p = cells_per_pixel(blur, q)
+        taps = len(blur_kernel(blur, p)[1])
+        per_pixel += (p + 1) * taps
+    return sum(per_pixel * c.width * c.height for c in cameras)
+
+
+def _stack(factors: list, last: bool):
+    return sp.vstack(factors, format="csr", dtype=np.float32) if last else \
+        sp.block_diag(factors, format="csr", dtype=np.float32)
 
 
 @dataclass
 class StackedOperator:
     """All views' rows in one matrix (order-invariant sums over views become one product)."""
 
-    A: sp.csr_matrix
+    A: object
     weight: np.ndarray
     y: Optional[np.ndarray]
 
     @staticmethod
     def of(ops: List[ViewOperator]) -> "StackedOperator":
-        A = sp.vstack([o.A for o in ops], format="csr", dtype=np.float32)
+        if isinstance(ops[0].A, SparseChain):
+            n = len(ops[0].A.factors)
+            A = SparseChain([_stack([o.A.factors[k] for o in ops], k == n - 1) for k in range(n)])
+        else:
+            A = _stack([o.A for o in ops], True)
         w = np.concatenate([o.weight for o in ops])
         y = None if any(o.y is None for o in ops) else np.concatenate([o.y for o in ops])
         return StackedOperator(A, w, y)
@@ -172,8 +297,9 @@ def best_footprint(ops: List[ViewOperator]) -> np.ndarray:
     return out
 
 
-def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int) -> np.ndarray:
-    """Our own renderer (Route A): area-sample a textured mesh q×q per pixel, black background."""
+def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int, blur: float = 0.0) -> np.ndarray:
+    """Our own renderer (Route A): area-sample a textured mesh q×q per pixel, black background;
+    ``blur`` (LR pixels) weighs the samples by box ⊛ Gaussian instead of the box alone."""
     H, W = camera.height, camera.width
     ras, _ = rasterize_view(mesh, camera.scaled(q))
     face = ras.face.reshape(-1)
@@ -185,17 +311,28 @@ def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int) -> n
     flat = texture.reshape(-1, texture.shape[-1])
     out = np.zeros((face.size, texture.shape[-1]), np.float32)
     out[hit] = np.einsum("ij,ijk->ik", wts, flat[cols])
-    return out.reshape(H, q, W, q, -1).mean(axis=(1, 3))
+    if blur <= 0:
+        return out.reshape(H, q, W, q, -1).mean(axis=(1, 3))
+    first, w = blur_kernel(blur, q)
+    img = out.reshape(H * q, W * q, -1)
+    for axis, n in ((1, W), (0, H)):
+        pad = [(0, 0)] * img.ndim
+        pad[axis] = (-first, len(w))
+        padded = np.moveaxis(np.pad(img, pad), axis, 0)
+        img = np.moveaxis(sum(wk * padded[k:k + q * n:q] for k, wk in enumerate(w)), 0, axis)
+    return img.astype(np.float32)
 
 
-def face_footprints(mesh: TriMesh, camera: Camera, size: int) -> np.ndarray:
+def face_footprints(mesh: TriMesh, camera: Camera, size: int, visible: Optional[np.ndarray] = None) -> np.ndarray:
     """Per face: photo pixels per texel of a ``size``² texture in this view (0 where not visible).
 
-    Cheap native-scale probe (one rasterisation at the photo's resolution): projected triangle
-    area over UV triangle area, for the faces that win the depth test somewhere.
+    Cheap native-scale probe (one rasterisation at the photo's resolution, unless ``visible`` gives
+    the faces that win the depth test somewhere): projected triangle area over UV triangle area.
     """
-    ras, xy = rasterize_view(mesh, camera)
-    visible = np.bincount(ras.face[ras.hit], minlength=len(mesh.faces)) > 0
+    xy, z = camera.project(mesh.vertices)
+    if visible is None:
+        ras = rasterize(xy, z, mesh.faces, camera.height, camera.width)
+        visible = np.bincount(ras.face[ras.hit], minlength=len(mesh.faces)) > 0
 
     def area(p):
         e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]

@@ -123,7 +123,8 @@ class Refiner(nn.Module):
 
 
 class SparseViews:
-    """The stacked operator of a set of views as torch CSR tensors (A and Aᵀ), weights c, data y.
+    """The stacked operator of a set of views as torch CSR tensors (each factor and its transpose),
+    weights c, data y. ``A`` is a CSR matrix or a product of them (a blurred camera's ``K_y K_x S``).
 
     ``t`` is a texture batch (B, 3, R, R); the operator acts on its row-major texel vector
     (B·R·R, 3), so a batch of scenes is a block-diagonal operator.
@@ -131,21 +132,32 @@ class SparseViews:
 
     def __init__(self, A, weight, y, shape, device="cpu"):
         self.shape = shape  # (B, R, R)
-        self.A = _to_torch_csr(A, device)
-        self.At = _to_torch_csr(A.T.tocsr(), device)
+        factors = getattr(A, "factors", [A])
+        self.A = [_to_torch_csr(f, device) for f in factors]
+        self.At = [_to_torch_csr(f.T.tocsr(), device) for f in factors]
         self.c = torch.as_tensor(weight, device=device).unsqueeze(1)
         self.y = torch.as_tensor(y, device=device)
-        self.omega = self._image(self.At @ self.c)  # (B, 1, R, R)
+        self.omega = self._image(self._adjoint(self.c))  # (B, 1, R, R)
 
     def _image(self, v):
         B, R, _ = self.shape
         return v.reshape(B, R, R, -1).permute(0, 3, 1, 2)
 
+    def _forward(self, x):
+        for M, Mt in zip(reversed(self.A), reversed(self.At)):
+            x = _SparseMatmul.apply(x, M, Mt)
+        return x
+
+    def _adjoint(self, r):
+        for M, Mt in zip(self.A, self.At):
+            r = _SparseMatmul.apply(r, Mt, M)
+        return r
+
     def data_grad(self, t: torch.Tensor) -> torch.Tensor:
         """g = Σ_i A_iᵀ C_i (A_i t − y_i), same layout as ``t``."""
         flat = t.permute(0, 2, 3, 1).reshape(-1, 3)
-        residual = self.c * (_SparseMatmul.apply(flat, self.A, self.At) - self.y)
-        return self._image(_SparseMatmul.apply(residual, self.At, self.A))
+        residual = self.c * (self._forward(flat) - self.y)
+        return self._image(self._adjoint(residual))
 
 
 class _SparseMatmul(torch.autograd.Function):

@@ -4,9 +4,9 @@ from __future__ import annotations
 import os
 import time
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
-from typing import List, Optional
+from typing import Dict, List, Optional
 
 import numpy as np
 
@@ -14,6 +14,8 @@ from ..errors import InputError
 from ..memory import check_memory
 from ..progress import as_progress
 from ..types import TriMesh, View
+from .agreement import check_agreement
+from .blur import COARSE, Blur, BlurEstimate, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
 from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
@@ -51,6 +53,8 @@ class TextureSettings:
     weights_dir: Optional[str] = None   # folder with mvsr_x{2,4}.pt (default: the shipped weights)
     tile: int = 1024                    # texels per tile for the learned branches
     cg_iterations: Optional[int] = None  # CG iterations per MVA step (None: as trained)
+    blur: Blur = "auto"                 # camera blur: "auto" (estimated from the views), or the Gaussian's
+    #                                     sigma in photo pixels convolved with the pixel's box (0 = box alone)
 
 
 @dataclass
@@ -66,6 +70,9 @@ class TextureResult:
     scale: float                # effective scale N / N0 (N0: where a texel covers one photo pixel)
     method: str
     seconds: float
+    blur: float = 0.0           # the camera blur used (Gaussian sigma, photo pixels; 0 = the pixel's box)
+    blur_how: str = "given"     # "given", "estimated", or why it was not estimated (then box)
+    left_out: Dict[str, str] = field(default_factory=dict)   # views left out: name -> why
 
 
 def uv_areas(uv: np.ndarray) -> np.ndarray:
@@ -122,13 +129,16 @@ def unwrap(mesh: TriMesh, size: int) -> TriMesh:
     return xatlas_unwrap(mesh, size, padding=max(8, size // 256))
 
 
-def native_scale(mesh: TriMesh, cameras, size: int, progress=None) -> float:
-    """Effective scale N / N0 (spec §1): N0 is where one texel covers one photo pixel in the best view."""
+def native_scale(mesh: TriMesh, cameras, size: int, progress=None, visible=None) -> float:
+    """Effective scale N / N0 (spec §1): N0 is where one texel covers one photo pixel in the best view.
+
+    ``visible``: per camera, the faces it sees (as ``check_agreement`` found them), else rasterised here."""
     progress = as_progress(progress)
     best = np.zeros(len(mesh.faces))
     for i, cam in enumerate(cameras):
         progress(i / len(cameras), f"measuring view {i + 1}/{len(cameras)}")
-        np.maximum(best, face_footprints(mesh, cam, size), out=best)
+        seen = None if visible is None else visible[i]
+        np.maximum(best, face_footprints(mesh, cam, size, seen), out=best)
     seen = best > 0
     if not seen.any():
         raise InputError(f"none of the {len(cameras)} views sees the mesh (check camera poses and that the photos "
@@ -142,8 +152,10 @@ def native_scale(mesh: TriMesh, cameras, size: int, progress=None) -> float:
     return float(1.0 / np.sqrt(median))
 
 
-def _estimate_bytes(views, size, q, method) -> float:
-    nnz = operator_nnz_estimate([v.camera for v in views], q)
+def _estimate_bytes(views, size, q, method, blur: Blur) -> float:
+    # "auto": the widest operator it may choose (the finest cells serve blurs up to 1 px); blend: the box.
+    sigmas = (0.0,) if method == "blend" else COARSE + (0.95,) if blur == "auto" else (blur,)
+    nnz = max(operator_nnz_estimate([v.camera for v in views], q, s) for s in sigmas)
     ops = nnz * 12 * (2 if method == "blend" else 3)            # CSR values + indices, A and Aᵀ
     per_texture = size * size * 3 * 4
     work = {"blend": 4, "variational": 12, "learned": 14}[method] * per_texture
@@ -161,14 +173,14 @@ def _to_image(t):
     return t[0].permute(1, 2, 0).detach().cpu().numpy().astype(np.float32)
 
 
-def build_operators(mesh: TriMesh, views: List[View], size: int, q: int, progress) -> list:
+def build_operators(mesh: TriMesh, views: List[View], size: int, q: int, progress, blur: float = 0.0) -> list:
     """Every view's operator, two views at a time: the rasteriser and the sparse assembly are numpy
     calls that release the GIL, so threads use both cores (~1.6x on 2 cores). Progress (and thus
     cancellation) comes from the calling thread as the views complete."""
     workers = max(1, min(len(views), os.cpu_count() or 1, 4))
     pool = ThreadPoolExecutor(max_workers=workers)
     try:
-        futures = [pool.submit(build_view_operator, mesh, v.camera, size, q, v.image[..., :3]) for v in views]
+        futures = [pool.submit(build_view_operator, mesh, v.camera, size, q, v.image[..., :3], blur) for v in views]
         ops = []
         for i, future in enumerate(futures):
             progress(i / len(views), f"building the image-formation operator of view {i + 1}/{len(views)}")
@@ -179,11 +191,21 @@ def build_operators(mesh: TriMesh, views: List[View], size: int, q: int, progres
 
 
 def _lr_blend(mesh, views, size_lr, progress):
+    """(LR blend, views per texel, detail per texel): the photos' average at their resolution, and
+    where a blur estimate finds the most to compare. The average takes the pixel's box alone: it
+    inverts nothing, and back-projecting through the blur only widens it (x4, 8 views blurred by
+    0.5 / 1.0 px: 22.98 / 21.01 dB against 23.92 / 22.52 with the box)."""
+    from ..colour import linear_to_srgb
+
     ops = build_operators(mesh, views, size_lr, 2, progress)
     progress(1.0, "blending photos")
     st = StackedOperator.of(ops)
     known = observed_texels(st.coverage()).reshape(size_lr, size_lr)
-    return push_pull(st.back_project().reshape(size_lr, size_lr, 3), known)
+    t_lr = push_pull(st.back_project().reshape(size_lr, size_lr, 3), known)
+    seen = sum((o.A.T @ o.weight > 0).astype(np.float32) for o in ops).reshape(size_lr, size_lr)
+    grey = linear_to_srgb(t_lr, clip=True).mean(2)
+    detail = np.hypot(*np.gradient(grey)) * known
+    return t_lr, seen, detail
 
 
 def _bicubic(t_lr: np.ndarray, size: int):
@@ -257,8 +279,9 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
                   settings: Optional[TextureSettings] = None, progress=None, sip_only: bool = False) -> TextureResult:
     """Bake an ``size``² texture of ``mesh`` from calibrated ``views`` (photos in linear RGB).
 
-    ``sip_only`` (learned method): skip the multi-view block (the single-image prior alone; an
-    ablation for benchmarks).
+    Views that see nothing of the mesh, or whose depth map or silhouette contradicts it, are left
+    out (``TextureResult.left_out`` names them). ``sip_only`` (learned method): skip the multi-view
+    block (the single-image prior alone; an ablation for benchmarks).
     """
     start = time.perf_counter()
     settings = settings or TextureSettings()
@@ -266,20 +289,22 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
     views = list(views)
     size = int(size)
     _check_inputs(mesh, views, size, method)
+    blur = check_blur(settings.blur)
     from ..device import torch_device
 
     device = torch_device(settings.device)
     # Checked before the unwrap and the native-scale probe, which already scale with the texture size;
     # x4 (unless fixed) bounds the estimate, since the scale is only known after the probe.
-    check_memory(_estimate_bytes(views, size, settings.scale or 4, method), f"a {size}x{size} {method} texture "
-                 f"from {len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
+    check_memory(_estimate_bytes(views, size, settings.scale or 4, method, blur), f"a {size}x{size} {method} "
+                 f"texture from {len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
+    views, left_out, visible = check_agreement(mesh, views, progress.sub(0.0, 0.02))
 
     unwrapped = mesh.uv is None
     if unwrapped:
-        progress(0.0, "unwrapping UVs (xatlas)")
+        progress(0.02, "unwrapping UVs (xatlas)")
         mesh = unwrap(mesh, size)
     layout = uv_layout(mesh, size)
-    eff = native_scale(mesh, [v.camera for v in views], size, progress.sub(0.02, 0.1))
+    eff = native_scale(mesh, [v.camera for v in views], size, progress.sub(0.02, 0.05), visible)
     if eff < MIN_SCALE:
         raise InputError(f"the photos already resolve a {size}x{size} texture (effective scale x{eff:.2f} < "
                          f"x{MIN_SCALE}); choose a larger texture size (about {int(size * 2 / eff)}) or use "
@@ -293,8 +318,15 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
         raise InputError(f"texture scale {scale} is not supported; use 2 or 4")
 
     size_lr = max(4, int(round(size / scale)))
-    t_lr = _lr_blend(mesh, views, size_lr, progress.sub(0.1, 0.25))
-    ops_hr = build_operators(mesh, views, size, scale, progress.sub(0.25, 0.5))
+    t_lr, seen, detail = _lr_blend(mesh, views, size_lr, progress.sub(0.05, 0.2))
+    if method == "blend":
+        estimate = BlurEstimate(0.0, "not used: the blend averages the photos")
+    elif blur == "auto":
+        estimate = estimate_blur(mesh, views, min(size, max(16, int(round(2 * size / eff)))), detail, seen,
+                                 progress.sub(0.2, 0.3))
+    else:
+        estimate = BlurEstimate(blur, "given")
+    ops_hr = build_operators(mesh, views, size, scale, progress.sub(0.3, 0.5), estimate.sigma)
     footprint = best_footprint(ops_hr)
     stacked = StackedOperator.of(ops_hr)
     omega = stacked.coverage()
@@ -331,4 +363,5 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
     return TextureResult(texture=texture.astype(np.float32), observed=(observed.reshape(size, size) & layout.mask),
                          coverage=omega.reshape(size, size), footprint=footprint.reshape(size, size),
                          uv=mesh.uv, unwrapped=unwrapped, scale=eff, method=method,
-                         seconds=time.perf_counter() - start)
+                         seconds=time.perf_counter() - start, blur=estimate.sigma, blur_how=estimate.how,
+                         left_out=left_out)

@@ -103,6 +103,7 @@ def inputs(tmp_path_factory):
     write_views_folder(root / "quad_views", _quad_views(2))
     write_obj(root / "quad.obj", TriMesh(QUAD_V, QUAD_F, QUAD_UV))
     write_obj(root / "quad_no_vt.obj", TriMesh(QUAD_V, QUAD_F))
+    write_obj(root / "quad_y_up.obj", TriMesh(QUAD_V[:, [0, 2, 1]] * [1, 1, -1], QUAD_F, QUAD_UV))  # Blender's Y up
     write_obj(root / "quad_flat.obj", TriMesh(np.zeros((4, 3), np.float32), QUAD_F, QUAD_UV))
     (root / "quad_nan.obj").write_text((root / "quad.obj").read_text().replace("v -0.5 -0.5 0", "v nan -0.5 0"))
     return root
@@ -219,7 +220,14 @@ ROWS = [
     ("texture-colmap-distortion", ["texture", "{in}/quad.obj", "{in}/colmap_opencv", "--size", "256", "--output",
                                    "{out}/t.png"], r"non-zero distortion", ()),
     ("texture-colmap-fisheye", ["texture", "{in}/quad.obj", "{in}/colmap_fisheye", "--size", "256", "--output",
-                                "{out}/t.png"], r"^(?!.*fused).*OPENCV_FISHEYE\): distorted camera models are not supported", ()),
+                                "{out}/t.png"],
+     r"^(?!.*fused).*OPENCV_FISHEYE\): distorted camera models are not supported", ()),
+    ("texture-blur-negative", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--blur", "gaussian:-1",
+                               "--output", "{out}/t.png"], r"blur sigma -1 is out of range; choose 0 \(box\) to 2", ()),
+    ("texture-blur-junk", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--blur", "soft", "--output",
+                           "{out}/t.png"], r"blur 'soft' is not understood; use auto, box or gaussian:SIGMA", ()),
+    ("texture-mesh-exported-y-up", ["texture", "{in}/quad_y_up.obj", "{in}/quad_views", "--size", "256", "--output",
+                                    "{out}/t.png"], r"rotated by 90 degrees about X: was it exported with Y up\?", ()),
     ("texture-size-0", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "0", "--output", "{out}/t.png"],
      r"texture size 0 is out of range; choose 16 to 8192", ()),
     ("texture-size-negative", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "-5", "--output",

@@ -8,7 +8,7 @@ torch = pytest.importorskip("torch")
 from hifi3d.core.errors import InputError  # noqa: E402
 from hifi3d.core.colour import decode_curve, encode_curve, linear_to_srgb  # noqa: E402
 from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
-from hifi3d.core.texture import super_resolve  # noqa: E402
+from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
 from hifi3d.core.texture.formation import build_view_operator, rasterize_view, render_view  # noqa: E402
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
 from hifi3d.core.texture.network import srgb_decode, srgb_encode  # noqa: E402
@@ -256,3 +256,161 @@ def test_network_srgb_is_the_colour_module_curve():
     encoded.sum().backward()
     assert torch.isfinite(t.grad).all()
     assert float(t.grad[np.searchsorted(x, 0.5)]) == pytest.approx((0.5 ** (1 / 2.4 - 1)) * 1.055 / 2.4, rel=1e-3)
+
+
+# -- mesh and cameras that do not agree ------------------------------------------------------------
+
+def _block(extent=(1.0, 0.5, 0.3), n=4) -> TriMesh:
+    """A box resting on z = 0 (each side an n×n grid), unwrapped: an object whose up axis matters."""
+    ex = np.asarray(extent) / 2
+    g = np.linspace(-1, 1, n + 1)
+    A, B = np.meshgrid(g, g)
+    verts, faces = [], []
+    for axis in range(3):
+        for sign in (-1, 1):
+            others = [a for a in range(3) if a != axis]
+            P = np.zeros((n + 1, n + 1, 3))
+            P[..., axis] = sign
+            P[..., others[0]], P[..., others[1]] = (A, B) if sign > 0 else (B, A)
+            i = np.arange((n + 1) ** 2).reshape(n + 1, n + 1) + sum(len(v) for v in verts)
+            verts.append(P.reshape(-1, 3))
+            a, b, c, d = i[:-1, :-1].ravel(), i[:-1, 1:].ravel(), i[1:, 1:].ravel(), i[1:, :-1].ravel()
+            f = np.concatenate([np.stack([a, b, c], 1), np.stack([a, c, d], 1)])
+            faces.append(f if (axis != 1) == (sign > 0) else f[:, ::-1])
+    mesh = TriMesh((np.concatenate(verts) * ex + [0, 0, ex[2]]).astype(np.float32), np.concatenate(faces))
+    return xatlas_unwrap(mesh, 256, 4)
+
+
+def _orbit_views(mesh, n=8, width=96, depth=True, seed=0):
+    rng = np.random.default_rng(seed)
+    gt = procedural_texture(256, 4)
+    views = []
+    for k in range(n):
+        a, el = 2 * np.pi * k / n + rng.uniform(-.2, .2), rng.uniform(0.3, 1.0)
+        eye = np.array([0, 0, 0.15]) + 2.2 * np.array([np.cos(a) * np.cos(el), np.sin(a) * np.cos(el), np.sin(el)])
+        f = 1.1 * width
+        cam = Camera(np.array([[f, 0, (width - 1) / 2], [0, f, (width - 1) / 2], [0, 0, 1]]),
+                     look_at(eye, np.array([0, 0, 0.15])), width, width)
+        ras, _ = rasterize_view(mesh, cam)
+        d = np.where(ras.hit, ras.depth, 0).astype(np.float32) if depth else None
+        views.append(View(f"v{k}", cam, depth=d, image=render_view(mesh, cam, gt, 2)))
+    return views
+
+
+def _exported_y_up(mesh: TriMesh) -> TriMesh:
+    """What Blender's OBJ export with its default axes (Y up, forward -Z) writes: (x, z, -y)."""
+    v = mesh.vertices
+    return TriMesh(np.stack([v[:, 0], v[:, 2], -v[:, 1]], 1), mesh.faces, mesh.uv)
+
+
+@pytest.mark.parametrize("depth", [True, False], ids=["depth-maps", "silhouettes"])
+def test_a_mesh_exported_with_y_up_is_refused_naming_the_axes(depth):
+    from hifi3d.core.texture.agreement import check_agreement
+
+    mesh = _block()
+    views = _orbit_views(mesh, depth=depth)
+    kept, left_out, _ = check_agreement(mesh, views)
+    assert len(kept) == len(views) and not left_out
+    with pytest.raises(InputError, match=r"rotated by 90 degrees about X: was it exported with Y up\? Re-export it "
+                                         r"with Z up"):
+        check_agreement(_exported_y_up(mesh), views)
+    with pytest.raises(InputError, match=r"exported with Y up"):
+        super_resolve(_exported_y_up(mesh), views, 256, "blend")
+
+
+def test_views_that_see_nothing_of_the_mesh_are_left_out_by_name():
+    size, scale = 64, 4
+    mesh, views = _shifted_views(procedural_texture(size, 1), size, scale)
+    pose = look_at(np.array([0, 0, 2.0]), np.array([0, 0, 4.0]), up=(0, 1, 0))
+    away = View("away", Camera(views[0].camera.K, pose, views[0].camera.width, views[0].camera.height),
+                image=views[0].image)
+    settings = TextureSettings(blur=0.0)
+    with_away = super_resolve(mesh, views + [away], size, "blend", settings)
+    assert list(with_away.left_out) == ["away"] and "nothing of the mesh is visible" in with_away.left_out["away"]
+    np.testing.assert_array_equal(with_away.texture, super_resolve(mesh, views, size, "blend", settings).texture)
+    # A pose that sees the mesh where its photo shows none of it (the others agree): left out too.
+    wrong = View("wrong", views[1].camera, image=np.zeros_like(views[1].image))
+    left_out = super_resolve(mesh, views + [wrong], size, "blend", settings).left_out
+    assert list(left_out) == ["wrong"] and "silhouette does not match" in left_out["wrong"]
+
+
+# -- camera blur -----------------------------------------------------------------------------------
+
+def test_blur_setting():
+    from hifi3d.core.texture import check_blur, parse_blur
+
+    assert parse_blur("auto") == "auto" and parse_blur("box") == 0.0 and parse_blur("Gaussian:0.75") == 0.75
+    for bad, message in (("gaussian:-1", "out of range"), ("gaussian:2.5", "out of range"), ("fuzzy", "not understood"),
+                         ("gaussian:", "not understood"), ("gaussian:nan", "out of range")):
+        with pytest.raises(InputError, match=f"blur .*{message}"):
+            parse_blur(bad)
+    with pytest.raises(InputError, match="blur"):
+        check_blur(-0.5)
+
+
+@pytest.mark.parametrize("sigma", [0.4, 1.5])
+def test_blurred_operator_predicts_blurred_photos(rng, sigma):
+    """A_i t against our renderer's box ⊛ Gaussian at 8×8 samples; the chain's adjoint is its transpose."""
+    from hifi3d.core.texture.formation import SparseChain
+
+    size = 128
+    gt = procedural_texture(size, 6, "bricks")
+    mesh, cam = quad(), frontal_camera(size, 4, 0.3, 0.1)
+    photo = render_view(mesh, cam, gt, 8, blur=sigma)
+    op = build_view_operator(mesh, cam, size, 4, photo, blur=sigma)
+    box = build_view_operator(mesh, cam, size, 4, photo)
+    assert isinstance(op.A, SparseChain) and len(op.pixels) > 200
+    np.testing.assert_allclose(op.A @ np.ones(size * size, np.float32), 1.0, atol=1e-5)
+    err = np.abs(op.A @ gt.reshape(-1, 3) - op.y).mean()
+    rows = np.searchsorted(box.pixels, op.pixels)
+    assert err < 0.2 * np.abs(box.A @ gt.reshape(-1, 3) - photo.reshape(-1, 3)[box.pixels])[rows].mean()
+    x = rng.random(size * size).astype(np.float32)
+    y = rng.random(op.A.shape[0]).astype(np.float32)
+    assert abs(float((op.A @ x) @ y) - float(x @ (op.A.T @ y))) <= 1e-5 * np.linalg.norm(op.A @ x) * np.linalg.norm(y)
+
+
+@pytest.mark.parametrize("sigma", [0.0, 1.2])
+def test_blur_estimate_recovers_a_known_sigma(sigma):
+    """Eight views of a relief patch at x4 from varied distances and angles, blurred by a known Gaussian."""
+    from hifi3d.core.training.texture_scenes import add_noise, patch_geometry
+
+    seed = 8310 + int(10 * sigma)
+    gt, mesh, cams, rng = patch_geometry(seed, 256, 4, 8, procedural_texture(256, seed, "bricks"))
+    views = [View(str(k), c, image=add_noise(render_view(mesh, c, gt, 8, blur=sigma), rng)) for k, c in enumerate(cams)]
+    result = super_resolve(mesh, views, 256, "variational", TextureSettings(iterations=1))
+    assert result.blur_how == "estimated" and abs(result.blur - sigma) <= 0.15
+
+
+def test_cli_reports_blur_and_left_out_views(tmp_path, capfd):
+    """The texture's statistics .json and stderr name the camera blur and the views left out."""
+    import json
+
+    from hifi3d.core import ViewSet, cli, io
+
+    size = 64
+    mesh, views = _shifted_views(procedural_texture(size, 5), size, 4)
+    pose = look_at(np.array([0, 0, 2.0]), np.array([0, 0, 4.0]), up=(0, 1, 0))
+    away = View("away", Camera(views[0].camera.K, pose, views[0].camera.width, views[0].camera.height),
+                image=views[0].image)
+    io.write_obj(tmp_path / "quad.obj", mesh)
+    blank = np.zeros((away.camera.height, away.camera.width), np.float32)     # no depth measured
+    io.write_views_folder(tmp_path / "views", ViewSet([View(v.name, v.camera, depth=blank, image=v.image)
+                                                       for v in views + [away]]))
+    out = tmp_path / "t.png"
+    assert cli.main(["texture", str(tmp_path / "quad.obj"), str(tmp_path / "views"), "--size", str(size),
+                     "--method", "variational", "--blur", "gaussian:0.5", "--output", str(out)]) == 0
+    err = capfd.readouterr().err
+    assert "hifi3d texture: warning: view 'away' left out: nothing of the mesh is visible in it" in err
+    assert "camera blur: Gaussian sigma 0.50 px over the pixel's box (given)" in err
+    stats = json.loads(out.with_suffix(".json").read_text())
+    assert stats["blur_sigma"] == 0.5 and stats["blur"] == "given" and stats["views"] == 4
+    assert list(stats["views_left_out"]) == ["away"] and stats["method"] == "variational"
+
+
+def test_texture_help_names_both_scene_formats_and_the_blur(capsys):
+    from hifi3d.core import cli
+
+    with pytest.raises(SystemExit):
+        cli.main(["texture", "--help"])
+    text = " ".join(capsys.readouterr().out.split())
+    assert "views folder (views.json) or COLMAP workspace" in text and "gaussian:SIGMA" in text

@@ -1,0 +1,334 @@
+"""The camera blur setting and its estimation from the views (hold-out prediction).
+
+The blur is the Gaussian (sigma in photo pixels) that the image-formation operator convolves with
+the pixel's box. One photo cannot tell a blurred camera from a blurred texture, but views that see
+the same surface at other scales and angles can: a texture reconstructed from some views with the
+right sigma predicts the others best. The estimate holds views out in turn, on a window of the
+texture where many views see detail, at about two texels per photo pixel and 4×4 samples per
+pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture: at 1 % of
+the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45).
+On generated relief patches at x4 (8 views, 8-bit-like noise, 49 cases of 0 to 2 px) it was within
+0.1 px in 46; smooth fbm noise textures read up to 0.24 px for an unblurred camera.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import List, Optional, Union
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..errors import InputError
+from ..types import Camera, TriMesh, View
+from .formation import (MAX_BLUR, SparseChain, StackedOperator, ViewOperator, blur_reach, cell_matrix,
+                        kernel_matrices, rasterize_view, texel_coords, usable_pixels)
+
+Blur = Union[str, float]      # "auto", or sigma in LR pixels (0 = the pixel's box alone)
+WINDOW = 64                   # texels per side of the window the estimate solves for
+MU = 3e-4                     # smoothness weight relative to the mean coverage
+CG_ITERATIONS = 150           # at most, per solve
+CG_TOLERANCE = 2e-3           # relative residual where a solve stops
+FOLDS = 4
+COARSE = (0.0, 0.5, 1.0, 1.5, 2.0)
+TOLERANCE = 0.03              # LR pixels: the search stops when its bracket is this narrow
+MIN_PIXELS = 200              # held-out pixels the estimate needs to score
+NOISE_SAMPLES = 3             # columns of unit noise sent through each solve
+SAMPLES = 4                   # per photo pixel and axis in the estimate
+
+
+def parse_blur(text) -> Blur:
+    """``auto``, ``box`` or ``gaussian:SIGMA`` (also a bare number) -> the ``blur`` setting."""
+    if not isinstance(text, str):
+        return check_blur(text)
+    word = text.strip().lower()
+    if word in ("auto", "box"):
+        return "auto" if word == "auto" else 0.0
+    number = word[len("gaussian:"):] if word.startswith("gaussian:") else word
+    try:
+        sigma = float(number)
+    except ValueError:
+        raise InputError(f"blur '{text}' is not understood; use auto, box or gaussian:SIGMA (SIGMA in photo "
+                         f"pixels, 0 to {MAX_BLUR:g})") from None
+    return check_blur(sigma)
+
+
+def check_blur(blur) -> Blur:
+    """The ``blur`` setting, checked: "auto" or a sigma in [0, MAX_BLUR] LR pixels."""
+    if isinstance(blur, str):
+        if blur == "auto":
+            return blur
+        return parse_blur(blur)
+    try:
+        sigma = float(blur)
+    except (TypeError, ValueError):
+        raise InputError(f"blur {blur!r} must be 'auto' or a sigma in photo pixels") from None
+    if not (0.0 <= sigma <= MAX_BLUR):
+        raise InputError(f"blur sigma {sigma:g} is out of range; choose 0 (box) to {MAX_BLUR:g} photo pixels")
+    return sigma
+
+
+@dataclass
+class BlurEstimate:
+    """The sigma used, how it was found ("given", "estimated", or why it could not be) and the
+    hold-out errors of the sigmas tried (relative to the best)."""
+
+    sigma: float
+    how: str
+    tried: List[tuple] = field(default_factory=list)
+
+
+def _cells(sigma: float) -> int:
+    """Cells per photo pixel and axis for ``sigma``: each sample its own while the kernel is narrow,
+    half as many from 1 px on (where the kernel is long and the difference small)."""
+    return SAMPLES if sigma < 1.0 else SAMPLES // 2
+
+
+# Each cell size with the widest sigma it serves.
+_LEVELS = ((SAMPLES, 1.0), (SAMPLES // 2, MAX_BLUR))
+
+
+@dataclass
+class _Probe:
+    """One view's pixels inside the window: per cell size, the cells of the widest blur it serves
+    and their texel taps."""
+
+    pixels: np.ndarray
+    width: int
+    cells: dict                # cells per pixel -> (cell indices, cells × window texels CSR)
+    y: np.ndarray
+    c: np.ndarray
+
+    def operator(self, sigma: float):
+        p = _cells(sigma)
+        known, S = self.cells[p]
+        Ky, Kx, cells = kernel_matrices(self.pixels, self.width, p, sigma)
+        at = np.searchsorted(known, cells)
+        Kx = sp.csr_matrix((Kx.data, at[Kx.indices], Kx.indptr), shape=(Kx.shape[0], len(known)))
+        return Ky, Kx, S
+
+
+def _crop(camera: Camera, x0: int, y0: int, x1: int, y1: int) -> Camera:
+    K = camera.K.copy()
+    K[0, 2] -= x0
+    K[1, 2] -= y0
+    return Camera(K, camera.world_from_camera, x1 - x0, y1 - y0)
+
+
+def _window_cells(mesh, ras, pixels, grid, p: int, sigma: float, size: int, window):
+    """(cells, their taps inside the window as CSR, pixels whose kernel reads only window texels)."""
+    (x0, y0), n = window, WINDOW
+    H, W = grid
+    Ky, Kx, cells = kernel_matrices(pixels, W, p, sigma)
+    S = cell_matrix(mesh, ras, cells, (H * p, W * p), SAMPLES // p, size).tocoo()
+    tx, ty = S.col % size - x0, S.col // size - y0
+    inside = (tx >= 0) & (tx < n) & (ty >= 0) & (ty < n)
+    outside = np.bincount(S.row[~inside], minlength=len(cells)) > 0
+    keep = (Ky @ (Kx @ outside.astype(np.float32))) == 0
+    S = sp.csr_matrix((S.data[inside], (S.row[inside], ty[inside] * n + tx[inside])), shape=(len(cells), n * n),
+                      dtype=np.float32)
+    return cells, S, keep
+
+
+def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray) -> Optional[_Probe]:
+    """The view cropped to where the window's faces project, its pixels whose widest kernel reads
+    only window texels."""
+    cam = view.camera
+    xy, z = cam.project(mesh.vertices[np.unique(mesh.faces[faces])])
+    xy = xy[z > 0]
+    if len(xy) == 0:
+        return None
+    margin = blur_reach(MAX_BLUR) + 2
+    lo = np.maximum(np.floor(xy.min(0)) - margin, 0).astype(int)
+    hi = np.minimum(np.ceil(xy.max(0)) + margin + 1, [cam.width, cam.height]).astype(int)
+    if np.any(hi - lo < 2 * margin + 1):
+        return None
+    crop = _crop(cam, lo[0], lo[1], hi[0], hi[1])
+    ras, _ = rasterize_view(mesh, crop.scaled(SAMPLES))
+    pixels, c = usable_pixels(mesh, crop, ras, SAMPLES, MAX_BLUR)
+    grid = (crop.height, crop.width)
+    keep = np.ones(len(pixels), bool)
+    for p, sigma in _LEVELS:     # a cell with a tap outside the window reads texels not solved for
+        keep &= _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[2]
+    if not keep.any():
+        return None
+    pixels, c = pixels[keep], c[keep]
+    cells = {p: _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[:2] for p, sigma in _LEVELS}
+    image = np.asarray(view.image[lo[1]:hi[1], lo[0]:hi[0], :3], np.float32)
+    return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c)
+
+
+def _window(mesh: TriMesh, size: int, detail: np.ndarray, seen: np.ndarray):
+    """Top-left texel of the WINDOW² square (in the ``size``² texture) where the views see the most
+    detail: ``detail`` and ``seen`` (views per texel) are given on a coarser square grid."""
+    from scipy.ndimage import uniform_filter
+
+    g = detail.shape[0]
+    w = max(1, int(round(WINDOW * g / size)))
+    score = uniform_filter(detail * np.minimum(seen, 8) * (seen >= 2), w, mode="constant")
+    cy, cx = np.unravel_index(int(np.argmax(score)), score.shape)
+    half = WINDOW / 2
+    x0 = int(np.clip(round((cx + 0.5) * size / g - half), 0, size - WINDOW))
+    y0 = int(np.clip(round((cy + 0.5) * size / g - half), 0, size - WINDOW))
+    return x0, y0
+
+
+def _faces_in(mesh: TriMesh, size: int, window) -> np.ndarray:
+    x, y = texel_coords(mesh.uv, size)
+    (x0, y0), n = window, WINDOW
+    hit = (x.max(1) >= x0 - 1) & (x.min(1) <= x0 + n) & (y.max(1) >= y0 - 1) & (y.min(1) <= y0 + n)
+    return np.flatnonzero(hit)
+
+
+def _laplacian(t: np.ndarray, n: int) -> np.ndarray:
+    """GᵀG t for forward differences on the n×n window (t: (n², 3))."""
+    T = t.reshape(n, n, -1)
+    gx, gy = np.diff(T, axis=1), np.diff(T, axis=0)
+    out = np.zeros_like(T)
+    out[:, :-1] -= gx
+    out[:, 1:] += gx
+    out[:-1] -= gy
+    out[1:] += gy
+    return out.reshape(t.shape)
+
+
+class _Stack:
+    """Some views' operators stacked (one product per factor), with the transposes made once."""
+
+    def __init__(self, probes: List[_Probe], chains: List[SparseChain]):
+        st = StackedOperator.of([ViewOperator(a, p.pixels, p.c, (0, 0)) for p, a in zip(probes, chains)])
+        self.A, self.At, self.c = st.A, st.A.T, st.weight[:, None]
+
+    def forward(self, t):
+        return self.A @ t
+
+    def adjoint(self, r):
+        return self.At @ r
+
+
+class _Folds:
+    """Hold-out prediction error of a sigma: reconstruct from the other views, predict the held-out."""
+
+    def __init__(self, probes: List[_Probe]):
+        self.probes = probes
+        n = len(probes)
+        self.folds = [list(range(k, n, min(FOLDS, n))) for k in range(min(FOLDS, n))]
+        self.solved = [dict() for _ in self.folds]     # per fold: sigma -> reconstruction
+        # Unit noise goes through the same solves: see ``error``.
+        rng = np.random.default_rng(0)
+        self.data = [np.concatenate([p.y, rng.standard_normal((len(p.y), NOISE_SAMPLES), np.float32)], 1)
+                     for p in probes]
+        # The held-out pixels scored are the same for every sigma (else the error jumps as they change):
+        # those whose widest kernel reads only texels the other views cover well.
+        widest = [SparseChain(p.operator(MAX_BLUR)) for p in probes]
+        self.good = []
+        for held in self.folds:
+            train = _Stack([probes[i] for i in range(n) if i not in held],
+                           [widest[i] for i in range(n) if i not in held])
+            cover = train.adjoint(train.c)[:, 0]
+            known = (cover > 0.3 * np.median(cover[cover > 0])).astype(np.float32)
+            held_op = _Stack([probes[h] for h in held], [widest[h] for h in held])
+            self.good.append(held_op.forward(known[:, None])[:, 0] > 0.999)
+        self.scored = sum(int(g.sum()) for g in self.good)
+
+    @staticmethod
+    def _solve(op: _Stack, data: np.ndarray, mu: float, x: np.ndarray) -> np.ndarray:
+        """Jacobi-preconditioned CG on (AᵀCA + μ GᵀG) t = AᵀC y (each column), warm-started at ``x``."""
+        def H(v):
+            return op.adjoint(op.c * op.forward(v)) + mu * _laplacian(v, WINDOW)
+        b = op.adjoint(op.c * data)
+        m_inv = 1.0 / (op.adjoint(op.c) + 8 * mu)
+        r = b - H(x)
+        z = m_inv * r
+        d = z
+        rz = (r * z).sum(0)
+        stop = CG_TOLERANCE * np.linalg.norm(b, axis=0)
+        for _ in range(CG_ITERATIONS):
+            if np.all(np.linalg.norm(r, axis=0) <= stop):     # every column: data and noise differ in scale
+                break
+            Hd = H(d)
+            alpha = rz / np.maximum((d * Hd).sum(0), 1e-30)
+            x = x + alpha * d
+            r = r - alpha * Hd
+            z = m_inv * r
+            rz_new = (r * z).sum(0)
+            d = z + rz_new / np.maximum(rz, 1e-30) * d
+            rz = rz_new
+        return x
+
+    def error(self, sigma: float) -> float:
+        """The held-out prediction error over what noise alone would leave: the error is the
+        texture's misfit plus the photos' noise σn² times (1 + u), u being what the reconstruction
+        carries of the others' noise into the prediction; u shrinks as sigma grows (a wider kernel
+        averages it away), which alone pulls the estimate up on smooth textures. Unit noise sent
+        through the same solve measures u; the misfit vanishing at the true sigma, that sigma
+        minimises error / (1 + u) whatever σn."""
+        chains = [SparseChain(p.operator(sigma)) for p in self.probes]
+        everything = _Stack(self.probes, chains)
+        omega = everything.adjoint(everything.c)[:, 0]
+        mu = MU * float(omega[omega > 0].mean())
+        err = weight = noise = 0.0
+        for k, held in enumerate(self.folds):
+            train = [i for i in range(len(chains)) if i not in held]
+            op = _Stack([self.probes[i] for i in train], [chains[i] for i in train])
+            # Warm-started at the nearest sigma solved so far, and solved to a tolerance, so that the
+            # error does not depend on the order in which sigmas are tried.
+            near = min(self.solved[k], key=lambda s: abs(s - sigma), default=None)
+            x0 = np.zeros((WINDOW * WINDOW, 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
+            t = self._solve(op, np.concatenate([self.data[i] for i in train]), mu, x0)
+            self.solved[k][sigma] = t
+            held_op = _Stack([self.probes[h] for h in held], [chains[h] for h in held])
+            good = self.good[k]
+            predicted = held_op.forward(t)[good]
+            r = predicted[:, :3] - np.concatenate([self.probes[h].y for h in held])[good]
+            c = held_op.c[good]
+            err += float((c * r * r).sum())
+            noise += 3 / NOISE_SAMPLES * float((c * predicted[:, 3:] ** 2).sum())
+            weight += 3 * float(c.sum())
+        return err / (weight + noise)
+
+
+def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarray, seen: np.ndarray,
+                  progress=None) -> BlurEstimate:
+    """Estimate the camera blur on a window of the ``size``² texture (about two texels per photo
+    pixel); ``detail`` and ``seen`` (per texel of a coarser square grid: contrast, and how many
+    views see it) choose the window."""
+    if len(views) < 2:
+        return BlurEstimate(0.0, "box: one view cannot tell camera blur from texture blur")
+    window = _window(mesh, size, detail, seen)
+    faces = _faces_in(mesh, size, window)
+    probes = []
+    for i, v in enumerate(views):
+        if progress is not None:
+            progress(0.2 * i / len(views), f"estimating the camera blur: view {i + 1}/{len(views)}")
+        p = _probe(mesh, v, size, window, faces)
+        if p is not None:
+            probes.append(p)
+    if len(probes) < 2:
+        return BlurEstimate(0.0, "box: too few views see the same detail to estimate the blur")
+    folds = _Folds(probes)
+    if folds.scored < MIN_PIXELS:
+        return BlurEstimate(0.0, "box: too few views see the same detail to estimate the blur")
+    tried = {}
+
+    def error(sigma):
+        sigma = round(float(sigma), 4)
+        if sigma not in tried:
+            if progress is not None:
+                progress(0.2 + 0.8 * min(len(tried) / 12, 1.0), f"estimating the camera blur: sigma {sigma:.2f}")
+            tried[sigma] = folds.error(sigma)
+        return tried[sigma]
+
+    k = int(np.argmin([error(s) for s in COARSE]))
+    a, b = COARSE[max(k - 1, 0)], COARSE[min(k + 1, len(COARSE) - 1)]
+    golden = (5 ** 0.5 - 1) / 2
+    c, d = b - golden * (b - a), a + golden * (b - a)
+    while b - a > TOLERANCE:
+        if error(c) < error(d):
+            b, d = d, c
+            c = b - golden * (b - a)
+        else:
+            a, c = c, d
+            d = a + golden * (b - a)
+    best = min(tried, key=tried.get)
+    lowest = tried[best]
+    return BlurEstimate(float(best), "estimated", sorted((s, e / lowest) for s, e in tried.items()))

@@ -19,14 +19,10 @@ from .blur import COARSE, Blur, BlurEstimate, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
 from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
+from .scale import MAX_SIZE, MIN_SIZE, check_scale, native_scale, uv_areas
 
 METHODS = ("learned", "variational", "blend")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
-MIN_SCALE = 1.2
-# Beyond this one photo pixel spans over a thousand texels: a quad 4 pixels wide in every photo
-# (x64) left the base texture unobserved and came out black.
-MAX_SCALE = 32.0
-MAX_SIZE = 8192
 # λ per scale, chosen in the spec's range [1e-3, 1e-2] on generated scenes rendered by Blender
 # (x4, 8 views, PSNR: 27.67 / 28.09 dB at 4e-3 / 1e-2 for TV alone, 29.29 / 29.36 with the
 # network; x2: 33.96 / 33.50 for TV alone). At x4 a texel gets a quarter of the x2 coverage, so
@@ -75,12 +71,6 @@ class TextureResult:
     left_out: Dict[str, str] = field(default_factory=dict)   # views left out: name -> why
 
 
-def uv_areas(uv: np.ndarray) -> np.ndarray:
-    """(F,) area of each face in the UV square (``uv``: (F, 3, 2) corners)."""
-    e1, e2 = uv[:, 1] - uv[:, 0], uv[:, 2] - uv[:, 0]
-    return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-
-
 def check_mesh(mesh: TriMesh) -> None:
     """InputError unless ``mesh`` can carry a texture (callers prefix the file or object it came from)."""
     if not np.all(np.isfinite(mesh.vertices)):
@@ -101,8 +91,8 @@ def check_mesh(mesh: TriMesh) -> None:
 def _check_inputs(mesh: TriMesh, views: List[View], size: int, method: str) -> None:
     if method not in METHODS:
         raise InputError(f"texture method '{method}' is unknown; use one of {', '.join(METHODS)}")
-    if not 16 <= int(size) <= MAX_SIZE:
-        raise InputError(f"texture size {size} is out of range; choose 16 to {MAX_SIZE}")
+    if not MIN_SIZE <= int(size) <= MAX_SIZE:
+        raise InputError(f"texture size {size} is out of range; choose {MIN_SIZE} to {MAX_SIZE}")
     check_mesh(mesh)
     if not views:
         raise InputError("no views given: a texture needs at least one calibrated photo")
@@ -127,29 +117,6 @@ def unwrap(mesh: TriMesh, size: int) -> TriMesh:
     """The UV map a mesh without one gets for a ``size``² texture (xatlas; padding grows with the size)."""
     _check_manifold(mesh)
     return xatlas_unwrap(mesh, size, padding=max(8, size // 256))
-
-
-def native_scale(mesh: TriMesh, cameras, size: int, progress=None, visible=None) -> float:
-    """Effective scale N / N0 (spec §1): N0 is where one texel covers one photo pixel in the best view.
-
-    ``visible``: per camera, the faces it sees (as ``check_agreement`` found them), else rasterised here."""
-    progress = as_progress(progress)
-    best = np.zeros(len(mesh.faces))
-    for i, cam in enumerate(cameras):
-        progress(i / len(cameras), f"measuring view {i + 1}/{len(cameras)}")
-        seen = None if visible is None else visible[i]
-        np.maximum(best, face_footprints(mesh, cam, size, seen), out=best)
-    seen = best > 0
-    if not seen.any():
-        raise InputError(f"none of the {len(cameras)} views sees the mesh (check camera poses and that the photos "
-                         "show the object)")
-    # Median over texels, i.e. over faces weighted by their UV area.
-    uv_area = uv_areas(mesh.uv)[seen]
-    f = best[seen]
-    order = np.argsort(f)
-    cum = np.cumsum(uv_area[order])
-    median = f[order][np.searchsorted(cum, 0.5 * cum[-1])]
-    return float(1.0 / np.sqrt(median))
 
 
 def _estimate_bytes(views, size, q, method, blur: Blur) -> float:
@@ -305,14 +272,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
         mesh = unwrap(mesh, size)
     layout = uv_layout(mesh, size)
     eff = native_scale(mesh, [v.camera for v in views], size, progress.sub(0.02, 0.05), visible)
-    if eff < MIN_SCALE:
-        raise InputError(f"the photos already resolve a {size}x{size} texture (effective scale x{eff:.2f} < "
-                         f"x{MIN_SCALE}); choose a larger texture size (about {int(size * 2 / eff)}) or use "
-                         "lower-resolution photos")
-    if eff > MAX_SCALE:
-        raise InputError(f"the photos see too little of the mesh for a {size}x{size} texture (effective scale "
-                         f"x{eff:.0f}, at most x{MAX_SCALE:.0f}); choose a texture size of about "
-                         f"{max(16, int(size * 4 / eff))} or closer / higher-resolution photos")
+    check_scale(eff, size)
     scale = settings.scale or (4 if eff >= 3.0 else 2)
     if scale not in (2, 4):
         raise InputError(f"texture scale {scale} is not supported; use 2 or 4")

@@ -10,6 +10,8 @@ from . import jobs, preferences
 
 _CATEGORY = "HiFi 3D"
 _SKIPPED_PROPERTIES = {"rna_type", "name"}
+# A setting that only matters for one choice of another is shown only then.
+_SHOWN_WHEN = {"custom_size": ("size", 'CUSTOM'), "blur_sigma": ("blur", 'GAUSSIAN')}
 
 
 def _registered(idname: str) -> bool:
@@ -46,8 +48,10 @@ def _draw_settings(layout, group) -> None:
     layout.use_property_split = True
     layout.use_property_decorate = False
     for prop in group.bl_rna.properties:
-        if prop.identifier not in _SKIPPED_PROPERTIES:
-            layout.prop(group, prop.identifier)
+        name = prop.identifier
+        owner, value = _SHOWN_WHEN.get(name, (None, None))
+        if name not in _SKIPPED_PROPERTIES and (owner is None or getattr(group, owner, value) == value):
+            layout.prop(group, name)
 
 
 class HIFI3D_PT_main(bpy.types.Panel):

@@ -62,10 +62,21 @@ class HIFI3D_PG_texture(bpy.types.PropertyGroup):
         ('FOLDER', "Views Folder", "A views folder whose views have an image")))
     folder: StringProperty(name="Folder", subtype='DIR_PATH',
                            description="Views folder (or COLMAP workspace) with the photos (Source 'Views Folder')")
-    size: EnumProperty(name="Texture Size", default='2048',
+    size: EnumProperty(name="Texture Size", default='AUTO',
                        description="Width and height of the new texture, in texels", items=(
+        ('AUTO', "Auto", "The largest size at or below x4 the photos' own resolution on the mesh"),
         ('1024', "1K", "1024 x 1024 texels"), ('2048', "2K", "2048 x 2048 texels"),
-        ('4096', "4K", "4096 x 4096 texels"), ('8192', "8K", "8192 x 8192 texels")))
+        ('4096', "4K", "4096 x 4096 texels"), ('8192', "8K", "8192 x 8192 texels"),
+        ('CUSTOM', "Custom", "The size set in Custom Size")))
+    custom_size: IntProperty(name="Custom Size", default=1536, min=16, max=8192,
+                             description="Texture width and height in texels, when Texture Size is Custom")
+    blur: EnumProperty(name="Camera Blur", default='AUTO', description="How much the camera blurs each photo pixel",
+                       items=(
+        ('AUTO', "Auto", "Estimated from the photos (each view predicted from the others)"),
+        ('BOX', "Box", "A sharp pixel: the pixel's area and nothing more"),
+        ('GAUSSIAN', "Gaussian", "The pixel's area blurred by a Gaussian of Blur Sigma pixels")))
+    blur_sigma: FloatProperty(name="Blur Sigma", default=0.5, min=0.0, max=2.0, precision=2,
+                              description="Width of the camera's Gaussian blur in photo pixels (Camera Blur Gaussian)")
     method: EnumProperty(name="Method", default='learned', description="How the photos are combined into the texture",
                          items=(
         ('learned', "Learned", "Multi-view aggregation with a learned single-image prior"),

@@ -20,7 +20,8 @@ from ..core.errors import InputError
 from ..core.progress import Progress
 from .complete import HIFI3D_OT_complete_point_cloud as Complete, apply_complete, compute_complete, gather_complete
 from .fuse import HIFI3D_OT_fuse_depth as Fuse, apply_fuse, compute_fuse, fusion_settings, gather_fuse
-from .texture import HIFI3D_OT_bake_texture as Bake, apply_bake, compute_bake, gather_bake
+from .texture import (HIFI3D_OT_bake_texture as Bake, apply_bake, blur_setting, compute_bake, gather_bake,
+                      size_setting)
 
 _FUSION = HIFI3D_PG_fusion.__annotations__
 _TEXTURE = HIFI3D_PG_texture.__annotations__
@@ -58,7 +59,10 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
     texture: BoolProperty(name="Texture Selected Meshes", default=True,
                           description="Bake a super-resolved texture from the cameras' photos")
     size: _TEXTURE["size"]
+    custom_size: _TEXTURE["custom_size"]
     method: _TEXTURE["method"]
+    blur: _TEXTURE["blur"]
+    blur_sigma: _TEXTURE["blur_sigma"]
 
     @classmethod
     def poll(cls, context):
@@ -66,7 +70,7 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
 
     def invoke(self, context, event):
         copy_unset(self, context.scene.hifi3d.fusion, ("discretisation", "resolution", "cell_size"))
-        copy_unset(self, context.scene.hifi3d.texture, ("size", "method"))
+        copy_unset(self, context.scene.hifi3d.texture, ("size", "custom_size", "method", "blur", "blur_sigma"))
         return super().invoke(context, event)
 
     def gather(self, context):
@@ -79,7 +83,8 @@ class HIFI3D_OT_run_pipeline(JobOperator, bpy.types.Operator):
             stages += [Stage(Complete.job_label, gather_complete(context, obj, also_mesh), compute_complete,
                              apply_complete) for obj in selected if obj.type == 'POINTCLOUD']
         if self.texture and _has_photos(scene):
-            stages += [Stage(Bake.job_label, gather_bake(context, obj, 'SCENE', "", int(self.size), self.method),
+            size, blur = size_setting(self.size, self.custom_size), blur_setting(self.blur, self.blur_sigma)
+            stages += [Stage(Bake.job_label, gather_bake(context, obj, 'SCENE', "", size, self.method, blur),
                              compute_bake, apply_bake) for obj in selected if obj.type == 'MESH']
         if self.fuse:
             settings = fusion_settings(scene.hifi3d.fusion, compute_device(context),

@@ -24,6 +24,7 @@ from ..core.errors import InputError
 from ..core.types import TriMesh, View
 
 UV_NAME = "hifi3d_uv"
+SETTINGS = ("source", "folder", "size", "custom_size", "method", "blur", "blur_sigma")
 _PG = HIFI3D_PG_texture.__annotations__
 
 
@@ -36,6 +37,7 @@ class BakeInputs:
     views: List[View]
     size: int
     method: str
+    blur: object        # the core's blur setting: "auto" or a Gaussian sigma in photo pixels
     device: str
 
 
@@ -116,29 +118,44 @@ def _material(name: str, image, uv_name: str):
     return mat
 
 
-def gather_bake(context, obj, source: str, folder: str, size: int, method: str) -> BakeInputs:
-    """Main thread: ``obj``'s triangles in world space with UVs (the core's unwrap if it has none), and the photos."""
-    from ..core.texture import check_mesh
+def size_setting(size: str, custom_size: int):
+    """The Texture Size choice as the core takes it: a number of texels, or "auto"."""
+    return "auto" if size == 'AUTO' else int(custom_size) if size == 'CUSTOM' else int(size)
+
+
+def blur_setting(blur: str, sigma: float):
+    """The Camera Blur choice as the core takes it: "auto", or a Gaussian sigma (0 = the pixel's box)."""
+    return "auto" if blur == 'AUTO' else 0.0 if blur == 'BOX' else float(sigma)
+
+
+def gather_bake(context, obj, source: str, folder: str, size, method: str, blur="auto") -> BakeInputs:
+    """Main thread: ``obj``'s triangles in world space with UVs (the core's unwrap if it has none), and the photos.
+
+    The texture size is settled (or refused) here, from the photos, before the unwrap and the solve."""
+    from ..core.texture import check_blur, check_mesh, texture_size
 
     if obj is None or obj.type != 'MESH':
         raise InputError("Bake Texture: the active object must be a mesh")
     mesh = convert.mesh_to_trimesh(obj, context.evaluated_depsgraph_get(), world=True, uv=True)
     with _about(obj):
         check_mesh(mesh)
+    blur = check_blur(blur)
     views = camera_photo_views(context) if source == 'SCENE' else folder_views(folder)
+    with _about(obj):
+        size = texture_size(mesh, [v.camera for v in views], size)
     loops, uv_name = None, UV_NAME
     if mesh.uv is None:
         mesh, loops = _unwrap(obj, mesh, size)
     else:
         uv_name = obj.data.uv_layers.active.name
-    return BakeInputs(obj.name, mesh, loops, uv_name, views, size, method, compute_device(context))
+    return BakeInputs(obj.name, mesh, loops, uv_name, views, size, method, blur, compute_device(context))
 
 
 def compute_bake(inputs: BakeInputs, progress):
     """Worker thread: ``core.texture.super_resolve`` (no bpy)."""
     from ..core import texture
 
-    settings = texture.TextureSettings(device=inputs.device)
+    settings = texture.TextureSettings(device=inputs.device, blur=inputs.blur)
     return inputs, texture.super_resolve(inputs.mesh, inputs.views, inputs.size, inputs.method, settings, progress)
 
 
@@ -164,8 +181,10 @@ def apply_bake(context, result) -> str:
         for slot in obj.material_slots:
             slot.link = 'OBJECT'
             slot.material = mat
-    return (f"baked a {inputs.size}x{inputs.size} texture ({res.method}, x{res.scale:.1f}, "
-            f"{res.observed.mean():.0%} observed) into image '{image.name}'")
+    blur = "" if res.method == "blend" else f", camera blur {res.blur:.2f} px ({res.blur_how})"
+    left_out = f"; views left out: {', '.join(res.left_out)}" if res.left_out else ""
+    return (f"baked a {inputs.size}x{inputs.size} texture ({res.method}, x{res.scale:.1f}{blur}, "
+            f"{res.observed.mean():.0%} observed) into image '{image.name}'{left_out}")
 
 
 class HIFI3D_OT_bake_texture(JobOperator, bpy.types.Operator):
@@ -180,7 +199,10 @@ class HIFI3D_OT_bake_texture(JobOperator, bpy.types.Operator):
     source: _PG["source"]
     folder: _PG["folder"]
     size: _PG["size"]
+    custom_size: _PG["custom_size"]
     method: _PG["method"]
+    blur: _PG["blur"]
+    blur_sigma: _PG["blur_sigma"]
 
     compute = staticmethod(compute_bake)
 
@@ -195,11 +217,13 @@ class HIFI3D_OT_bake_texture(JobOperator, bpy.types.Operator):
         return True
 
     def invoke(self, context, event):
-        copy_unset(self, context.scene.hifi3d.texture, ("source", "folder", "size", "method"))
+        copy_unset(self, context.scene.hifi3d.texture, SETTINGS)
         return super().invoke(context, event)
 
     def gather(self, context) -> BakeInputs:
-        return gather_bake(context, context.active_object, self.source, self.folder, int(self.size), self.method)
+        return gather_bake(context, context.active_object, self.source, self.folder,
+                           size_setting(self.size, self.custom_size), self.method,
+                           blur_setting(self.blur, self.blur_sigma))
 
     def apply(self, context, result):
         return apply_bake(context, result)

@@ -6,6 +6,7 @@ single-image prior + unrolled multi-view aggregation through the image-formation
 """
 from .blur import check_blur, parse_blur
 from .pipeline import METHODS, TextureResult, TextureSettings, check_mesh, super_resolve, unwrap
+from .scale import texture_size
 
 __all__ = ["METHODS", "TextureResult", "TextureSettings", "check_blur", "check_mesh", "parse_blur", "super_resolve",
-           "unwrap"]
+           "texture_size", "unwrap"]

@@ -90,3 +90,15 @@ def test_a_refused_texture_stage_refuses_before_rendering(scene, private_tmp):
     with pytest.raises(RuntimeError, match="Resolution"):
         bpy.ops.hifi3d.run_pipeline(complete=False)
     assert not list(private_tmp.iterdir()), "the fusion stage rendered (or left a folder behind) before the refusal"
+
+
+def test_a_texture_size_the_photos_cannot_serve_refuses_before_rendering(scene, private_tmp):
+    """The texture stage's scale check runs in the gather, so no fusion work is thrown away."""
+    _box_scene()
+    for cam in (o for o in scene.objects if o.type == 'CAMERA'):
+        cam.data.background_images.new().image = bpy.data.images.new(f"photo_{cam.name}", 48, 36)
+    bpy.ops.object.select_all(action='DESELECT')
+    scene.objects["Cube"].select_set(True)
+    with pytest.raises(RuntimeError, match=r"mesh 'Cube': the photos see too little.*texture size of about \d+"):
+        bpy.ops.hifi3d.run_pipeline(complete=False, size='8192')
+    assert not list(private_tmp.iterdir()), "the fusion stage rendered (or left a folder behind) before the refusal"

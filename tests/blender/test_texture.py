@@ -151,3 +151,45 @@ def test_non_manifold_and_zero_area_meshes_are_rejected(scene):
     bpy.context.view_layer.objects.active = flat
     with pytest.raises(RuntimeError, match="mesh 'Flat': the mesh has zero surface area"):
         bpy.ops.hifi3d.bake_texture(size='1024', method='blend')
+
+
+def test_auto_and_custom_sizes_follow_the_photos(scene):
+    """Auto is the largest size at or below x4: photos 64 px across the quad give 256; Custom takes any size."""
+    _quad_object(uv=True)
+    _photo_cameras(scene, n=1)
+    assert bpy.ops.hifi3d.bake_texture(size='AUTO', method='blend') == {'FINISHED'}
+    assert tuple(bpy.data.images["Quad_hifi3d"].size) == (4 * TEXELS // SCALE,) * 2
+    bpy.data.images.remove(bpy.data.images["Quad_hifi3d"])
+    assert bpy.ops.hifi3d.bake_texture(size='CUSTOM', custom_size=200, method='blend') == {'FINISHED'}
+    assert tuple(bpy.data.images["Quad_hifi3d"].size) == (200, 200)
+
+
+def test_a_size_the_photos_cannot_serve_is_refused_before_any_work_at_that_size(scene, monkeypatch):
+    obj = _quad_object(uv=False)
+    _photo_cameras(scene, n=1)
+    layout = sys.modules[f"{ADDON}.core.texture.layout"]
+    pipeline = sys.modules[f"{ADDON}.core.texture.pipeline"]
+    sizes = []
+    real = layout.xatlas_unwrap
+
+    def recording(mesh, size, **kwargs):
+        sizes.append(size)
+        return real(mesh, size, **kwargs)
+
+    monkeypatch.setattr(pipeline, "xatlas_unwrap", recording)
+    with pytest.raises(RuntimeError, match=r"mesh 'Quad': the photos see too little.*about \d+ \(or automatic\)"):
+        bpy.ops.hifi3d.bake_texture(size='8192', method='blend')
+    assert sizes and max(sizes) <= 512, f"unwrapped at {sizes} before refusing"
+    assert len(obj.data.uv_layers) == 0 and "Quad_hifi3d" not in bpy.data.images
+
+
+def test_the_report_gives_the_camera_blur_used(scene):
+    texture_ops = sys.modules[f"{ADDON}.operators.texture"]
+    obj = _quad_object(uv=True)
+    _photo_cameras(scene, n=2)
+    inputs = texture_ops.gather_bake(bpy.context, obj, 'SCENE', "", 256, "variational",
+                                     texture_ops.blur_setting('GAUSSIAN', 0.5))
+    summary = texture_ops.apply_bake(bpy.context, texture_ops.compute_bake(inputs, lambda *a: None))
+    assert "baked a 256x256 texture (variational" in summary and "camera blur 0.50 px (given)" in summary
+    assert texture_ops.blur_setting('BOX', 0.7) == 0.0 and texture_ops.blur_setting('AUTO', 0.7) == "auto"
+    assert texture_ops.size_setting('CUSTOM', 300) == 300 and texture_ops.size_setting('AUTO', 300) == "auto"

@@ -86,6 +86,16 @@ def _cmd_complete(args, progress) -> None:
     io.write_point_cloud(args.output, points, {"is_new": is_new.astype("u1")})
 
 
+def _texture_size(text: str):
+    """``--size``: a number of texels or ``auto``."""
+    if text == "auto":
+        return text
+    try:
+        return int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"'{text}' is not a size; give a number of texels or auto") from None
+
+
 def _cmd_texture(args, progress) -> None:
     from . import io, texture
     from .io.atomic import atomic_writes
@@ -105,12 +115,15 @@ def _cmd_texture(args, progress) -> None:
     photos = [v for v in viewset.views if v.image is not None] or viewset.views
     settings = texture.TextureSettings(device=args.device, blur=blur)
     result = texture.super_resolve(mesh, photos, args.size, args.method, settings, progress)
+    size = len(result.texture)
+    if args.size == "auto" and not args.quiet:
+        print(f"hifi3d texture: size: {size}x{size} (automatic: the largest at or below x4)", file=sys.stderr)
     for name, why in result.left_out.items():
         print(f"hifi3d texture: warning: view '{name}' left out: {why}", file=sys.stderr)
     if not args.quiet:
         print(f"hifi3d texture: camera blur: Gaussian sigma {result.blur:.2f} px over the pixel's box "
               f"({result.blur_how})", file=sys.stderr)
-    stats = {"method": result.method, "size": args.size, "scale": round(result.scale, 3),
+    stats = {"method": result.method, "size": size, "scale": round(result.scale, 3),
              "blur_sigma": round(result.blur, 3), "blur": result.blur_how, "views": len(photos) - len(result.left_out),
              "views_left_out": result.left_out, "seconds": round(result.seconds, 2)}
     with atomic_writes(args.output, _statistics(args)) as (png_tmp, json_tmp):
@@ -151,7 +164,9 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("mesh", help="input .obj with vt UVs")
     t.add_argument("scene_dir", help="views folder (views.json) or COLMAP workspace (a dense workspace or a "
                                      "project with dense/0); views without a photo are left out")
-    t.add_argument("--size", type=int, required=True, help="output texture size N (N x N)")
+    t.add_argument("--size", type=_texture_size, required=True, metavar="N|auto",
+                   help="output texture size N (N x N), or auto: the largest size at or below x4 the photos' "
+                        "own resolution on the mesh")
     t.add_argument("--output", required=True, help="output .png, sRGB, OBJ UV convention; a .json with "
                                                    "statistics (camera blur, views left out) is written beside it")
     t.add_argument("--blur", default="auto", help="camera blur: auto (estimated from the views, the default), box "

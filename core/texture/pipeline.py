@@ -6,7 +6,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Dict, List, Optional
+from typing import Dict, List, Optional, Union
 
 import numpy as np
 
@@ -19,7 +19,7 @@ from .blur import COARSE, Blur, BlurEstimate, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
 from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
-from .scale import MAX_SIZE, MIN_SIZE, check_scale, native_scale, uv_areas
+from .scale import MAX_SIZE, check_scale, check_size, native_scale, texture_size, uv_areas
 
 METHODS = ("learned", "variational", "blend")
 WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
@@ -91,8 +91,8 @@ def check_mesh(mesh: TriMesh) -> None:
 def _check_inputs(mesh: TriMesh, views: List[View], size: int, method: str) -> None:
     if method not in METHODS:
         raise InputError(f"texture method '{method}' is unknown; use one of {', '.join(METHODS)}")
-    if not MIN_SIZE <= int(size) <= MAX_SIZE:
-        raise InputError(f"texture size {size} is out of range; choose {MIN_SIZE} to {MAX_SIZE}")
+    if size != "auto":
+        check_size(size)
     check_mesh(mesh)
     if not views:
         raise InputError("no views given: a texture needs at least one calibrated photo")
@@ -242,10 +242,11 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, ite
     return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress, lipschitz)
 
 
-def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "learned",
+def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], method: str = "learned",
                   settings: Optional[TextureSettings] = None, progress=None, sip_only: bool = False) -> TextureResult:
     """Bake an ``size``² texture of ``mesh`` from calibrated ``views`` (photos in linear RGB).
 
+    ``size`` "auto": the largest size at or below x4 the photos' own resolution on the mesh.
     Views that see nothing of the mesh, or whose depth map or silhouette contradicts it, are left
     out (``TextureResult.left_out`` names them). ``sip_only`` (learned method): skip the multi-view
     block (the single-image prior alone; an ablation for benchmarks).
@@ -254,17 +255,23 @@ def super_resolve(mesh: TriMesh, views: List[View], size: int, method: str = "le
     settings = settings or TextureSettings()
     progress = as_progress(progress)
     views = list(views)
-    size = int(size)
     _check_inputs(mesh, views, size, method)
     blur = check_blur(settings.blur)
     from ..device import torch_device
 
     device = torch_device(settings.device)
-    # Checked before the unwrap and the native-scale probe, which already scale with the texture size;
-    # x4 (unless fixed) bounds the estimate, since the scale is only known after the probe.
-    check_memory(_estimate_bytes(views, size, settings.scale or 4, method, blur), f"a {size}x{size} {method} "
-                 f"texture from {len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
+
+    def check_fits(views, size):
+        # x4 (unless fixed) bounds the estimate, since the scale is only known after the probe.
+        check_memory(_estimate_bytes(views, size, settings.scale or 4, method, blur), f"a {size}x{size} {method} "
+                     f"texture from {len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
+
+    if size != "auto":
+        check_fits(views, int(size))        # first of all: even the agreement check scales with the views
     views, left_out, visible = check_agreement(mesh, views, progress.sub(0.0, 0.02))
+    # Settled before the unwrap and the solve, which scale with the size.
+    size = texture_size(mesh, [v.camera for v in views], size)
+    check_fits(views, size)
 
     unwrapped = mesh.uv is None
     if unwrapped:

@@ -57,6 +57,11 @@ def auto_size(native: float) -> int:
     return int(np.clip(np.floor(AUTO_SCALE * native), MIN_SIZE, MAX_SIZE))
 
 
+def check_size(size: int) -> None:
+    if not MIN_SIZE <= int(size) <= MAX_SIZE:
+        raise InputError(f"texture size {size} is out of range; choose {MIN_SIZE} to {MAX_SIZE}")
+
+
 def check_scale(eff: float, size: int) -> None:
     """InputError when a ``size``² texture at effective scale ``eff`` is not super-resolution the photos can serve."""
     native = size / eff
@@ -77,6 +82,8 @@ def texture_size(mesh: TriMesh, cameras, size: Union[int, str], progress=None) -
     callers run it before anything that scales with the size."""
     from .pipeline import unwrap    # the unwrap the bake will use (it checks the mesh can be unwrapped)
 
+    if size != "auto":
+        check_size(size)
     probe = int(size) if size != "auto" else _PROBE_SIZE
     if mesh.uv is None:
         probe = min(probe, _PROBE_SIZE)

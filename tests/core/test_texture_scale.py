@@ -41,3 +41,36 @@ def test_a_mesh_without_uvs_is_measured_on_a_probe_unwrap():
     # xatlas packs the two triangles with padding, so N0 differs from the UV'd quad's but stays close.
     size = texture_size(_quad(uv=False), [_camera(40)], "auto")
     assert 0.5 * 160 <= size <= 2.0 * 160
+
+
+def test_cli_size_auto_bakes_at_x4_and_records_the_size(tmp_path, capfd):
+    import json
+
+    from hifi3d.core import ViewSet, cli, io
+    from hifi3d.core.synth.textures import procedural_texture
+    from hifi3d.core.texture.formation import render_view
+    from hifi3d.core.types import View
+
+    mesh, cam = _quad(), _camera(40)
+    photo = render_view(mesh, cam, procedural_texture(160, 2), 4)
+    io.write_obj(tmp_path / "quad.obj", mesh)
+    io.write_views_folder(tmp_path / "views", ViewSet([View("v", cam, depth=np.zeros((cam.height, cam.width),
+                                                                                      np.float32), image=photo)]))
+    out = tmp_path / "t.png"
+    assert cli.main(["texture", str(tmp_path / "quad.obj"), str(tmp_path / "views"), "--size", "auto",
+                     "--method", "blend", "--output", str(out)]) == 0
+    assert "size: 160x160 (automatic" in capfd.readouterr().err
+    assert json.loads(out.with_suffix(".json").read_text())["size"] == 160
+    from hifi3d.core.io.images import read_image
+    assert read_image(out).shape[:2] == (160, 160)
+
+
+def test_cli_size_junk_is_one_line_naming_the_value(tmp_path, capfd):
+    from hifi3d.core import cli
+
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["texture", "m.obj", "views", "--size", "big", "--output", str(tmp_path / "t.png")])
+    assert exit_.value.code == 2
+    lines = [line for line in capfd.readouterr().err.splitlines() if line.strip()]
+    assert lines[-1].endswith("argument --size: 'big' is not a size; give a number of texels or auto")
+    assert not list(tmp_path.iterdir())

@@ -80,3 +80,97 @@ def degrade(points: np.ndarray, rng: np.random.Generator, noise_max: float = 0.0
     keep = rng.random(len(points)) < rng.uniform(*keep_range)
     sigma = rng.uniform(0, noise_max)
     return (points[keep] + rng.normal(scale=sigma, size=(int(keep.sum()), 3))).astype(np.float32)
+
+
+def _view_angles(points: np.ndarray, viewpoint: np.ndarray, target: np.ndarray):
+    """(angular coordinates (N, 2) about the axis viewpoint -> target, distance (N,)) of each point."""
+    axis = (target - viewpoint) / np.linalg.norm(target - viewpoint)
+    e = np.array([0.0, 1.0, 0.0]) if abs(axis[0]) > 0.9 else np.array([1.0, 0.0, 0.0])
+    a = np.cross(axis, e)
+    a /= np.linalg.norm(a)
+    b = np.cross(axis, a)
+    rel = points.astype(np.float64) - viewpoint
+    depth = rel @ axis
+    return np.stack([rel @ a, rel @ b], 1) / np.maximum(depth, 1e-9)[:, None], np.linalg.norm(rel, axis=1)
+
+
+def occluded_from(points: np.ndarray, normals: np.ndarray, occluders: np.ndarray, viewpoint: np.ndarray,
+                  target: np.ndarray, pixel: float, tolerance: float) -> np.ndarray:
+    """Points behind a nearer surface as a camera at ``viewpoint`` looking at ``target`` sees them.
+
+    A z-buffer of the dense surface sample ``occluders`` with square pixels of ``pixel`` (angular
+    units, tan of the view angle): a point is hidden where some occluder in its pixel is more than
+    ``tolerance`` nearer, plus the depth its own sloped surface spans across a pixel (from its unit
+    ``normals``), so a surface seen at a slant does not hide itself. Occluders must be dense enough
+    to cover every pixel they cross.
+    """
+    occ_uv, occ_dist = _view_angles(occluders, viewpoint, target)
+    uv, dist = _view_angles(points, viewpoint, target)
+    lo = np.minimum(occ_uv.min(0), uv.min(0))
+    occ_ij = np.floor((occ_uv - lo) / pixel).astype(np.int64)
+    ij = np.floor((uv - lo) / pixel).astype(np.int64)
+    width = int(max(occ_ij[:, 1].max(), ij[:, 1].max())) + 1
+    occ_key, key = occ_ij[:, 0] * width + occ_ij[:, 1], ij[:, 0] * width + ij[:, 1]
+    keys, inverse = np.unique(np.concatenate([occ_key, key]), return_inverse=True)
+    nearest = np.full(len(keys), np.inf)
+    np.minimum.at(nearest, inverse[:len(occ_key)], occ_dist)
+    view = (viewpoint - points) / dist[:, None]
+    cos = np.clip(np.abs(np.einsum("nc,nc->n", normals, view)), 0.05, 1.0)
+    slope = 2 * pixel * dist * np.sqrt(1 - cos ** 2) / cos
+    return dist > nearest[inverse[len(occ_key):]] + tolerance + slope
+
+
+def _camera(rng: np.random.Generator, points: np.ndarray, distance_range=(1.5, 3.0)):
+    """A random viewpoint round the cloud's centre, and that centre."""
+    target = (points.min(0) + points.max(0)) / 2
+    direction = rng.normal(size=3)
+    direction /= np.linalg.norm(direction)
+    return target + direction * rng.uniform(*distance_range), target
+
+
+def front_facing(normals: np.ndarray, points: np.ndarray, viewpoint: np.ndarray, cos_min: float = 0.1):
+    """Points whose (outward) normal faces the viewpoint by more than a grazing angle."""
+    view = viewpoint - points
+    view /= np.linalg.norm(view, axis=1, keepdims=True)
+    return np.einsum("nc,nc->n", normals, view) > cos_min
+
+
+def range_scan(points: np.ndarray, normals: np.ndarray, occluders: np.ndarray, rng: np.random.Generator,
+               pixel: float = 0.004, tolerance: float = 0.01) -> np.ndarray:
+    """Kept mask of a one-sided range scan from a random viewpoint: the points it sees (an open
+    surface whose border is the silhouette and the shadows' edges)."""
+    viewpoint, target = _camera(rng, points)
+    return front_facing(normals, points, viewpoint) & \
+        ~occluded_from(points, normals, occluders, viewpoint, target, pixel, tolerance)
+
+
+def occlusion_shadow(points: np.ndarray, normals: np.ndarray, occluders: np.ndarray, rng: np.random.Generator,
+                     fraction_range=(0.03, 0.12), pixel: float = 0.004, tolerance: float = 0.01,
+                     tries: int = 8) -> np.ndarray:
+    """Removed mask of a scanner's shadow covering a random share (``fraction_range``) of the points.
+
+    Preferably the shape's own shadow: surface that faces a random viewpoint but lies behind an
+    overhang from it, trimmed to its part nearest a random shadow point. A shape without such an
+    overhang (of ``tries`` viewpoints none casts one large enough) gets the shadow of an object
+    between scanner and surface: the visible points nearest in angle to a ray from the viewpoint.
+    """
+    share = rng.uniform(*fraction_range)
+    keep = int(share * len(points))
+    for _ in range(tries):
+        viewpoint, target = _camera(rng, points)
+        shadow = front_facing(normals, points, viewpoint, 0.2) & \
+            occluded_from(points, normals, occluders, viewpoint, target, pixel, tolerance)
+        if shadow.sum() >= fraction_range[0] * len(points):
+            seed = points[rng.choice(np.flatnonzero(shadow))]
+            order = np.flatnonzero(shadow)[np.argsort(np.linalg.norm(points[shadow] - seed, axis=1))]
+            break
+    else:
+        seen = front_facing(normals, points, viewpoint) & \
+            ~occluded_from(points, normals, occluders, viewpoint, target, pixel, tolerance)
+        ray = points[rng.choice(np.flatnonzero(seen))] - viewpoint
+        rel = points[seen] - viewpoint
+        cos = rel @ ray / np.linalg.norm(rel, axis=1) / np.linalg.norm(ray)
+        order = np.flatnonzero(seen)[np.argsort(-cos)]
+    removed = np.zeros(len(points), bool)
+    removed[order[:keep]] = True
+    return removed

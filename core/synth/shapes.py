@@ -284,3 +284,51 @@ def sample_surface(mesh: TriMesh, count: int, rng: np.random.Generator):
     tri = mesh.vertices.astype(np.float64)[mesh.faces[faces]]
     points = tri[:, 0] + a * (tri[:, 1] - tri[:, 0]) + b * (tri[:, 2] - tri[:, 0])
     return points.astype(np.float32), mesh.face_normals()[faces].astype(np.float32)
+
+
+# -- Blender-like primitives, deformed at random (validation shapes no training set has seen) -------
+PRIMITIVES = ("cube", "uv_sphere", "cylinder", "cone", "torus", "ico_sphere")
+
+
+def _primitive_sdf(kind: str, rng):
+    if kind == "cube":
+        return lambda x: _round_box(x, np.full(3, 0.5), 0.0)
+    if kind == "uv_sphere":
+        return lambda x: np.linalg.norm(x, axis=1) - 0.6
+    if kind == "ico_sphere":  # an icosphere of few subdivisions: a faceted sphere
+        phi = (1 + np.sqrt(5)) / 2
+        normals = np.array([[s1, s2 * phi, 0] for s1 in (-1, 1) for s2 in (-1, 1)], float)
+        normals = np.concatenate([normals, np.roll(normals, 1, 1), np.roll(normals, 2, 1)])
+        normals /= np.linalg.norm(normals, axis=1, keepdims=True)
+        return lambda x: (x @ normals.T).max(1) - 0.55
+    if kind == "cylinder":
+        return lambda x: _cylinder(x, 0.45, 0.5)
+    if kind == "cone":
+        return lambda x: _cone(x, 0.55, 0.0, 0.55)
+    return lambda x: _torus(x, 0.55, rng.uniform(0.12, 0.25))
+
+
+def _warp(vertices: np.ndarray, rng) -> np.ndarray:
+    """A random smooth deformation like a modeller's: taper, twist and bend along z, then
+    low-frequency displacement."""
+    x, y, z = vertices.T
+    taper = 1 + rng.uniform(-0.4, 0.4) * z
+    twist = rng.uniform(-1.5, 1.5) * z
+    c, s = np.cos(twist), np.sin(twist)
+    x, y = taper * (c * x - s * y), taper * (s * x + c * y)
+    bend = rng.uniform(-0.6, 0.6)
+    x = x + bend * z ** 2
+    out = np.stack([x, y, z], 1) * rng.uniform(0.6, 1.4, 3)
+    for _ in range(3):
+        direction = rng.normal(size=3)
+        out += rng.normal(scale=0.03, size=3) * np.sin(rng.uniform(1, 4) * vertices @ direction
+                                                       + rng.uniform(0, 2 * np.pi))[:, None]
+    return out
+
+
+def deformed_primitive(rng: np.random.Generator, kind: str | None = None) -> TriMesh:
+    """A Blender-like primitive (``PRIMITIVES``) deformed at random, normalised, randomly rotated."""
+    kind = kind or str(rng.choice(PRIMITIVES))
+    mesh = _mesh_sdf(_primitive_sdf(kind, rng))
+    warped = _warp(mesh.vertices.astype(np.float64), rng)
+    return normalise_mesh(TriMesh(warped @ _random_rotation(rng).T, mesh.faces))

@@ -7,9 +7,18 @@ diagonal, as in shared/design/kaplan_completion.md section 6.1):
 - hole recall@t: share of removed samples within t of the output (input + new points);
 - new-point precision@t: share of new points within t of the true surface (a dense sample);
 - stray: share of new points farther than ``stray_distance`` from every removed sample;
-- F1@t and Chamfer-L1 (x1000) of the whole output against 16,384 uniform surface samples.
+- F1@t and Chamfer-L1 (x1000) of the whole output against 16,384 uniform surface samples;
+- fringe (open scans): share of new points within 2 input spacings of the scan's open border and
+  farther than that from every removed sample.
+
+``validation_cases`` builds the generated validation set that every completion setting is chosen
+on: procedural shapes and deformed Blender-like primitives, seeds that no training set uses, each
+with a scanner's occlusion shadow (up to 12 % of the surface) and ball holes; ``open_scan_cases``
+and ``sparse_cases`` build the open range scans and the too-sparse clouds of the same kind.
 """
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -19,6 +28,105 @@ from ..types import TriMesh
 
 GT_POINTS = 16_384
 DENSE_POINTS = 200_000
+# Training draws from SeedSequence(0) and SeedSequence(1); validation from these, never trained on.
+VALIDATION_SEED = 7_301_955
+OPEN_SCAN_SEED = 7_301_956
+SPARSE_SEED = 7_301_957
+VALIDATION_FAMILIES = shapes.TRAIN_FAMILIES + shapes.HELD_OUT_FAMILIES
+
+
+@dataclass
+class Case:
+    """One validation cloud: its name, observed points, the removed samples (hole ground truth),
+    the 16,384-point and dense surface samples, and for open scans the open border's points."""
+
+    name: str
+    observed: np.ndarray
+    removed: np.ndarray
+    gt: np.ndarray
+    dense: np.ndarray
+    border: np.ndarray | None = None
+
+    @property
+    def hole_fraction(self) -> float:
+        return len(self.removed) / (len(self.removed) + len(self.observed))
+
+
+def validation_shape(rng: np.random.Generator, i: int) -> tuple[str, TriMesh]:
+    """Shape ``i`` of a validation set: procedural families and deformed primitives in turn."""
+    if i % 2:
+        kind = shapes.PRIMITIVES[(i // 2) % len(shapes.PRIMITIVES)]
+        return f"{kind}*", shapes.deformed_primitive(rng, kind)
+    family = VALIDATION_FAMILIES[(i // 2) % len(VALIDATION_FAMILIES)]
+    return family, shapes.random_shape(rng, family)
+
+
+def _surface(mesh: TriMesh, rng, points: int):
+    """Scan samples with outward normals, GT and dense samples (the shapes' meshes wind inward)."""
+    scan, normals = shapes.sample_surface(mesh, points, rng)
+    gt, _ = shapes.sample_surface(mesh, GT_POINTS, rng)
+    dense, _ = shapes.sample_surface(mesh, DENSE_POINTS, rng)
+    return scan, -normals, gt, dense
+
+
+def scanner_holes(scan, normals, dense, rng, shadow_fraction=(0.03, 0.12), balls: int = 2,
+                  ball_radius=(0.03, 0.07)) -> np.ndarray:
+    """Removed mask: one occlusion shadow from a random viewpoint plus ``balls`` ball holes."""
+    removed = holes.occlusion_shadow(scan, normals, dense, rng, shadow_fraction)
+    if balls:
+        removed |= holes.ball_holes(scan, rng, balls, ball_radius)
+    return removed
+
+
+def validation_cases(count: int = 16, points: int = 20_000, seed: int = VALIDATION_SEED, noise: float = 0.0,
+                     shadow_fraction=(0.03, 0.12)):
+    """``count`` generated validation clouds (``Case``) with an occlusion shadow and two ball holes;
+    ``noise`` is the Gaussian sigma added to the observed points (units of the diagonal)."""
+    for i in range(count):
+        rng = np.random.default_rng([seed, i])
+        name, mesh = validation_shape(rng, i)
+        scan, normals, gt, dense = _surface(mesh, rng, points)
+        removed = scanner_holes(scan, normals, dense, rng, shadow_fraction)
+        observed = scan[~removed]
+        if noise:
+            observed = observed + rng.normal(scale=noise, size=observed.shape).astype(np.float32)
+        yield Case(f"v{i}:{name}", observed.astype(np.float32), scan[removed], gt, dense)
+
+
+def open_scan_cases(count: int = 6, points: int = 40_000, seed: int = OPEN_SCAN_SEED, balls: int = 1):
+    """One-sided range scans of generated shapes from a random viewpoint (an open border along the
+    silhouette), each with ``balls`` ball holes inside the scanned side. The ground truth is the
+    scanned side only: a completion must fill the ball holes and leave the border open."""
+    for i in range(count):
+        rng = np.random.default_rng([seed, i])
+        name, mesh = validation_shape(rng, i)
+        scan, normals, gt, dense = _surface(mesh, rng, points)
+        seen = holes.range_scan(scan, normals, dense, rng)
+        side = scan[seen]
+        # the border: seen points next to unseen surface
+        spacing = float(np.median(cKDTree(scan).query(scan, k=5)[0][:, 4])) / 1.13
+        border = side[cKDTree(scan[~seen]).query(side)[0] < 1.5 * spacing]
+        # interior ball holes only: a ball that reaches the border would merge hole and border
+        inside = side[cKDTree(border).query(side)[0] > 0.08]
+        removed = np.zeros(len(side), bool)
+        if balls and len(inside):
+            centres = inside[rng.choice(len(inside), size=min(balls, len(inside)), replace=False)]
+            removed = holes.ball_holes(side, rng, balls, (0.03, 0.05), centres=centres)
+        observed = side[~removed]
+        yield Case(f"o{i}:{name}", observed, side[removed], side, side, border=border)
+
+
+def sparse_cases(count: int = 4, points: int = 2_500, seed: int = SPARSE_SEED):
+    """Low-density clouds (``points`` samples, as a low-poly mesh's vertices) with one ball hole on
+    a thin part where there is one (the point farthest from the centre): the cloud is too sparse
+    for the descriptor to tell holes from sampling gaps on such parts."""
+    for i in range(count):
+        rng = np.random.default_rng([seed, i])
+        name, mesh = validation_shape(rng, 2 * i)
+        scan, _, gt, dense = _surface(mesh, rng, points)
+        tip = scan[np.argmax(np.linalg.norm(scan - np.median(scan, 0), axis=1))]
+        removed = holes.ball_holes(scan, rng, 1, (0.06, 0.08), centres=tip[None])
+        yield Case(f"s{i}:{name}", scan[~removed], scan[removed], gt, dense)
 
 
 def holed_sample(mesh: TriMesh, rng: np.random.Generator, points: int = 20_000, hole_count: int = 3,
@@ -37,7 +145,7 @@ def _f1(precision, recall):
 
 
 def hole_metrics(output: np.ndarray, is_new: np.ndarray, removed: np.ndarray, gt: np.ndarray,
-                 dense: np.ndarray, stray_distance: float = 0.02) -> dict:
+                 dense: np.ndarray, stray_distance: float = 0.02, border: np.ndarray | None = None) -> dict:
     """Metrics of a completed cloud (see the module docstring)."""
     new = output[is_new]
     out_tree = cKDTree(output)
@@ -55,4 +163,9 @@ def hole_metrics(output: np.ndarray, is_new: np.ndarray, removed: np.ndarray, gt
     }
     for t, name in ((0.005, "f1@0.5%"), (0.01, "f1@1%")):
         result[name] = _f1(float(np.mean(d_out_gt < t)), float(np.mean(d_gt_out < t)))
+    if border is not None:
+        observed = output[~is_new]
+        spacing = float(np.median(cKDTree(observed).query(observed, k=5)[0][:, 4])) / 1.13
+        near_border = cKDTree(border).query(new)[0] < 2 * spacing if len(new) else np.zeros(0, bool)
+        result["fringe"] = float(np.mean(near_border & (d_new_hole > 2 * spacing))) if len(new) else 0.0
     return result

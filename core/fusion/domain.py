@@ -2,6 +2,9 @@
 the cell size, all decided from the views and the settings before any data term is computed."""
 from __future__ import annotations
 
+from dataclasses import dataclass, replace
+from typing import Optional, Tuple
+
 import numpy as np
 
 from ..errors import InputError
@@ -157,3 +160,26 @@ def round_up(size: float) -> str:
     """``size`` rounded up to 3 significant digits, so that a size quoted in a message fits as typed."""
     digits = 2 - int(np.floor(np.log10(size)))
     return f"{np.ceil(size * 10.0 ** digits) / 10.0 ** digits:.{max(digits, 0)}f}"
+
+
+@dataclass(frozen=True)
+class Lattice:
+    """One job's grid, fixed before any tile is solved, so that every tile's cells are the job's cells:
+    the solving frame (x' = ``rotation`` (x - ``world_origin``)), the lower corner ``origin`` of cell
+    (0, 0, 0) in that frame (centres at origin + (i + 1/2) h), the cell size ``h``, the cells per axis
+    ``size``, the class the domain's bottom is biased to (``floor``), the pixel footprint, and
+    ``view_scale``, the job's median number of views per observed sample that normalises the data
+    term (a tile's own median differs from its neighbour's, and so would its solution in the overlap)."""
+    world_origin: np.ndarray
+    rotation: np.ndarray
+    origin: np.ndarray
+    h: float
+    size: Tuple[int, int, int]
+    floor: Optional[int]
+    footprint: float
+    view_scale: float
+
+    def cells(self, lo, hi) -> "Lattice":
+        """The sub-lattice of the cells lo <= i < hi (per axis, in this lattice's cells)."""
+        lo, hi = np.asarray(lo, np.int64), np.asarray(hi, np.int64)
+        return replace(self, origin=self.origin + lo * self.h, size=tuple(int(n) for n in hi - lo))

@@ -14,8 +14,8 @@ from ..progress import as_progress
 from ..types import SemanticMesh, ViewSet
 from . import fem, nonmetric, solver
 from .data_term import sample_costs
-from .domain import (aligned_floor, cell_size, domain_cells, fitting_size, grid_cell_size, observed_bounds,
-                     pixel_footprint, round_up, solving_frame, to_local)
+from .domain import (Lattice, aligned_floor, cell_size, domain_cells, fitting_size, grid_cell_size,
+                     observed_bounds, pixel_footprint, round_up, solving_frame, to_local)
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
 from .grid import extract_grid, grid_elements
 from .settings import FusionSettings
@@ -126,26 +126,31 @@ def _lumped_mass(mesh) -> np.ndarray:
 
 
 class FusionProblem:
-    def __init__(self, viewset: ViewSet, settings, device):
+    def __init__(self, viewset: ViewSet, settings, device, lattice: Optional[Lattice] = None):
+        """``lattice``: the grid of a larger job this problem is one tile of (tile_job.py), in place of
+        the frame, bounds, cell size and floor class that these views alone would give."""
         # Index 0 is free space whatever the views call it; the prior table knows it as 'free'.
         self.class_names = check_viewset(viewset)
         self.labels = ["free"] + self.class_names[1:]
         kept = views_with_depth(viewset)
         skipped = len(viewset) - len(kept)
-        self.world_origin, self.world_rotation = solving_frame(kept, settings)
+        self.world_origin, self.world_rotation = (solving_frame(kept, settings) if lattice is None
+                                                  else (lattice.world_origin, lattice.rotation))
         viewset = to_local(kept, self.world_origin, self.world_rotation)
         self.viewset, self.settings, self.device = viewset, settings, device
         self.L = len(self.labels)
         self.surface, scores = surface_points(viewset, self.L - 1)
-        if settings.bounds is not None:
+        if lattice is not None:
+            lo, hi = lattice.origin, lattice.origin + np.asarray(lattice.size) * lattice.h
+        elif settings.bounds is not None:
             lo, hi = (np.asarray(b, float) - self.world_origin for b in settings.bounds)
             if not np.all(hi > lo):
                 raise InputError(f"bounds must have min < max on every axis, got {settings.bounds}")
         else:
             lo, hi = observed_bounds(self.surface)
         self.extent = np.maximum(hi - lo, 1e-6)
-        footprint = pixel_footprint(viewset)
-        self.h = h = cell_size(self.extent, footprint, settings)
+        footprint = pixel_footprint(viewset) if lattice is None else lattice.footprint
+        self.h = h = cell_size(self.extent, footprint, settings) if lattice is None else lattice.h
         # The grid's unknowns sit at cell centres, half a cell off the bounds, and its vertical layers
         # follow the dominant horizontal planes (aligned_floor). The FEM lattice keeps its vertices
         # half a cell off the bounds: its small-object test (1.4-cell trees) lost 5 of 9 trees with the
@@ -155,11 +160,13 @@ class FusionProblem:
         if settings.discretisation == "grid":
             self.origin[2] = aligned_floor(self.origin[2], h, self.surface[:, 2])
         self.size = np.ceil((hi - self.origin) / h + settings.margin_cells + fem_offset)
+        if lattice is not None:     # the job's own cells: its margins and floor alignment are already in
+            self.origin, self.size = lattice.origin.copy(), np.asarray(lattice.size, float)
         shapes = pair_shapes(self.labels, settings.priors, settings.regularisation)
         skip = redundant_pairs(shapes, self.L) if settings.prior_model == "metric" else []
         self.shapes = ShapeBank(shapes, device, skip=skip)
         self.P = len(self.shapes.order)
-        self.floor = floor_class(self.labels, self.surface, scores)
+        self.floor = floor_class(self.labels, self.surface, scores) if lattice is None else lattice.floor
         # The domain is that of the solving frame (axis-aligned there), placed at the world origin.
         self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
                      "pixel_footprint": round(footprint, 6),

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import re
 from pathlib import Path
-from typing import List, Optional
+from typing import List, Optional, Sequence
 
 import numpy as np
 
@@ -205,10 +205,12 @@ def _read_view(folder: Path, jpath: Path, index: int, entry, class_names, with_m
     return View(name=name, camera=camera, depth=depth, classes=classes, image=image)
 
 
-def read_views_folder(path, with_maps: bool = True) -> ViewSet:
+def read_views_folder(path, with_maps: bool = True, only: Optional[Sequence[int]] = None) -> ViewSet:
     """Read and validate a views folder; raises InputError naming the file and field of any problem.
 
-    ``with_maps=False`` neither reads nor requires the depth and class maps (cameras and photos only)."""
+    ``with_maps=False`` neither reads nor requires the depth and class maps (cameras and photos only).
+    ``only``: the indices of the views to read, in the folder's order; the others are neither read nor
+    checked (a tile of a tiled fusion reads just the views that see it)."""
     folder = Path(path)
     if not is_dir(folder):
         raise InputError(f"{folder}: views folder does not exist")
@@ -221,7 +223,11 @@ def read_views_folder(path, with_maps: bool = True) -> ViewSet:
     if not isinstance(entries, list) or not entries:
         raise InputError(f"{jpath}: views: must be a non-empty list of views")
     views, seen = [], {}
-    for i, entry in enumerate(entries):
+    wanted = range(len(entries)) if only is None else sorted(set(only))
+    for i in wanted:
+        if not 0 <= i < len(entries):
+            raise InputError(f"{jpath}: views[{i}] does not exist (the folder has {len(entries)} views)")
+        entry = entries[i]
         view = _read_view(folder, jpath, i, entry, class_names, with_maps)
         if view.name in seen:
             raise InputError(f"{jpath}: views[{i}].name: {view.name!r} is already used by views[{seen[view.name]}]")

@@ -1,0 +1,180 @@
+"""Where the tile tasks run: one after another in this process, or on a Dask ``distributed`` cluster.
+
+Dask brings what a home-made scheduler would not: a LocalCluster on one machine, the same code on
+an existing cluster given its scheduler address, and a task lost with its worker is run again
+elsewhere. ``distributed`` is optional: it is imported only when a cluster is asked for.
+Both runners call ``run(tiles, solve, surface, progress)``: ``solve(tile, k)`` and ``surface(tile)``
+give (function, *arguments); a surface task also takes the solutions of its tile and of the
+neighbours of tiling.NEIGHBOURS (None beyond the split). Progress reports tiles done / total and
+the time left at the rate so far.
+"""
+from __future__ import annotations
+
+import logging
+import time
+import uuid
+from contextlib import contextmanager
+from typing import Optional
+
+from ..errors import InputError
+from .tiling import NEIGHBOURS
+
+# How long a scheduler may take to answer before it counts as unreachable.
+CONNECT_SECONDS = 5
+
+
+def _eta(done: int, total: int, elapsed: float) -> str:
+    if not done:
+        return "tiles 0/%d done" % total
+    left = elapsed / done * (total - done)
+    return f"tiles {done}/{total} done, {int(left // 60)}m{int(left % 60):02d}s left"
+
+
+def _neighbours(tile, by_index):
+    i, j = tile.index
+    return [by_index.get((i + di, j + dj)) for di, dj in NEIGHBOURS]
+
+
+class InProcess:
+    """Runs the tasks here, one after another; each solution is kept until the surfaces that need it are done."""
+
+    def memory_per_worker(self) -> Optional[float]:
+        return None
+
+    def run(self, tiles, solve, surface, progress):
+        by_index = {t.index: t for t in tiles}
+        needed = {t.index: 0 for t in tiles}          # surfaces that still need each solution
+        for t in tiles:
+            for n in filter(None, _neighbours(t, by_index)):
+                needed[n.index] += 1
+        solutions, results = {}, {}
+        start = time.perf_counter()
+        # From the last tile back, every surface's neighbours are solved once its own tile is.
+        order = sorted(range(len(tiles)), key=lambda k: tiles[k].index, reverse=True)
+        for done, k in enumerate(order):
+            progress(done / len(tiles), _eta(done, len(tiles), time.perf_counter() - start))
+            tile = tiles[k]
+            fn, *args = solve(tile, k)
+            solutions[tile.index] = fn(*args)
+            fn, *args = surface(tile)
+            neighbours = _neighbours(tile, by_index)
+            results[k] = fn(*args, *[None if n is None else solutions[n.index] for n in neighbours])
+            for n in filter(None, neighbours):
+                needed[n.index] -= 1
+                if needed[n.index] == 0:
+                    del solutions[n.index]
+        progress(1.0, _eta(len(tiles), len(tiles), time.perf_counter() - start))
+        return [results[k] for k in range(len(tiles))]
+
+
+class OnCluster:
+    """Runs the tasks on a Dask cluster through ``client``; a failed task fails the run with its error
+    and cancels the rest."""
+
+    def __init__(self, client):
+        self.client = client
+
+    def memory_per_worker(self) -> Optional[float]:
+        limits = [w.get("memory_limit") or 0 for w in self.client.scheduler_info()["workers"].values()]
+        return 0.8 * min(limits) if limits and min(limits) > 0 else None
+
+    def check_readable(self, path: str) -> None:
+        """InputError unless every worker can read the scene folder ``path`` (the tasks read it by path)."""
+        answers = self.client.run(_readable, str(path))
+        for worker, ok in sorted(answers.items()):
+            if not ok:
+                raise InputError(f"{path}: the scene folder is not readable from worker {worker}; the workers read "
+                                 "it by path, so it must be on a filesystem they share (scheduler)")
+
+    def run(self, tiles, solve, surface, progress):
+        from distributed import as_completed
+
+        run_id = uuid.uuid4().hex[:8]
+        solved = {}
+        for k, t in enumerate(tiles):
+            fn, *args = solve(t, k)
+            solved[t.index] = self.client.submit(fn, *args, key=f"hifi3d-solve-{t.index[0]}-{t.index[1]}-{run_id}",
+                                                 pure=False)
+        surfaces = {}
+        for k, t in enumerate(tiles):
+            fn, *args = surface(t)
+            neighbours = [solved.get((t.index[0] + di, t.index[1] + dj)) for di, dj in NEIGHBOURS]
+            surfaces[self.client.submit(fn, *args, *neighbours, pure=False,
+                                        key=f"hifi3d-surface-{t.index[0]}-{t.index[1]}-{run_id}")] = k
+        everything = list(solved.values()) + list(surfaces)
+        del solved
+        results, start = {}, time.perf_counter()
+        try:
+            progress(0.0, _eta(0, len(tiles), 0.0))
+            for future in as_completed(list(surfaces)):
+                if future.status == "error":
+                    raise future.exception()
+                results[surfaces[future]] = future.result()
+                progress(len(results) / len(tiles), _eta(len(results), len(tiles), time.perf_counter() - start))
+        except BaseException:
+            self.client.cancel(everything, force=True)
+            raise
+        return [results[k] for k in range(len(tiles))]
+
+
+def _readable(path: str) -> bool:
+    import os
+
+    return os.path.isdir(path) and os.access(path, os.R_OK | os.X_OK)
+
+
+def _distributed():
+    try:
+        import distributed
+    except ImportError:
+        return None
+    return distributed
+
+
+@contextmanager
+def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
+    """The runner for ``workers`` (a LocalCluster of that many single-threaded worker processes) or
+    ``scheduler`` (an existing cluster's address; the scene folder ``source`` is checked readable from
+    its workers); neither: in this process. Without ``distributed``, workers run in this process too."""
+    if scheduler and workers:
+        raise InputError("give either scheduler (an existing cluster) or workers (a local one), not both")
+    if not isinstance(workers, int) or workers < 0:
+        raise InputError(f"workers must be a whole number of worker processes (0 = this process), got {workers!r}")
+    if not scheduler and not workers:
+        yield InProcess()
+        return
+    distributed = _distributed()
+    if distributed is None:
+        if scheduler:
+            raise InputError(f"scheduler {scheduler}: a cluster needs the 'distributed' package (pip install "
+                             "dask distributed); without it, leave scheduler unset to run the tiles here")
+        yield InProcess()
+        return
+    quiet = logging.getLogger("distributed")
+    level = quiet.level
+    quiet.setLevel(logging.CRITICAL)
+    try:
+        if scheduler:
+            try:
+                client = distributed.Client(scheduler, timeout=CONNECT_SECONDS, set_as_default=False)
+            except (OSError, TimeoutError, ValueError) as err:
+                reason = str(err).splitlines()[0] if str(err) else type(err).__name__
+                raise InputError(f"scheduler {scheduler} does not answer ({reason}); start it, or check the "
+                                 "address (tcp://host:port)") from None
+            cluster = None
+        else:
+            cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                               dashboard_address=None, silence_logs=logging.CRITICAL)
+            client = distributed.Client(cluster, set_as_default=False)
+        try:
+            runner = OnCluster(client)
+            if scheduler and source is not None:
+                runner.check_readable(source)
+            yield runner
+        finally:
+            client.close()
+            if cluster is not None:
+                cluster.close()
+    finally:
+        quiet.setLevel(level)
+

@@ -1,4 +1,5 @@
-"""COLMAP workspaces <-> ViewSet: sparse cameras/poses, dense depth maps and undistorted photos.
+"""COLMAP workspaces <-> ViewSet: sparse cameras/poses, dense depth maps and photos (undistorted here
+when the model still has its lens distortion, as SfM leaves it).
 
 Conventions converted here: COLMAP puts pixel centres at +0.5 (the top-left pixel covers [0, 1]^2),
 ours at integers, so ``cx_ours = cx_colmap - 0.5``; COLMAP stores camera_from_world as a
@@ -16,13 +17,11 @@ from ..errors import InputError
 from ..types import Camera, View, ViewSet
 from .colmap_depth import read_colmap_array, write_colmap_array
 from .colmap_model import ColmapCamera, ColmapImage, has_model, read_model, write_model
+from .colmap_undistort import MODELS, Lens, pinhole_for, undistort
 from .paths import is_dir, is_file
 from .images import image_size, read_image, resize_image, write_texture_png
 from .views_folder import check_depth, check_image
 
-# The parameters that must be zero for each accepted model (depth maps and photos are used as
-# pinhole images, by fusion and by texturing alike).
-_DISTORTION = {"SIMPLE_PINHOLE": (), "PINHOLE": (), "SIMPLE_RADIAL": (3,), "OPENCV": (4, 5, 6, 7)}
 _UNDISTORT_HINT = "run colmap image_undistorter first and use its output workspace"
 
 
@@ -53,18 +52,19 @@ def _numbered(folder: Path) -> list:
     return sorted((p for p in folder.iterdir() if is_dir(p) and p.name.isdigit()), key=lambda p: int(p.name))
 
 
-def _intrinsics(cam: ColmapCamera, cam_file: Path) -> np.ndarray:
-    """Our K (pixel centres at integers) from an undistorted COLMAP camera."""
+def _lenses(cam: ColmapCamera, cam_file: Path) -> Tuple[Lens, Lens]:
+    """The camera's lens and the pinhole camera its views are read onto (the same one if undistorted)."""
     where = f"{cam_file}: camera {cam.id} ({cam.model})"
-    if cam.model not in _DISTORTION:
-        raise InputError(f"{where}: distorted camera models are not supported (the views must be undistorted "
-                         f"pinhole images); {_UNDISTORT_HINT} (supported: {', '.join(_DISTORTION)})")
-    distortion = cam.params[list(_DISTORTION[cam.model])]
-    if np.any(distortion != 0):
-        raise InputError(f"{where}: has non-zero distortion {distortion.tolist()}; {_UNDISTORT_HINT}")
-    p = cam.params
-    fx, fy, cx, cy = (p[0], p[0], p[1], p[2]) if cam.model in ("SIMPLE_PINHOLE", "SIMPLE_RADIAL") else p[:4]
-    return np.array([[fx, 0, cx - 0.5], [0, fy, cy - 0.5], [0, 0, 1]], np.float64)
+    if cam.model not in MODELS:
+        raise InputError(f"{where}: this camera model is not supported (supported: {', '.join(MODELS)}); "
+                         f"{_UNDISTORT_HINT}")
+    lens = Lens.of(cam.model, cam.params)
+    if not lens.distorted:
+        return lens, lens
+    try:
+        return lens, pinhole_for(lens, cam.width, cam.height)
+    except ValueError as err:
+        raise InputError(f"{where}: {err}; {_UNDISTORT_HINT}") from None
 
 
 def _world_from_camera(image: ColmapImage) -> np.ndarray:
@@ -120,7 +120,8 @@ def read_colmap(path) -> ViewSet:
         if image.camera_id not in cameras:
             raise InputError(f"{where}: CAMERA_ID {image.camera_id} is not in {cam_file.name}")
         cam = cameras[image.camera_id]
-        K, width, height = _intrinsics(cam, cam_file), cam.width, cam.height
+        lens, pinhole = _lenses(cam, cam_file)
+        K, width, height = pinhole.K(), cam.width, cam.height
         depth_path, photo_path = _depth_file(root, image.name), root / "images" / image.name
         depth = image_linear = None
         if is_file(photo_path):
@@ -129,11 +130,18 @@ def read_colmap(path) -> ViewSet:
                 raise InputError(f"{photo_path}: photo is {w}x{h} but camera {cam.id} is {width}x{height}; "
                                  f"{_UNDISTORT_HINT}")
             image_linear = read_image(photo_path, "photo")
+            if lens.distorted:
+                image_linear = undistort(image_linear, lens, pinhole)
         if depth_path is not None:
             depth = read_colmap_array(depth_path)
             if depth.ndim != 2:
                 raise InputError(f"{depth_path}: depth map must have one channel, got {depth.shape[2]}")
             dh, dw = depth.shape
+            if lens.distorted:
+                if (dw, dh) != (width, height):
+                    raise InputError(f"{depth_path}: a {dw}x{dh} depth map of a distorted {width}x{height} camera "
+                                     f"cannot be undistorted; {_UNDISTORT_HINT}")
+                depth = undistort(depth, lens, pinhole, nearest=True)
             if (dw, dh) != (width, height):
                 K, width, height = _rescaled(K, width, height, dw, dh), dw, dh
                 if image_linear is not None:

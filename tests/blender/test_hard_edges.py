@@ -49,9 +49,10 @@ def inputs(tmp_path_factory):
     (root / "junk").mkdir()
     (root / "junk" / "notes.txt").write_text("holiday photos\n")
     (root / "notes.txt").write_text("a file, not a folder\n")
-    (root / "colmap_opencv" / "sparse").mkdir(parents=True)
-    (root / "colmap_opencv" / "sparse" / "cameras.txt").write_text("1 OPENCV 16 12 20 20 8 6 0 0.01 0 0\n")
-    (root / "colmap_opencv" / "sparse" / "images.txt").write_text("1 1 0 0 0 0 0 3 1 a.png\n\n")
+    (root / "colmap_full_opencv" / "sparse").mkdir(parents=True)
+    (root / "colmap_full_opencv" / "sparse" / "cameras.txt").write_text(
+        "1 FULL_OPENCV 16 12 20 20 8 6 0 0.01 0 0 0 0 0 0\n")
+    (root / "colmap_full_opencv" / "sparse" / "images.txt").write_text("1 1 0 0 0 0 0 3 1 a.png\n\n")
     return root
 
 
@@ -191,9 +192,9 @@ ROWS = [
         r"junk: neither a views folder"),
     Row("import-nan-pose", IV, _nothing, lambda p: ops.import_views(directory=str(p.inputs / "box_nan_pose")),
         r"box_nan_pose/views.json: views\[2\]\.world_from_camera: contains NaN"),
-    Row("import-colmap-distortion", IV, _nothing,
-        lambda p: ops.import_views(directory=str(p.inputs / "colmap_opencv")),
-        r"cameras.txt: camera 1 \(OPENCV\): has non-zero distortion"),
+    Row("import-colmap-unsupported-lens", IV, _nothing,
+        lambda p: ops.import_views(directory=str(p.inputs / "colmap_full_opencv")),
+        r"cameras.txt: camera 1 \(FULL_OPENCV\): this camera model is not supported"),
     Row("import-no-directory", IV, _nothing, lambda p: ops.import_views(directory=""), r"no directory given"),
     # Add Procedural City: enum values are checked by Blender itself
     Row("city-unknown-size", CITY, _nothing, lambda p: ops.add_procedural_city(size='HUGE'), r"HUGE", TypeError),
@@ -205,7 +206,8 @@ ROWS = [
     Row("fuse-nan-pose", FUSE, _nothing, _fuse('FOLDER', "{in}/box_nan_pose"),
         r"box_nan_pose/views.json: views\[2\]\.world_from_camera: contains NaN"),
     Row("fuse-wrong-depth", FUSE, _nothing, _fuse('FOLDER', "{in}/box_bad_depth"), r"0001.npy: .*must have shape"),
-    Row("fuse-colmap-distortion", FUSE, _nothing, _fuse('COLMAP', "{in}/colmap_opencv"), r"non-zero distortion"),
+    Row("fuse-colmap-unsupported-lens", FUSE, _nothing, _fuse('COLMAP', "{in}/colmap_full_opencv"),
+        r"FULL_OPENCV\): this camera model is not supported"),
     Row("fuse-scene-no-cameras", FUSE, lambda: _mesh("Cube", QUAD, [(0, 1, 2, 3)]), _fuse('SCENE'),
         r"scene 'Scene' has no cameras"),
     Row("fuse-scene-orthographic", FUSE, lambda: (_small_render(), _camera("Ortho", 'ORTHO')), _fuse('SCENE'),

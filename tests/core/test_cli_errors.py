@@ -88,7 +88,7 @@ def inputs(tmp_path_factory):
     (root / "junk" / "notes.txt").write_text("holiday photos\n")
     (root / "notes.txt").write_text("not a mesh, not a point cloud\n")
     (root / "taken" / "m.json").mkdir(parents=True)  # a folder where fusion's statistics file would go
-    _colmap_text(root / "colmap_opencv", "1 OPENCV 16 12 20 20 8 6 0.1 0 0 0")
+    _colmap_text(root / "colmap_full_opencv", "1 FULL_OPENCV 16 12 20 20 8 6 0.1 0 0 0 0 0 0 0")
     _colmap_text(root / "colmap_fisheye", "1 OPENCV_FISHEYE 16 12 20 20 8 6 0.1 0 0 0")
 
     rng = np.random.default_rng(7)
@@ -136,10 +136,10 @@ ROWS = [
     ("fuse-inf-depth", ["fuse", "{in}/box_inf_depth", "--output", "{out}/m.ply"], r"0001.npy.*infinite", ()),
     ("fuse-no-valid-depth", ["fuse", "{in}/box_blind", "--output", "{out}/m.ply"],
      r"box_blind: no view has a valid depth", ()),
-    ("fuse-colmap-distortion", ["fuse", "{in}/colmap_opencv", "--output", "{out}/m.ply"],
-     r"cameras.txt: camera 1 \(OPENCV\): has non-zero distortion.*image_undistorter", ()),
+    ("fuse-colmap-unsupported-lens", ["fuse", "{in}/colmap_full_opencv", "--output", "{out}/m.ply"],
+     r"cameras.txt: camera 1 \(FULL_OPENCV\): this camera model is not supported.*image_undistorter", ()),
     ("fuse-colmap-fisheye", ["fuse", "{in}/colmap_fisheye", "--output", "{out}/m.ply"],
-     r"camera 1 \(OPENCV_FISHEYE\): distorted camera models are not supported", ()),
+     r"camera 1 \(OPENCV_FISHEYE\): this camera model is not supported", ()),
     ("fuse-max-elements-10", ["fuse", "{in}/box", "--max-elements", "10", "--output", "{out}/m.ply"],
      r"--max-elements must be at least 1000, got 10", ()),
     ("fuse-max-elements-negative", ["fuse", "{in}/box", "--max-elements", "-5", "--output", "{out}/m.ply"],
@@ -217,11 +217,11 @@ ROWS = [
                            "{out}/t.png"], r"quad_flat.obj: the mesh has zero surface area", ()),
     ("texture-views-without-photos", ["texture", "{in}/quad.obj", "{in}/box", "--size", "256", "--output",
                                       "{out}/t.png"], r"view '0000' has no photo", ()),
-    ("texture-colmap-distortion", ["texture", "{in}/quad.obj", "{in}/colmap_opencv", "--size", "256", "--output",
-                                   "{out}/t.png"], r"non-zero distortion", ()),
+    ("texture-colmap-unsupported-lens", ["texture", "{in}/quad.obj", "{in}/colmap_full_opencv", "--size", "256",
+                                         "--output", "{out}/t.png"], r"FULL_OPENCV\): this camera model", ()),
     ("texture-colmap-fisheye", ["texture", "{in}/quad.obj", "{in}/colmap_fisheye", "--size", "256", "--output",
                                 "{out}/t.png"],
-     r"^(?!.*fused).*OPENCV_FISHEYE\): distorted camera models are not supported", ()),
+     r"^(?!.*fused).*OPENCV_FISHEYE\): this camera model is not supported", ()),
     ("texture-blur-negative", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--blur", "gaussian:-1",
                                "--output", "{out}/t.png"], r"blur sigma -1 is out of range; choose 0 \(box\) to 2", ()),
     ("texture-blur-junk", ["texture", "{in}/quad.obj", "{in}/quad_views", "--size", "256", "--blur", "soft", "--output",

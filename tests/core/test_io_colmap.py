@@ -159,10 +159,11 @@ def test_colmap_project_layout_reads_the_undistorted_dense_workspace(tmp_path, b
         np.testing.assert_allclose(back[1].camera.K, vs[1].camera.K, atol=1e-12)
         np.testing.assert_array_equal(back[1].depth, vs[1].depth)
         np.testing.assert_allclose(back[2].image, vs[2].image, atol=1e-6)
-    # Without the dense workspace the project's distorted model is what there is, and it is refused.
+    # Without the dense workspace the project's distorted model is what there is: its photos are undistorted.
     shutil.rmtree(project / "dense")
-    with pytest.raises(InputError, match=r"sparse/0/cameras.txt: camera 1 \(SIMPLE_RADIAL\): has non-zero distortion"):
-        read_scene(project)
+    back = read_scene(project)
+    assert [v.name for v in back] == ["0000", "0001", "0002"] and back[0].depth is None
+    assert back[0].image.shape == (H + 2, W + 2, 3) and back[0].camera.K[0, 0] >= 41
 
 
 def test_reduced_resolution_depth_rescales_camera_and_photo(tmp_path):
@@ -195,13 +196,14 @@ def _bad_workspace(tmp_path, cameras=None, images=None, depth_bytes=None):
 
 
 BAD = [
-    ("simple-radial-distorted", dict(cameras=_cameras_bin((1, 2, W, H, (40.0, 8.0, 6.0, 0.1)))),
-     "cameras.bin: camera 1 (SIMPLE_RADIAL): has non-zero distortion [0.1]; run colmap image_undistorter first"),
-    ("opencv-distorted", dict(cameras=_cameras_bin((1, 4, W, H, (40, 40, 8, 6, 0, 0, 0.01, 0)))),
-     "camera 1 (OPENCV): has non-zero distortion [0.0, 0.0, 0.01, 0.0]; run colmap image_undistorter first"),
+    ("full-opencv-model", dict(cameras=_cameras_bin((1, 6, W, H, (40, 40, 8, 6) + (0.0,) * 8))),
+     "cameras.bin: camera 1 (FULL_OPENCV): this camera model is not supported (supported: SIMPLE_PINHOLE, PINHOLE, "
+     "SIMPLE_RADIAL, RADIAL, OPENCV); run colmap image_undistorter first"),
     ("fisheye-model", dict(cameras=_cameras_bin((1, 5, W, H, (40, 40, 8, 6, 0, 0, 0, 0)))),
-     "camera 1 (OPENCV_FISHEYE): distorted camera models are not supported (the views must be undistorted pinhole "
-     "images); run colmap image_undistorter first"),
+     "camera 1 (OPENCV_FISHEYE): this camera model is not supported"),
+    ("distortion-folds", dict(cameras=_cameras_bin((1, 2, W, H, (40.0, 8.0, 6.0, -20.0)))),
+     "camera 1 (SIMPLE_RADIAL): the lens distortion folds over inside the photo (two rays meet in one pixel); run "
+     "colmap image_undistorter first"),
     ("unknown-model-id", dict(cameras=_cameras_bin((1, 42, W, H, ()))), "cameras.bin: camera 1: unknown camera model id 42"),
     ("cameras-truncated", dict(cameras=_cameras_bin((1, 1, W, H, (40.0, 40.0, 8.0, 6.0)))[:-3]),
      "cameras.bin: file is truncated (needs 32 more bytes for camera 1 parameters at byte 32, has 29)"),
@@ -265,3 +267,42 @@ def test_not_a_workspace(tmp_path):
     shutil.rmtree(tmp_path / "sparse")
     with pytest.raises(InputError, match="neither a views folder"):
         read_scene(tmp_path)
+
+
+def _through_lens(lens, u, v):
+    """Invert ``lens.distort`` by fixed-point iteration (written here apart from the reader)."""
+    xd, yd = (u + 0.5 - lens.cx) / lens.fx, (v + 0.5 - lens.cy) / lens.fy
+    x, y = xd.copy(), yd.copy()
+    for _ in range(50):
+        dx, dy = lens.distort(x, y)
+        x, y = x - (dx - xd), y - (dy - yd)
+    return x, y
+
+
+@pytest.mark.parametrize("model_id, params", [(2, (60.0, 40.5, 30.5, -0.12)), (3, (60.0, 40.5, 30.5, 0.08, 0.02)),
+                                              (4, (62.0, 58.0, 40.5, 30.5, -0.1, 0.01, 0.002, -0.001))])
+def test_distorted_sfm_photos_are_undistorted_onto_a_pinhole_camera(tmp_path, model_id, params):
+    """A photo of a pattern fixed on the rays reads back, on the pinhole camera, as that pattern."""
+    from hifi3d.core.io.colmap_model import CAMERA_MODELS
+    from hifi3d.core.io.colmap_undistort import Lens
+
+    w, h = 81, 61
+    lens = Lens.of(CAMERA_MODELS[model_id][0], params)
+
+    def pattern(x, y):   # smooth, over normalised ray coordinates
+        return 0.5 + 0.4 * np.sin(9 * x) * np.cos(7 * y)
+
+    v, u = np.mgrid[0:h, 0:w].astype(np.float64)
+    x, y = _through_lens(lens, u, v)
+    photo = np.repeat(pattern(x, y)[..., None], 3, axis=2)
+    ws = tmp_path / "ws"
+    _workspace(ws, _cameras_bin((1, model_id, w, h, params)),
+               _images_bin((1, (1, 0, 0, 0), (0, 0, 0), 1, "a.png", [])))
+    (ws / "images").mkdir()
+    Image.fromarray(np.round(255 * photo).astype(np.uint8)).save(ws / "images/a.png")
+    view = read_scene(ws).views[0]
+    K = view.camera.K
+    assert K[0, 0] >= lens.fx - 1e-9 and K[1, 1] >= lens.fy - 1e-9     # never a coarser centre
+    expected = pattern((u - K[0, 2]) / K[0, 0], (v - K[1, 2]) / K[1, 1])
+    err = np.abs(view.image[..., 0] - srgb_to_linear(np.round(255 * expected) / 255.0))   # stored as 8-bit sRGB
+    assert np.median(err) < 0.01 and np.percentile(err, 99) < 0.05, (np.median(err), err.max())

@@ -91,80 +91,108 @@ def _tsdf(viewset, lo, hi, voxel):
 
 
 def _vote_labels(viewset, verts, faces, voxel):
-    """Each face takes the class most probable over the views that see its centre: it projects into the
-    image no more than a voxel behind the mesh's own depth there (the mesh rendered by ray casting at
-    the image's resolution; the noisy depth maps would need a tolerance wider than the voxel). Faces no
-    view sees take the label of the nearest seen face."""
-    import open3d as o3d
-    from scipy.spatial import cKDTree
+    """Each face takes the class most probable over the views that see its centre, depth-tested
+    against the mesh's own rasterised depth within one voxel (face_labels.class_evidence: summed
+    probabilities); faces no view sees take the label of the nearest seen face."""
+    from hifi3d.core.fusion.face_labels import class_evidence, nearest_seen
 
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(verts.astype(np.float32)), o3d.core.Tensor(faces.astype(np.uint32)))
-    centres = verts[faces].mean(1)
-    n_classes = len(viewset.labels) - 1
-    votes = np.zeros((len(faces), n_classes))
-    for v in viewset.views:
-        cam = v.camera
-        rays = scene.create_rays_pinhole(o3d.core.Tensor(cam.K), o3d.core.Tensor(cam.camera_from_world),
-                                         cam.width, cam.height)
-        depth = scene.cast_rays(rays)["t_hit"].numpy()    # (height, width); the rays' camera z is 1: t = depth
-        uv, z = cam.project(centres)
-        c, r = np.rint(uv[:, 0]).astype(int), np.rint(uv[:, 1]).astype(int)
-        ok = (z > 0) & (c >= 0) & (c < cam.width) & (r >= 0) & (r < cam.height)
-        idx = np.nonzero(ok)[0]
-        seen = idx[z[idx] <= depth[r[idx], c[idx]] + voxel]
-        votes[seen] += v.class_probabilities(n_classes)[r[seen], c[seen]]
-    labels = 1 + votes.argmax(1)
-    seen = votes.sum(1) > 0
-    if seen.any() and not seen.all():
-        _, nearest = cKDTree(centres[seen]).query(centres[~seen])
-        labels[~seen] = labels[seen][nearest]
-    return labels
+    votes, count = class_evidence(verts, faces, viewset, voxel, every_pixel=False)
+    return nearest_seen(verts[faces].mean(1), 1 + votes.argmax(1), count > 0)
+
+
+def _crop(lo, hi, share):
+    """The focus box's central part holding ``share`` of its ground area (full height)."""
+    if share >= 1:
+        return lo, hi
+    mid, half = (lo + hi) / 2, (hi - lo) / 2 * np.r_[np.sqrt(share), np.sqrt(share), 1.0]
+    return mid - half, mid + half
+
+
+def _fused(args, viewset, lo, hi):
+    """(mesh with the volumetric labels, its statistics): fused with labels='volume' (the view labels are
+    applied after, as fuse does with labels='views'), or read from --cache."""
+    from hifi3d.core import SemanticMesh
+    from hifi3d.core.fusion import FusionSettings, fuse
+
+    key = f"{args.city[0].name}_{args.method}_{args.cell_size:.4f}_{args.crop:g}.npz"
+    path = args.cache / key if args.cache else None
+    if path is not None and path.exists():
+        z = np.load(path)
+        return SemanticMesh(z["vertices"], z["faces"], face_labels=z["labels"]), json.loads(str(z["info"]))
+    base = _rss_mb()
+    bounds = (lo.tolist(), hi.tolist()) if args.crop < 1 else None
+    mesh = fuse(viewset, FusionSettings(discretisation=args.method, cell_size=args.cell_size or None, bounds=bounds,
+                                        labels="volume"))
+    info = {k: v for k, v in mesh.info.items() if isinstance(v, (int, float, str))}
+    info["peak_mb"] = _rss_mb() - base
+    mesh = SemanticMesh(mesh.vertices.astype(np.float64) + mesh.offset, mesh.faces, face_labels=mesh.face_labels)
+    if path is not None:
+        args.cache.mkdir(parents=True, exist_ok=True)
+        np.savez(path, vertices=mesh.vertices, faces=mesh.faces, labels=mesh.face_labels, info=json.dumps(info))
+    return mesh, info
+
+
+def _scores(mesh, labels, samples, truth_labels, lo, hi, diag, class_names):
+    """F and semantic accuracy at 0.5 % and 1 % of ``diag``, overall and per class."""
+    from hifi3d.core import metrics
+
+    out = {}
+    pred, _ = metrics.sample_mesh(mesh, 300_000, np.random.default_rng(0))
+    pred = pred[np.all((pred > lo) & (pred < hi), 1)]
+    for pct in (0.5, 1.0):
+        th = pct / 100 * diag
+        out[f"f@{pct}"] = metrics.fscore(pred, samples, th)["fscore"]
+        out[f"sem@{pct}"] = metrics.semantic_accuracy(samples, truth_labels, mesh, labels, th)
+        for c in np.unique(truth_labels):        # per class: the same score over that class's truth samples
+            mask = truth_labels == c
+            out[f"{class_names[c]}@{pct}"] = metrics.semantic_accuracy(samples[mask], truth_labels[mask], mesh,
+                                                                       labels, th)
+    return out
 
 
 def _run_method(args):
-    """Child: fuse with one method, evaluate, print one JSON line."""
+    """Child: fuse with one method, evaluate, print one JSON line. Grid and FEM runs are scored with both
+    label sources: the volumetric labels and the view labels (face_labels.view_labels)."""
     import torch
 
     torch.set_num_threads(int(os.environ.get("HIFI3D_BENCH_THREADS", "2")))
-    from hifi3d.core import metrics
     from hifi3d.core.fusion import FusionSettings, fuse
+    from hifi3d.core.fusion.face_labels import view_labels
 
     city = args.city[0]
     viewset, truth, lo, hi, _ = _load_city(city)
+    diag = float(np.linalg.norm(hi - lo))
+    lo, hi = _crop(lo, hi, args.crop)
     if args.views:
         viewset = _subset(viewset, args.views)
-    base = _rss_mb()
-    start = time.perf_counter()
+    labelled = {}
     if args.method == "tsdf":
+        base = _rss_mb()
+        start = time.perf_counter()
         mesh = _tsdf(viewset, lo, hi, args.cell_size)
+        info = {**mesh.info, "seconds": time.perf_counter() - start, "peak_mb": _rss_mb() - base}
     elif args.resolution:       # the scaling table: a fixed number of cells over the focus box
         settings = FusionSettings(discretisation=args.method, resolution=args.resolution,
                                   bounds=(lo.tolist(), hi.tolist()), iterations=args.iterations or None)
         if args.iterations:
             settings.tol_gap = settings.tol_energy = 0.0
+        base = _rss_mb()
+        start = time.perf_counter()
         mesh = fuse(viewset, settings)
+        info = {**mesh.info, "seconds": time.perf_counter() - start, "peak_mb": _rss_mb() - base}
     else:                       # the command line's defaults (automatic domain), at --cell-size if given
-        mesh = fuse(viewset, FusionSettings(discretisation=args.method, cell_size=args.cell_size or None))
-    seconds = time.perf_counter() - start
-    out = {"method": args.method, "seconds": seconds, "peak_mb": _rss_mb() - base, "faces": len(mesh.faces),
-           "watertight": bool(mesh.is_watertight()), **{k: mesh.info.get(k) for k in
-                                                        ("elements", "unknowns", "iterations", "gap", "h_min",
-                                                         "cell_size")}}
+        mesh, info = _fused(args, viewset, lo, hi)
+        start = time.perf_counter()
+        labelled["views"] = view_labels(mesh, viewset, info["cell_size"])
+        info["label_seconds"] = time.perf_counter() - start
+    out = {"method": args.method, "faces": len(mesh.faces), "watertight": bool(mesh.is_watertight()),
+           **{k: info.get(k) for k in ("seconds", "label_seconds", "peak_mb", "elements", "unknowns", "iterations",
+                                       "gap", "h_min", "cell_size")}}
     if args.evaluate:
         samples, labels = _truth_samples(city, truth, lo, hi)
-        diag = float(np.linalg.norm(hi - lo))
-        rng = np.random.default_rng(0)
-        pred, _ = metrics.sample_mesh(mesh, 300_000, rng)
-        pred = pred[np.all((pred > lo) & (pred < hi), 1)]
-        for pct in (0.5, 1.0):
-            th = pct / 100 * diag
-            out[f"f@{pct}"] = metrics.fscore(pred, samples, th)["fscore"]
-            out[f"sem@{pct}"] = metrics.semantic_accuracy(samples, labels, mesh, mesh.face_labels, th)
-            for c in np.unique(labels):        # per class: the same score over that class's truth samples
-                name, mask = viewset.labels[c], labels == c
-                out[f"{name}@{pct}"] = metrics.semantic_accuracy(samples[mask], labels[mask], mesh,
-                                                                 mesh.face_labels, th)
+        out.update(_scores(mesh, mesh.face_labels, samples, labels, lo, hi, diag, viewset.labels))
+        for source, face_labels in labelled.items():
+            out[source] = _scores(mesh, face_labels, samples, labels, lo, hi, diag, viewset.labels)
     print("RESULT " + json.dumps(out), flush=True)
 
 
@@ -198,15 +226,20 @@ def _truth_samples(city, truth, lo, hi, count=150_000):
     return pts[seen], labels[seen]
 
 
-def _child(city, method, resolution=0, cell_size=0.0, views=None, iterations=None, evaluate=True):
+CACHE = None    # --cache: fused grid/FEM meshes are kept there and reused (the labelling and scoring rerun)
+
+
+def _child(city, method, resolution=0, cell_size=0.0, views=None, iterations=None, evaluate=True, crop=1.0):
     cmd = [sys.executable, __file__, "--worker", method, "--city", str(city), "--resolution", str(resolution),
-           "--cell-size", repr(cell_size)]
+           "--cell-size", repr(cell_size), "--crop", repr(crop)]
     if views:
         cmd += ["--views", str(views)]
     if iterations:
         cmd += ["--iterations", str(iterations)]
     if evaluate:
         cmd += ["--evaluate"]
+    if CACHE:
+        cmd += ["--cache", str(CACHE)]
     res = subprocess.run(cmd, capture_output=True, text=True)
     line = [l for l in res.stdout.splitlines() if l.startswith("RESULT ")]
     if res.returncode or not line:
@@ -292,33 +325,68 @@ def _ratio(a, b, column):
     return f"{x / y:.2f}" if isinstance(x, (int, float)) and isinstance(y, (int, float)) and y else "-"
 
 
-def city_table(city: pathlib.Path, fem: bool):
-    """Grid (and FEM) at the command line's defaults, TSDF at 0.5x, 1x, 2x the pixel footprint and at the
-    grid's cell size; the best TSDF (semantic accuracy @1 %, then F@0.5 %) is marked, and every other row
-    gets its ratios to it."""
-    from hifi3d.core.fusion.domain import pixel_footprint
-    from hifi3d.core.io import read_scene
+def _label_rows(name, r):
+    """A grid/FEM run as two rows: its volumetric labels, and the view labels (seconds incl. the labelling)."""
+    views = {**r, **r.pop("views"), "seconds": r["seconds"] + r["label_seconds"]}
+    return {f"{name}, volume labels": r, f"{name}, view labels": views}
 
-    meta = json.loads((city / "ground_truth.json").read_text())
-    footprint = pixel_footprint(read_scene(city / "views"))
-    rows = {"grid (defaults)": _child(city, "grid")}
-    if fem:
-        rows["fem (defaults)"] = _child(city, "fem")
-    grid_h = rows["grid (defaults)"]["cell_size"]
-    tsdf = {f"TSDF {k:g}x footprint": _child(city, "tsdf", cell_size=k * footprint) for k in TSDF_FOOTPRINTS}
-    tsdf["TSDF at the grid's cell size"] = _child(city, "tsdf", cell_size=grid_h)
-    best = max(tsdf, key=lambda k: (round(tsdf[k]["sem@1.0"], 3), tsdf[k]["f@0.5"]))
-    rows.update({(f"**{k} (best)**" if k == best else k): r for k, r in tsdf.items()})
-    print(f"\n{city.name}: seed {meta.get('seed')}, {meta['views']} views {meta['width']}x{meta['height']}, degradation "
-          f"{meta.get('degradation')}; pixel footprint (median GSD) {footprint:.3f} m; F and semantic accuracy at "
-          f"% of the focus-box diagonal, per class @0.5 % / @1 %; ratios to the best TSDF")
+
+def _print_table(rows, best):
     print("| method | " + " | ".join(COLUMNS) + " |")
     print("|---" * (len(COLUMNS) + 1) + "|")
     for name, r in rows.items():
         print(f"| {name} | " + " | ".join(_cell(r, c) for c in COLUMNS) + " |")
     for name, r in rows.items():
-        if not name.startswith("**"):
-            print(f"| {name} / best TSDF | " + " | ".join(_ratio(r, tsdf[best], c) for c in COLUMNS) + " |")
+        if r is not best:
+            print(f"| {name} / best TSDF | " + " | ".join(_ratio(r, best, c) for c in COLUMNS) + " |")
+
+
+def city_table(city: pathlib.Path, fem: bool, finer: bool, crop: float):
+    """Grid (and FEM) at the command line's defaults, with volumetric and with view labels; TSDF at 0.5x,
+    1x, 2x the pixel footprint and at the grid's cell size; the best TSDF (semantic accuracy @1 %, then
+    F@0.5 %) is marked, and every other row gets its ratios to it. With ``finer``: the grid (and FEM)
+    at the automatic cell size, 2x finer and the pixel footprint on the central ``crop`` of the focus
+    box (a finer full city takes hours and up to 8 GB on this machine), against the best TSDF on
+    the same crop; their cost is extrapolated to the full city by the ratio of the automatic runs."""
+    from hifi3d.core.fusion.domain import pixel_footprint
+    from hifi3d.core.io import read_scene
+
+    meta = json.loads((city / "ground_truth.json").read_text())
+    footprint = pixel_footprint(read_scene(city / "views"))
+    methods = ("grid", "fem") if fem else ("grid",)
+    full = {m: _child(city, m) for m in methods}
+    rows = {}
+    for m in methods:
+        rows.update(_label_rows(f"{m} (defaults)", dict(full[m])))
+    grid_h = full["grid"]["cell_size"]
+    tsdf = {f"TSDF {k:g}x footprint": (k * footprint, _child(city, "tsdf", cell_size=k * footprint))
+            for k in TSDF_FOOTPRINTS}
+    tsdf["TSDF at the grid's cell size"] = (grid_h, _child(city, "tsdf", cell_size=grid_h))
+    best = max(tsdf, key=lambda k: (round(tsdf[k][1]["sem@1.0"], 3), tsdf[k][1]["f@0.5"]))
+    rows.update({(f"**{k} (best)**" if k == best else k): r for k, (_, r) in tsdf.items()})
+    print(f"\n{city.name}: seed {meta.get('seed')}, {meta['views']} views {meta['width']}x{meta['height']}, degradation "
+          f"{meta.get('degradation')}; pixel footprint (median GSD) {footprint:.3f} m; F and semantic accuracy at "
+          f"% of the focus-box diagonal, per class @0.5 % / @1 %; ratios to the best TSDF")
+    _print_table(rows, tsdf[best][1])
+    if not finer:
+        return rows
+    crop_rows = {}
+    crop_best = _child(city, "tsdf", cell_size=tsdf[best][0], crop=crop)
+    for m in methods:
+        auto_h = full[m]["cell_size"]
+        runs = {"automatic": _child(city, m, cell_size=auto_h, crop=crop)}
+        runs["2x finer"] = _child(city, m, cell_size=auto_h / 2, crop=crop)
+        runs["pixel footprint"] = _child(city, m, cell_size=footprint, crop=crop)
+        scale = full[m]["seconds"] / runs["automatic"]["seconds"]
+        for name, r in runs.items():
+            crop_rows.update(_label_rows(f"{m} {name} (crop)", r))
+            crop_rows[f"{m} {name}: full city, extrapolated"] = {
+                "h_min": r["h_min"], "seconds": (r["seconds"] + r["label_seconds"]) * scale,
+                **{k: r[k] * full[m][k] / runs["automatic"][k] for k in ("elements", "unknowns", "peak_mb")}}
+    crop_rows[f"TSDF {best[5:]} (crop)"] = crop_best
+    print(f"\n{city.name}, central {crop:g} of the focus box's ground area (scores on it; the extrapolated rows "
+          f"scale the crop's cost by the full/crop ratio of the automatic runs):")
+    _print_table(crop_rows, crop_best)
     return rows
 
 
@@ -330,6 +398,10 @@ def main(argv=None):
     p.add_argument("--resolution", type=int, default=30_000, help="finest cells over the focus box (scaling table)")
     p.add_argument("--no-fem", action="store_true", help="leave the FEM out of the main tables")
     p.add_argument("--no-scaling", action="store_true")
+    p.add_argument("--finer", action="store_true",
+                   help="also the automatic, 2x finer and pixel-footprint cell sizes on a crop (--crop)")
+    p.add_argument("--crop", type=float, default=0.125, help="share of the focus box's ground area for --finer")
+    p.add_argument("--cache", type=pathlib.Path, help="folder keeping the fused grid/FEM meshes for reruns")
     p.add_argument("--worker", choices=("fem", "grid", "tsdf"), help=argparse.SUPPRESS)
     p.add_argument("--cell-size", type=float, default=0.0, help=argparse.SUPPRESS)
     p.add_argument("--views", type=int, help=argparse.SUPPRESS)
@@ -340,6 +412,8 @@ def main(argv=None):
         args.method = args.worker
         return _run_method(args)
 
+    global CACHE
+    CACHE = args.cache
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="hifi3d-bench-"))
     cities = args.city or [_make_city(tmp / f"city{seed}", seed, "MEDIUM", 32) for seed in args.seeds]
     import torch
@@ -350,26 +424,25 @@ def main(argv=None):
           f"GiB RAM, torch {torch.__version__}, {os.environ.get('HIFI3D_BENCH_THREADS', '2')} threads per method")
     for city in cities:
         t_city = time.perf_counter()
-        city_table(city, not args.no_fem)
+        city_table(city, not args.no_fem, args.finer, args.crop)
         print(f"\n{city.name}: {time.perf_counter() - t_city:.0f} s for its table (child processes incl. evaluation)")
 
-    if args.no_scaling:
-        return 0
-    city64 = args.city64 or _make_city(tmp / "city64", 0, "LARGE", 64)
-    print(f"\nscaling (fixed 60 iterations, no early stop; seconds / peak MB; views at {args.resolution // 2:,} cells, "
-          f"cells with 32 views):")
-    print("| method | 16 views | 32 views | 64 views | 1x cells | 2x cells | 4x cells | 8x cells |")
-    print("|---|---|---|---|---|---|---|---|")
-    base_res = max(args.resolution // 8, 4000)
-    for m in ("fem", "grid"):
-        cells = []
-        for nv in (16, 32, 64):
-            r = _child(city64, m, args.resolution // 2, views=nv, iterations=60, evaluate=False)
-            cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f}")
-        for k in (1, 2, 4, 8):
-            r = _child(city64, m, base_res * k, views=32, iterations=60, evaluate=False)
-            cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f} ({r['elements']:,} el)")
-        print(f"| {m} | " + " | ".join(cells) + " |")
+    if not args.no_scaling:
+        city64 = args.city64 or _make_city(tmp / "city64", 0, "LARGE", 64)
+        print(f"\nscaling (fixed 60 iterations, no early stop; seconds / peak MB; views at {args.resolution // 2:,} cells, "
+              f"cells with 32 views):")
+        print("| method | 16 views | 32 views | 64 views | 1x cells | 2x cells | 4x cells | 8x cells |")
+        print("|---|---|---|---|---|---|---|---|")
+        base_res = max(args.resolution // 8, 4000)
+        for m in ("fem", "grid"):
+            cells = []
+            for nv in (16, 32, 64):
+                r = _child(city64, m, args.resolution // 2, views=nv, iterations=60, evaluate=False)
+                cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f}")
+            for k in (1, 2, 4, 8):
+                r = _child(city64, m, base_res * k, views=32, iterations=60, evaluate=False)
+                cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f} ({r['elements']:,} el)")
+            print(f"| {m} | " + " | ".join(cells) + " |")
     n, per_iter, touched, state, bw = _iteration_floor(args.resolution)
     print(f"\nsolver iteration on a {n:,}-voxel grid (5 labels): {per_iter * 1e3:.1f} ms. Measured copy bandwidth "
           f"{bw / 1e9:.2f} GB/s. Estimated traffic of the implementation {touched / 2**20:.0f} MiB -> "

@@ -17,6 +17,7 @@ from .data_term import sample_costs
 from .domain import (Lattice, aligned_floor, cell_size, domain_cells, fitting_size, grid_cell_size,
                      observed_bounds, pixel_footprint, round_up, solving_frame, to_local)
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
+from .face_labels import view_labels
 from .grid import extract_grid, grid_elements
 from .settings import FusionSettings
 from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
@@ -219,9 +220,14 @@ class FusionProblem:
         return int(n_vertices * self.L + n_elements * 3 * (self.L + self.P))
 
     def _finish(self, mesh: SemanticMesh, shares, x, n_vertices, n_elements, iterations, result, est):
-        """Smooth, label the faces by their final normals (extraction.label_by_orientation), decimate."""
+        """Smooth, label the faces by their final normals (extraction.label_by_orientation), relabel them
+        from the views with that label as a prior (settings.labels), decimate."""
         mesh = smooth(mesh, self.settings.smoothing_steps)
         mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
+        if self.settings.labels == "views":
+            start = time.perf_counter()
+            mesh.face_labels = view_labels(mesh, self.viewset, self.h)
+            self.info["label_seconds"] = round(time.perf_counter() - start, 3)
         mesh = decimate(mesh, self.settings.decimation)
         mesh.class_names = list(self.class_names)
         mesh.vertices = (mesh.vertices @ self.world_rotation).astype(np.float32)   # R^T v, row-wise

@@ -11,6 +11,7 @@ from .wulff import URBAN_PRIORS, WulffShape
 
 DISCRETISATIONS = ("fem", "grid")
 PRIOR_MODELS = ("metric", "non-metric")
+LABEL_SOURCES = ("views", "volume")
 
 
 @dataclass
@@ -32,7 +33,9 @@ class FusionSettings:
     (pymeshlab; 0 = raw marching tetrahedra); ``decimation``: share of the faces to keep after a
     label-preserving quadric decimation (pymeshlab; 1 = none); ``up``: 'auto' solves scenes whose
     upright cameras say that up is more than 30° from +z (a COLMAP frame, a y-up export) in a frame
-    rotated to z up (without ``bounds`` only), 'z' always takes +z as up.
+    rotated to z up (without ``bounds`` only), 'z' always takes +z as up; ``labels``: 'views' labels
+    the final faces from the views' class maps at full image resolution, depth-tested, with the
+    volumetric label as a prior (face_labels.py), 'volume' keeps the solver's labels.
     """
     discretisation: str = "grid"
     max_elements: Optional[int] = None
@@ -58,6 +61,7 @@ class FusionSettings:
     decimation: float = 1.0
     seed: int = 0
     up: str = "auto"
+    labels: str = "volume"
 
     @property
     def chosen_cell_size(self) -> Optional[float]:
@@ -79,6 +83,9 @@ class FusionSettings:
             raise InputError(f"smoothing_steps must be >= 0, got {self.smoothing_steps}")
         if not 0.0 < self.decimation <= 1.0:
             raise InputError(f"decimation is the share of faces to keep, in (0, 1], got {self.decimation}")
+        if self.labels not in LABEL_SOURCES:
+            raise InputError(f"labels must be 'views' (the views' class maps, the volumetric label as a prior) or "
+                             f"'volume' (the solver's labels alone), got '{self.labels}'")
         if self.up not in ("auto", "z"):
             raise InputError(f"up must be 'auto' (from the cameras) or 'z', got '{self.up}'")
         for name in ("cell_size", "voxel_size"):

@@ -1,0 +1,118 @@
+"""Face labels from the views' class maps at full image resolution, the volumetric label as a prior.
+
+The solver labels cells, so a class border can only sit on the cell lattice; the views resolve it
+to a pixel. Each view rasterises the mesh itself (its own z-buffer, so only the faces it actually
+sees count) and every pixel adds its class log-probability to the face it hits; a face too small
+to hold a pixel centre takes the pixel its centre projects to, if the mesh is no nearer there than
+``tolerance``. A face's label then minimises its views' negative log-score sum, minus a bonus for
+the volumetric label (the prior, all that decides where no view looks), under a Potts term over
+the face graph (iterated conditional modes), which settles faces with few, disagreeing pixels.
+"""
+from __future__ import annotations
+
+import numpy as np
+import scipy.sparse as sp
+
+from ..texture.raster import rasterize
+from ..types import Camera, SemanticMesh, ViewSet
+
+
+def visible_pixels(vertices: np.ndarray, faces: np.ndarray, camera: Camera, tolerance: float, every_pixel: bool):
+    """(face ids, rows, cols) of what ``camera`` sees of the mesh: each face's centre where it projects
+    into the image no more than ``tolerance`` behind the mesh's own rasterised depth; with
+    ``every_pixel`` also each hit pixel with the face it hits (a face's centre is then only used
+    where no pixel centre falls on the face)."""
+    xy, z = camera.project(vertices)
+    raster = rasterize(xy, z, faces, camera.height, camera.width)
+    uv, zc = camera.project(vertices[faces].mean(1))
+    c, r = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+    ok = (zc > 0) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
+    idx = np.nonzero(ok)[0]
+    c, r = c[idx].astype(np.int64), r[idx].astype(np.int64)
+    seen = zc[idx] <= raster.depth[r, c] + tolerance
+    f, rows, cols = idx[seen], r[seen], c[seen]
+    if every_pixel:
+        pr, pc = np.nonzero(raster.hit)
+        pf = raster.face[pr, pc]
+        lone = ~np.isin(f, pf)
+        f, rows, cols = np.r_[pf, f[lone]], np.r_[pr, rows[lone]], np.r_[pc, cols[lone]]
+    return f, rows, cols
+
+
+def class_evidence(vertices: np.ndarray, faces: np.ndarray, viewset: ViewSet, tolerance: float, floor: float = 0.0,
+                   every_pixel: bool = True):
+    """(F, C) per-face sums over the views of the class probabilities at the pixels that see it
+    (:func:`visible_pixels`), of their logarithms clipped at ``floor`` when ``floor`` > 0 (a confident
+    wrong pixel then costs log(floor), not -inf), and (F,) the number of such pixels."""
+    n_classes = len(viewset.labels) - 1
+    scores = np.zeros((len(faces), n_classes))
+    count = np.zeros(len(faces))
+    for v in viewset.views:
+        f, rows, cols = visible_pixels(vertices, faces, v.camera, tolerance, every_pixel)
+        p = v.class_probabilities(n_classes)[rows, cols].astype(np.float64)
+        known = p.sum(1) > 0                  # free/unknown pixels carry no class evidence
+        f, p = f[known], p[known]
+        np.add.at(scores, f, np.log(np.maximum(p, floor)) if floor > 0 else p)
+        np.add.at(count, f, 1.0)
+    return scores, count
+
+
+def nearest_seen(centres: np.ndarray, labels: np.ndarray, seen: np.ndarray) -> np.ndarray:
+    """Faces no view sees take the label of the nearest seen face."""
+    from scipy.spatial import cKDTree
+
+    labels = labels.copy()
+    if seen.any() and not seen.all():
+        _, nearest = cKDTree(centres[seen]).query(centres[~seen])
+        labels[~seen] = labels[seen][nearest]
+    return labels
+
+
+def face_adjacency(faces: np.ndarray) -> sp.csr_matrix:
+    """(F, F) 0/1 matrix of faces sharing an edge."""
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
+    edge_id = edge_id.reshape(-1)
+    face = np.repeat(np.arange(len(faces)), 3)
+    incidence = sp.csr_matrix((np.ones(len(face)), (face, edge_id)), shape=(len(faces), edge_id.max() + 1))
+    adjacency = (incidence @ incidence.T).tocsr()
+    adjacency.setdiag(0)
+    adjacency.eliminate_zeros()
+    adjacency.data[:] = 1.0
+    return adjacency
+
+
+def potts_labels(unary: np.ndarray, faces: np.ndarray, smoothness: float, sweeps: int = 5) -> np.ndarray:
+    """Labels 0..C-1 maximising ``unary`` (F, C) + ``smoothness`` per edge-neighbour with the same label:
+    ``sweeps`` sweeps of iterated conditional modes (all faces at once) from the argmax of ``unary``."""
+    labels = unary.argmax(1)
+    if smoothness <= 0 or sweeps <= 0:
+        return labels
+    adjacency = face_adjacency(faces)
+    one_hot = np.eye(unary.shape[1])
+    for _ in range(sweeps):
+        new = (unary + smoothness * (adjacency @ one_hot[labels])).argmax(1)
+        if np.array_equal(new, labels):
+            break
+        labels = new
+    return labels
+
+
+def view_labels(mesh: SemanticMesh, viewset: ViewSet, tolerance: float, prior_weight: float = 2.0,
+                smoothness: float = 0.5, floor: float = 0.05) -> np.ndarray:
+    """Labels 1..C of ``mesh``'s faces: the log-score sums of the pixels that see each face
+    (:func:`class_evidence`, probabilities clipped at ``floor``) + ``prior_weight`` for the mesh's own
+    (volumetric) label, smoothed by :func:`potts_labels`. ``mesh.vertices + mesh.offset`` must be in
+    the views' frame."""
+    if len(mesh.faces) == 0 or all(v.classes is None for v in viewset.views):
+        return mesh.face_labels
+    vertices = mesh.vertices.astype(np.float64) + mesh.offset
+    scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor)
+    return (1 + potts_labels(with_prior(scores, mesh.face_labels, prior_weight), mesh.faces, smoothness)).astype(np.int32)
+
+
+def with_prior(scores: np.ndarray, labels: np.ndarray, weight: float) -> np.ndarray:
+    """``scores`` (F, C) shifted to a zero maximum per face, plus ``weight`` at each face's ``labels`` (1..C)."""
+    unary = scores - scores.max(1, keepdims=True)
+    unary[np.arange(len(unary)), np.clip(labels - 1, 0, unary.shape[1] - 1)] += weight
+    return unary

@@ -50,24 +50,34 @@ def _texture_outputs(args):
 
 
 # The core names its settings; on the command line they read as the flags that set them.
-_FUSE_FLAGS = {"cell_size": "--cell-size", "max_elements": "--max-elements"}
+_FUSE_FLAGS = {"cell_size": "--cell-size", "max_elements": "--max-elements", "scheduler": "--scheduler",
+               "workers": "--workers"}
 _FUSE_SETTING = re.compile(r"\b(" + "|".join(_FUSE_FLAGS) + r")\b")
 
 
 def _cmd_fuse(args, progress) -> None:
-    from . import fusion, io
+    from .cluster import tile_runner
     from .io.atomic import atomic_writes
-    from .fusion.pipeline import check_viewset
 
-    viewset = io.read_scene(args.scene_dir)
+    scene = Path(args.scene_dir).resolve()
+    scene = scene.parent if scene.is_file() else scene        # the folder the tile tasks read
     try:
-        check_viewset(viewset)
-    except InputError as err:
-        raise InputError(f"{args.scene_dir}: {err}") from None
-    settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
-                                     iterations=args.iterations, device=args.device, cell_size=args.cell_size)
-    try:
-        mesh = fusion.fuse(viewset, settings, progress)
+        # The cluster first (this imports neither torch nor the scene): an address that does not answer
+        # fails at once.
+        with tile_runner(args.workers, args.scheduler, scene) as runner:
+            from . import fusion, io
+            from .fusion.pipeline import check_viewset
+            from .fusion.tile_job import fuse_tiles
+
+            viewset = io.read_scene(args.scene_dir)
+            try:
+                check_viewset(viewset)
+            except InputError as err:
+                raise InputError(f"{args.scene_dir}: {err}") from None
+            settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
+                                             iterations=args.iterations, device=args.device,
+                                             cell_size=args.cell_size)
+            mesh = fuse_tiles(viewset, scene, settings, args.tiles, runner=runner, progress=progress)
     except InputError as err:
         raise InputError(_FUSE_SETTING.sub(lambda m: _FUSE_FLAGS[m.group(0)], str(err))) from None
     # Mesh and statistics are renamed into place together, so a failed run never leaves a new mesh
@@ -151,6 +161,15 @@ def build_parser() -> argparse.ArgumentParser:
                         "grid at --cell-size over it is refused")
     f.add_argument("--iterations", type=int, default=None, help="primal-dual iteration cap")
     f.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
+    f.add_argument("--tiles", default="auto", metavar="auto|NxM",
+                   help="solve the domain in N x M tiles of one lattice, welded into one mesh (auto, the default: "
+                        "tiles only when the single solve would not fit in memory; 1x1: never)")
+    f.add_argument("--workers", type=int, default=0, metavar="N",
+                   help="solve the tiles on a local Dask cluster of N single-threaded worker processes (without "
+                        "dask and distributed installed they run one after another in this process)")
+    f.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="solve the tiles on an existing Dask cluster (tcp://host:port); its workers read SCENE_DIR "
+                        "by path, so it must be on a filesystem they share")
     f.set_defaults(run=_cmd_fuse, outputs=_fuse_outputs)
 
     c = sub.add_parser("complete", help="fill the holes of a point cloud (KAPLAN)")

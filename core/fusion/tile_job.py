@@ -6,7 +6,7 @@ A tile task reads only those views from the scene folder, solves its block with 
 on that lattice and keeps its core; a surface task extracts the cubes its tile owns from its core
 and its neighbours' (tiling.py). The welded surface is finished (smoothed, labelled, decimated) as
 the untiled job finishes its own. Tasks run on a Dask cluster or one after another in this process
-(tile_cluster.py), with the same result: each tile solves single-threaded either way.
+(core/cluster.py), with the same result: each tile solves single-threaded either way.
 """
 from __future__ import annotations
 
@@ -29,13 +29,12 @@ from .grid import grid_elements
 from .pipeline import _GRID_ITERATIONS, FusionProblem, _mean_sdf, fuse
 from .settings import FusionSettings
 from .solver import SolverResult
-from .tiling import Tile, split, tile_surface, weld
+from .tiling import MAX_TILES, Tile, neighbours, parse_tiles, split, tile_surface, weld
 
 # Cells of overlap on each side of a tile's core (bench/fusion_tiles.py measures 2 - 16).
 DEFAULT_OVERLAP = 8
 # Samples of the lattice that estimate the job's median view count (the data term's normalisation).
 _SCALE_SAMPLES = 50_000
-_MAX_TILES = 64
 
 
 @dataclass
@@ -132,21 +131,6 @@ def surface_task(tile: Tile, lattice: Lattice, class_names, *solutions: Optional
 
 # -- planning on the coordinator ----------------------------------------------------------------
 
-def parse_tiles(value) -> object:
-    """'auto', or (N, M) from 'NxM' / a pair of positive whole numbers."""
-    if isinstance(value, str):
-        text = value.strip().lower()
-        if text == "auto":
-            return "auto"
-        parts = text.split("x")
-        if len(parts) == 2 and all(p.strip().isdigit() for p in parts):
-            value = tuple(int(p) for p in parts)
-    if (isinstance(value, (tuple, list)) and len(value) == 2 and all(isinstance(v, int) for v in value)
-            and all(1 <= v <= _MAX_TILES for v in value)):
-        return tuple(value)
-    raise InputError(f"tiles must be 'auto' or NxM with N, M from 1 to {_MAX_TILES} (e.g. 2x2), got {value!r}")
-
-
 def _tile_bytes(problem: FusionProblem, size, counts, overlap: int) -> float:
     """The solver's state for the largest tile of a split (core plus overlap on both sides)."""
     cells = np.prod([min(-(-int(size[a]) // counts[a]) + 2 * overlap, int(size[a])) for a in (0, 1)]) * int(size[2])
@@ -160,10 +144,10 @@ def choose_tiles(problem: FusionProblem, overlap: int, budget: float) -> Tuple[i
     if problem._solver.state_bytes(int(np.prod(size)), int(np.prod(size)), problem.L, problem.P) <= budget:
         return (1, 1)
     fits = [(n * m, abs(np.log(size[0] / n) - np.log(size[1] / m)), (n, m))
-            for n in range(1, _MAX_TILES + 1) for m in range(1, _MAX_TILES + 1)
+            for n in range(1, MAX_TILES + 1) for m in range(1, MAX_TILES + 1)
             if _tile_bytes(problem, size, (n, m), overlap) <= budget]
     if not fits:
-        raise InputError(f"no split into up to {_MAX_TILES} x {_MAX_TILES} tiles fits {budget / 2**20:,.0f} MiB per "
+        raise InputError(f"no split into up to {MAX_TILES} x {MAX_TILES} tiles fits {budget / 2**20:,.0f} MiB per "
                          "worker; choose a larger cell_size")
     return min(fits)[2]
 
@@ -213,10 +197,10 @@ def views_meeting(viewset: ViewSet, lattice: Lattice, tile: Tile, settings: Fusi
 def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = None, tiles="auto",
                overlap: int = DEFAULT_OVERLAP, runner=None, progress=None) -> SemanticMesh:
     """Fuse ``viewset`` (read from the scene folder ``source``, which the tile tasks read again) in ``tiles``
-    ('auto' or (N, M)) on ``runner`` (tile_cluster; None = one after another in this process). 'auto'
+    ('auto' or (N, M)) on ``runner`` (core/cluster.py; None = one after another in this process). 'auto'
     splits only when the single solve exceeds the memory a worker has, and (1, 1) is the untiled
     fuse. The mesh's info gains tiles, overlap_cells, per_tile_seconds and per_tile_peak_mb."""
-    from .tile_cluster import InProcess
+    from ..cluster import InProcess
 
     settings = settings or FusionSettings()
     settings.validate()
@@ -253,7 +237,8 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
     tile_settings = dataclasses.replace(settings, bounds=None, cell_size=lattice.h, voxel_size=None, resolution=None,
                                         max_elements=None)
     results = runner.run(plan, lambda t, k: (solve_tile, str(source), tile_settings, lattice, t, views[k]),
-                         lambda t: (surface_task, t, lattice, problem.class_names), progress.sub(0.02, 0.9))
+                         lambda t: (surface_task, t, lattice, problem.class_names), neighbours(plan),
+                         progress.sub(0.02, 0.9))
     pieces = [r[0] for r in results]
     stats: List[TileSolution] = [r[1] for r in results]
     progress(0.9, "welding the tiles")

@@ -16,12 +16,12 @@ from typing import List, Sequence, Tuple
 
 import numpy as np
 
+from ..errors import InputError
 from ..types import SemanticMesh
-from .extraction import marching_tetrahedra
-from .grid import _KUHN
 
-# Neighbours whose core centres a tile's cubes reach: +x, +y and the diagonal.
+# A tile's own core and the neighbours whose core centres its cubes reach: +x, +y and the diagonal.
 NEIGHBOURS = ((0, 0), (1, 0), (0, 1), (1, 1))
+MAX_TILES = 64
 
 
 @dataclass(frozen=True)
@@ -60,6 +60,32 @@ def split(size: Sequence[int], counts: Tuple[int, int], overlap: int) -> List[Ti
     return tiles
 
 
+def neighbours(tiles: Sequence[Tile]):
+    """needs(tile): the indices of the tile's own and :data:`NEIGHBOURS` cores its surface takes (None
+    beyond the split)."""
+    indices = {t.index for t in tiles}
+
+    def needs(tile):
+        i, j = tile.index
+        return [(i + di, j + dj) if (i + di, j + dj) in indices else None for di, dj in NEIGHBOURS]
+    return needs
+
+
+def parse_tiles(value) -> object:
+    """'auto', or (N, M) from 'NxM' / a pair of positive whole numbers."""
+    if isinstance(value, str):
+        text = value.strip().lower()
+        if text == "auto":
+            return "auto"
+        parts = text.split("x")
+        if len(parts) == 2 and all(p.strip().isdigit() for p in parts):
+            value = tuple(int(p) for p in parts)
+    if (isinstance(value, (tuple, list)) and len(value) == 2 and all(isinstance(v, int) for v in value)
+            and all(1 <= v <= MAX_TILES for v in value)):
+        return tuple(value)
+    raise InputError(f"tiles must be 'auto' or NxM with N, M from 1 to {MAX_TILES} (e.g. 2x2), got {value!r}")
+
+
 def _owned_cubes(core: Tuple[int, int], cells: int) -> Tuple[int, int]:
     """The cube range [a, b) a core [lo, hi) owns along one axis, in padded coordinates (padded index =
     centre index + 1): the first tile also owns the cube from the padding, the last one the cube into it."""
@@ -75,6 +101,9 @@ def tile_surface(tile: Tile, size: Sequence[int], blocks: Sequence[Tuple[Tuple[i
     ``blocks``: the cores of the tile and of its :data:`NEIGHBOURS` within the lattice, each as (its
     lower cell (x, y), solution x (cx, cy, nz, L), mean band distance (cx, cy, nz), NaN =
     unobserved), the tile's own first. ``origin``: the lower corner of the lattice's cell (0, 0, 0)."""
+    from .extraction import marching_tetrahedra
+    from .grid import _KUHN
+
     nx, ny, nz = (int(s) for s in size)
     L = blocks[0][1].shape[-1]
     ax, bx = _owned_cubes(tile.core[0], nx)

@@ -1,12 +1,13 @@
-"""Where the tile tasks run: one after another in this process, or on a Dask ``distributed`` cluster.
+"""Where tiled work runs: one tile after another in this process, or on a Dask ``distributed`` cluster.
 
 Dask brings what a home-made scheduler would not: a LocalCluster on one machine, the same code on
 an existing cluster given its scheduler address, and a task lost with its worker is run again
-elsewhere. ``distributed`` is optional: it is imported only when a cluster is asked for.
-Both runners call ``run(tiles, solve, surface, progress)``: ``solve(tile, k)`` and ``surface(tile)``
-give (function, *arguments); a surface task also takes the solutions of its tile and of the
-neighbours of tiling.NEIGHBOURS (None beyond the split). Progress reports tiles done / total and
-the time left at the rate so far.
+elsewhere. ``distributed`` is optional: it is imported only when a cluster is asked for, and this
+module imports neither it nor torch, so an address that does not answer fails at once.
+Both runners call ``run(tiles, solve, surface, needs, progress)``: ``solve(tile, k)`` and
+``surface(tile)`` give (function, *arguments), and a surface task also takes the solutions of the
+tiles ``needs(tile)`` names (their indices; None for one beyond the split). Progress reports tiles
+done / total and the time left at the rate so far.
 """
 from __future__ import annotations
 
@@ -16,11 +17,10 @@ import uuid
 from contextlib import contextmanager
 from typing import Optional
 
-from ..errors import InputError
-from .tiling import NEIGHBOURS
+from .errors import InputError
 
 # How long a scheduler may take to answer before it counts as unreachable.
-CONNECT_SECONDS = 5
+CONNECT_SECONDS = 3
 
 
 def _eta(done: int, total: int, elapsed: float) -> str:
@@ -30,39 +30,32 @@ def _eta(done: int, total: int, elapsed: float) -> str:
     return f"tiles {done}/{total} done, {int(left // 60)}m{int(left % 60):02d}s left"
 
 
-def _neighbours(tile, by_index):
-    i, j = tile.index
-    return [by_index.get((i + di, j + dj)) for di, dj in NEIGHBOURS]
-
-
 class InProcess:
     """Runs the tasks here, one after another; each solution is kept until the surfaces that need it are done."""
 
     def memory_per_worker(self) -> Optional[float]:
         return None
 
-    def run(self, tiles, solve, surface, progress):
-        by_index = {t.index: t for t in tiles}
-        needed = {t.index: 0 for t in tiles}          # surfaces that still need each solution
+    def run(self, tiles, solve, surface, needs, progress):
+        index = {t.index: k for k, t in enumerate(tiles)}
+        users = {t.index: 0 for t in tiles}           # surfaces that still need each solution
         for t in tiles:
-            for n in filter(None, _neighbours(t, by_index)):
-                needed[n.index] += 1
+            for n in filter(None, needs(t)):
+                users[n] += 1
         solutions, results = {}, {}
         start = time.perf_counter()
-        # From the last tile back, every surface's neighbours are solved once its own tile is.
-        order = sorted(range(len(tiles)), key=lambda k: tiles[k].index, reverse=True)
-        for done, k in enumerate(order):
+        for done, k in enumerate(range(len(tiles))):
             progress(done / len(tiles), _eta(done, len(tiles), time.perf_counter() - start))
-            tile = tiles[k]
-            fn, *args = solve(tile, k)
-            solutions[tile.index] = fn(*args)
-            fn, *args = surface(tile)
-            neighbours = _neighbours(tile, by_index)
-            results[k] = fn(*args, *[None if n is None else solutions[n.index] for n in neighbours])
-            for n in filter(None, neighbours):
-                needed[n.index] -= 1
-                if needed[n.index] == 0:
-                    del solutions[n.index]
+            for n in filter(None, needs(tiles[k])):   # solved on first need, dropped after the last
+                if n not in solutions:
+                    fn, *args = solve(tiles[index[n]], index[n])
+                    solutions[n] = fn(*args)
+            fn, *args = surface(tiles[k])
+            results[k] = fn(*args, *[None if n is None else solutions[n] for n in needs(tiles[k])])
+            for n in filter(None, needs(tiles[k])):
+                users[n] -= 1
+                if users[n] == 0:
+                    del solutions[n]
         progress(1.0, _eta(len(tiles), len(tiles), time.perf_counter() - start))
         return [results[k] for k in range(len(tiles))]
 
@@ -86,7 +79,7 @@ class OnCluster:
                 raise InputError(f"{path}: the scene folder is not readable from worker {worker}; the workers read "
                                  "it by path, so it must be on a filesystem they share (scheduler)")
 
-    def run(self, tiles, solve, surface, progress):
+    def run(self, tiles, solve, surface, needs, progress):
         from distributed import as_completed
 
         run_id = uuid.uuid4().hex[:8]
@@ -98,7 +91,7 @@ class OnCluster:
         surfaces = {}
         for k, t in enumerate(tiles):
             fn, *args = surface(t)
-            neighbours = [solved.get((t.index[0] + di, t.index[1] + dj)) for di, dj in NEIGHBOURS]
+            neighbours = [None if n is None else solved[n] for n in needs(t)]
             surfaces[self.client.submit(fn, *args, *neighbours, pure=False,
                                         key=f"hifi3d-surface-{t.index[0]}-{t.index[1]}-{run_id}")] = k
         everything = list(solved.values()) + list(surfaces)
@@ -106,7 +99,7 @@ class OnCluster:
         results, start = {}, time.perf_counter()
         try:
             progress(0.0, _eta(0, len(tiles), 0.0))
-            for future in as_completed(list(surfaces)):
+            for future in as_completed(list(surfaces), loop=self.client.loop):
                 if future.status == "error":
                     raise future.exception()
                 results[surfaces[future]] = future.result()

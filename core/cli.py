@@ -51,7 +51,7 @@ def _texture_outputs(args):
 
 # The core names its settings; on the command line they read as the flags that set them.
 _FUSE_FLAGS = {"cell_size": "--cell-size", "max_elements": "--max-elements", "scheduler": "--scheduler",
-               "workers": "--workers"}
+               "workers": "--workers", "tile_overlap": "--tile-overlap"}
 _FUSE_SETTING = re.compile(r"\b(" + "|".join(_FUSE_FLAGS) + r")\b")
 
 
@@ -67,7 +67,7 @@ def _cmd_fuse(args, progress) -> None:
         with tile_runner(args.workers, args.scheduler, scene) as runner:
             from . import fusion, io
             from .fusion.pipeline import check_viewset
-            from .fusion.tile_job import fuse_tiles
+            from .fusion.tile_job import DEFAULT_OVERLAP, fuse_tiles
 
             viewset = io.read_scene(args.scene_dir)
             try:
@@ -77,7 +77,8 @@ def _cmd_fuse(args, progress) -> None:
             settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
                                              iterations=args.iterations, device=args.device,
                                              cell_size=args.cell_size)
-            mesh = fuse_tiles(viewset, scene, settings, args.tiles, runner=runner, progress=progress)
+            mesh = fuse_tiles(viewset, scene, settings, args.tiles, args.tile_overlap or DEFAULT_OVERLAP, runner,
+                              progress)
     except InputError as err:
         raise InputError(_FUSE_SETTING.sub(lambda m: _FUSE_FLAGS[m.group(0)], str(err))) from None
     # Mesh and statistics are renamed into place together, so a failed run never leaves a new mesh
@@ -167,6 +168,8 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("--workers", type=int, default=0, metavar="N",
                    help="solve the tiles on a local Dask cluster of N single-threaded worker processes (without "
                         "dask and distributed installed they run one after another in this process)")
+    f.add_argument("--tile-overlap", type=int, default=0, metavar="CELLS",
+                   help="cells each tile is solved beyond its core on every side (default: 0 = the measured 8)")
     f.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="solve the tiles on an existing Dask cluster (tcp://host:port); its workers read SCENE_DIR "
                         "by path, so it must be on a filesystem they share")

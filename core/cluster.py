@@ -12,10 +12,12 @@ done / total and the time left at the rate so far.
 from __future__ import annotations
 
 import logging
+import socket
 import time
 import uuid
 from contextlib import contextmanager
 from typing import Optional
+from urllib.parse import urlsplit
 
 from .errors import InputError
 
@@ -116,6 +118,25 @@ def _readable(path: str) -> bool:
     return os.path.isdir(path) and os.access(path, os.R_OK | os.X_OK)
 
 
+def _check_answers(address: str) -> None:
+    """InputError unless something listens at a tcp:// or tls:// ``address`` (a plain socket, before
+    distributed is even imported; other protocols are left to distributed's own connect)."""
+    url = urlsplit(address if "://" in address else f"tcp://{address}")
+    if url.scheme not in ("tcp", "tls"):
+        return
+    try:
+        host, port = url.hostname, url.port
+    except ValueError:
+        host = port = None
+    if not host or not port:
+        raise InputError(f"scheduler {address}: not an address of the form tcp://host:port")
+    try:
+        socket.create_connection((host, port), timeout=CONNECT_SECONDS).close()
+    except OSError as err:
+        raise InputError(f"scheduler {address} does not answer ({err.strerror or err}); start it, or check the "
+                         "address (tcp://host:port)") from None
+
+
 def _distributed():
     try:
         import distributed
@@ -136,6 +157,8 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
     if not scheduler and not workers:
         yield InProcess()
         return
+    if scheduler:
+        _check_answers(scheduler)
     distributed = _distributed()
     if distributed is None:
         if scheduler:
@@ -150,10 +173,10 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
         if scheduler:
             try:
                 client = distributed.Client(scheduler, timeout=CONNECT_SECONDS, set_as_default=False)
-            except (OSError, TimeoutError, ValueError) as err:
-                reason = str(err).splitlines()[0] if str(err) else type(err).__name__
-                raise InputError(f"scheduler {scheduler} does not answer ({reason}); start it, or check the "
-                                 "address (tcp://host:port)") from None
+            except Exception as err:      # a timeout, or something else listening there
+                reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
+                raise InputError(f"scheduler {scheduler} does not answer as a Dask scheduler ({reason}); start "
+                                 "it, or check the address (tcp://host:port)") from None
             cluster = None
         else:
             cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,

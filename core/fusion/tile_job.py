@@ -211,7 +211,7 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
         raise InputError(f"tiles need discretisation 'grid' (the FEM's adaptive mesh has no shared lattice), got "
                          f"'{settings.discretisation}'; set tiles to 1x1 or discretisation to 'grid'")
     if not isinstance(overlap, int) or overlap < 1:
-        raise InputError(f"tile overlap must be a whole number of cells, at least 1, got {overlap!r}")
+        raise InputError(f"tile_overlap must be a whole number of cells, at least 1, got {overlap!r}")
     start = time.perf_counter()
     # The element budget applies to each tile; the memory guard to each worker.
     problem = FusionProblem(viewset, dataclasses.replace(settings, max_elements=None), torch_device(settings.device))

@@ -4,8 +4,9 @@ Every tile is solved on the job's lattice (domain.Lattice) over its core widened
 keeps only its core. A tile owns the marching cubes (between cell centres) whose lower corner lies
 in its core, and the centres beyond its core that those cubes reach come from the neighbour that
 owns them. So an edge point on a lattice plane two tiles share is computed from the same numbers,
-in the same global lattice coordinates, on both sides: the two copies are bitwise equal and the
-weld merges them by value, and no cube (so no face) belongs to two tiles. The domain's outer border
+in the same global lattice coordinates, on both sides, and the weld merges the two copies by their
+lattice edge (its two end cells' global ids), as the untiled extraction merges the points of one
+edge; no cube (so no face) belongs to two tiles. The domain's outer border
 is padded by one free layer, as the untiled extraction (grid.extract_grid) pads it, so the welded
 surface is closed.
 """
@@ -95,13 +96,13 @@ def _owned_cubes(core: Tuple[int, int], cells: int) -> Tuple[int, int]:
 
 def tile_surface(tile: Tile, size: Sequence[int], blocks: Sequence[Tuple[Tuple[int, int], np.ndarray, np.ndarray]],
                  class_names, h: float, origin: np.ndarray):
-    """The surface of the cubes ``tile`` owns, in the lattice's frame, and its faces' class shares (see
-    extraction.marching_tetrahedra).
+    """The surface of the cubes ``tile`` owns, in the lattice's frame, its faces' class shares (see
+    extraction.marching_tetrahedra) and its vertices' lattice edges as keys (for :func:`weld`).
 
     ``blocks``: the cores of the tile and of its :data:`NEIGHBOURS` within the lattice, each as (its
     lower cell (x, y), solution x (cx, cy, nz, L), mean band distance (cx, cy, nz), NaN =
     unobserved), the tile's own first. ``origin``: the lower corner of the lattice's cell (0, 0, 0)."""
-    from .extraction import marching_tetrahedra
+    from .extraction import _EDGES, marching_tetrahedra
     from .grid import _KUHN
 
     nx, ny, nz = (int(s) for s in size)
@@ -131,27 +132,42 @@ def tile_surface(tile: Tile, size: Sequence[int], blocks: Sequence[Tuple[Tuple[i
                         for i in (0, 1) for j in (0, 1) for k in (0, 1)], -1)
     mixed = np.argwhere(corners.any(-1) & ~corners.all(-1))
     if len(mixed) == 0:
-        return SemanticMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), face_labels=np.zeros(0, np.int32),
-                            class_names=class_names), np.zeros((0, L - 1))
+        return (SemanticMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), face_labels=np.zeros(0, np.int32),
+                             class_names=class_names), np.zeros((0, L - 1)), np.zeros(0, np.int64))
     pts = mixed[:, None, None, :] + _KUHN[None]
     flat = np.ravel_multi_index(pts.reshape(-1, 3).T, shape).reshape(-1, 4)
     used, tets = np.unique(flat, return_inverse=True)
+    tets = tets.reshape(-1, 4)
     # Global padded lattice coordinates, so both sides of a seam compute its points from equal numbers.
-    coords = (np.stack(np.unravel_index(used, shape), -1) + [ax, ay, 0]).astype(np.float64)
-    return marching_tetrahedra(coords, tets.reshape(-1, 4), occ.reshape(-1)[used], field.reshape(-1, L)[used, 1:],
-                               class_names, scale=h, offset=origin - 0.5 * h, sdf=sdf.reshape(-1)[used])
+    cells = np.stack(np.unravel_index(used, shape), -1) + [ax, ay, 0]
+    flat_occ = occ.reshape(-1)[used]
+    mesh, shares = marching_tetrahedra(cells.astype(np.float64), tets, flat_occ, field.reshape(-1, L)[used, 1:],
+                                       class_names, scale=h, offset=origin - 0.5 * h, sdf=sdf.reshape(-1)[used])
+    # marching_tetrahedra makes one point per tet edge whose ends differ (inside / outside), in the order
+    # of (lower, higher) end: the same edges here, keyed by their ends' global ids.
+    ends = tets[:, _EDGES]
+    lo, hi = ends.min(2), ends.max(2)
+    crossing = (flat_occ[lo] > 0.5) != (flat_occ[hi] > 0.5)
+    edges = np.unique(lo[crossing] * np.int64(len(used)) + hi[crossing])
+    gid = np.ravel_multi_index(cells.T, (nx + 2, ny + 2, nz + 2)).astype(np.int64)
+    keys = gid[edges // len(used)] * np.int64((nx + 2) * (ny + 2) * (nz + 2)) + gid[edges % len(used)]
+    if len(keys) != len(mesh.vertices):
+        raise RuntimeError(f"{tile.name}: {len(keys)} crossing edges but {len(mesh.vertices)} surface points")
+    return mesh, shares, keys
 
 
-def weld(pieces: Sequence[Tuple[SemanticMesh, np.ndarray]], class_names):
-    """One mesh from the tiles' surfaces (and their faces' shares): points equal in value are one vertex."""
-    pieces = [(m, s) for m, s in pieces if len(m.faces)]
+def weld(pieces: Sequence[Tuple[SemanticMesh, np.ndarray, np.ndarray]], class_names):
+    """One mesh (and its faces' shares) from the tiles' surfaces, their shares and their vertices' keys:
+    vertices of one key are one vertex (the first tile's copy), ordered by key."""
+    pieces = [p for p in pieces if len(p[0].faces)]
     if not pieces:
         return (SemanticMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), face_labels=np.zeros(0, np.int32),
                              class_names=class_names), np.zeros((0, len(class_names) - 1)))
-    offsets = np.cumsum([0] + [len(m.vertices) for m, _ in pieces[:-1]])
-    vertices = np.concatenate([m.vertices for m, _ in pieces])
-    faces = np.concatenate([m.faces + o for (m, _), o in zip(pieces, offsets)])
-    unique, inverse = np.unique(vertices, axis=0, return_inverse=True)
-    labels = np.concatenate([m.face_labels for m, _ in pieces])
-    return (SemanticMesh(unique, inverse.reshape(-1)[faces], face_labels=labels, class_names=class_names),
-            np.concatenate([s for _, s in pieces]))
+    offsets = np.cumsum([0] + [len(m.vertices) for m, _, _ in pieces[:-1]])
+    keys = np.concatenate([k for _, _, k in pieces])
+    unique, first, inverse = np.unique(keys, return_index=True, return_inverse=True)
+    vertices = np.concatenate([m.vertices for m, _, _ in pieces])[first]
+    faces = inverse.reshape(-1)[np.concatenate([m.faces + o for (m, _, _), o in zip(pieces, offsets)])]
+    labels = np.concatenate([m.face_labels for m, _, _ in pieces])
+    return (SemanticMesh(vertices, faces, face_labels=labels, class_names=class_names),
+            np.concatenate([s for _, s, _ in pieces]))

@@ -313,3 +313,30 @@ def aerial_cameras(n_views: int, width: int, height: int, bounds, seed: int = 0,
         cameras.append(Camera(K, _closest_framing(K, width, height, target, direction, corners, margin),
                               width, height))
     return cameras
+
+
+# -- districts --------------------------------------------------------------------------------------
+def translated_city(city: City, offset) -> City:
+    """``city`` moved by ``offset`` (x, y) metres."""
+    shift = np.array([offset[0], offset[1], 0.0])
+    objects = [CityObject(o.name, TriMesh(o.mesh.vertices + shift, o.mesh.faces), o.class_name) for o in city.objects]
+    return City(objects, city.bounds + shift, city.focus_bounds + shift, city.size)
+
+
+def generate_district(seed: int = 0, blocks: Tuple[int, int] = (4, 4), size: str = "MEDIUM") -> List[City]:
+    """``blocks`` (nx, ny) city blocks of ``size`` side by side, their terrains edge to edge: block (i, j) is
+    ``generate_city(seed + i * ny + j, size)`` moved by (i, j) terrain widths, so a district of 4 x 4
+    blocks covers 16 times the area of one block. Object names carry their block."""
+    nx, ny = (int(b) for b in blocks)
+    if nx < 1 or ny < 1:
+        raise InputError(f"a district needs at least 1 x 1 blocks, got {blocks}")
+    out = []
+    for i in range(nx):
+        for j in range(ny):
+            block = generate_city(seed + i * ny + j, size)
+            terrain = block.objects[0].mesh.vertices
+            pitch = terrain[:, :2].max(0) - terrain[:, :2].min(0)
+            moved = translated_city(block, (i * pitch[0], j * pitch[1]))
+            out.append(City([CityObject(f"block_{i}_{j}_{o.name}", o.mesh, o.class_name) for o in moved.objects],
+                            moved.bounds, moved.focus_bounds, moved.size))
+    return out

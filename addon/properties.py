@@ -49,6 +49,16 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
         ('non_metric', "Non-Metric", "Edge couplings: every class pair pays its own cost (about 4x the memory)")))
     decimation: FloatProperty(name="Keep Faces", default=1.0, min=0.01, max=1.0, subtype='FACTOR',
                               description="Share of the faces kept by a label-preserving decimation (1 = none)")
+    tiles: EnumProperty(name="Tiles", default='AUTO', description="Whether the volume is solved in tiles of one "
+                        "lattice, welded into one mesh (memory per tile instead of for the whole scene)", items=(
+        ('AUTO', "Auto", "Tiles only when the single solve would not fit in memory"),
+        ('OFF', "Off", "One solve (refused with the cell size that fits when it does not)"),
+        ('GRID', "N x M", "Tiles X x Tiles Y tiles")))
+    tiles_x: IntProperty(name="Tiles X", default=2, min=1, max=64, description="Tiles along x (Tiles 'N x M')")
+    tiles_y: IntProperty(name="Tiles Y", default=2, min=1, max=64, description="Tiles along y (Tiles 'N x M')")
+    workers: IntProperty(name="Workers", default=0, min=0, max=256,
+                         description="Worker processes of a local Dask cluster that solve the tiles (needs dask and "
+                                     "distributed; 0 = one tile after another in Blender's own process)")
 
 
 class HIFI3D_PG_completion(bpy.types.PropertyGroup):

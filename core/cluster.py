@@ -11,6 +11,7 @@ done / total and the time left at the rate so far.
 """
 from __future__ import annotations
 
+import importlib
 import logging
 import socket
 import time
@@ -66,8 +67,8 @@ class OnCluster:
     """Runs the tasks on a Dask cluster through ``client``; a failed task fails the run with its error
     and cancels the rest."""
 
-    def __init__(self, client):
-        self.client = client
+    def __init__(self, client, distributed):
+        self.client, self.distributed = client, distributed
 
     def memory_per_worker(self) -> Optional[float]:
         limits = [w.get("memory_limit") or 0 for w in self.client.scheduler_info()["workers"].values()]
@@ -82,8 +83,6 @@ class OnCluster:
                                  "it by path, so it must be on a filesystem they share (scheduler)")
 
     def run(self, tiles, solve, surface, needs, progress):
-        from distributed import as_completed
-
         run_id = uuid.uuid4().hex[:8]
         solved = {}
         for k, t in enumerate(tiles):
@@ -101,7 +100,7 @@ class OnCluster:
         results, start = {}, time.perf_counter()
         try:
             progress(0.0, _eta(0, len(tiles), 0.0))
-            for future in as_completed(list(surfaces), loop=self.client.loop):
+            for future in self.distributed.as_completed(list(surfaces), loop=self.client.loop):
                 if future.status == "error":
                     raise future.exception()
                 results[surfaces[future]] = future.result()
@@ -138,11 +137,12 @@ def _check_answers(address: str) -> None:
 
 
 def _distributed():
+    """The optional ``distributed`` module, or None. Looked up by name: the extension does not ship it, and
+    nothing imports it unless a cluster is asked for."""
     try:
-        import distributed
+        return importlib.import_module("distributed")
     except ImportError:
         return None
-    return distributed
 
 
 @contextmanager
@@ -183,7 +183,7 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
                                                dashboard_address=None, silence_logs=logging.CRITICAL)
             client = distributed.Client(cluster, set_as_default=False)
         try:
-            runner = OnCluster(client)
+            runner = OnCluster(client, distributed)
             if scheduler and source is not None:
                 runner.check_readable(source)
             yield runner

@@ -2,7 +2,9 @@
 
 gather (main thread): the source; for the scene's cameras, Render Views writes a temporary views
 folder first. compute (worker): read the views folder / COLMAP workspace and run
-``core.fusion.fuse``. apply (main thread): a new object whose faces carry the INT attribute
+``core.fusion.tile_job.fuse_tiles``: the plain ``fuse`` unless Tiles asks for tiles or the scene does
+not fit in memory; with Workers, on a local Dask cluster whose pending tiles Esc cancels. apply
+(main thread): a new object whose faces carry the INT attribute
 ``hifi3d_class`` (index into the class names) and the material of their class. Nothing existing is
 modified; a failure or cancel removes whatever apply created (JobOperator).
 """
@@ -28,6 +30,8 @@ _SETTINGS = HIFI3D_PG_fusion.__annotations__
 # The fusion settings a user chooses (panel and operator properties alike).
 FUSION_PROPERTIES = ("discretisation", "max_elements", "iterations", "resolution", "cell_size", "prior_model",
                      "decimation")
+# How the volume is split and where the tiles run (not FusionSettings: the job's, not the solver's).
+TILE_PROPERTIES = ("tiles", "tiles_x", "tiles_y", "workers")
 # Class Priors: Blender's identifiers (scripts pass them) -> the core's prior_model names.
 PRIOR_MODELS = {'metric': "metric", 'non_metric': "non-metric"}
 
@@ -36,8 +40,15 @@ PRIOR_MODELS = {'metric': "metric", 'non_metric': "non-metric"}
 class FuseInputs:
     source: str
     folder: str
-    temporary: bool          # the folder was rendered for this job and is removed after reading
+    temporary: bool          # the folder was rendered for this job and is removed after the fusion
     settings: object         # core.fusion.FusionSettings, imported lazily (the core's fusion needs torch)
+    tiles: str = "auto"      # 'auto', or 'NxM' ('1x1' = one solve)
+    workers: int = 0         # a local Dask cluster of this many worker processes (0 = this process)
+
+
+def tile_choice(values) -> str:
+    """The core's tiles ('auto', '1x1' or 'NxM') from Blender values (an operator or the panel's group)."""
+    return {'AUTO': "auto", 'OFF': "1x1"}.get(values.tiles, f"{values.tiles_x}x{values.tiles_y}")
 
 
 def fusion_settings(values, device: str, **overrides):
@@ -73,7 +84,7 @@ def _read_source(inputs: FuseInputs):
     return read_views_folder(path)
 
 
-def gather_fuse(context, source: str, folder: str, settings) -> FuseInputs:
+def gather_fuse(context, source: str, folder: str, settings, tiles: str = "auto", workers: int = 0) -> FuseInputs:
     """Main thread: the views folder to read (rendered from the scene's cameras for source 'SCENE')."""
     if source == 'SCENE':
         folder = tempfile.mkdtemp(prefix="hifi3d-fuse-")
@@ -83,25 +94,28 @@ def gather_fuse(context, source: str, folder: str, settings) -> FuseInputs:
             shutil.rmtree(folder, ignore_errors=True)
             raise InputError(f"Fuse Depth Maps: rendering the scene's cameras failed: "
                              f"{str(err).removeprefix('Error: ').strip()}") from None
-        return FuseInputs(source, folder, True, settings)
+        return FuseInputs(source, folder, True, settings, tiles, workers)
     if not folder:
         raise InputError("Fuse Depth Maps: no Folder given; set it to a views folder or COLMAP workspace")
     folder = bpy.path.abspath(folder)
     if not Path(folder).is_dir():
         raise InputError(f"Fuse Depth Maps: folder '{folder}' does not exist")
-    return FuseInputs(source, folder, False, settings)
+    return FuseInputs(source, folder, False, settings, tiles, workers)
 
 
 def compute_fuse(inputs: FuseInputs, progress):
-    """Worker thread: read the views and fuse them (no bpy)."""
-    from ..core import fusion
+    """Worker thread: read the views and fuse them (no bpy). Tiles read the folder again, so a rendered
+    one is removed only after the fusion."""
+    from ..core.cluster import tile_runner
+    from ..core.fusion.tile_job import DEFAULT_OVERLAP, fuse_tiles
 
     try:
-        viewset = _read_source(inputs)
+        with tile_runner(inputs.workers) as runner:
+            return fuse_tiles(_read_source(inputs), inputs.folder, inputs.settings, inputs.tiles, DEFAULT_OVERLAP,
+                              runner, progress)
     finally:
         if inputs.temporary:
             shutil.rmtree(inputs.folder, ignore_errors=True)
-    return fusion.fuse(viewset, inputs.settings, progress)
 
 
 def apply_fuse(context, mesh) -> str:
@@ -119,7 +133,9 @@ def apply_fuse(context, mesh) -> str:
     obj.data.polygons.foreach_set("material_index", (labels - 1).astype(np.int32))
     obj.data.update()
     info = mesh.info
-    return (f"Fused {len(mesh.faces):,} faces, {len(names) - 1} classes: {info.get('elements', 0):,} elements, "
+    tiles = info.get("tiles", [1, 1])
+    split = f" in {tiles[0]} x {tiles[1]} tiles" if list(tiles) != [1, 1] else ""
+    return (f"Fused {len(mesh.faces):,} faces, {len(names) - 1} classes: {info.get('elements', 0):,} elements{split}, "
             f"{info.get('iterations', 0)} iterations, gap {info.get('gap', 0):.1e}")
 
 
@@ -141,6 +157,10 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
     cell_size: _SETTINGS["cell_size"]
     prior_model: _SETTINGS["prior_model"]
     decimation: _SETTINGS["decimation"]
+    tiles: _SETTINGS["tiles"]
+    tiles_x: _SETTINGS["tiles_x"]
+    tiles_y: _SETTINGS["tiles_y"]
+    workers: _SETTINGS["workers"]
 
     compute = staticmethod(compute_fuse)
 
@@ -149,11 +169,12 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
         return poll_requires_torch(cls)
 
     def invoke(self, context, event):
-        copy_unset(self, context.scene.hifi3d.fusion, ("source", "folder") + FUSION_PROPERTIES)
+        copy_unset(self, context.scene.hifi3d.fusion, ("source", "folder") + FUSION_PROPERTIES + TILE_PROPERTIES)
         return super().invoke(context, event)
 
     def gather(self, context):
-        return gather_fuse(context, self.source, self.folder, fusion_settings(self, compute_device(context)))
+        return gather_fuse(context, self.source, self.folder, fusion_settings(self, compute_device(context)),
+                           tile_choice(self), self.workers)
 
     def apply(self, context, mesh):
         return apply_fuse(context, mesh)

@@ -26,7 +26,7 @@ from ..types import SemanticMesh, ViewSet
 from .data_term import sample_costs
 from .domain import Lattice
 from .grid import grid_elements
-from .pipeline import _GRID_ITERATIONS, FusionProblem, _mean_sdf, fuse
+from .pipeline import _GRID_ITERATIONS, FusionProblem, _mean_sdf
 from .settings import FusionSettings
 from .solver import SolverResult
 from .tiling import MAX_TILES, Tile, neighbours, parse_tiles, split, tile_surface, weld
@@ -139,17 +139,14 @@ def _tile_bytes(problem: FusionProblem, size, counts, overlap: int) -> float:
 
 def choose_tiles(problem: FusionProblem, overlap: int, budget: float) -> Tuple[int, int]:
     """The fewest tiles (the squarest of those) whose largest tile fits ``budget`` bytes; (1, 1) when the
-    single solve does."""
+    single solve does, or when no split does (the single solve then refuses with the cell size that fits)."""
     size = problem.size
     if problem._solver.state_bytes(int(np.prod(size)), int(np.prod(size)), problem.L, problem.P) <= budget:
         return (1, 1)
     fits = [(n * m, abs(np.log(size[0] / n) - np.log(size[1] / m)), (n, m))
             for n in range(1, MAX_TILES + 1) for m in range(1, MAX_TILES + 1)
             if _tile_bytes(problem, size, (n, m), overlap) <= budget]
-    if not fits:
-        raise InputError(f"no split into up to {MAX_TILES} x {MAX_TILES} tiles fits {budget / 2**20:,.0f} MiB per "
-                         "worker; choose a larger cell_size")
-    return min(fits)[2]
+    return min(fits)[2] if fits else (1, 1)
 
 
 def job_lattice(problem: FusionProblem, settings: FusionSettings) -> Lattice:
@@ -202,24 +199,29 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
     fuse. The mesh's info gains tiles, overlap_cells, per_tile_seconds and per_tile_peak_mb."""
     from ..cluster import InProcess
 
+    from .. import fusion
+
     settings = settings or FusionSettings()
     settings.validate()
     counts = parse_tiles(tiles)
     runner = runner or InProcess()
     progress = as_progress(progress)
+    if not isinstance(overlap, int) or overlap < 1:
+        raise InputError(f"tile_overlap must be a whole number of cells, at least 1, got {overlap!r}")
+    if counts == "auto" and settings.discretisation != "grid":
+        counts = (1, 1)
     if counts != (1, 1) and settings.discretisation != "grid":
         raise InputError(f"tiles need discretisation 'grid' (the FEM's adaptive mesh has no shared lattice), got "
                          f"'{settings.discretisation}'; set tiles to 1x1 or discretisation to 'grid'")
-    if not isinstance(overlap, int) or overlap < 1:
-        raise InputError(f"tile_overlap must be a whole number of cells, at least 1, got {overlap!r}")
     start = time.perf_counter()
-    # The element budget applies to each tile; the memory guard to each worker.
-    problem = FusionProblem(viewset, dataclasses.replace(settings, max_elements=None), torch_device(settings.device))
-    if counts == "auto":
-        counts = choose_tiles(problem, overlap, runner.memory_per_worker() or usable_bytes())
+    if counts != (1, 1):
+        # The element budget applies to each tile; the memory guard to each worker.
+        problem = FusionProblem(viewset, dataclasses.replace(settings, max_elements=None),
+                                torch_device(settings.device))
+        if counts == "auto":
+            counts = choose_tiles(problem, overlap, runner.memory_per_worker() or usable_bytes())
     if counts == (1, 1):
-        del problem
-        mesh = fuse(viewset, settings, progress)
+        mesh = fusion.fuse(viewset, settings, progress)     # the package's fuse, as every caller sees it
         mesh.info.update(tiles=[1, 1], per_tile_seconds=[mesh.info["seconds"]],
                          per_tile_peak_mb=[mesh.info["peak_memory_mb"]])
         return mesh

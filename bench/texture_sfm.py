@@ -70,11 +70,11 @@ def score(png: Path, gt: np.ndarray, observed, band) -> dict:
 def bake(mesh: Path, scene_dir: Path, size: int, method: str, out: Path) -> dict:
     """The product's CLI on one scene; its statistics JSON plus the warnings it printed."""
     out.parent.mkdir(parents=True, exist_ok=True)
-    cmd = ["nice", "-n", "10", sys.executable, "-m", "hifi3d", "texture", str(mesh), str(scene_dir),
+    cmd = [sys.executable, "-m", "hifi3d", "texture", str(mesh), str(scene_dir),
            "--size", str(size), "--method", method, "--output", str(out)]
     proc = subprocess.run(cmd, capture_output=True, text=True)
     if proc.returncode != 0:
-        raise RuntimeError(f"{' '.join(cmd[3:])} exited {proc.returncode}:\n{proc.stderr[-2000:]}")
+        raise RuntimeError(f"{' '.join(cmd[1:])} exited {proc.returncode}:\n{proc.stderr[-2000:]}")
     stats = json.loads(out.with_suffix(".json").read_text())
     stats["warnings"] = [line for line in proc.stderr.splitlines() if "warning" in line]
     return stats
@@ -173,7 +173,7 @@ def sfm_workspace(images: Path, work: Path, cameras: dict, mesh, scale: float):
 
 # -- the bench ------------------------------------------------------------------------------------
 
-def run(work: Path, seeds, methods):
+def run(work: Path, seeds, methods, exact=tuple(CONDITIONS)):
     results_path = work / "results.json"
     results = json.loads(results_path.read_text()) if results_path.exists() else {}
 
@@ -193,7 +193,7 @@ def run(work: Path, seeds, methods):
         res = results.setdefault(str(seed), {"object": info["object"], "scale": info["scale"], "views": info["views"],
                                              "photo": info["photo"], "size": size,
                                              "texels": int(observed.sum()), "band_texels": int(band.sum())})
-        scenes = [(c, "exact", folder / c) for c in CONDITIONS]
+        scenes = [(c, "exact", folder / c) for c in exact]
         for c in SFM_CONDITIONS:
             key = f"sfm:{c}"
             if key not in res:
@@ -250,7 +250,7 @@ def print_tables(results: dict, methods):
                 s = _cell(runs, f"{col[0]}:{col[1]}:{m}", "ssim") if field == "psnr" else None
                 cells.append("-" if v is None else f"{v:.2f}" + (f" / {s:.3f}" if s is not None else ""))
             print(f"| {m} | " + " | ".join(cells) + " |")
-    print("\nPer scene: PSNR dB over observed texels; the product's camera blur estimate (sigma, photo px) in brackets")
+    print("\nPer scene: PSNR dB over observed texels; the product's camera blur estimate (sigma, photo px; -: blend, which keeps the box) in brackets")
     print("| scene | method | " + " | ".join(h for h, c in zip(heads, cols) if c) + " |")
     print("|---|---|" + "---|" * 5)
     for seed, r in results.items():
@@ -260,7 +260,8 @@ def print_tables(results: dict, methods):
                 if c is None:
                     continue
                 v = r.get(f"{c[0]}:{c[1]}:{m}")
-                cells.append("-" if v is None else f"{v['psnr']:.2f} ({v['blur_sigma']:.2f})")
+                blur = "-" if v is None or v["blur"].startswith("not used") else f"{v['blur_sigma']:.2f}"
+                cells.append("-" if v is None else f"{v['psnr']:.2f} ({blur})")
             print(f"| {seed} {r['object']} | {m} | " + " | ".join(cells) + " |")
     print("\nSfM registration (pycolmap, CPU; after the similarity to the true camera centres)")
     print("| scene | photos | registered | reprojection px | centre error mm (of distance) | surface error px mean / "
@@ -286,6 +287,8 @@ def main():
     p.add_argument("--work", default="/tmp/hifi3d-sfm", help="scenes, SfM workspaces, bakes and results.json")
     p.add_argument("--seeds", type=int, nargs="+", default=[1701, 1702])
     p.add_argument("--methods", nargs="+", default=["blend", "variational", "learned"])
+    p.add_argument("--exact", nargs="+", choices=list(CONDITIONS), default=list(CONDITIONS),
+                   help="the conditions baked with the exact cameras")
     p.add_argument("--table", action="store_true", help="print the tables from results.json, run nothing")
     args = p.parse_args()
     work = Path(args.work)
@@ -293,7 +296,7 @@ def main():
         results = json.loads((work / "results.json").read_text())
         results = {str(s): results[str(s)] for s in args.seeds if str(s) in results}
     else:
-        results = run(work, args.seeds, args.methods)
+        results = run(work, args.seeds, args.methods, args.exact)
     print_tables(results, args.methods)
 
 

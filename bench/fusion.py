@@ -132,22 +132,30 @@ def _fused(args, viewset, lo, hi):
     return mesh, info
 
 
-def _scores(mesh, labels, samples, truth_labels, lo, hi, diag, class_names):
-    """F and semantic accuracy at 0.5 % and 1 % of ``diag``, overall and per class."""
+def _scores(mesh, label_sets, samples, truth_labels, lo, hi, diag, class_names):
+    """Per labelling in ``label_sets``: F and semantic accuracy at 0.5 % and 1 % of ``diag``, overall and
+    per class; the accuracy is metrics.semantic_accuracy's (the same 200,000 mesh samples, seed 0), its
+    nearest-sample search done once for all labellings and classes."""
+    from scipy.spatial import cKDTree
+
     from hifi3d.core import metrics
 
-    out = {}
     pred, _ = metrics.sample_mesh(mesh, 300_000, np.random.default_rng(0))
     pred = pred[np.all((pred > lo) & (pred < hi), 1)]
-    for pct in (0.5, 1.0):
-        th = pct / 100 * diag
-        out[f"f@{pct}"] = metrics.fscore(pred, samples, th)["fscore"]
-        out[f"sem@{pct}"] = metrics.semantic_accuracy(samples, truth_labels, mesh, labels, th)
-        for c in np.unique(truth_labels):        # per class: the same score over that class's truth samples
-            mask = truth_labels == c
-            out[f"{class_names[c]}@{pct}"] = metrics.semantic_accuracy(samples[mask], truth_labels[mask], mesh,
-                                                                       labels, th)
-    return out
+    pts, faces = metrics.sample_mesh(mesh, 200_000, np.random.default_rng(0))
+    dist, idx = cKDTree(pts).query(samples, workers=-1)
+    outs = []
+    for labels in label_sets:
+        out = {}
+        for pct in (0.5, 1.0):
+            th = pct / 100 * diag
+            out[f"f@{pct}"] = metrics.fscore(pred, samples, th)["fscore"]
+            right = (dist < th) & (np.asarray(labels)[faces[idx]] == truth_labels)
+            out[f"sem@{pct}"] = float(right.mean())
+            for c in np.unique(truth_labels):        # per class: the same score over that class's truth samples
+                out[f"{class_names[c]}@{pct}"] = float(right[truth_labels == c].mean())
+        outs.append(out)
+    return outs
 
 
 def _run_method(args):
@@ -190,19 +198,42 @@ def _run_method(args):
                                        "gap", "h_min", "cell_size")}}
     if args.evaluate:
         samples, labels = _truth_samples(city, truth, lo, hi)
-        out.update(_scores(mesh, mesh.face_labels, samples, labels, lo, hi, diag, viewset.labels))
-        for source, face_labels in labelled.items():
-            out[source] = _scores(mesh, face_labels, samples, labels, lo, hi, diag, viewset.labels)
+        scores = _scores(mesh, [mesh.face_labels, *labelled.values()], samples, labels, lo, hi, diag, viewset.labels)
+        out.update(scores[0])
+        out.update(zip(labelled, scores[1:]))
     print("RESULT " + json.dumps(out), flush=True)
 
 
-def _truth_samples(city, truth, lo, hi, count=150_000):
-    """Area-uniform samples of the ground truth inside the focus box that some view sees: the ray from
-    the camera centre to the sample (inside the image) hits the truth mesh itself no earlier than 2 cm
-    before it. (A depth-map tolerance would also keep hidden faces within it of a visible one, such as
-    the top of a building's walls under its 0.4 m flat-roof slab, with the label of the hidden face.)"""
+def _truth_scene(truth):
     import open3d as o3d
 
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(truth.vertices.astype(np.float32)), o3d.core.Tensor(truth.faces.astype(np.uint32)))
+    return scene
+
+
+def _sees(scene, camera, pts):
+    """Which ``pts`` the camera sees: inside the image, and the ray from its centre hits the truth mesh
+    (``scene``) no earlier than 2 cm before the point."""
+    import open3d as o3d
+
+    uv, z = camera.project(pts)
+    ok = (z > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < camera.width - 0.5) & (uv[:, 1] > -0.5) & \
+        (uv[:, 1] < camera.height - 0.5)
+    ray = pts[ok] - camera.center
+    dist = np.linalg.norm(ray, axis=1)
+    rays = np.c_[np.broadcast_to(camera.center, ray.shape), ray / dist[:, None]].astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+    seen = np.zeros(len(pts), bool)
+    seen[np.nonzero(ok)[0][hit >= dist - 0.02]] = True
+    return seen
+
+
+def _truth_samples(city, truth, lo, hi, count=150_000):
+    """Area-uniform samples of the ground truth inside the focus box that some view sees (:func:`_sees`
+    with the exact views). (A depth-map tolerance would also keep hidden faces within it of a visible
+    one, such as the top of a building's walls under its 0.4 m flat-roof slab, with the label of the
+    hidden face.)"""
     from hifi3d.core import metrics
     from hifi3d.core.io import read_scene
 
@@ -210,20 +241,41 @@ def _truth_samples(city, truth, lo, hi, count=150_000):
     labels = truth.face_labels[faces]
     inside = np.all((pts > lo) & (pts < hi), 1)
     pts, labels = pts[inside], labels[inside]
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(truth.vertices.astype(np.float32)), o3d.core.Tensor(truth.faces.astype(np.uint32)))
+    scene = _truth_scene(truth)
     views = read_scene(city / ("views_clean" if (city / "views_clean").is_dir() else "views"))
     seen = np.zeros(len(pts), bool)
     for v in views.views:
-        uv, z = v.camera.project(pts)
-        ok = (z > 0) & (uv[:, 0] > -0.5) & (uv[:, 0] < v.camera.width - 0.5) & (uv[:, 1] > -0.5) & \
-            (uv[:, 1] < v.camera.height - 0.5) & ~seen
-        ray = pts[ok] - v.camera.center
-        dist = np.linalg.norm(ray, axis=1)
-        rays = np.c_[np.broadcast_to(v.camera.center, ray.shape), ray / dist[:, None]].astype(np.float32)
-        hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        seen[np.nonzero(ok)[0][hit >= dist - 0.02]] = True
+        seen |= _sees(scene, v.camera, pts)
     return pts[seen], labels[seen]
+
+
+def ceiling(city):
+    """What the semantic score allows on this city: the truth mesh with its own labels, and the truth
+    samples labelled by the (degraded) views' class maps alone with perfect geometry and visibility
+    (each sample takes the class of the largest summed probability, or log-probability clipped at
+    0.05, over the views that see it; no smoothing)."""
+    from hifi3d.core import metrics
+
+    viewset, truth, lo, hi, _ = _load_city(city)
+    diag = float(np.linalg.norm(hi - lo))
+    samples, labels = _truth_samples(city, truth, lo, hi)
+    n_classes = len(viewset.labels) - 1
+    scene = _truth_scene(truth)
+    prob, logp = np.zeros((len(samples), n_classes)), np.zeros((len(samples), n_classes))
+    for v in viewset.views:
+        seen = np.nonzero(_sees(scene, v.camera, samples))[0]
+        uv, _ = v.camera.project(samples[seen])
+        c = np.clip(np.rint(uv[:, 0]).astype(int), 0, v.camera.width - 1)
+        r = np.clip(np.rint(uv[:, 1]).astype(int), 0, v.camera.height - 1)
+        p = v.class_probabilities(n_classes)[r, c].astype(np.float64)
+        known = p.sum(1) > 0
+        prob[seen[known]] += p[known]
+        logp[seen[known]] += np.log(np.maximum(p[known], 0.05))
+    own = {pct: metrics.semantic_accuracy(samples, labels, truth, truth.face_labels, pct / 100 * diag)
+           for pct in (0.5, 1.0)}
+    return {"truth mesh, own labels": own, "perfect geometry, views' summed probabilities":
+            float(np.mean(1 + prob.argmax(1) == labels)),
+            "perfect geometry, views' log-probabilities": float(np.mean(1 + logp.argmax(1) == labels))}
 
 
 CACHE = None    # --cache: fused grid/FEM meshes are kept there and reused (the labelling and scoring rerun)
@@ -424,6 +476,7 @@ def main(argv=None):
           f"GiB RAM, torch {torch.__version__}, {os.environ.get('HIFI3D_BENCH_THREADS', '2')} threads per method")
     for city in cities:
         t_city = time.perf_counter()
+        print(f"\n{city.name}: the metric's ceiling: {json.dumps(ceiling(city))}")
         city_table(city, not args.no_fem, args.finer, args.crop)
         print(f"\n{city.name}: {time.perf_counter() - t_city:.0f} s for its table (child processes incl. evaluation)")
 

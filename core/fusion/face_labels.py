@@ -18,10 +18,10 @@ from ..types import Camera, SemanticMesh, ViewSet
 
 
 def visible_pixels(vertices: np.ndarray, faces: np.ndarray, camera: Camera, tolerance: float, every_pixel: bool):
-    """(face ids, rows, cols) of what ``camera`` sees of the mesh: each face's centre where it projects
-    into the image no more than ``tolerance`` behind the mesh's own rasterised depth; with
-    ``every_pixel`` also each hit pixel with the face it hits (a face's centre is then only used
-    where no pixel centre falls on the face)."""
+    """(face ids, rows, cols, the mesh's depth there) of what ``camera`` sees of the mesh: each face's
+    centre where it projects into the image no more than ``tolerance`` behind the mesh's own
+    rasterised depth; with ``every_pixel`` also each hit pixel with the face it hits (a face's centre
+    is then only used where no pixel centre falls on the face)."""
     xy, z = camera.project(vertices)
     raster = rasterize(xy, z, faces, camera.height, camera.width)
     uv, zc = camera.project(vertices[faces].mean(1))
@@ -30,28 +30,34 @@ def visible_pixels(vertices: np.ndarray, faces: np.ndarray, camera: Camera, tole
     idx = np.nonzero(ok)[0]
     c, r = c[idx].astype(np.int64), r[idx].astype(np.int64)
     seen = zc[idx] <= raster.depth[r, c] + tolerance
-    f, rows, cols = idx[seen], r[seen], c[seen]
+    f, rows, cols, depth = idx[seen], r[seen], c[seen], zc[idx][seen]
     if every_pixel:
         pr, pc = np.nonzero(raster.hit)
         pf = raster.face[pr, pc]
         lone = ~np.isin(f, pf)
         f, rows, cols = np.r_[pf, f[lone]], np.r_[pr, rows[lone]], np.r_[pc, cols[lone]]
-    return f, rows, cols
+        depth = np.r_[raster.depth[pr, pc], depth[lone]]
+    return f, rows, cols, depth
 
 
 def class_evidence(vertices: np.ndarray, faces: np.ndarray, viewset: ViewSet, tolerance: float, floor: float = 0.0,
-                   every_pixel: bool = True):
+                   every_pixel: bool = True, depth_agreement: float = np.inf):
     """(F, C) per-face sums over the views of the class probabilities at the pixels that see it
     (:func:`visible_pixels`), of their logarithms clipped at ``floor`` when ``floor`` > 0 (a confident
-    wrong pixel then costs log(floor), not -inf), and (F,) the number of such pixels."""
+    wrong pixel then costs log(floor), not -inf), and (F,) the number of such pixels. With a finite
+    ``depth_agreement`` a pixel only counts where its view measured a depth within that distance of
+    the mesh's: where the mesh is off the true surface (a tree grown by a cell), the pixel shows
+    something else."""
     n_classes = len(viewset.labels) - 1
     scores = np.zeros((len(faces), n_classes))
     count = np.zeros(len(faces))
     for v in viewset.views:
-        f, rows, cols = visible_pixels(vertices, faces, v.camera, tolerance, every_pixel)
+        f, rows, cols, depth = visible_pixels(vertices, faces, v.camera, tolerance, every_pixel)
         p = v.class_probabilities(n_classes)[rows, cols].astype(np.float64)
-        known = p.sum(1) > 0                  # free/unknown pixels carry no class evidence
-        f, p = f[known], p[known]
+        keep = p.sum(1) > 0                   # free/unknown pixels carry no class evidence
+        if np.isfinite(depth_agreement) and v.depth is not None:
+            keep &= np.abs(v.depth[rows, cols] - depth) <= depth_agreement
+        f, p = f[keep], p[keep]
         np.add.at(scores, f, np.log(np.maximum(p, floor)) if floor > 0 else p)
         np.add.at(count, f, 1.0)
     return scores, count

@@ -49,7 +49,7 @@ def test_only_faces_the_view_sees_get_its_pixels(scene):
     for every_pixel in (False, True):
         seen = np.zeros(len(faces), bool)
         for v in views.views:
-            f, rows, cols = visible_pixels(verts, faces, v.camera, 0.05, every_pixel)
+            f, rows, cols, _ = visible_pixels(verts, faces, v.camera, 0.05, every_pixel)
             assert np.all((rows >= 0) & (rows < v.camera.height) & (cols >= 0) & (cols < v.camera.width))
             seen[f] = True
         assert not seen[under_box].any()
@@ -72,6 +72,17 @@ def test_view_labels_fix_a_wrong_volumetric_label_and_keep_it_where_nothing_is_s
     assert (labels[seen] == truth[seen]).mean() > (raw[seen] == truth[seen]).mean()   # the smoothing pays
     assert (prior[seen] == truth[seen]).mean() < 0.93
     np.testing.assert_array_equal(labels[under_box], prior[under_box])
+
+
+def test_pixels_whose_measured_depth_disagrees_with_the_mesh_are_left_out(scene):
+    views, verts, faces, truth = scene
+    raised = verts.copy()
+    roof_vertices = np.unique(faces[truth == 3])
+    raised[roof_vertices, 2] += 1.0                      # the roof mesh a metre above the measured roof
+    _, everywhere = class_evidence(raised, faces, views, 0.05)
+    _, agreeing = class_evidence(raised, faces, views, 0.05, depth_agreement=0.3)
+    assert everywhere[truth == 3].min() > 0 and agreeing[truth == 3].max() == 0
+    assert agreeing[truth == 1].sum() > 0.9 * everywhere[truth == 1].sum()
 
 
 def test_face_adjacency_of_a_grid_of_quads():

@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import importlib
 import logging
+import pathlib
 import socket
 import time
 import uuid
@@ -136,6 +137,33 @@ def _check_answers(address: str) -> None:
                          "address (tcp://host:port)") from None
 
 
+def _importable_on_workers(client, distributed) -> None:
+    """Make this package importable on the cluster's workers (and on those started later) under the name
+    it has here. Inside Blender that name is ``bl_ext.<repo>.hifi3d``, a package Blender makes at run
+    time: a plain worker process cannot import the tasks' functions by it without this. The plugin is
+    made here so that it travels by value: nothing of it needs the package."""
+    package = __name__.rsplit(".", 2)[0]              # <package>.core.cluster
+    if "." not in package:
+        return
+    folder = str(pathlib.Path(__file__).parents[1])    # the package's own folder (a link kept as it is)
+
+    class PackageAlias(distributed.WorkerPlugin):
+        def setup(self, worker):
+            import pathlib as paths
+            import sys
+            import types
+
+            parts = package.split(".")
+            for k in range(1, len(parts)):
+                name = ".".join(parts[:k])
+                if name not in sys.modules:
+                    module = types.ModuleType(name)
+                    module.__path__ = [str(paths.Path(folder).parents[len(parts) - 1 - k])]
+                    sys.modules[name] = module
+
+    client.register_plugin(PackageAlias(), name=f"hifi3d-package-{package}")
+
+
 def _distributed():
     """The optional ``distributed`` module, or None. Looked up by name: the extension does not ship it, and
     nothing imports it unless a cluster is asked for."""
@@ -182,6 +210,7 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
             cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                                dashboard_address=None, silence_logs=logging.CRITICAL)
             client = distributed.Client(cluster, set_as_default=False)
+            _importable_on_workers(client, distributed)
         try:
             runner = OnCluster(client, distributed)
             if scheduler and source is not None:

@@ -11,7 +11,7 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)   # shared cores: threads only add contention in tests
 
-from hifi3d.core import InputError, SemanticMesh, ViewSet  # noqa: E402
+from hifi3d.core import Cancelled, InputError, SemanticMesh, ViewSet  # noqa: E402
 from hifi3d.core.classes import URBAN_CLASS_NAMES  # noqa: E402
 from hifi3d.core.cli import main  # noqa: E402
 from hifi3d.core.cluster import tile_runner  # noqa: E402
@@ -223,6 +223,23 @@ def test_a_worker_killed_mid_run_is_replaced_and_the_mesh_is_unchanged(scene, in
     assert killed
     assert np.array_equal(mesh.vertices, in_process.vertices) and np.array_equal(mesh.face_labels,
                                                                                  in_process.face_labels)
+
+
+def test_a_cancel_stops_the_run_and_leaves_no_task_on_the_cluster(scene, cluster):
+    calls = []
+
+    def cancel(fraction, message):
+        calls.append(message)
+        if len(calls) > 1:
+            raise Cancelled("Esc")
+
+    with pytest.raises(Cancelled):
+        tile_job.fuse_tiles(read_scene(scene), scene, FusionSettings(**TINY), (3, 3), overlap=3, runner=cluster,
+                            progress=cancel)
+    deadline = time.perf_counter() + 10
+    while any(cluster.client.processing().values()) and time.perf_counter() < deadline:
+        time.sleep(0.2)
+    assert not any(cluster.client.processing().values())
 
 
 # -- the command line -----------------------------------------------------------------------------

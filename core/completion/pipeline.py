@@ -21,7 +21,12 @@ Per level (radius r, coarse to fine) and pass:
    locally where the cloud is sparser than elsewhere: nothing was missing there) or float above
    it (``surface_fit.floating``: off the plane of their nearest input points, as beside a thin
    plate or in a concave corner);
-6. the rim path: where a hole has cut off the end of a thin part (a wing tip), nothing surrounds
+6. open borders: the input's boundary loops across which no observed surface lies within
+   ``hole_reach`` (a range scan's silhouette, a shell's cut edge; ``borders``) are not holes: a
+   candidate whose nearest observed point is about as near such a border is dropped, and every new
+   point must also be surrounded by the *input* within ``hole_reach`` (not only by the fill), so a
+   fill that slipped past a border cannot enclose the next pass's ring;
+7. the rim path: where a hole has cut off the end of a thin part (a wing tip), nothing surrounds
    the missing piece, so points that ``rim_votes`` other queries agree on skip the enclosure test
    if the thin part's far face also ends at the rim (``surface_fit.two_sided``; an open sheet's
    edge has no far face).
@@ -39,6 +44,7 @@ from __future__ import annotations
 
 import functools
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -51,7 +57,7 @@ from ..errors import InputError
 from ..memory import check_memory
 from ..progress import as_progress
 from ..types import coordinate_dtype
-from . import descriptor, surface_fit
+from . import borders, descriptor, surface_fit
 
 WEIGHTS = Path(__file__).parent / "weights" / "kaplan_unet.pt"
 MIN_POINTS = 100
@@ -62,6 +68,9 @@ HOLE_LINK = 3.0
 # Where the local sampling spacing exceeds the cloud's by this factor, the sampling-gap test uses the
 # local one (random sampling varies by less; a partly thinned scan by more).
 UNEVEN = 1.4
+# The coarsest trained cells must be at least this many sampling spacings wide; below, sampling gaps
+# look like holes everywhere and the cloud is refused.
+SPARSEST = 0.8
 
 
 @dataclass
@@ -86,6 +95,10 @@ class CompletionSettings:
     max_rim_offset: float = 0.8          # observed centroid offset (x fit radius) beyond which a point is past an edge
     enclosure: float = 1.5               # radius (x level radius) within which observed surface must surround a new point
     min_sectors: int = 6                 # of 8 tangent-plane sectors that must hold observed points (0: no test)
+    hole_reach: float = 0.3              # radius (x diagonal) within which the *input* must surround a new point
+    reach_sectors: int = 7               # of 8 sectors the input must fill within ``hole_reach`` (0: no test)
+    reach_belt: float = 0.6              # |height| / distance of the input points that count there
+    border_gap: float = 2.0              # spacings: points nearly as near an open border as the input are dropped (0: keep)
     rim_votes: int = 6                   # other queries agreeing on a point past the rim of a thin part (0: never)
     min_gap: float = 1.5                 # new points are at least this many (local) input spacings from the input
     max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
@@ -161,16 +174,21 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     spacing = point_spacing(cloud, input_tree)
 
     levels = _levels(settings, cfg, spacing)
+    _check_density(settings, cfg, spacing, count, progress)
+    progress(0.02, "finding open borders")
+    open_border = borders.open_border_points(cloud, spacing, settings.hole_reach) if settings.border_gap \
+        else np.zeros((0, 3), np.float32)
+    border_tree = cKDTree(open_border) if len(open_border) else None
     added = []                                   # per level: new points (normalised)
     for li, (radius, passes) in enumerate(levels):
         level_progress = progress.sub(li / len(levels), (li + 1) / len(levels))
         coarser = np.concatenate(added) if added else np.zeros((0, 3), np.float32)
-        added.append(_run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser,
-                                level_progress))
+        added.append(_run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, radius, passes,
+                                coarser, level_progress))
     new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     fill_spacing = max(spacing, max(radius for radius, _ in levels) / (2 * cfg.grid))
     new = _drop_small_regions(new, HOLE_LINK * fill_spacing, settings.min_hole_points)
-    progress(1.0, f"added {len(new):,} points")
+    progress(1.0, f"added {len(new):,} points" if len(new) else "nothing needed filling: no holes found")
     dtype = coordinate_dtype(original)        # float64 in, float64 out: the input stays bit-exact
     out = np.concatenate([original.astype(dtype, copy=False), (new.astype(np.float64) * diag + centre).astype(dtype)])
     is_new = np.zeros(len(out), bool)
@@ -206,7 +224,29 @@ def _levels(settings, cfg, spacing):
     return [(coarsest if 2 * coarsest / cfg.grid >= 0.8 * spacing else settings.sparse_radius, passes)]
 
 
-def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes, coarser, progress):
+def _check_density(settings, cfg, spacing, count, progress):
+    """Refuse a cloud too sparse for every trained radius; warn, with the density that works, when
+    it is too sparse for the default levels (it runs one coarse level, which misses holes on thin
+    parts and may fill sampling gaps instead), before anything is added."""
+    coarsest_cell = 2 * max(settings.sparse_radius, *settings.radii) / cfg.grid
+    if coarsest_cell < SPARSEST * spacing:
+        needed = count * (spacing * SPARSEST / coarsest_cell) ** 2
+        raise InputError(f"the point cloud is too sparse to complete: {count:,} points about {spacing:.3g} of its "
+                         f"diagonal apart, while the descriptor's coarsest cells ({coarsest_cell:.3g}) need spacings "
+                         f"under {coarsest_cell / SPARSEST:.3g}, about {needed:,.0f} points on this surface; sample "
+                         "the surface more densely (for a mesh, sample its faces, not its vertices)")
+    works = 2 * max(settings.radii) / cfg.grid / settings.min_cell       # the spacing the default levels need
+    if spacing > works:
+        needed = count * (spacing / works) ** 2
+        message = (f"the point cloud is sparse for completion ({count:,} points about {spacing:.3g} of its diagonal "
+                   f"apart): only one coarse level runs, which misses holes on thin parts and may fill sampling "
+                   f"gaps instead; denser clouds (spacings under {works:.3g}, about {needed:,.0f} points) run "
+                   "the default levels")
+        warnings.warn(message, stacklevel=3)
+        progress(0.01, "warning: " + message)
+
+
+def _run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, radius, passes, coarser, progress):
     base = cloud[descriptor.voxel_subsample(cloud, descriptor.level_spacing(radius, cfg))]
     level_new = np.zeros((0, 3), np.float32)
     recent = None                                # points of the previous pass: where to look again
@@ -219,7 +259,8 @@ def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes,
             near = cKDTree(recent).query(queries, distance_upper_bound=radius)[0] < radius
             queries = queries[near]
         pass_progress = progress.sub(p / passes, (p + 1) / passes)
-        found = _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, pass_progress)
+        found = _predict_new(model, cfg, settings, support, base, queries, radius, input_tree, border_tree,
+                             spacing, pass_progress)
         if len(found) == 0:
             break
         level_new = np.concatenate([level_new, found])
@@ -227,7 +268,7 @@ def _run_level(model, cfg, settings, cloud, input_tree, spacing, radius, passes,
     return level_new
 
 
-def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spacing, progress):
+def _predict_new(model, cfg, settings, support, base, queries, radius, input_tree, border_tree, spacing, progress):
     import torch
 
     progress(0.0, f"descriptors at r={radius:g} ({len(queries)} queries)")
@@ -256,7 +297,12 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     keep = votes >= settings.min_votes
     candidates, votes = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)), votes[keep])
     strong = votes >= settings.rim_votes if settings.rim_votes else np.zeros(len(candidates), bool)
-    candidates = _on_surface(candidates, strong, support, support_tree, radius, cell, settings)
+    if border_tree is not None and len(candidates):
+        # past an open border the nearest observed point is on that border
+        to_border = border_tree.query(candidates)[0]
+        away = to_border > input_tree.query(candidates)[0] + settings.border_gap * spacing
+        candidates, strong = candidates[away], strong[away]
+    candidates = _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings)
     if len(candidates):
         distance, nearest = input_tree.query(candidates)
         local = _local_spacing(input_tree, nearest)
@@ -267,9 +313,14 @@ def _predict_new(model, cfg, settings, support, queries, radius, input_tree, spa
     return candidates
 
 
-def _on_surface(candidates, strong, support, support_tree, radius, cell, settings):
+def _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings):
     """Candidates snapped onto their observed sheet, kept where that sheet surrounds them or, if
-    ``strong``ly voted, where they continue a thin part whose two faces both end at the rim."""
+    ``strong``ly voted, where they continue a thin part whose two faces both end at the rim.
+
+    Surrounded twice: by the support (input and this level's fill) within ``enclosure`` level
+    radii, so a wide hole closes ring by ring, and by the input alone within ``hole_reach``, so
+    that a fill that leaked past an open border (a range scan's silhouette) does not enclose its
+    own next ring: a hole is observed surface all round, an open border has none beyond it."""
     if len(candidates) == 0:
         return candidates
     normals = surface_fit.pca_normals(support, support_tree)
@@ -286,10 +337,16 @@ def _on_surface(candidates, strong, support, support_tree, radius, cell, setting
     tree = cKDTree(support[coarse])
     keep = surface_fit.enclosed(candidates, fitted, support[coarse], tree, settings.enclosure * radius,
                                 settings.min_sectors)
+    if settings.reach_sectors and keep.any():
+        observed = base[descriptor.voxel_subsample(base, 2 * cell)]
+        keep[keep] = surface_fit.enclosed(candidates[keep], fitted[keep], observed, cKDTree(observed),
+                                          settings.hole_reach, settings.reach_sectors, belt=settings.reach_belt)
     rim = strong & ~keep
     if rim.any():
-        keep[rim] = surface_fit.two_sided(candidates[rim], fitted[rim], support[coarse], normals[coarse], tree,
-                                          radius, settings.sheet_band * cell)
+        # the far face must be observed, not grown by an earlier pass
+        observed = coarse[coarse < len(base)]
+        keep[rim] = surface_fit.two_sided(candidates[rim], fitted[rim], support[observed], normals[observed],
+                                          cKDTree(support[observed]), radius, settings.sheet_band * cell)
     return candidates[keep]
 
 

@@ -120,7 +120,7 @@ def occluded_from(points: np.ndarray, normals: np.ndarray, occluders: np.ndarray
     return dist > nearest[inverse[len(occ_key):]] + tolerance + slope
 
 
-def _camera(rng: np.random.Generator, points: np.ndarray, distance_range=(1.5, 3.0)):
+def camera(rng: np.random.Generator, points: np.ndarray, distance_range=(1.5, 3.0)):
     """A random viewpoint round the cloud's centre, and that centre."""
     target = (points.min(0) + points.max(0)) / 2
     direction = rng.normal(size=3)
@@ -133,15 +133,6 @@ def front_facing(normals: np.ndarray, points: np.ndarray, viewpoint: np.ndarray,
     view = viewpoint - points
     view /= np.linalg.norm(view, axis=1, keepdims=True)
     return np.einsum("nc,nc->n", normals, view) > cos_min
-
-
-def range_scan(points: np.ndarray, normals: np.ndarray, occluders: np.ndarray, rng: np.random.Generator,
-               pixel: float = 0.004, tolerance: float = 0.01) -> np.ndarray:
-    """Kept mask of a one-sided range scan from a random viewpoint: the points it sees (an open
-    surface whose border is the silhouette and the shadows' edges)."""
-    viewpoint, target = _camera(rng, points)
-    return front_facing(normals, points, viewpoint) & \
-        ~occluded_from(points, normals, occluders, viewpoint, target, pixel, tolerance)
 
 
 def occlusion_shadow(points: np.ndarray, normals: np.ndarray, occluders: np.ndarray, rng: np.random.Generator,
@@ -157,7 +148,7 @@ def occlusion_shadow(points: np.ndarray, normals: np.ndarray, occluders: np.ndar
     share = rng.uniform(*fraction_range)
     keep = int(share * len(points))
     for _ in range(tries):
-        viewpoint, target = _camera(rng, points)
+        viewpoint, target = camera(rng, points)
         shadow = front_facing(normals, points, viewpoint, 0.2) & \
             occluded_from(points, normals, occluders, viewpoint, target, pixel, tolerance)
         if shadow.sum() >= fraction_range[0] * len(points):

@@ -93,40 +93,53 @@ def validation_cases(count: int = 16, points: int = 20_000, seed: int = VALIDATI
         yield Case(f"v{i}:{name}", observed.astype(np.float32), scan[removed], gt, dense)
 
 
-def open_scan_cases(count: int = 6, points: int = 40_000, seed: int = OPEN_SCAN_SEED, balls: int = 1):
-    """One-sided range scans of generated shapes from a random viewpoint (an open border along the
-    silhouette), each with ``balls`` ball holes inside the scanned side. The ground truth is the
-    scanned side only: a completion must fill the ball holes and leave the border open."""
+def open_scan_cases(count: int = 6, points: int = 30_000, seed: int = OPEN_SCAN_SEED, balls: int = 1):
+    """One-sided range scans of generated shapes from a random viewpoint, each with ``balls`` ball
+    holes inside the scanned side. The scan's own shadows (surface facing the scanner behind an
+    overhang) count as holes, like the ball holes; its open border is where it meets surface that
+    faces away from the scanner (the silhouette). A completion must leave that border open."""
     for i in range(count):
         rng = np.random.default_rng([seed, i])
         name, mesh = validation_shape(rng, i)
         scan, normals, gt, dense = _surface(mesh, rng, points)
-        seen = holes.range_scan(scan, normals, dense, rng)
-        side = scan[seen]
-        # the border: seen points next to unseen surface
+        viewpoint, target = holes.camera(rng, scan)
+        facing = holes.front_facing(normals, scan, viewpoint)
+        seen = facing & ~holes.occluded_from(scan, normals, dense, viewpoint, target, 0.004, 0.01)
         spacing = float(np.median(cKDTree(scan).query(scan, k=5)[0][:, 4])) / 1.13
-        border = side[cKDTree(scan[~seen]).query(side)[0] < 1.5 * spacing]
+        border = scan[seen][cKDTree(scan[~facing]).query(scan[seen])[0] < 1.5 * spacing]
         # interior ball holes only: a ball that reaches the border would merge hole and border
-        inside = side[cKDTree(border).query(side)[0] > 0.08]
-        removed = np.zeros(len(side), bool)
+        inside = np.flatnonzero(seen)[cKDTree(border).query(scan[seen])[0] > 0.08]
+        removed = facing & ~seen
         if balls and len(inside):
-            centres = inside[rng.choice(len(inside), size=min(balls, len(inside)), replace=False)]
-            removed = holes.ball_holes(side, rng, balls, (0.03, 0.05), centres=centres)
-        observed = side[~removed]
-        yield Case(f"o{i}:{name}", observed, side[removed], side, side, border=border)
+            centres = scan[rng.choice(inside, size=min(balls, len(inside)), replace=False)]
+            removed |= seen & holes.ball_holes(scan, rng, balls, (0.03, 0.05), centres=centres)
+        yield Case(f"o{i}:{name}", scan[seen & ~removed], scan[removed], gt, dense, border=border)
 
 
-def sparse_cases(count: int = 4, points: int = 2_500, seed: int = SPARSE_SEED):
-    """Low-density clouds (``points`` samples, as a low-poly mesh's vertices) with one ball hole on
-    a thin part where there is one (the point farthest from the centre): the cloud is too sparse
-    for the descriptor to tell holes from sampling gaps on such parts."""
+def low_poly(mesh: TriMesh, vertices: int) -> TriMesh:
+    """``mesh`` decimated (pymeshlab's quadric edge collapse) to about ``vertices`` vertices: a
+    low-poly model, whose vertices are dense at details and sparse on flat parts."""
+    import pymeshlab
+
+    ms = pymeshlab.MeshSet()
+    ms.add_mesh(pymeshlab.Mesh(vertex_matrix=mesh.vertices.astype(np.float64), face_matrix=mesh.faces))
+    ms.meshing_decimation_quadric_edge_collapse(targetfacenum=2 * vertices, preservenormal=True)
+    return TriMesh(ms.current_mesh().vertex_matrix(), ms.current_mesh().face_matrix())
+
+
+def sparse_cases(count: int = 4, vertices: int = 2_800, seed: int = SPARSE_SEED):
+    """The vertices of low-poly generated shapes (``low_poly``) with a ball hole around the vertex
+    farthest from the centre (the end of a thin part where there is one)."""
     for i in range(count):
         rng = np.random.default_rng([seed, i])
         name, mesh = validation_shape(rng, 2 * i)
-        scan, _, gt, dense = _surface(mesh, rng, points)
-        tip = scan[np.argmax(np.linalg.norm(scan - np.median(scan, 0), axis=1))]
-        removed = holes.ball_holes(scan, rng, 1, (0.06, 0.08), centres=tip[None])
-        yield Case(f"s{i}:{name}", scan[~removed], scan[removed], gt, dense)
+        mesh = shapes.normalise_mesh(low_poly(mesh, vertices))
+        cloud = mesh.vertices.astype(np.float32)
+        gt, _ = shapes.sample_surface(mesh, GT_POINTS, rng)
+        dense, _ = shapes.sample_surface(mesh, DENSE_POINTS, rng)
+        tip = cloud[np.argmax(np.linalg.norm(cloud - np.median(cloud, 0), axis=1))]
+        removed = holes.ball_holes(cloud, rng, 1, (0.06, 0.08), centres=tip[None])
+        yield Case(f"s{i}:{name}", cloud[~removed], cloud[removed], gt, dense)
 
 
 def holed_sample(mesh: TriMesh, rng: np.random.Generator, points: int = 20_000, hole_count: int = 3,

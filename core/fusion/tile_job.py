@@ -109,7 +109,8 @@ def solve_tile(source: str, settings: FusionSettings, lattice: Lattice, tile: Ti
             x, sdf, result, est = problem.solve_block(as_progress(None))
             cx, cy = tile.crop()
             x, sdf = np.ascontiguousarray(x[cx, cy]), np.ascontiguousarray(sdf[cx, cy])
-        return TileSolution(tile.index, (tile.core[0][0], tile.core[1][0]), x, sdf, round(time.perf_counter() - start, 3), round(peak.mb or 0.0, 1),
+        return TileSolution(tile.index, (tile.core[0][0], tile.core[1][0]), x, sdf,
+                            round(time.perf_counter() - start, 3), round(peak.mb or 0.0, 1),
                             int(result.iterations), float(result.gap), float(result.energy), round(est / 2**20, 2),
                             int((x.max(-1) < 0.9).sum()), len(indices))
     except InputError as err:
@@ -215,9 +216,10 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
                          f"'{settings.discretisation}'; set tiles to 1x1 or discretisation to 'grid'")
     start = time.perf_counter()
     if counts != (1, 1):
-        # The element budget applies to each tile; the memory guard to each worker.
-        problem = FusionProblem(viewset, dataclasses.replace(settings, max_elements=None),
-                                torch_device(settings.device))
+        # Asked for tiles, the element budget applies to each tile (and the memory guard to each worker);
+        # 'auto' splits only what the budget allows as one solve, and refuses the rest as that would.
+        whole = settings if counts == "auto" else dataclasses.replace(settings, max_elements=None)
+        problem = FusionProblem(viewset, whole, torch_device(settings.device))
         if counts == "auto":
             counts = choose_tiles(problem, overlap, runner.memory_per_worker() or usable_bytes())
     if counts == (1, 1):

@@ -4,6 +4,7 @@
     python bench/texture.py --timing        # seconds vs texture size and number of views
     python bench/texture.py --validate      # Blender-rendered validation on generated content -> weight cards
     python bench/texture.py --blur          # camera blur: estimates and PSNR with the box / estimated / true blur
+    python bench/texture.py --reference     # against a plain TV solver with the exact camera; seams (x4, 8 views)
 
 Evaluation data only: pymeshlab's bunny10k_textured.obj + TextureDouble_A.png (own UVs), Blender's
 Suzanne and UV sphere unwrapped by xatlas with textures cut from Blender's studio-light HDRIs.
@@ -14,6 +15,7 @@ sRGB over observed in-chart texels (an s-texel band at chart borders removed).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib.util
 import json
 import sys
@@ -24,6 +26,7 @@ import bpy  # noqa: F401  (must precede anything that loads pymeshlab)
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tools"))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
 from emission_render import blender_render  # noqa: E402
 
 from hifi3d.addon import convert  # noqa: E402
@@ -310,6 +313,103 @@ def blur_table(sigmas=(0.0, 0.5, 1.0, 1.5), seeds=(9301, 9302, 9303), methods=("
             print(f"| {method} | {sigma} | **mean** | - | " + " | ".join(f"{c:.2f}" for c in mean) + " |", flush=True)
 
 
+# -- the plain TV reference (issue 17) -----------------------------------------------------------
+
+BAND = 3                                     # texels: the chart-border band scored apart
+REFERENCE_LAMBDAS = (3e-3, 1e-2, 3e-2)       # λ sweep of the reference (relative to mean coverage)
+
+
+@contextlib.contextmanager
+def cycles_filter(kind: str):
+    """Cycles' pixel filter for the renders inside: "box" (1 px) or "blackman-harris:WIDTH" (Cycles'
+    default, 1.5 px). ``blender_render`` resets the scene, so a persistent render handler sets it."""
+    name, _, width = kind.partition(":")
+    if name == "box":
+        yield
+        return
+
+    @bpy.app.handlers.persistent
+    def set_filter(scene, *_):
+        scene.cycles.pixel_filter_type = 'BLACKMAN_HARRIS'
+        scene.cycles.filter_width = scene.render.filter_size = float(width or 1.5)
+
+    bpy.app.handlers.render_init.append(set_filter)
+    try:
+        yield
+    finally:
+        bpy.app.handlers.render_init.remove(set_filter)
+
+
+def regions(mesh, size: int, observed: np.ndarray):
+    """(all, border band, interior): observed in-chart texels, split at BAND texels from a chart border."""
+    from scipy.ndimage import distance_transform_edt
+
+    inside = uv_layout(mesh, size).inside
+    obs = inside & observed
+    band = obs & (distance_transform_edt(inside) <= BAND)
+    return obs, band, obs & ~band
+
+
+def gain(texture, gt, mask) -> float:
+    """Least-squares gain of the result against the truth in linear light (1: no darkening)."""
+    return float((texture[mask] * gt[mask]).sum() / max(float((gt[mask] ** 2).sum()), 1e-12))
+
+
+def reference_table(seeds=(20002, 20004), filters=("box", "blackman-harris:1.5"), n_views=8, scale=4):
+    """The product against a plain TV solver with the exact camera (bench/texture_reference.py), on
+    generated content: bumpy spheres unwrapped by xatlas carrying a surface-continuous 3D pattern
+    (so seams must not show), 8 Cycles views (emission, box or Blackman-Harris filter) at x4.
+    PSNR over all observed texels, the 3-texel chart-border band and the rest; the reference's λ
+    sweep is printed and its best λ per case is used."""
+    import texture_reference as reference
+
+    from hifi3d.core.training.texture_scenes import solid_texture
+
+    rows = []
+    for kind in filters:
+        for seed in seeds:
+            rng = np.random.default_rng(seed)
+            mesh = xatlas_unwrap(bumpy_sphere(rng), TEXELS, padding=8)
+            gt = solid_texture(mesh, TEXELS, seed)
+            cams = cameras_at_scale(mesh, n_views, TEXELS, scale, seed)
+            with cycles_filter(kind):
+                images = blender_render(mesh, gt, cams)
+            views = [View(str(i), c, image=im) for i, (c, im) in enumerate(zip(cams, images))]
+            ref = reference.build(mesh, views, TEXELS, kind)
+            masks = regions(mesh, TEXELS, ref.observed)
+            scores = {}
+            best = None
+            for lam in REFERENCE_LAMBDAS:
+                t, its = reference.solve(ref, lam)
+                cells = [psnr_ssim(t, gt, m)[0] for m in masks] + [gain(t, gt, masks[0])]
+                print(f"reference {kind} seed {seed} λ {lam:g} ({its} iterations): " +
+                      " / ".join(f"{c:.2f}" for c in cells[:3]) + f" gain {cells[3]:.3f}", flush=True)
+                best = cells if best is None or cells[0] > best[0] else best
+            scores["plain TV reference (true filter, best λ)"] = best
+            true_blur = 0.0 if kind == "box" else "auto"
+            for label, method, settings in (
+                    ("blend+bicubic", "blend", TextureSettings(scale=scale)),
+                    ("variational, seams uncoupled", "variational", TextureSettings(scale=scale, seams=False)),
+                    ("variational", "variational", TextureSettings(scale=scale)),
+                    ("learned", "learned", TextureSettings(scale=scale, weights_dir=WEIGHTS))):
+                settings.blur = true_blur
+                res = super_resolve(mesh, views, TEXELS, method, settings)
+                scores[label] = [psnr_ssim(res.texture, gt, m)[0] for m in masks] + [gain(res.texture, gt, masks[0])]
+                print(f"{label} {kind} seed {seed} (blur {res.blur:.2f}): " +
+                      " / ".join(f"{c:.2f}" for c in scores[label][:3]) + f" gain {scores[label][3]:.3f}", flush=True)
+            rows.append((kind, seed, scores))
+    print(f"\nx{scale}, {n_views} Cycles views, {TEXELS}² surface-continuous texture; PSNR dB over all observed "
+          f"texels / the {BAND}-texel chart-border band / the rest; gain in linear light; mean of seeds {list(seeds)}")
+    print("| pixel filter | method | all observed | border band | interior | gain |")
+    print("|---|---|---|---|---|---|")
+    for kind in filters:
+        sel = [r[2] for r in rows if r[0] == kind]
+        for label in sel[0]:
+            m = np.mean([s[label] for s in sel], 0)
+            print(f"| {kind} | {label} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[3]:.3f} |", flush=True)
+    return rows
+
+
 def main():
     import torch
 
@@ -317,6 +417,7 @@ def main():
     p.add_argument("--timing", action="store_true")
     p.add_argument("--validate", action="store_true")
     p.add_argument("--blur", action="store_true", help="the camera blur table (generated views, our renderer)")
+    p.add_argument("--reference", action="store_true", help="against a plain TV solver with the exact camera")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])
     p.add_argument("--scales", type=int, nargs="+", default=[2, 4])
@@ -330,6 +431,8 @@ def main():
         validate()
     elif args.blur:
         blur_table()
+    elif args.reference:
+        reference_table()
     elif args.timing:
         timing()
     else:

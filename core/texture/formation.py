@@ -4,8 +4,8 @@
 (``K^(q)`` keeps the q×q samples symmetric inside each LR pixel), every sample reads the texture
 bilinearly at its perspective-correct UV (``W_i``), and each LR pixel averages its q² samples
 (``D_q``, pixel-area integration). Only LR pixels whose samples all hit the surface without a
-depth jump, away from silhouettes (eroded by one pixel) and not at grazing angles, get a row;
-their confidence ``c`` is ``|cos θ|^a``. The adjoint is the CSR transpose.
+depth jump and not at grazing angles get a row; their confidence ``c`` is ``|cos θ|^a``, less
+next to a silhouette or an occlusion edge. The adjoint is the CSR transpose.
 
 Camera blur: the pixel's box convolved with a Gaussian of ``blur`` LR pixels (optics, the
 sensor's filter), shared by all views. ``A_i = K_y K_x S_i`` then: ``S_i`` averages the samples
@@ -29,6 +29,10 @@ from .raster import rasterize
 GRAZING_DEG = 80.0
 WEIGHT_EXPONENT = 1.0
 DEPTH_JUMP = 0.01
+# Confidence of the pixels next to a silhouette or an occlusion edge (relative). They are exact
+# under exact cameras (x4, 8 views: dropping them, as a 1-pixel erosion does, lost 1.3 dB) but
+# the first to mix in background when a pose is off, so they count for less.
+EDGE_WEIGHT = 0.5
 BLUR_SUPPORT = 2.5        # the Gaussian is cut at this many sigmas (1 % of its mass per side)
 MAX_BLUR = 2.0            # LR pixels: the widest camera blur modelled
 
@@ -204,7 +208,8 @@ def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur: float = 0.0)
     H, W = camera.height, camera.width
     all_hit = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
     surface = all_hit & ~_depth_jumps(ras.depth, q)
-    valid = binary_erosion(surface, iterations=1, border_value=0)
+    valid = surface.copy()
+    edge = surface & ~binary_erosion(surface, iterations=1, border_value=0)
     reach = blur_reach(blur)
     if reach:
         valid &= binary_erosion(surface, structure=np.ones((2 * reach + 1,) * 2, bool), border_value=0)
@@ -217,6 +222,7 @@ def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur: float = 0.0)
     face_cos = np.append(np.abs(np.einsum("ij,ij->i", nf, rays)), 0.0).astype(np.float32)
     cos_lr = face_cos[ras.face.reshape(-1)].reshape(H, q, W, q).mean(axis=(1, 3))   # face −1 reads the appended 0
     weight = np.where(cos_lr >= np.cos(np.radians(GRAZING_DEG)), cos_lr ** WEIGHT_EXPONENT, 0.0)
+    weight = np.where(edge, weight * EDGE_WEIGHT, weight)
     pixels = np.flatnonzero(valid & (weight > 0))
     return pixels, weight.reshape(-1)[pixels].astype(np.float32)
 

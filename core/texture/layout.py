@@ -3,11 +3,12 @@
 Seams (spec §2.6): texels within ``GUTTER`` texels of a chart count as in-chart, because bilinear
 taps of border samples land there; regularisers only couple same-chart neighbours; the result
 is dilated outside the charts (push-pull) so bilinear/mip lookups across a seam never read
-background.
+background. Across a seam, the texel pairs that show the same point of a mesh edge are coupled
+instead (``seam_pairs``).
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from scipy.ndimage import distance_transform_edt
@@ -28,6 +29,7 @@ class UVLayout:
 
     chart: np.ndarray      # (size, size) int64
     inside: np.ndarray     # (size, size) bool: covered by a UV triangle (no gutter)
+    seams: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int64))   # (P, 2): seam_pairs
 
     @property
     def mask(self) -> np.ndarray:
@@ -82,7 +84,7 @@ def uv_layout(mesh: TriMesh, size: int) -> UVLayout:
     inside = chart >= 0
     dist, (iy, ix) = distance_transform_edt(~inside, return_indices=True)
     grown = np.where(dist <= GUTTER + 0.5, chart[iy, ix], -1)
-    return UVLayout(grown, inside)
+    return UVLayout(grown, inside, seam_pairs(mesh, size))
 
 
 def push_pull(texture: np.ndarray, known: np.ndarray) -> np.ndarray:
@@ -143,3 +145,45 @@ def xatlas_unwrap(mesh: TriMesh, size: int, padding: int, passes: int = 3) -> Tr
     scale = np.array([atlas.width, atlas.height], np.float32) / max(side, size)
     uv = uvs[indices.astype(np.int64)] * scale
     return TriMesh(mesh.vertices, mesh.faces, uv, dict(mesh.vertex_attributes), dict(mesh.face_attributes))
+
+
+def seam_pairs(mesh: TriMesh, size: int, spacing: float = 0.5) -> np.ndarray:
+    """(P, 2) texel index pairs that show the same surface point on the two sides of a UV seam.
+
+    A mesh edge whose two faces give its ends different UVs is sampled every ``spacing`` texels
+    (along its longer UV image); each sample's nearest texel in either face's chart forms a pair.
+    Regularisers couple these pairs as they couple grid neighbours, so a seam is smoothed across
+    as if the charts were joined there (spec §2.6, cross-seam coupling through 3D edges).
+    """
+    F = len(mesh.faces)
+    ends = mesh.faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2)             # (3F, 2) directed edges
+    corner = np.array([[0, 1], [1, 2], [2, 0]])
+    uv_ends = mesh.uv[:, corner].reshape(-1, 2, 2)                        # (3F, end, uv)
+    key = np.sort(ends, axis=1)
+    flip = ends[:, 0] > ends[:, 1]
+    uv_ends = np.where(flip[:, None, None], uv_ends[:, ::-1], uv_ends)    # UVs at (low, high) vertex
+    order = np.lexsort((key[:, 1], key[:, 0]))
+    k = key[order]
+    same = np.all(k[1:] == k[:-1], axis=1)
+    a, b = order[:-1][same], order[1:][same]                              # the two sides of an edge
+    texel = float(size)
+    differ = np.abs(uv_ends[a] - uv_ends[b]).max(axis=(1, 2)) * texel > 0.25
+    a, b = a[differ], b[differ]
+    if not len(a):
+        return np.zeros((0, 2), np.int64)
+    length = np.maximum(np.linalg.norm(np.diff(uv_ends[a], axis=1)[:, 0], axis=1),
+                        np.linalg.norm(np.diff(uv_ends[b], axis=1)[:, 0], axis=1)) * texel
+    n = np.maximum(np.ceil(length / spacing).astype(np.int64), 1) + 1
+    edge = np.repeat(np.arange(len(a)), n)
+    s = (np.arange(n.sum()) - np.repeat(np.cumsum(n) - n, n)) / np.repeat(n - 1, n)
+
+    def texel_of(side):
+        uv = uv_ends[side][edge, 0] * (1 - s)[:, None] + uv_ends[side][edge, 1] * s[:, None]
+        x, y = texel_coords(uv, size)
+        ix = np.clip(np.round(x).astype(np.int64), 0, size - 1)
+        iy = np.clip(np.round(y).astype(np.int64), 0, size - 1)
+        return iy * size + ix
+
+    pairs = np.stack([texel_of(a), texel_of(b)], 1)
+    pairs = np.unique(np.sort(pairs, axis=1), axis=0)
+    return pairs[pairs[:, 0] != pairs[:, 1]]

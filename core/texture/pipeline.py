@@ -19,6 +19,7 @@ from .blur import COARSE, Blur, BlurEstimate, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
 from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
+from .registration import register_views
 from .scale import MAX_SIZE, check_scale, check_size, native_scale, texture_size, uv_areas
 
 METHODS = ("learned", "variational", "blend")
@@ -49,6 +50,8 @@ class TextureSettings:
     weights_dir: Optional[str] = None   # folder with mvsr_x{2,4}.pt (default: the shipped weights)
     tile: int = 1024                    # texels per tile for the learned branches
     cg_iterations: Optional[int] = None  # CG iterations per MVA step (None: as trained)
+    register: bool = True               # align each view to the others (sub-pixel shift) before solving
+    seams: bool = True                  # couple texels across UV seams through the mesh's edges
     blur: Blur = "auto"                 # camera blur: "auto" (estimated from the views), or the Gaussian's
     #                                     sigma in photo pixels convolved with the pixel's box (0 = box alone)
 
@@ -69,6 +72,7 @@ class TextureResult:
     blur: float = 0.0           # the camera blur used (Gaussian sigma, photo pixels; 0 = the pixel's box)
     blur_how: str = "given"     # "given", "estimated", or why it was not estimated (then box)
     left_out: Dict[str, str] = field(default_factory=dict)   # views left out: name -> why
+    shifts: Dict[str, tuple] = field(default_factory=dict)   # aligned views: name -> (dx, dy) photo pixels
 
 
 def check_mesh(mesh: TriMesh) -> None:
@@ -157,6 +161,19 @@ def build_operators(mesh: TriMesh, views: List[View], size: int, q: int, progres
         pool.shutdown(wait=True, cancel_futures=True)
 
 
+def _register(mesh, views, size, left_out, progress):
+    """Views aligned to each other on a ``size``² prediction (twice the blend's resolution: on a grid
+    as coarse as the pixels, interpolation pulls the shifts to whole texels by ~0.1 px); those
+    matching nothing near their pose join ``left_out``. Returns (views, shift per aligned view)."""
+    aligned, report = register_views(views, lambda vs, p: build_operators(mesh, vs, size, 2, p), rounds=1,
+                                     progress=progress)
+    for name, a in report.items():
+        if a.hopeless:
+            left_out[name] = f"its photo does not match the other views: {a.why}"
+    kept = [v for v in aligned if v.name not in left_out]
+    return kept, {name: a.shift for name, a in report.items() if a.converged and name not in left_out}
+
+
 def _lr_blend(mesh, views, size_lr, progress):
     """(LR blend, views per texel, detail per texel): the photos' average at their resolution, and
     where a blur estimate finds the most to compare. The average takes the pixel's box alone: it
@@ -226,8 +243,7 @@ def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
         return model.refine(t_sip, views, mask, tile=tile)
 
 
-def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, iterations, device, progress,
-              lipschitz=None):
+def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, iterations, device, progress):
     """The variational energy (spec §3) from ``t0``; λ relative to the mean coverage of observed texels."""
     import torch
 
@@ -235,11 +251,12 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, ite
 
     size = layout.mask.shape[0]
     D = ChartGradient(torch.from_numpy(layout.same_chart_right())[None, None].to(device),
-                      torch.from_numpy(layout.same_chart_down())[None, None].to(device))
+                      torch.from_numpy(layout.same_chart_down())[None, None].to(device),
+                      torch.from_numpy(layout.seams).to(device) if settings.seams else None)
     weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
     lam = weight * float(omega[observed].mean())
     t0 = t0 if torch.is_tensor(t0) else torch.from_numpy(t0.reshape(size, size, 3)).permute(2, 0, 1)[None]
-    return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress, lipschitz)
+    return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress)
 
 
 def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], method: str = "learned",
@@ -285,7 +302,10 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
         raise InputError(f"texture scale {scale} is not supported; use 2 or 4")
 
     size_lr = max(4, int(round(size / scale)))
-    t_lr, seen, detail = _lr_blend(mesh, views, size_lr, progress.sub(0.05, 0.2))
+    shifts = {}
+    if settings.register and len(views) > 1:
+        views, shifts = _register(mesh, views, min(size, 2 * size_lr), left_out, progress.sub(0.05, 0.1))
+    t_lr, seen, detail = _lr_blend(mesh, views, size_lr, progress.sub(0.1, 0.2))
     if method == "blend":
         estimate = BlurEstimate(0.0, "not used: the blend averages the photos")
     elif blur == "auto":
@@ -323,7 +343,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
             # inconsistent with the photos: +0.3 to +0.6 dB over either alone on held-out content.
             progress(0.85, "learned super-resolution: variational polish")
             t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, scale, polish, device,
-                          progress.sub(0.85, 0.98), lipschitz=float(omega.max()))
+                          progress.sub(0.85, 0.98))
         texture = _to_image(t)
     progress(0.98, "padding charts")
     texture = push_pull(np.where(layout.mask[..., None], np.clip(texture, 0, 1), 0), layout.mask)
@@ -331,4 +351,4 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
                          coverage=omega.reshape(size, size), footprint=footprint.reshape(size, size),
                          uv=mesh.uv, unwrapped=unwrapped, scale=eff, method=method,
                          seconds=time.perf_counter() - start, blur=estimate.sigma, blur_how=estimate.how,
-                         left_out=left_out)
+                         left_out=left_out, shifts=shifts)

@@ -64,6 +64,45 @@ def add_noise(image: np.ndarray, rng, sigma_srgb: float = 1.0 / 255) -> np.ndarr
     return srgb_to_linear(noisy, clip=True)
 
 
+def solid_texture(mesh: TriMesh, size: int, seed: int) -> np.ndarray:
+    """A ``size``² texture of ``mesh`` that is continuous on the surface: a seeded 3D pattern
+    (Voronoi cells with sharp borders, times band-limited sinusoids) evaluated at each texel's
+    surface point, so UV seams are invisible in a render, as on a real object. Gutter texels take
+    the point their nearest triangle's plane puts there. Linear RGB, row 0 = v 1."""
+    from scipy.ndimage import distance_transform_edt
+    from scipy.spatial import cKDTree
+
+    from ..texture.formation import texel_coords
+    from ..texture.raster import rasterize
+
+    rng = np.random.default_rng(seed)
+    x, y = texel_coords(mesh.uv.reshape(-1, 2), size)
+    tri = np.stack([x, y], 1).reshape(-1, 3, 2).astype(np.float64)
+    ras = rasterize(tri.reshape(-1, 2), np.ones(len(x)), np.arange(len(x)).reshape(-1, 3), size, size)
+    _, (iy, ix) = distance_transform_edt(~ras.hit, return_indices=True)
+    face = ras.face[iy, ix]
+    gy, gx = np.mgrid[0:size, 0:size].astype(np.float64)
+    # Barycentrics of every texel centre in its (nearest) triangle, extrapolated outside it.
+    a, b, c = tri[face, 0], tri[face, 1], tri[face, 2]
+    e1, e2, d = b - a, c - a, np.stack([gx, gy], -1) - a
+    det = e1[..., 0] * e2[..., 1] - e1[..., 1] * e2[..., 0]
+    det = np.where(np.abs(det) < 1e-12, 1e-12, det)
+    l1 = (d[..., 0] * e2[..., 1] - d[..., 1] * e2[..., 0]) / det
+    l2 = (e1[..., 0] * d[..., 1] - e1[..., 1] * d[..., 0]) / det
+    V = mesh.vertices.astype(np.float64)[mesh.faces[face]]
+    p = V[..., 0, :] * (1 - l1 - l2)[..., None] + V[..., 1, :] * l1[..., None] + V[..., 2, :] * l2[..., None]
+    lo, hi = mesh.bounds()
+    p = (p - lo) / max(float(np.max(hi - lo)), 1e-12)
+    sites = rng.random((int(rng.integers(20, 60)), 3))
+    colours = rng.random((len(sites), 3))
+    nearest = cKDTree(sites).query(p.reshape(-1, 3))[1].reshape(size, size)
+    srgb = colours[nearest]
+    for _ in range(4):
+        k = rng.normal(size=3) * rng.uniform(5, 60)
+        srgb = srgb * (1 + 0.25 * np.sin(p @ k + rng.uniform(0, 2 * np.pi)))[..., None]
+    return srgb_to_linear(np.clip(srgb, 0, 1).astype(np.float32), clip=True)
+
+
 @dataclass
 class PatchScene:
     texture: np.ndarray                 # (P, P, 3) linear HR ground truth

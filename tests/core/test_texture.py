@@ -9,7 +9,7 @@ from hifi3d.core.errors import InputError  # noqa: E402
 from hifi3d.core.colour import decode_curve, encode_curve, linear_to_srgb  # noqa: E402
 from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
-from hifi3d.core.texture.formation import build_view_operator, rasterize_view, render_view  # noqa: E402
+from hifi3d.core.texture.formation import EDGE_WEIGHT, build_view_operator, rasterize_view, render_view  # noqa: E402
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
 from hifi3d.core.texture.network import srgb_decode, srgb_encode  # noqa: E402
 from hifi3d.core.texture.raster import rasterize  # noqa: E402
@@ -82,17 +82,19 @@ def test_a_slanted_plane_keeps_its_pixels_but_an_occluding_step_is_cut(q):
     valid = np.zeros(32 * 32, bool)
     valid[op.pixels] = True
     assert inside.sum() > 40 and valid.reshape(32, 32)[inside].all()
-    # A small square 0.3 in front of the quad's middle: the pixels across its outline are dropped.
+    # A small square 0.3 in front of the quad's middle: the pixels across its outline are dropped
+    # or, next to it, count for EDGE_WEIGHT of the others.
     square = base.vertices * np.float32(0.3) + np.float32([0, 0, 0.3])
     both = TriMesh(np.concatenate([base.vertices, square]), np.concatenate([base.faces, base.faces + 4]),
                    np.concatenate([base.uv, base.uv]))
     op = build_view_operator(both, frontal_camera(64, 2), 64, q)
-    valid = np.zeros(op.shape[0] * op.shape[1], bool)
-    valid[op.pixels] = True
-    valid = valid.reshape(op.shape)
+    weight = np.zeros(op.shape[0] * op.shape[1], np.float32)
+    weight[op.pixels] = op.weight
+    weight = weight.reshape(op.shape)
     c = op.shape[0] // 2
     edge = int(c + 0.15 * 64 / 1.7)   # the square's outline at depth 1.7 (f = 64 pixels)
-    assert valid[c, c] and valid[c, c + 10] and not valid[c, edge] and not valid[c, 2 * c - edge]
+    assert weight[c, c] > 0.99 and weight[c, c + 10] > 0.99
+    assert weight[c, edge] <= EDGE_WEIGHT and weight[c, 2 * c - edge] <= EDGE_WEIGHT
 
 
 def test_uv_layout_gutter_and_push_pull():

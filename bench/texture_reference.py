@@ -1,0 +1,179 @@
+"""A plain TV texture-SR reference for the bench, built apart from core/texture's operator.
+
+Each photo pixel is the integral of the texture over its footprint: the pixel is supersampled
+SUB×SUB through the true camera (the z-buffer is the project's rasteriser; barycentric UVs,
+bilinear texel weights with clamped borders and the pixel filter are all assembled here), the
+sub-samples are weighted by the true pixel filter (box, box ⊛ Gaussian, or Cycles' Blackman-Harris),
+and the rows are one explicit scipy CSR matrix A. The texture minimises ½‖A t − y‖² + λ TV(t)
+(vectorial TV between grid neighbours that both carry data) by diagonally preconditioned
+primal-dual iterations (Pock & Chambolle, ICCV 2011) in numpy/scipy: no step size to tune, no
+shared code with the product's solver.
+"""
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.sparse as sp
+from scipy.special import ndtr
+
+from hifi3d.core.texture.raster import rasterize
+
+SUB = 4   # sub-samples per pixel and axis
+
+
+def filter_weights(kind: str, sub: int = SUB):
+    """(sub-sample offsets from the pixel's first own sub-sample, weights) of a separable pixel filter.
+
+    ``kind``: "box", "gaussian:SIGMA" (box ⊛ Gaussian, SIGMA in pixels) or "blackman-harris:WIDTH"
+    (Cycles' pixel filter: a Blackman-Harris window WIDTH pixels wide, sampled separably)."""
+    name, _, arg = kind.partition(":")
+    reach = {"box": 0.5, "gaussian": 0.5 + 3.0 * float(arg or 0), "blackman-harris": 0.5 * float(arg or 1.5)}[name]
+    n = int(np.ceil(reach * sub))
+    k = np.arange(-n, sub + n)
+    x = (k + 0.5) / sub - 0.5                    # sub-sample centre, pixels from the pixel centre
+    if name == "box":
+        w = ((x > -0.5) & (x < 0.5)).astype(np.float64)
+    elif name == "gaussian":
+        s = float(arg)
+        w = ndtr((x + 0.5) / s) - ndtr((x - 0.5) / s) if s > 0 else ((x > -0.5) & (x < 0.5)).astype(np.float64)
+    else:
+        width = float(arg or 1.5)
+        z = 2 * np.pi * (x / width + 0.5)
+        w = 0.35875 - 0.48829 * np.cos(z) + 0.14128 * np.cos(2 * z) - 0.01168 * np.cos(3 * z)
+        w = np.where(np.abs(x) < width / 2, w, 0.0)
+    keep = w > 0
+    return k[keep], w[keep] / w[keep].sum()
+
+
+def view_matrix(mesh, camera, size: int, kind: str = "box", silhouettes: bool = False):
+    """(A, pixel indices) of one view for a ``size``² texture: rows are pixels whose filter support
+    lies on the surface (``silhouettes``: also pixels partly on the black background, which an
+    exact model of a black world may keep)."""
+    H, W = camera.height, camera.width
+    cam = camera.scaled(SUB)
+    xy, z = cam.project(mesh.vertices)
+    ras = rasterize(xy, z, mesh.faces, cam.height, cam.width)
+    face = ras.face.reshape(-1)
+    hit = face >= 0
+    uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3)[hit].astype(np.float64), mesh.uv[face[hit]])
+    tx, ty = uv[:, 0] * size - 0.5, (1.0 - uv[:, 1]) * size - 0.5
+    x0, y0 = np.floor(tx), np.floor(ty)
+    fx, fy = tx - x0, ty - y0
+    rows, cols, vals = [], [], []
+    sample = np.flatnonzero(hit)
+    for dy, dx, w in ((0, 0, (1 - fy) * (1 - fx)), (0, 1, (1 - fy) * fx), (1, 0, fy * (1 - fx)), (1, 1, fy * fx)):
+        ix = np.clip(x0 + dx, 0, size - 1).astype(np.int64)
+        iy = np.clip(y0 + dy, 0, size - 1).astype(np.int64)
+        rows.append(sample), cols.append(iy * size + ix), vals.append(w)
+    S = sp.csr_matrix((np.concatenate(vals), (np.concatenate(rows), np.concatenate(cols))),
+                      shape=(face.size, size * size))
+    # Pixel filter: pixel (py, px) reads sub-sample (SUB·py + ky, SUB·px + kx) with weight w_y w_x.
+    k, w = filter_weights(kind)
+    py, px = np.divmod(np.arange(H * W), W)
+    ky, kx = np.meshgrid(k, k, indexing="ij")
+    wk = np.outer(w, w).reshape(-1)
+    sy = SUB * py[:, None] + ky.reshape(-1)
+    sx = SUB * px[:, None] + kx.reshape(-1)
+    inside = (sy >= 0) & (sy < cam.height) & (sx >= 0) & (sx < cam.width)
+    flat = np.where(inside, sy * cam.width + sx, 0)
+    on_surface = inside & hit[flat]
+    use = on_surface.any(1) if silhouettes else on_surface.all(1)
+    pixels = np.flatnonzero(use)
+    r = np.repeat(np.arange(len(pixels)), on_surface.shape[1]).reshape(len(pixels), -1)
+    m = on_surface[pixels]
+    Kmat = sp.csr_matrix((np.broadcast_to(wk, m.shape)[m], (r[m], flat[pixels][m])),
+                         shape=(len(pixels), face.size))
+    return (Kmat @ S).tocsr().astype(np.float32), pixels
+
+
+@dataclass
+class Reference:
+    """The stacked views' A (rows: used pixels), their colours y, and which texels carry data."""
+
+    A: sp.csr_matrix
+    y: np.ndarray
+    size: int
+
+    @property
+    def coverage(self) -> np.ndarray:
+        return np.asarray(self.A.sum(0)).reshape(self.size, self.size)
+
+    @property
+    def observed(self) -> np.ndarray:
+        """Texels with coverage above 1e-3 of the median covered texel's."""
+        c = self.coverage
+        return c > 1e-3 * np.median(c[c > 0])
+
+
+def build(mesh, views, size: int, kind: str = "box", silhouettes: bool = False) -> Reference:
+    mats, ys = [], []
+    for v in views:
+        A, pixels = view_matrix(mesh, v.camera, size, kind, silhouettes)
+        mats.append(A)
+        ys.append(np.asarray(v.image, np.float32)[..., :3].reshape(-1, 3)[pixels])
+    return Reference(sp.vstack(mats, format="csr"), np.concatenate(ys), size)
+
+
+def solve(ref: Reference, lam: float, iterations: int = 1500, tol: float = 1e-5):
+    """argmin_{t ∈ [0,1]} ½‖A t − y‖² + λ·mean(coverage) Σ_p ‖∇t_p‖₂ by preconditioned PDHG.
+
+    ``lam`` is relative to the mean coverage of observed texels, so one value serves any view count.
+    Returns (texture (R, R, 3), iterations run)."""
+    R = ref.size
+    cover = ref.coverage
+    data = cover > 0
+    lam_abs = lam * float(cover[ref.observed].mean())
+    # TV between horizontal / vertical grid neighbours that both carry data.
+    right = np.zeros((R, R), bool)
+    right[:, :-1] = data[:, :-1] & data[:, 1:]
+    down = np.zeros((R, R), bool)
+    down[:-1] = data[:-1] & data[1:]
+    mr, md = right[..., None].astype(np.float32), down[..., None].astype(np.float32)
+    A, At, y = ref.A, ref.A.T.tocsr(), ref.y
+
+    def grad(t):   # t: (R, R, 3)
+        gx = np.zeros_like(t)
+        gy = np.zeros_like(t)
+        gx[:, :-1] = t[:, 1:] - t[:, :-1]
+        gy[:-1] = t[1:] - t[:-1]
+        return gx * mr, gy * md
+
+    def grad_adjoint(px, py):
+        px, py = px * mr, py * md
+        out = np.zeros_like(px)
+        out[:, 1:] += px[:, :-1]
+        out[:, :-1] -= px[:, :-1]
+        out[1:] += py[:-1]
+        out[:-1] -= py[:-1]
+        return out
+
+    # Diagonal preconditioning (α = 1): σ = 1 / row sums of |K|, τ = 1 / column sums, K = [A; ∇].
+    sig_a = (1.0 / np.maximum(np.asarray(abs(A).sum(1)), 1e-12)).astype(np.float32)
+    sig_g = 0.5
+    tv_col = (right.astype(np.float32) + down)
+    tv_col[:, 1:] += right[:, :-1]
+    tv_col[1:] += down[:-1]
+    col = cover + tv_col
+    tau = np.where(col > 0, 1.0 / np.maximum(col, 1e-12), 0.0).astype(np.float32)[..., None]
+    # Start from the back-projection.
+    t = np.clip((At @ y) / np.maximum(cover.reshape(-1), 1e-12)[:, None], 0, 1).reshape(R, R, 3).astype(np.float32)
+    t_bar = t.copy()
+    q = np.zeros_like(y)
+    px = np.zeros_like(t)
+    py = np.zeros_like(t)
+    for it in range(iterations):
+        q = (q + sig_a * (A @ t_bar.reshape(-1, 3) - y)) / (1 + sig_a)
+        gx, gy = grad(t_bar)
+        px += sig_g * gx
+        py += sig_g * gy
+        shrink = np.minimum(lam_abs / np.maximum(np.sqrt((px * px + py * py).sum(-1, keepdims=True)), 1e-20), 1.0)
+        px *= shrink
+        py *= shrink
+        t_new = np.clip(t - tau * ((At @ q).reshape(R, R, 3) + grad_adjoint(px, py)), 0, 1)
+        change = float(np.linalg.norm(t_new - t) / max(np.linalg.norm(t), 1e-20))
+        t_bar = 2 * t_new - t
+        t = t_new
+        if change < tol:
+            break
+    return t.astype(np.float32), it + 1

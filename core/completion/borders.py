@@ -6,7 +6,9 @@ angular gap wider than 120 degrees (for random sampling inside a surface the cha
 side, the far side of the rim is in view within the hole's size. Past an open border (a range
 scan's silhouette, the cut edge of a shell) there is nothing. Boundary points linked within a few
 spacings form loops, and a loop is open where most of its points see nothing across. Fill next to
-an open border is never a hole's fill.
+an open border is never a hole's fill. The stump of a thin part that a hole cut off (a wing tip)
+sees nothing across either, but its two faces both end there: a rim point with an observed sheet
+parallel to its own just behind it is a stump, not an open border.
 """
 from __future__ import annotations
 
@@ -14,12 +16,13 @@ import numpy as np
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
-from . import descriptor
+from . import descriptor, surface_fit
 
 NEIGHBOURS = 24
 MIN_GAP = 2 * np.pi / 3   # widest angular gap between tangent-plane neighbours of a boundary point
 LINK = 3.0                # boundary points within this many spacings form one loop
 MIN_LOOP = 10             # shorter loops are sampling gaps, never open borders
+STUMP = 10.0              # spacings within which a thin part's far face ends at the same rim
 CONE = 1.0                # tan of the half-angle of the view across the empty side (45 degrees: a
                           # hole's far rim on a curved surface lies below the tangent plane)
 
@@ -75,7 +78,13 @@ def open_border_points(cloud: np.ndarray, spacing: float, reach: float, max_poin
     loop = connected_components(rim_tree.sparse_distance_matrix(rim_tree, LINK * spacing, output_type="coo_matrix"),
                                 directed=False)[1]
     coarse = points[descriptor.voxel_subsample(points, 2 * spacing)]
-    blind = ~_sees_across(rim, empty, coarse, cKDTree(coarse), reach, 3 * spacing)
+    coarse_tree = cKDTree(coarse)
+    blind = ~_sees_across(rim, empty, coarse, coarse_tree, reach, 3 * spacing)
+    if blind.any():
+        normals = surface_fit.pca_normals(coarse, coarse_tree)
+        rim_normals = normals[coarse_tree.query(rim)[1]]
+        blind[blind] = ~surface_fit.two_sided(rim[blind], rim_normals[blind], coarse, normals, coarse_tree,
+                                              STUMP * spacing, 2 * spacing)
     count = np.bincount(loop)
     is_open = (np.bincount(loop, blind) > count / 2) & (count >= MIN_LOOP)
     return rim[is_open[loop]].astype(np.float32)

@@ -297,12 +297,12 @@ def _predict_new(model, cfg, settings, support, base, queries, radius, input_tre
     keep = votes >= settings.min_votes
     candidates, votes = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)), votes[keep])
     strong = votes >= settings.rim_votes if settings.rim_votes else np.zeros(len(candidates), bool)
+    candidates, rim = _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings)
     if border_tree is not None and len(candidates):
-        # past an open border the nearest observed point is on that border
-        to_border = border_tree.query(candidates)[0]
-        away = to_border > input_tree.query(candidates)[0] + settings.border_gap * spacing
-        candidates, strong = candidates[away], strong[away]
-    candidates = _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings)
+        # past an open border the nearest observed point is on that border (a thin part's stump is
+        # one too, but the rim path has found its far face)
+        away = border_tree.query(candidates)[0] > input_tree.query(candidates)[0] + settings.border_gap * spacing
+        candidates = candidates[away | rim]
     if len(candidates):
         distance, nearest = input_tree.query(candidates)
         local = _local_spacing(input_tree, nearest)
@@ -314,15 +314,16 @@ def _predict_new(model, cfg, settings, support, base, queries, radius, input_tre
 
 
 def _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings):
-    """Candidates snapped onto their observed sheet, kept where that sheet surrounds them or, if
-    ``strong``ly voted, where they continue a thin part whose two faces both end at the rim.
+    """(candidates snapped onto their observed sheet, kept where that sheet surrounds them or, if
+    ``strong``ly voted, where they continue a thin part whose two faces both end at the rim; which
+    of them took that rim path).
 
     Surrounded twice: by the support (input and this level's fill) within ``enclosure`` level
     radii, so a wide hole closes ring by ring, and by the input alone within ``hole_reach``, so
     that a fill that leaked past an open border (a range scan's silhouette) does not enclose its
     own next ring: a hole is observed surface all round, an open border has none beyond it."""
     if len(candidates) == 0:
-        return candidates
+        return candidates, np.zeros(0, bool)
     normals = surface_fit.pca_normals(support, support_tree)
     candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree,
                                                  settings.fit_radius * radius, max_shift=settings.max_shift * cell,
@@ -331,7 +332,7 @@ def _on_surface(candidates, strong, support, support_tree, base, radius, cell, s
                                                  max_offset=settings.max_rim_offset, max_bend=settings.max_bend)
     candidates, fitted, strong = candidates[ok], fitted[ok], strong[ok]
     if len(candidates) == 0 or not settings.min_sectors:
-        return candidates
+        return candidates, np.zeros(len(candidates), bool)
     # both tests look a level radius or more around each point: one support point per cell is enough
     coarse = descriptor.voxel_subsample(support, cell)
     tree = cKDTree(support[coarse])
@@ -347,7 +348,7 @@ def _on_surface(candidates, strong, support, support_tree, base, radius, cell, s
         observed = coarse[coarse < len(base)]
         keep[rim] = surface_fit.two_sided(candidates[rim], fitted[rim], support[observed], normals[observed],
                                           cKDTree(support[observed]), radius, settings.sheet_band * cell)
-    return candidates[keep]
+    return candidates[keep], rim[keep]
 
 
 def _missing_cells(predicted, V_in, settings):

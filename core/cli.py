@@ -169,7 +169,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="solve the tiles on a local Dask cluster of N single-threaded worker processes (without "
                         "dask and distributed installed they run one after another in this process)")
     f.add_argument("--tile-overlap", type=int, default=0, metavar="CELLS",
-                   help="cells each tile is solved beyond its core on every side (default: 0 = the measured 8)")
+                   help="cells each tile is solved beyond its core on every side (default: 0 = the measured 4)")
     f.add_argument("--scheduler", default=None, metavar="ADDRESS",
                    help="solve the tiles on an existing Dask cluster (tcp://host:port); its workers read SCENE_DIR "
                         "by path, so it must be on a filesystem they share")

@@ -31,8 +31,9 @@ from .settings import FusionSettings
 from .solver import SolverResult
 from .tiling import MAX_TILES, Tile, neighbours, parse_tiles, split, tile_surface, weld
 
-# Cells of overlap on each side of a tile's core (bench/fusion_tiles.py measures 2 - 16).
-DEFAULT_OVERLAP = 8
+# Cells of overlap on each side of a tile's core: from 2 to 16 the tiled city of bench/fusion_tiles.py stays within
+# 0.001 of the untiled F and semantic accuracy (each tile's own stopping point, not the overlap); 4 keeps a margin.
+DEFAULT_OVERLAP = 4
 # Samples of the lattice that estimate the job's median view count (the data term's normalisation).
 _SCALE_SAMPLES = 50_000
 

@@ -22,6 +22,7 @@ from .formation import ViewOperator
 SEARCH_PX = 4           # integer search radius before the sub-pixel refinement, in photo pixels
 _MIN_KNOWN = 0.99       # a pixel is compared only where the other views observe all of its texels
 _MIN_PIXELS = 64
+_MIN_OTHERS = 3
 
 
 @dataclass
@@ -29,7 +30,16 @@ class Alignment:
     shift: Tuple[float, float]      # (dx, dy) photo pixels added to the principal point
     gain: float
     pixels: int                     # pixels compared
-    converged: bool
+    why: str = ""                   # why the view was not aligned ("" when it was)
+
+    @property
+    def converged(self) -> bool:
+        return not self.why
+
+    @property
+    def hopeless(self) -> bool:
+        """The photo matches the others nowhere near its pose: it would only blur the texture."""
+        return self.why.startswith("no match")
 
 
 def _grey(a: np.ndarray) -> np.ndarray:
@@ -37,14 +47,13 @@ def _grey(a: np.ndarray) -> np.ndarray:
 
 
 def _leave_one_out(ops: List[ViewOperator]):
-    """(numerator, denominator) sums of the blend over all views, per texel, to subtract one view from."""
+    """Per view and summed over all: the blend's numerator, denominator and views seeing each texel."""
     parts = []
     for o in ops:
         cy = o.weight[:, None] * o.y
-        parts.append((np.asarray(o.A.T @ cy), np.asarray(o.A.T @ o.weight)))
-    num = sum(p[0] for p in parts)
-    den = sum(p[1] for p in parts)
-    return parts, num, den
+        den = np.asarray(o.A.T @ o.weight)
+        parts.append((np.asarray(o.A.T @ cy), den, (den > 0).astype(np.float32)))
+    return parts, *(sum(p[k] for p in parts) for k in range(3))
 
 
 def _fit(photo: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarray, weight: np.ndarray):
@@ -63,7 +72,10 @@ def _fit(photo: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarr
     scores = {(dx, dy): ncc((dx, dy)) for dx in range(-SEARCH_PX, SEARCH_PX + 1)
               for dy in range(-SEARCH_PX, SEARCH_PX + 1)}
     d = np.array(max(scores, key=scores.get), np.float64)
-    a, b, converged = 1.0, 0.0, False
+    far = f"no match within {SEARCH_PX} px of its pose"
+    if np.abs(d).max() >= SEARCH_PX:
+        return d, 1.0, far
+    a, b = 1.0, 0.0
     for _ in range(30):
         s, sx, sy = sample(grey, d), sample(gx, d), sample(gy, d)
         r = a * s + b - target
@@ -72,16 +84,15 @@ def _fit(photo: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarr
         J = np.stack([a * sx, a * sy, s, np.ones_like(s)], axis=1)
         H = (J * w[:, None]).T @ J
         if np.linalg.cond(H) > 1e10:
-            break
+            return d, a, "too little texture to align on"
         step = -np.linalg.solve(H, (J * w[:, None]).T @ r)
         d += step[:2]
         a, b = a + step[2], b + step[3]
-        if np.abs(d).max() > SEARCH_PX + 1:
-            break
+        if np.abs(d).max() > SEARCH_PX:
+            return d, a, far
         if np.abs(step[:2]).max() < 1e-3:
-            converged = True
-            break
-    return d, a, converged
+            return d, a, ""
+    return d, a, "the alignment did not converge"
 
 
 def _shifted(view: View, d) -> View:
@@ -95,25 +106,25 @@ def align_views(views: List[View], ops: List[ViewOperator]) -> Dict[str, Alignme
     """Each view's shift onto the others' prediction (``ops``: their operators, with photos, for any
     texture size). The shifts' mean is removed: the photos fix the views relative to each other, and
     the cameras as given are the best guess of where they sit together."""
-    parts, num, den = _leave_one_out(ops)
+    parts, num, den, seen = _leave_one_out(ops)
     report = {}
-    for view, op, (own_num, own_den) in zip(views, ops, parts):
+    for view, op, (own_num, own_den, own_seen) in zip(views, ops, parts):
         den_other = den - own_den
-        known = den_other > 1e-6 * max(float(den.max()), 1e-30)
+        # Compared only where several others agree, so that no single misaligned view sets the target.
+        known = (den_other > 1e-6 * max(float(den.max()), 1e-30)) & (seen - own_seen >= min(_MIN_OTHERS, len(views) - 1))
         t = np.where(known[:, None], (num - own_num) / np.maximum(den_other, 1e-30)[:, None], 0.0)
         A = op.A
         ones = np.ones(A.shape[1], np.float32)
         use = np.asarray(A @ known.astype(np.float32)) >= _MIN_KNOWN * np.asarray(A @ ones)
-        if use.sum() < _MIN_PIXELS or len(views) < 2:
-            report[view.name] = Alignment((0.0, 0.0), 1.0, int(use.sum()), False)
+        if use.sum() < _MIN_PIXELS:
+            report[view.name] = Alignment((0.0, 0.0), 1.0, int(use.sum()), "too little overlap with the other views")
             continue
         target = _grey(np.asarray(A @ t))[use]
         rows, cols = np.divmod(op.pixels[use], op.shape[1])
-        d, gain, converged = _fit(view.image, rows.astype(np.float64), cols.astype(np.float64), target,
-                                  op.weight[use].astype(np.float64))
-        converged = converged and np.abs(d).max() <= SEARCH_PX
-        report[view.name] = Alignment((float(d[0]), float(d[1])) if converged else (0.0, 0.0), float(gain),
-                                      int(use.sum()), converged)
+        d, gain, why = _fit(view.image, rows.astype(np.float64), cols.astype(np.float64), target,
+                            op.weight[use].astype(np.float64))
+        report[view.name] = Alignment((0.0, 0.0) if why else (float(d[0]), float(d[1])), float(gain),
+                                      int(use.sum()), why)
     moved = [a.shift for a in report.values() if a.converged]
     if moved:
         mean = np.mean(moved, axis=0)
@@ -123,17 +134,19 @@ def align_views(views: List[View], ops: List[ViewOperator]) -> Dict[str, Alignme
     return report
 
 
-def register_views(views: List[View], build_ops: Callable[[List[View]], List[ViewOperator]], rounds: int = 2,
+def register_views(views: List[View], build_ops: Callable[[List[View], object], List[ViewOperator]], rounds: int = 2,
                    progress=None) -> Tuple[List[View], Dict[str, Alignment]]:
     """``views`` with aligned cameras after ``rounds`` of :func:`align_views`, each on operators that
-    ``build_ops`` makes for the cameras of the round before (the prediction sharpens as they align)."""
+    ``build_ops(views, progress)`` makes for the cameras of the round before (the prediction sharpens
+    as they align)."""
     progress = as_progress(progress)
     total = {v.name: np.zeros(2) for v in views}
     report: Dict[str, Alignment] = {}
     current = list(views)
     for k in range(rounds):
-        progress(k / rounds, f"aligning the views (round {k + 1}/{rounds})")
-        report = align_views(current, build_ops(current))
+        ops = build_ops(current, progress.sub(k / rounds, (k + 0.8) / rounds))
+        progress((k + 0.8) / rounds, f"aligning the views (round {k + 1}/{rounds})")
+        report = align_views(current, ops)
         for v in views:
             total[v.name] += report[v.name].shift
         current = [_shifted(v, total[v.name]) for v in views]

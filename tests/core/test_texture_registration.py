@@ -36,7 +36,7 @@ def _jittered(views, errors):
 
 
 def _build(mesh):
-    return lambda views, progress: [build_view_operator(mesh, v.camera, 96, 2, v.image) for v in views]
+    return lambda views, progress: [build_view_operator(mesh, v.camera, 144, 2, v.image) for v in views]
 
 
 @pytest.mark.parametrize("amplitude", [0.6, 2.5])

@@ -145,6 +145,24 @@ def make_district(out: pathlib.Path, seed: int, blocks, views_per_block: int):
         disable()
 
 
+_BURN = "import numpy as np\na = np.random.default_rng(0).random((600, 600))\nfor _ in range(60): a = np.tanh(a @ a.T / 600)"
+
+
+def parallel_ceiling() -> float:
+    """What two single-threaded processes get over one on this machine now (a numpy burner): the most
+    two workers can give, the other users' load included."""
+    env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
+
+    def burn(n):
+        start = time.perf_counter()
+        procs = [subprocess.Popen([sys.executable, "-c", _BURN], env=env) for _ in range(n)]
+        for proc in procs:
+            proc.wait()
+        return time.perf_counter() - start
+
+    return 2 * burn(1) / burn(2)
+
+
 def size(district: pathlib.Path, blocks, cell_size: float, worker_counts, tmp: pathlib.Path):
     tiles = f"{blocks[0]}x{blocks[1]}"
     rows = {}
@@ -160,6 +178,7 @@ def size(district: pathlib.Path, blocks, cell_size: float, worker_counts, tmp: p
           f"{first['cell_size']} m, {sum(first['per_tile_views'])} tile-view loads of "
           f"{blocks[0] * blocks[1] * VIEWS_PER_BLOCK} views); load average at the end "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
+    print(f"two single-threaded processes get {parallel_ceiling():.2f}x one on this machine now")
     print("| workers | wall s | speed-up | per-tile s (median / max) | per-tile peak MB (median / max) | "
           "coordinator MB | watertight |")
     print("|---|---|---|---|---|---|---|")

@@ -134,9 +134,10 @@ def _cmd_texture(args, progress) -> None:
     if not args.quiet:
         print(f"hifi3d texture: camera blur: Gaussian sigma {result.blur:.2f} px over the pixel's box "
               f"({result.blur_how})", file=sys.stderr)
+    shifts = {name: [round(d, 3) for d in shift] for name, shift in result.shifts.items()}
     stats = {"method": result.method, "size": size, "scale": round(result.scale, 3),
              "blur_sigma": round(result.blur, 3), "blur": result.blur_how, "views": len(photos) - len(result.left_out),
-             "views_left_out": result.left_out, "seconds": round(result.seconds, 2)}
+             "views_left_out": result.left_out, "view_shifts_px": shifts, "seconds": round(result.seconds, 2)}
     with atomic_writes(args.output, _statistics(args)) as (png_tmp, json_tmp):
         io.write_texture_png(png_tmp, result.texture)
         io.write_json(json_tmp, stats)

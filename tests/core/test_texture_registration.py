@@ -62,3 +62,18 @@ def test_exact_cameras_stay_put_and_an_exposure_difference_is_absorbed():
     others = np.median([a.gain for name, a in report.items() if name != "v1"])
     assert report["v1"].gain / others == pytest.approx(1 / 0.8, rel=0.03)
     assert [v.camera.K[0, 0] for v in aligned] == [v.camera.K[0, 0] for v in views]
+
+
+def test_the_bake_aligns_jittered_views_and_leaves_out_a_photo_of_something_else():
+    from hifi3d.core.texture import super_resolve
+
+    mesh, views = _views(seed=3)
+    errors = np.random.default_rng(4).uniform(-1.0, 1.0, (len(views), 2))
+    jittered = _jittered(views, errors)
+    stranger = procedural_texture(256, 99)
+    jittered[4] = View("v4", jittered[4].camera, image=render_view(mesh, views[4].camera, stranger[::-1, ::-1], 8))
+    result = super_resolve(mesh, jittered, 160, "blend")
+    assert list(result.left_out) == ["v4"] and "does not match the other views" in result.left_out["v4"]
+    kept = [i for i in range(len(views)) if i != 4]
+    residual = errors[kept] + np.array([result.shifts[f"v{i}"] for i in kept])
+    assert np.abs(residual - residual.mean(0)).max() < 0.25, residual

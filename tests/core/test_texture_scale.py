@@ -60,7 +60,8 @@ def test_cli_size_auto_bakes_at_x4_and_records_the_size(tmp_path, capfd):
     assert cli.main(["texture", str(tmp_path / "quad.obj"), str(tmp_path / "views"), "--size", "auto",
                      "--method", "blend", "--output", str(out)]) == 0
     assert "size: 160x160 (automatic" in capfd.readouterr().err
-    assert json.loads(out.with_suffix(".json").read_text())["size"] == 160
+    stats = json.loads(out.with_suffix(".json").read_text())
+    assert stats["size"] == 160 and stats["view_shifts_px"] == {}     # one view: nothing to align to
     from hifi3d.core.io.images import read_image
     assert read_image(out).shape[:2] == (160, 160)
 

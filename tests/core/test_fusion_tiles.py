@@ -242,6 +242,15 @@ def test_a_cancel_stops_the_run_and_leaves_no_task_on_the_cluster(scene, cluster
     assert not any(cluster.client.processing().values())
 
 
+def test_an_existing_cluster_is_used_by_address_after_its_workers_read_the_scene(scene, tmp_path, cluster):
+    address = cluster.client.scheduler.address
+    with pytest.raises(InputError, match=r"not readable from worker tcp://.*filesystem they share"):
+        with tile_runner(scheduler=address, source=tmp_path / "elsewhere"):
+            pass
+    with tile_runner(scheduler=address, source=scene) as runner:
+        assert runner.memory_per_worker() > 0
+
+
 # -- the command line -----------------------------------------------------------------------------
 
 def test_an_unreachable_scheduler_exits_2_at_once_naming_it(tmp_path, scene):

@@ -208,7 +208,7 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
             cluster = None
         else:
             cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                               dashboard_address=None, silence_logs=logging.CRITICAL)
+                                               dashboard_address=":0", silence_logs=logging.CRITICAL)
             client = distributed.Client(cluster, set_as_default=False)
             _importable_on_workers(client, distributed)
         try:

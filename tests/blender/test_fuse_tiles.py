@@ -1,5 +1,6 @@
 """Fuse Depth Maps in tiles: Tiles and Workers reach the core; a tiled run in Blender, in-process and on
 a local Dask cluster (whose workers import the extension under Blender's bl_ext name)."""
+import importlib
 import sys
 
 import bpy
@@ -26,8 +27,7 @@ def views_folder(tmp_path_factory):
 @pytest.fixture
 def tile_calls(hifi3d_addon, monkeypatch):
     """The (tiles, runner) each run hands to the core; the run stops there, as a cancel would."""
-    tile_job = sys.modules.get(f"{ADDON}.core.fusion.tile_job") or __import__(
-        f"{ADDON}.core.fusion.tile_job", fromlist=["fuse_tiles"])
+    tile_job = importlib.import_module(f"{ADDON}.core.fusion.tile_job")
     cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled
     seen = []
 

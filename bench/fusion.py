@@ -55,13 +55,16 @@ def _subset(viewset, count):
 
 def _tsdf(viewset, lo, hi, voxel):
     """Open3D TSDF fusion (VoxelBlockGrid) of every view, cropped to the focus box, with per-face label
-    voting (:func:`_vote_labels`)."""
+    voting (:func:`_vote_labels`). info's seconds are the fusion's alone: the voting runs on the
+    project's numpy rasteriser, many times slower than Open3D's ray casting, which would flatter the
+    ratios to TSDF."""
     import open3d as o3d
     import open3d.core as o3c
 
     from hifi3d.core import SemanticMesh
     from hifi3d.core.fusion.pipeline import surface_points
 
+    start = time.perf_counter()
     dev = o3c.Device("CPU:0")
     block = 8 * voxel
     # Room for every block the truncation band touches: the observed points' blocks and their neighbours.
@@ -83,10 +86,12 @@ def _tsdf(viewset, lo, hi, voxel):
     verts, faces = np.asarray(legacy.vertices), np.asarray(legacy.triangles)
     keep = np.all((verts[faces].mean(1) > lo - voxel) & (verts[faces].mean(1) < hi + voxel), 1)
     faces = faces[keep]
-    mesh = SemanticMesh(verts, faces, face_labels=_vote_labels(viewset, verts, faces, voxel),
-                        class_names=viewset.labels)
     voxels = int(grid.hashmap().size()) * 512
-    mesh.info = {"elements": voxels, "unknowns": 2 * voxels, "h_min": voxel}
+    info = {"elements": voxels, "unknowns": 2 * voxels, "h_min": voxel, "seconds": time.perf_counter() - start}
+    start = time.perf_counter()
+    mesh = SemanticMesh(verts, faces, face_labels=_vote_labels(viewset, verts, faces, voxel),
+                        class_names=viewset.labels, info=info)
+    info["label_seconds"] = time.perf_counter() - start
     return mesh
 
 
@@ -118,13 +123,14 @@ def _fused(args, viewset, lo, hi):
     path = args.cache / key if args.cache else None
     if path is not None and path.exists():
         z = np.load(path)
-        return SemanticMesh(z["vertices"], z["faces"], face_labels=z["labels"]), json.loads(str(z["info"]))
-    base = _rss_mb()
+        info = json.loads(str(z["info"]))
+        info["peak_mb"] = info["peak_memory_mb"]
+        return SemanticMesh(z["vertices"], z["faces"], face_labels=z["labels"]), info
     bounds = (lo.tolist(), hi.tolist()) if args.crop < 1 else None
     mesh = fuse(viewset, FusionSettings(discretisation=args.method, cell_size=args.cell_size or None, bounds=bounds,
                                         labels="volume"))
     info = {k: v for k, v in mesh.info.items() if isinstance(v, (int, float, str))}
-    info["peak_mb"] = _rss_mb() - base
+    info["peak_mb"] = info["peak_memory_mb"]
     mesh = SemanticMesh(mesh.vertices.astype(np.float64) + mesh.offset, mesh.faces, face_labels=mesh.face_labels)
     if path is not None:
         args.cache.mkdir(parents=True, exist_ok=True)
@@ -166,6 +172,7 @@ def _run_method(args):
     torch.set_num_threads(int(os.environ.get("HIFI3D_BENCH_THREADS", "2")))
     from hifi3d.core.fusion import FusionSettings, fuse
     from hifi3d.core.fusion.face_labels import view_labels
+    from hifi3d.core.memory import PeakMemory
 
     city = args.city[0]
     viewset, truth, lo, hi, _ = _load_city(city)
@@ -175,10 +182,9 @@ def _run_method(args):
         viewset = _subset(viewset, args.views)
     labelled = {}
     if args.method == "tsdf":
-        base = _rss_mb()
-        start = time.perf_counter()
-        mesh = _tsdf(viewset, lo, hi, args.cell_size)
-        info = {**mesh.info, "seconds": time.perf_counter() - start, "peak_mb": _rss_mb() - base}
+        with PeakMemory() as peak:
+            mesh = _tsdf(viewset, lo, hi, args.cell_size)
+        info = {**mesh.info, "peak_mb": peak.mb}
     elif args.resolution:       # the scaling table: a fixed number of cells over the focus box
         settings = FusionSettings(discretisation=args.method, resolution=args.resolution,
                                   bounds=(lo.tolist(), hi.tolist()), iterations=args.iterations or None)
@@ -399,7 +405,7 @@ def city_table(city: pathlib.Path, fem: bool, finer: bool, crop: float):
     F@0.5 %) is marked, and every other row gets its ratios to it. With ``finer``: the grid (and FEM)
     at the automatic cell size, 2x finer and the pixel footprint on the central ``crop`` of the focus
     box (a finer full city takes hours and up to 8 GB on this machine), against the best TSDF on
-    the same crop; their cost is extrapolated to the full city by the ratio of the automatic runs."""
+    the same crop; their cost is extrapolated to the full city."""
     from hifi3d.core.fusion.domain import pixel_footprint
     from hifi3d.core.io import read_scene
 
@@ -429,15 +435,17 @@ def city_table(city: pathlib.Path, fem: bool, finer: bool, crop: float):
         runs = {"automatic": _child(city, m, cell_size=auto_h, crop=crop)}
         runs["2x finer"] = _child(city, m, cell_size=auto_h / 2, crop=crop)
         runs["pixel footprint"] = _child(city, m, cell_size=footprint, crop=crop)
-        scale = full[m]["seconds"] / runs["automatic"]["seconds"]
+        auto, scale = runs["automatic"], full[m]["elements"] / runs["automatic"]["elements"]
         for name, r in runs.items():
             crop_rows.update(_label_rows(f"{m} {name} (crop)", r))
-            crop_rows[f"{m} {name}: full city, extrapolated"] = {
-                "h_min": r["h_min"], "seconds": (r["seconds"] + r["label_seconds"]) * scale,
-                **{k: r[k] * full[m][k] / runs["automatic"][k] for k in ("elements", "unknowns", "peak_mb")}}
+            # What the finer size adds over the automatic one on the crop, times the full/crop size ratio.
+            row = {k: full[m][k] + (r[k] - auto[k]) * scale for k in ("elements", "unknowns", "peak_mb")}
+            row["seconds"] = sum(full[m][k] + (r[k] - auto[k]) * scale for k in ("seconds", "label_seconds"))
+            crop_rows[f"{m} {name}: full city, extrapolated"] = {"h_min": r["h_min"], **row}
     crop_rows[f"TSDF {best[5:]} (crop)"] = crop_best
-    print(f"\n{city.name}, central {crop:g} of the focus box's ground area (scores on it; the extrapolated rows "
-          f"scale the crop's cost by the full/crop ratio of the automatic runs):")
+    print(f"\n{city.name}, central {crop:g} of the focus box's ground area (scores on it; the extrapolated rows add "
+          f"the crop's cost over its automatic run, times the full/crop element ratio, to the full automatic run; "
+          f"view-label seconds included):")
     _print_table(crop_rows, crop_best)
     return rows
 

@@ -104,16 +104,18 @@ def potts_labels(unary: np.ndarray, faces: np.ndarray, smoothness: float, sweeps
     return labels
 
 
-def view_labels(mesh: SemanticMesh, viewset: ViewSet, tolerance: float, prior_weight: float = 2.0,
-                smoothness: float = 0.5, floor: float = 0.05) -> np.ndarray:
-    """Labels 1..C of ``mesh``'s faces: the log-score sums of the pixels that see each face
-    (:func:`class_evidence`, probabilities clipped at ``floor``) + ``prior_weight`` for the mesh's own
-    (volumetric) label, smoothed by :func:`potts_labels`. ``mesh.vertices + mesh.offset`` must be in
-    the views' frame."""
+def view_labels(mesh: SemanticMesh, viewset: ViewSet, tolerance: float, prior_weight: float = 1.0,
+                smoothness: float = 0.5, floor: float = 0.2, agreement: float = 1.0) -> np.ndarray:
+    """Labels 1..C of ``mesh``'s faces: the log-score sums of the pixels that see each face and whose
+    measured depth lies within ``agreement * tolerance`` of the mesh's (:func:`class_evidence`,
+    probabilities clipped at ``floor``) + ``prior_weight`` for the mesh's own (volumetric) label,
+    smoothed by :func:`potts_labels`. ``tolerance`` is the cell size. The weights are the best of a
+    sweep on a generated city (seed 101; docs/benchmarks.md). ``mesh.vertices + mesh.offset`` must be
+    in the views' frame."""
     if len(mesh.faces) == 0 or all(v.classes is None for v in viewset.views):
         return mesh.face_labels
     vertices = mesh.vertices.astype(np.float64) + mesh.offset
-    scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor)
+    scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor, depth_agreement=agreement * tolerance)
     return (1 + potts_labels(with_prior(scores, mesh.face_labels, prior_weight), mesh.faces, smoothness)).astype(np.int32)
 
 

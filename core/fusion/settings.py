@@ -61,7 +61,7 @@ class FusionSettings:
     decimation: float = 1.0
     seed: int = 0
     up: str = "auto"
-    labels: str = "volume"
+    labels: str = "views"
 
     @property
     def chosen_cell_size(self) -> Optional[float]:

@@ -22,8 +22,9 @@ def box_views():
 
 @pytest.fixture(scope="module")
 def box_meshes(box_views):
+    """The solver's own labels (labels='volume'): the view labels are tested on their own below."""
     torch.set_num_threads(1)
-    return {d: fuse(box_views, FusionSettings(discretisation=d, **SMALL)) for d in ("grid", "fem")}
+    return {d: fuse(box_views, FusionSettings(discretisation=d, labels="volume", **SMALL)) for d in ("grid", "fem")}
 
 
 def _regions(mesh):
@@ -177,7 +178,7 @@ def test_views_without_depth_are_left_out(box_views, box_meshes):
     torch.set_num_threads(1)
     photo_only = [View(v.name + "_photo", v.camera) for v in box_views.views[:2]]
     mesh = fuse(ViewSet(box_views.views + photo_only, box_views.class_names),
-                FusionSettings(discretisation="grid", **SMALL))
+                FusionSettings(discretisation="grid", labels="volume", **SMALL))
     assert mesh.info["views_without_depth"] == 2
     assert np.array_equal(mesh.face_labels, box_meshes["grid"].face_labels)
 
@@ -248,7 +249,7 @@ def test_a_geo_referenced_scene_is_solved_near_zero_and_written_in_double(tmp_pa
     torch.set_num_threads(1)
     utm = np.array([452301.25, 5411207.5, 430.0])
     settings = dict(SMALL, bounds=tuple(tuple(np.add(b, utm)) for b in BOX_BOUNDS))
-    mesh = fuse(_moved(box_views, np.eye(3), utm), FusionSettings(discretisation="grid", **settings))
+    mesh = fuse(_moved(box_views, np.eye(3), utm), FusionSettings(discretisation="grid", labels="volume", **settings))
     assert np.abs(mesh.offset - utm).max() < 100 and np.abs(mesh.vertices).max() < 200
     reference = box_meshes["grid"]
     d, nearest = cKDTree(reference.vertices).query(mesh.vertices.astype(np.float64) + mesh.offset - utm)
@@ -327,7 +328,7 @@ def test_voxel_size_is_the_earlier_name_of_cell_size():
 
 def test_label_preserving_decimation_keeps_the_surface_closed_labelled_and_close(box_views, box_meshes):
     full = box_meshes["grid"]
-    mesh = fuse(box_views, FusionSettings(discretisation="grid", decimation=0.25, **SMALL))
+    mesh = fuse(box_views, FusionSettings(discretisation="grid", decimation=0.25, labels="volume", **SMALL))
     assert mesh.is_watertight() and mesh.info["watertight"]
     assert 0.2 * len(full.faces) < len(mesh.faces) < 0.35 * len(full.faces)   # class borders stay locked
     c, roof, wall, ground = _regions(mesh)
@@ -363,3 +364,16 @@ def test_non_metric_prior_fuses_the_box_like_the_metric_one(box_views, box_meshe
     assert metric.info["unknowns"] == n * 5 + n * 3 * (5 + 9)
     with pytest.raises(InputError, match="prior_model"):
         fuse(box_views, FusionSettings(prior_model="closure", **SMALL))
+
+
+def test_view_labels_keep_the_geometry_and_label_as_well_as_the_volume(box_views):
+    torch.set_num_threads(1)
+    meshes = {s: fuse(box_views, FusionSettings(labels=s, **SMALL)) for s in ("volume", "views")}
+    volume, views = meshes["volume"], meshes["views"]
+    np.testing.assert_array_equal(views.faces, volume.faces)
+    np.testing.assert_allclose(views.vertices, volume.vertices)
+    assert views.is_watertight() and views.info["label_seconds"] > 0 and "label_seconds" not in volume.info
+    _, roof, wall, ground = _regions(views)
+    right = {s: sum(((m.face_labels[r] == c).sum() for r, c in ((roof, 3), (wall, 2), (ground, 1))))
+             for s, m in meshes.items()}
+    assert right["views"] >= 0.99 * right["volume"] and right["views"] > 0.95 * (roof.sum() + wall.sum() + ground.sum())

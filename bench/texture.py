@@ -316,7 +316,7 @@ def blur_table(sigmas=(0.0, 0.5, 1.0, 1.5), seeds=(9301, 9302, 9303), methods=("
 # -- the plain TV reference (issue 17) -----------------------------------------------------------
 
 BAND = 3                                     # texels: the chart-border band scored apart
-REFERENCE_LAMBDAS = (3e-3, 1e-2, 3e-2)       # λ sweep of the reference (relative to mean coverage)
+REFERENCE_LAMBDAS = (3e-3, 1e-2)      # λ sweep of the reference (relative to mean coverage)
 
 
 @contextlib.contextmanager

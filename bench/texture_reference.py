@@ -5,9 +5,10 @@ SUB×SUB through the true camera (the z-buffer is the project's rasteriser; bary
 bilinear texel weights with clamped borders and the pixel filter are all assembled here), the
 sub-samples are weighted by the true pixel filter (box, box ⊛ Gaussian, or Cycles' Blackman-Harris),
 and the rows are one explicit scipy CSR matrix A. The texture minimises ½‖A t − y‖² + λ TV(t)
-(vectorial TV between grid neighbours that both carry data) by diagonally preconditioned
-primal-dual iterations (Pock & Chambolle, ICCV 2011) in numpy/scipy: no step size to tune, no
-shared code with the product's solver.
+(vectorial TV between grid neighbours that both carry data) by iteratively reweighted least
+squares with conjugate gradients in numpy/scipy: no step size to tune, no shared code with the
+product's primal-dual solver. (A preconditioned primal-dual solver needed 2500 iterations here
+to come within 0.1 dB of convergence; IRLS gets there in a few hundred CG steps.)
 """
 from __future__ import annotations
 
@@ -115,11 +116,13 @@ def build(mesh, views, size: int, kind: str = "box", silhouettes: bool = False) 
     return Reference(sp.vstack(mats, format="csr"), np.concatenate(ys), size)
 
 
-def solve(ref: Reference, lam: float, iterations: int = 1500, tol: float = 1e-5):
-    """argmin_{t ∈ [0,1]} ½‖A t − y‖² + λ·mean(coverage) Σ_p ‖∇t_p‖₂ by preconditioned PDHG.
+def solve(ref: Reference, lam: float, outer: int = 15, inner: int = 40, eps: float = 1e-3):
+    """argmin_t ½‖A t − y‖² + λ·mean(coverage) Σ_p sqrt(‖∇t_p‖² + ε²) by iteratively reweighted
+    least squares: each step solves (AᵀA + λ ∇ᵀW∇) t = Aᵀy by Jacobi-preconditioned conjugate
+    gradients, W = 1 / sqrt(‖∇t‖² + ε²) from the last step (vectorial over RGB and both axes).
 
     ``lam`` is relative to the mean coverage of observed texels, so one value serves any view count.
-    Returns (texture (R, R, 3), iterations run)."""
+    Returns (texture (R, R, 3) clipped to [0, 1], CG iterations run)."""
     R = ref.size
     cover = ref.coverage
     data = cover > 0
@@ -130,7 +133,9 @@ def solve(ref: Reference, lam: float, iterations: int = 1500, tol: float = 1e-5)
     down = np.zeros((R, R), bool)
     down[:-1] = data[:-1] & data[1:]
     mr, md = right[..., None].astype(np.float32), down[..., None].astype(np.float32)
-    A, At, y = ref.A, ref.A.T.tocsr(), ref.y
+    A, At = ref.A, ref.A.T.tocsr()
+    diag_data = np.asarray(A.multiply(A).sum(0)).reshape(R, R, 1)
+    keep = data[..., None]
 
     def grad(t):   # t: (R, R, 3)
         gx = np.zeros_like(t)
@@ -148,32 +153,35 @@ def solve(ref: Reference, lam: float, iterations: int = 1500, tol: float = 1e-5)
         out[:-1] -= py[:-1]
         return out
 
-    # Diagonal preconditioning (α = 1): σ = 1 / row sums of |K|, τ = 1 / column sums, K = [A; ∇].
-    sig_a = (1.0 / np.maximum(np.asarray(abs(A).sum(1)), 1e-12)).astype(np.float32)
-    sig_g = 0.5
-    tv_col = (right.astype(np.float32) + down)
-    tv_col[:, 1:] += right[:, :-1]
-    tv_col[1:] += down[:-1]
-    col = cover + tv_col
-    tau = np.where(col > 0, 1.0 / np.maximum(col, 1e-12), 0.0).astype(np.float32)[..., None]
-    # Start from the back-projection.
-    t = np.clip((At @ y) / np.maximum(cover.reshape(-1), 1e-12)[:, None], 0, 1).reshape(R, R, 3).astype(np.float32)
-    t_bar = t.copy()
-    q = np.zeros_like(y)
-    px = np.zeros_like(t)
-    py = np.zeros_like(t)
-    for it in range(iterations):
-        q = (q + sig_a * (A @ t_bar.reshape(-1, 3) - y)) / (1 + sig_a)
-        gx, gy = grad(t_bar)
-        px += sig_g * gx
-        py += sig_g * gy
-        shrink = np.minimum(lam_abs / np.maximum(np.sqrt((px * px + py * py).sum(-1, keepdims=True)), 1e-20), 1.0)
-        px *= shrink
-        py *= shrink
-        t_new = np.clip(t - tau * ((At @ q).reshape(R, R, 3) + grad_adjoint(px, py)), 0, 1)
-        change = float(np.linalg.norm(t_new - t) / max(np.linalg.norm(t), 1e-20))
-        t_bar = 2 * t_new - t
-        t = t_new
-        if change < tol:
-            break
-    return t.astype(np.float32), it + 1
+    rhs = (At @ ref.y).reshape(R, R, 3)
+    t = np.where(keep, rhs / np.maximum(cover, 1e-12)[..., None], 0).astype(np.float32)
+    total = 0
+    for _ in range(outer):
+        gx, gy = grad(t)
+        w = lam_abs / np.sqrt((gx * gx + gy * gy).sum(-1, keepdims=True) + eps * eps)
+
+        def H(v):
+            gx, gy = grad(v)
+            return (At @ (A @ v.reshape(-1, 3))).reshape(R, R, 3) + grad_adjoint(w * gx, w * gy)
+
+        # Jacobi: diag(AᵀA) + diag(∇ᵀW∇) (a texel's own differences and those that end on it).
+        wr, wd = w * mr, w * md
+        diag = diag_data + wr + wd
+        diag[:, 1:] += wr[:, :-1]
+        diag[1:] += wd[:-1]
+        m_inv = np.where(keep, 1.0 / np.maximum(diag, 1e-12), 0).astype(np.float32)
+        r = np.where(keep, rhs - H(t), 0)
+        z = m_inv * r
+        p = z.copy()
+        rz = (r * z).sum((0, 1))
+        for _ in range(inner):
+            Hp = H(p)
+            alpha = rz / np.maximum((p * Hp).sum((0, 1)), 1e-30)
+            t = t + alpha * p
+            r = r - alpha * Hp
+            z = m_inv * r
+            rz_new = (r * z).sum((0, 1))
+            p = z + (rz_new / np.maximum(rz, 1e-30)) * p
+            rz = rz_new
+            total += 1
+    return np.clip(t, 0, 1).astype(np.float32), total

@@ -1,14 +1,19 @@
 """Semantic fusion benchmark: voxel grid and adaptive FEM vs Open3D TSDF + per-face label voting.
 
     .venv/bin/python bench/fusion.py [--city DIR ...] [--seeds 23 24] [--no-fem] [--no-scaling]
+        [--finer [--crop 0.125]] [--cache DIR]
 
 DIR is what tools/make_city_views.py writes (views/, views_clean/, ground_truth.ply/.json); without
 --city the script renders one city per seed (MEDIUM, 32 views, 320x240, 0.5 % depth noise, 1 %
-outliers, 15 % wrong and soft classes). Per city: the grid and the FEM at the command line's
-defaults, and TSDF at its best: at 0.5x, 1x and 2x the views' pixel footprint and at the grid's
-cell size, each row with ratios to the best TSDF. Every method runs in its own child process so its
-peak memory (RSS growth over the process after imports) is its own. Then a scaling table and the
-solver iteration time against the machine's memory-bandwidth floor.
+outliers, 15 % wrong and soft classes). Per city: the metric's ceiling (:func:`ceiling`); the grid
+and the FEM at the command line's defaults, each scored with its volumetric labels and with the
+view labels (face_labels.view_labels, what ``fuse`` applies by default); TSDF at its best: at 0.5x,
+1x and 2x the views' pixel footprint and at the grid's cell size, each row with ratios to the best
+TSDF. ``--finer`` adds the automatic, 2x finer and pixel-footprint cell sizes on the central
+``--crop`` of the focus box, extrapolated to the full city. Every method runs in its own child
+process; its peak memory is that process's peak during the method. ``--cache`` keeps the fused
+grid/FEM meshes, so a rerun only relabels and scores. Then a scaling table and the solver
+iteration time against the machine's memory-bandwidth floor.
 
 Needs open3d-cpu (bench/requirements.txt; Debian's libusb-1.0-0). Open3D 0.20's legacy
 ScalableTSDFVolume returns empty meshes for float depth, so the baseline uses VoxelBlockGrid.
@@ -214,7 +219,8 @@ def _truth_scene(truth):
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(truth.vertices.astype(np.float32)), o3d.core.Tensor(truth.faces.astype(np.uint32)))
+    scene.add_triangles(o3d.core.Tensor(truth.vertices.astype(np.float32)),
+                        o3d.core.Tensor(truth.faces.astype(np.uint32)))
     return scene
 
 
@@ -490,8 +496,8 @@ def main(argv=None):
 
     if not args.no_scaling:
         city64 = args.city64 or _make_city(tmp / "city64", 0, "LARGE", 64)
-        print(f"\nscaling (fixed 60 iterations, no early stop; seconds / peak MB; views at {args.resolution // 2:,} cells, "
-              f"cells with 32 views):")
+        print(f"\nscaling (fixed 60 iterations, no early stop; seconds / peak MB; views at "
+              f"{args.resolution // 2:,} cells, cells with 32 views):")
         print("| method | 16 views | 32 views | 64 views | 1x cells | 2x cells | 4x cells | 8x cells |")
         print("|---|---|---|---|---|---|---|---|")
         base_res = max(args.resolution // 8, 4000)

@@ -4,9 +4,11 @@ The solver labels cells, so a class border can only sit on the cell lattice; the
 to a pixel. Each view rasterises the mesh itself (its own z-buffer, so only the faces it actually
 sees count) and every pixel adds its class log-probability to the face it hits; a face too small
 to hold a pixel centre takes the pixel its centre projects to, if the mesh is no nearer there than
-``tolerance``. A face's label then minimises its views' negative log-score sum, minus a bonus for
-the volumetric label (the prior, all that decides where no view looks), under a Potts term over
-the face graph (iterated conditional modes), which settles faces with few, disagreeing pixels.
+``tolerance``. A pixel counts only where its view measured a depth close to the mesh's: where the
+mesh is off the true surface, the pixel shows something else. A face's label then maximises its
+pixels' log-score sum plus a bonus for the volumetric label (the prior, all that decides where no
+view looks), under a Potts term over the face graph (iterated conditional modes), which settles
+faces with few, disagreeing pixels.
 """
 from __future__ import annotations
 
@@ -115,8 +117,10 @@ def view_labels(mesh: SemanticMesh, viewset: ViewSet, tolerance: float, prior_we
     if len(mesh.faces) == 0 or all(v.classes is None for v in viewset.views):
         return mesh.face_labels
     vertices = mesh.vertices.astype(np.float64) + mesh.offset
-    scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor, depth_agreement=agreement * tolerance)
-    return (1 + potts_labels(with_prior(scores, mesh.face_labels, prior_weight), mesh.faces, smoothness)).astype(np.int32)
+    scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor,
+                               depth_agreement=agreement * tolerance)
+    unary = with_prior(scores, mesh.face_labels, prior_weight)
+    return (1 + potts_labels(unary, mesh.faces, smoothness)).astype(np.int32)
 
 
 def with_prior(scores: np.ndarray, labels: np.ndarray, weight: float) -> np.ndarray:

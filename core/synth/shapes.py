@@ -9,7 +9,8 @@ turns it into a mesh, which is then sampled area-uniformly. Every choice draws f
 Families: ``cad`` (unions of primitives), ``furniture`` (slabs on thin legs), ``airplane``
 (fuselage + thin wings), ``revolution`` (vases, rods), ``sweep`` (handles, tubes), ``blob``
 (organic), ``superquadric``, ``shell`` (an open surface: any shape cut by a plane). ``torus_knot``
-is held out of training as a generalisation check.
+is held out of training as a generalisation check. ``deformed_primitive`` gives Blender-like
+primitives (``PRIMITIVES``) under a random taper, twist, bend and displacement, for validation.
 """
 from __future__ import annotations
 

@@ -14,7 +14,7 @@ diagonal, as in shared/design/kaplan_completion.md section 6.1):
 ``validation_cases`` builds the generated validation set that every completion setting is chosen
 on: procedural shapes and deformed Blender-like primitives, seeds that no training set uses, each
 with a scanner's occlusion shadow (up to 12 % of the surface) and ball holes; ``open_scan_cases``
-and ``sparse_cases`` build the open range scans and the too-sparse clouds of the same kind.
+builds one-sided range scans of the same kind of shapes and ``sparse_cases`` low-poly vertex clouds.
 """
 from __future__ import annotations
 

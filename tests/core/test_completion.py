@@ -242,3 +242,17 @@ def test_cli_rejects_a_non_ply_file(tmp_path, capsys):
     assert cli.main(["complete", str(bad), "--output", str(out)]) == 2
     assert "error" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_a_cloud_too_sparse_for_every_trained_radius_is_refused_with_the_density_that_works():
+    rng = np.random.default_rng(8)
+    cloud, _ = shapes.sample_surface(shapes.deformed_primitive(rng, "uv_sphere"), 300, rng)
+    with pytest.raises(InputError, match=r"too sparse.*about [\d,]+ points"):
+        complete(cloud)
+
+
+def test_a_cloud_too_sparse_for_the_default_levels_is_warned_about_before_anything_is_added(small_cloud):
+    messages = []
+    with pytest.warns(UserWarning, match=r"spacings under [\d.]+, about [\d,]+ points"):
+        complete(small_cloud, progress=lambda f, m: messages.append(m))
+    assert messages.index(next(m for m in messages if m.startswith("warning"))) < len(messages) - 1

@@ -84,7 +84,7 @@ def test_grid_labels_do_not_depend_on_where_the_bounds_put_the_ground(box_views,
     """The grid's vertical layers follow the ground (domain.aligned_floor): with the layers fixed
     to the bounds, these floors gave wall-foot shares of 0.73 / 0.99 / 0.38 (a layer on the ground)."""
     torch.set_num_threads(1)
-    mesh = fuse(box_views, FusionSettings(discretisation="grid", voxel_size=0.25, iterations=200,
+    mesh = fuse(box_views, FusionSettings(discretisation="grid", voxel_size=0.25, iterations=200, labels="volume",
                                           bounds=((-2.2, -2.2, floor), (2.2, 2.2, 2.0))))
     c, h = mesh.vertices[mesh.faces].mean(1), mesh.info["cell_size"]
     r = np.abs(c[:, :2]).max(1)

@@ -212,10 +212,17 @@ def run(work: Path, seeds, methods, exact=tuple(CONDITIONS)):
                 stats = bake(mesh_path, scene_dir, size, method, png)
                 res[key] = {**score(png, gt, observed, band), "blur_sigma": stats["blur_sigma"],
                             "blur": stats["blur"], "views": stats["views"], "seconds": stats["seconds"],
+                            "shift_px_mean": _mean_shift(stats),
                             "warnings": stats["warnings"]}
                 save()
                 print(f"seed {seed} {key}: {json.dumps(res[key])}", flush=True)
     return {s: results[str(s)] for s in seeds}
+
+
+def _mean_shift(stats: dict):
+    """The mean length of the product's per-view sub-pixel shifts (photo pixels), None without any."""
+    shifts = list(stats.get("view_shifts_px", {}).values())
+    return round(float(np.mean(np.linalg.norm(shifts, axis=1))), 3) if shifts else None
 
 
 def _cell(runs, key, field="psnr"):

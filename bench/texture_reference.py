@@ -27,9 +27,10 @@ def filter_weights(kind: str, sub: int = SUB):
     """(sub-sample offsets from the pixel's first own sub-sample, weights) of a separable pixel filter.
 
     ``kind``: "box", "gaussian:SIGMA" (box ⊛ Gaussian, SIGMA in pixels) or "blackman-harris:WIDTH"
-    (Cycles' pixel filter: a Blackman-Harris window WIDTH pixels wide, sampled separably)."""
+    (Cycles' pixel filter of filter width WIDTH, sampled separably: Cycles doubles the width for this
+    window, intern/cycles/scene/film.cpp ``filter_table``, so it spans ±WIDTH pixels)."""
     name, _, arg = kind.partition(":")
-    reach = {"box": 0.5, "gaussian": 0.5 + 3.0 * float(arg or 0), "blackman-harris": 0.5 * float(arg or 1.5)}[name]
+    reach = {"box": 0.5, "gaussian": 0.5 + 3.0 * float(arg or 0), "blackman-harris": float(arg or 1.5)}[name]
     n = int(np.ceil(reach * sub))
     k = np.arange(-n, sub + n)
     x = (k + 0.5) / sub - 0.5                    # sub-sample centre, pixels from the pixel centre
@@ -39,7 +40,7 @@ def filter_weights(kind: str, sub: int = SUB):
         s = float(arg)
         w = ndtr((x + 0.5) / s) - ndtr((x - 0.5) / s) if s > 0 else ((x > -0.5) & (x < 0.5)).astype(np.float64)
     else:
-        width = float(arg or 1.5)
+        width = 2.0 * float(arg or 1.5)
         z = 2 * np.pi * (x / width + 0.5)
         w = 0.35875 - 0.48829 * np.cos(z) + 0.14128 * np.cos(2 * z) - 0.01168 * np.cos(3 * z)
         w = np.where(np.abs(x) < width / 2, w, 0.0)

@@ -7,7 +7,7 @@ module imports neither it nor torch, so an address that does not answer fails at
 Both runners call ``run(tiles, solve, surface, needs, progress)``: ``solve(tile, k)`` and
 ``surface(tile)`` give (function, *arguments), and a surface task also takes the solutions of the
 tiles ``needs(tile)`` names (their indices; None for one beyond the split). Progress reports tiles
-done / total and the time left at the rate so far.
+solved / total and the time left at the rate so far.
 """
 from __future__ import annotations
 
@@ -29,9 +29,9 @@ CONNECT_SECONDS = 3
 
 def _eta(done: int, total: int, elapsed: float) -> str:
     if not done:
-        return "tiles 0/%d done" % total
+        return f"tiles 0/{total} solved"
     left = elapsed / done * (total - done)
-    return f"tiles {done}/{total} done, {int(left // 60)}m{int(left % 60):02d}s left"
+    return f"tiles {done}/{total} solved, {int(left // 60)}m{int(left % 60):02d}s left"
 
 
 class InProcess:
@@ -46,21 +46,22 @@ class InProcess:
         for t in tiles:
             for n in filter(None, needs(t)):
                 users[n] += 1
-        solutions, results = {}, {}
+        solutions, results, solved = {}, {}, 0
         start = time.perf_counter()
-        for done, k in enumerate(range(len(tiles))):
-            progress(done / len(tiles), _eta(done, len(tiles), time.perf_counter() - start))
+        progress(0.0, _eta(0, len(tiles), 0.0))
+        for k in range(len(tiles)):
             for n in filter(None, needs(tiles[k])):   # solved on first need, dropped after the last
                 if n not in solutions:
                     fn, *args = solve(tiles[index[n]], index[n])
                     solutions[n] = fn(*args)
+                    solved += 1
+                    progress(solved / len(tiles), _eta(solved, len(tiles), time.perf_counter() - start))
             fn, *args = surface(tiles[k])
             results[k] = fn(*args, *[None if n is None else solutions[n] for n in needs(tiles[k])])
             for n in filter(None, needs(tiles[k])):
                 users[n] -= 1
                 if users[n] == 0:
                     del solutions[n]
-        progress(1.0, _eta(len(tiles), len(tiles), time.perf_counter() - start))
         return [results[k] for k in range(len(tiles))]
 
 
@@ -98,14 +99,17 @@ class OnCluster:
                                         key=f"hifi3d-surface-{t.index[0]}-{t.index[1]}-{run_id}")] = k
         everything = list(solved.values()) + list(surfaces)
         del solved
-        results, start = {}, time.perf_counter()
+        results, done, start = {}, 0, time.perf_counter()
         try:
             progress(0.0, _eta(0, len(tiles), 0.0))
-            for future in self.distributed.as_completed(list(surfaces), loop=self.client.loop):
+            for future in self.distributed.as_completed(everything, loop=self.client.loop):
                 if future.status == "error":
                     raise future.exception()
-                results[surfaces[future]] = future.result()
-                progress(len(results) / len(tiles), _eta(len(results), len(tiles), time.perf_counter() - start))
+                if future in surfaces:
+                    results[surfaces[future]] = future.result()
+                else:           # a tile solved: the progress counts those
+                    done += 1
+                    progress(done / len(tiles), _eta(done, len(tiles), time.perf_counter() - start))
         except BaseException:
             self.client.cancel(everything, force=True)
             raise

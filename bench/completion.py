@@ -146,7 +146,7 @@ def table(title, rows, extra=()):
     sys.stdout.flush()
 
 
-def compare(cases, settings, depth, extra=()):
+def compare(cases, settings, depth):
     rows = []
     for case in cases:
         result, note = timed(complete, case.observed, settings)
@@ -156,15 +156,6 @@ def compare(cases, settings, depth, extra=()):
             rows.append((case.name, f"poisson d{depth}", metrics(case, result), ""))
         print(f"# {case.name} done", file=sys.stderr, flush=True)
     return rows
-
-
-def no_hole_cases(count=4):
-    for i in range(count):
-        rng = np.random.default_rng([completion_eval.VALIDATION_SEED + 10, i])
-        name, mesh = completion_eval.validation_shape(rng, i)
-        scan, _ = shapes.sample_surface(mesh, 20_000, rng)
-        gt, _ = shapes.sample_surface(mesh, completion_eval.GT_POINTS, rng)
-        yield completion_eval.Case(f"n{i}:{name}", scan, np.zeros((0, 3), np.float32), gt, gt)
 
 
 def main(argv=None):
@@ -208,7 +199,7 @@ def main(argv=None):
     # 3. open scans, clouds without holes, sparse clouds
     table("3a. Open range scans (generated)", compare(completion_eval.open_scan_cases(), settings, best),
           extra=("fringe",))
-    table("3b. No holes (generated)", compare(no_hole_cases(), settings, 0), extra=("new_share",))
+    table("3b. No holes (generated)", compare(completion_eval.no_hole_cases(), settings, 0), extra=("new_share",))
     table("3c. Low-poly vertices (generated, 2.8k points)", compare(completion_eval.sparse_cases(), settings, best))
 
     # 4. evaluation meshes, reported after every choice above was made

@@ -93,6 +93,15 @@ def validation_cases(count: int = 16, points: int = 20_000, seed: int = VALIDATI
         yield Case(f"v{i}:{name}", observed.astype(np.float32), scan[removed], gt, dense)
 
 
+def no_hole_cases(count: int = 4, points: int = 20_000, seed: int = VALIDATION_SEED + 10):
+    """Complete generated clouds without any hole: a completion should add (almost) nothing."""
+    for i in range(count):
+        rng = np.random.default_rng([seed, i])
+        name, mesh = validation_shape(rng, i)
+        scan, _, gt, dense = _surface(mesh, rng, points)
+        yield Case(f"n{i}:{name}", scan, np.zeros((0, 3), np.float32), gt, dense)
+
+
 def open_scan_cases(count: int = 6, points: int = 30_000, seed: int = OPEN_SCAN_SEED, balls: int = 1):
     """One-sided range scans of generated shapes from a random viewpoint, each with ``balls`` ball
     holes inside the scanned side. The scan's own shadows (surface facing the scanner behind an

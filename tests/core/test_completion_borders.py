@@ -62,11 +62,7 @@ def test_a_range_scan_keeps_its_open_border_open_and_its_hole_is_filled(open_sca
 
 
 def test_a_cloud_without_holes_gets_almost_nothing_and_says_so():
-    rng = np.random.default_rng([completion_eval.VALIDATION_SEED + 10, 0])
-    name, mesh = completion_eval.validation_shape(rng, 0)
-    from hifi3d.core.synth import shapes
-
-    cloud, _ = shapes.sample_surface(mesh, 20_000, rng)
+    cloud = next(completion_eval.no_hole_cases(1)).observed
     messages = []
     points, is_new = complete(cloud, CompletionSettings(), lambda f, m: messages.append(m))
     assert is_new.sum() <= 0.005 * len(cloud)

@@ -8,7 +8,7 @@ new points differently (Material Preview / Rendered); optionally a second, meshe
 source object is never modified.
 """
 from dataclasses import dataclass
-from typing import Optional
+from typing import List, Optional
 
 import bpy
 import numpy as np
@@ -42,6 +42,7 @@ class CompleteResult:
     is_new: np.ndarray
     hole: np.ndarray
     mesh: Optional[TriMesh]
+    warnings: List[str]
 
 
 def _is_new_material(name: str):
@@ -77,7 +78,15 @@ def compute_complete(inputs: CompleteInputs, progress) -> CompleteResult:
     from ..core import completion
 
     settings = completion.CompletionSettings(device=inputs.device)
-    points, is_new = completion.complete(inputs.points, settings, progress.sub(0.0, 0.8 if inputs.also_mesh else 1))
+    warned = []     # the core's warnings come as progress messages; the report repeats them
+
+    def noting(fraction, message):
+        if message.startswith("warning: "):
+            warned.append(message[len("warning: "):])
+        stage(fraction, message)
+
+    stage = progress.sub(0.0, 0.8 if inputs.also_mesh else 1)
+    points, is_new = completion.complete(inputs.points, settings, noting)
     hole = completion.hole_regions(points, is_new)
     mesh = None
     if inputs.also_mesh:
@@ -85,7 +94,7 @@ def compute_complete(inputs: CompleteInputs, progress) -> CompleteResult:
 
         progress(0.8, "meshing (screened Poisson)")
         mesh = poisson_mesh(points)
-    return CompleteResult(inputs, points, is_new, hole, mesh)
+    return CompleteResult(inputs, points, is_new, hole, mesh, warned)
 
 
 def apply_complete(context, result: CompleteResult) -> str:
@@ -100,12 +109,15 @@ def apply_complete(context, result: CompleteResult) -> str:
     obj.data.materials.append(_is_new_material(name))
     added = int(result.is_new.sum())
     holes = int(result.hole.max(initial=0))
-    summary = (f"added {added:,} points in {holes:,} hole{'s' if holes != 1 else ''} to "
-               f"{len(result.points) - added:,} in '{obj.name}'")
+    if added:
+        summary = (f"added {added:,} points in {holes:,} hole{'s' if holes != 1 else ''} to "
+                   f"{len(result.points) - added:,} in '{obj.name}'")
+    else:
+        summary = f"nothing needed filling: no holes found; '{obj.name}' holds the {len(result.points):,} input points"
     if result.mesh is not None:
         mesh_obj = convert.trimesh_to_object(f"{name}_mesh", result.mesh, collection)
         summary += f"; meshed as '{mesh_obj.name}' ({len(result.mesh.faces):,} faces)"
-    return summary
+    return "; ".join([summary] + [f"warning: {w}" for w in result.warnings])
 
 
 class HIFI3D_OT_complete_point_cloud(JobOperator, bpy.types.Operator):

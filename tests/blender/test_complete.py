@@ -76,3 +76,21 @@ def test_errors_are_reported(scene, holed_points):
     with pytest.raises(RuntimeError, match="at least 100"):
         bpy.ops.hifi3d.complete_point_cloud()
     assert not [o for o in bpy.data.objects if o.name.endswith("_completed")]
+
+
+def _summary(obj):
+    ops = sys.modules[f"{ADDON}.operators.complete"]
+    progress = sys.modules[f"{ADDON}.core.progress"].Progress(None)
+    inputs = ops.gather_complete(bpy.context, obj, False)
+    return ops.apply_complete(bpy.context, ops.compute_complete(inputs, progress))
+
+
+def test_the_report_says_when_nothing_needed_filling_and_repeats_warnings(scene):
+    rng = np.random.default_rng(3)
+    sphere = shapes.normalise_mesh(shapes.random_shape(rng, "blob"))
+    whole, _ = shapes.sample_surface(sphere, 6000, rng)
+    summary = _summary(_vertex_object("Whole", whole))
+    assert summary.startswith("nothing needed filling: no holes found; 'Whole_completed' holds the 6,000 input")
+    case = next(completion_eval.sparse_cases(count=1))
+    summary = _summary(_vertex_object("LowPoly", case.observed * 3.0))
+    assert "; warning: " in summary and "points" in summary.split("; warning: ")[1]

@@ -216,13 +216,18 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
         raise InputError(f"tiles need discretisation 'grid' (the FEM's adaptive mesh has no shared lattice), got "
                          f"'{settings.discretisation}'; set tiles to 1x1 or discretisation to 'grid'")
     start = time.perf_counter()
-    if counts != (1, 1):
-        # Asked for tiles, the element budget applies to each tile (and the memory guard to each worker);
-        # 'auto' splits only what the budget allows as one solve, and refuses the rest as that would.
-        whole = settings if counts == "auto" else dataclasses.replace(settings, max_elements=None)
-        problem = FusionProblem(viewset, whole, torch_device(settings.device))
-        if counts == "auto":
+    if counts == "auto":
+        # Only what the element budget allows as one solve is split; the untiled run refuses the rest.
+        try:
+            problem = FusionProblem(viewset, settings, torch_device(settings.device))
+        except InputError:
+            counts = (1, 1)
+        else:
             counts = choose_tiles(problem, overlap, runner.memory_per_worker() or usable_bytes())
+    elif counts != (1, 1):
+        # Asked for tiles, the element budget applies to each tile (and the memory guard to each worker).
+        problem = FusionProblem(viewset, dataclasses.replace(settings, max_elements=None),
+                                torch_device(settings.device))
     if counts == (1, 1):
         mesh = fusion.fuse(viewset, settings, progress)     # the package's fuse, as every caller sees it
         mesh.info.update(tiles=[1, 1], per_tile_seconds=[mesh.info["seconds"]],

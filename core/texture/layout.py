@@ -147,6 +147,9 @@ def xatlas_unwrap(mesh: TriMesh, size: int, padding: int, passes: int = 3) -> Tr
     return TriMesh(mesh.vertices, mesh.faces, uv, dict(mesh.vertex_attributes), dict(mesh.face_attributes))
 
 
+SEAM_QUANTILE = 0.9     # a seam pair is coupled when its jump is within this quantile of in-chart steps
+
+
 def seam_pairs(mesh: TriMesh, size: int, spacing: float = 0.5) -> np.ndarray:
     """(P, 2) texel index pairs that show the same surface point on the two sides of a UV seam.
 
@@ -187,3 +190,18 @@ def seam_pairs(mesh: TriMesh, size: int, spacing: float = 0.5) -> np.ndarray:
     pairs = np.stack([texel_of(a), texel_of(b)], 1)
     pairs = np.unique(np.sort(pairs, axis=1), axis=0)
     return pairs[pairs[:, 0] != pairs[:, 1]]
+
+
+def agreeing_seams(pairs: np.ndarray, texture: np.ndarray, inside: np.ndarray) -> np.ndarray:
+    """The seam ``pairs`` across which ``texture`` (an estimate from the photos) is as continuous as
+    within its charts. A real surface is continuous across its seams, but an image wrapped onto a
+    UV layout jumps there, and coupling such a seam blurs the jump (2 dB on a generated case)."""
+    if not len(pairs):
+        return pairs
+    grey = texture[..., :3].mean(-1)
+    within = np.abs(np.diff(grey, axis=1))[inside[:, 1:] & inside[:, :-1]]
+    if not len(within):
+        return pairs
+    flat = grey.reshape(-1)
+    across = np.abs(flat[pairs[:, 0]] - flat[pairs[:, 1]])
+    return pairs[across <= np.quantile(within, SEAM_QUANTILE)]

@@ -18,7 +18,7 @@ from .agreement import check_agreement
 from .blur import COARSE, Blur, BlurEstimate, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
-from .layout import UVLayout, push_pull, uv_layout, xatlas_unwrap
+from .layout import UVLayout, agreeing_seams, push_pull, uv_layout, xatlas_unwrap
 from .registration import register_views
 from .scale import MAX_SIZE, check_scale, check_size, native_scale, texture_size, uv_areas
 
@@ -250,12 +250,15 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, ite
     from .variational import ChartGradient, solve_tv
 
     size = layout.mask.shape[0]
+    t0 = t0 if torch.is_tensor(t0) else torch.from_numpy(t0.reshape(size, size, 3)).permute(2, 0, 1)[None]
+    seams = None
+    if settings.seams:
+        estimate = t0[0].permute(1, 2, 0).detach().cpu().numpy()
+        seams = torch.from_numpy(agreeing_seams(layout.seams, estimate, layout.inside)).to(device)
     D = ChartGradient(torch.from_numpy(layout.same_chart_right())[None, None].to(device),
-                      torch.from_numpy(layout.same_chart_down())[None, None].to(device),
-                      torch.from_numpy(layout.seams).to(device) if settings.seams else None)
+                      torch.from_numpy(layout.same_chart_down())[None, None].to(device), seams)
     weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
     lam = weight * float(omega[observed].mean())
-    t0 = t0 if torch.is_tensor(t0) else torch.from_numpy(t0.reshape(size, size, 3)).permute(2, 0, 1)[None]
     return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress)
 
 

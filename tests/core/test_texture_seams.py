@@ -80,3 +80,19 @@ def test_solid_texture_is_continuous_across_seams():
     inside = uv_layout(mesh, size).inside
     neighbours = np.abs(np.diff(tex, axis=1))[inside[:, 1:] & inside[:, :-1]].mean()
     assert across < 0.5 * shuffled and across < 2 * neighbours   # as smooth as within a chart
+
+
+def test_only_seams_the_photos_show_continuous_are_coupled():
+    from hifi3d.core.texture.layout import agreeing_seams
+
+    size = 64
+    mesh = split_quad(size)
+    lay = uv_layout(mesh, size)
+    surface = solid_texture(mesh, size, seed=4)
+    # An image that ignores the surface: the right chart (u > 0.5) shows another pattern, so the
+    # texture jumps along the seam as a photo wrapped over a UV layout does.
+    right = np.arange(size)[None, :] >= size // 2
+    wrapped = np.where(right[..., None], solid_texture(mesh, size, seed=9), surface)
+    kept = {name: len(agreeing_seams(lay.seams, tex, lay.inside)) / len(lay.seams)
+            for name, tex in (("surface", surface), ("wrapped", wrapped))}
+    assert kept["surface"] > 0.9 and kept["wrapped"] < kept["surface"] - 0.1, kept

@@ -11,7 +11,8 @@ from . import jobs, preferences
 _CATEGORY = "HiFi 3D"
 _SKIPPED_PROPERTIES = {"rna_type", "name"}
 # A setting that only matters for one choice of another is shown only then.
-_SHOWN_WHEN = {"custom_size": ("size", 'CUSTOM'), "blur_sigma": ("blur", 'GAUSSIAN')}
+_SHOWN_WHEN = {"custom_size": ("size", 'CUSTOM'), "blur_sigma": ("blur", 'GAUSSIAN'),
+               "tiles_x": ("tiles", 'GRID'), "tiles_y": ("tiles", 'GRID')}
 
 
 def _registered(idname: str) -> bool:

@@ -47,6 +47,10 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
         ('metric', "Metric", "Jump fields per class pair (fast); priors that break the triangle inequality "
                              "act as their cheapest chain of pairs"),
         ('non_metric', "Non-Metric", "Edge couplings: every class pair pays its own cost (about 4x the memory)")))
+    labels: EnumProperty(name="Labels", default='views', description="Where each face's class comes from", items=(
+        ('views', "From Views", "The class maps of the views that see the face (depth-tested), with the "
+                                "volume's label as a prior"),
+        ('volume', "Volume", "The volumetric solve's label alone")))
     decimation: FloatProperty(name="Keep Faces", default=1.0, min=0.01, max=1.0, subtype='FACTOR',
                               description="Share of the faces kept by a label-preserving decimation (1 = none)")
     tiles: EnumProperty(name="Tiles", default='AUTO', description="Whether the volume is solved in tiles of one "

@@ -11,6 +11,7 @@ import argparse
 import re
 import sys
 import time
+import warnings
 from pathlib import Path
 
 from .errors import Cancelled, InputError
@@ -76,7 +77,7 @@ def _cmd_fuse(args, progress) -> None:
                 raise InputError(f"{args.scene_dir}: {err}") from None
             settings = fusion.FusionSettings(discretisation=args.discretisation, max_elements=args.max_elements,
                                              iterations=args.iterations, device=args.device,
-                                             cell_size=args.cell_size)
+                                             cell_size=args.cell_size, labels=args.labels)
             mesh = fuse_tiles(viewset, scene, settings, args.tiles, args.tile_overlap or DEFAULT_OVERLAP, runner,
                               progress)
     except InputError as err:
@@ -93,7 +94,11 @@ def _cmd_complete(args, progress) -> None:
 
     cloud = io.read_point_cloud(args.input)
     settings = completion.CompletionSettings(device=args.device)
-    points, is_new = completion.complete(cloud.points, settings, progress)
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always", UserWarning)
+        points, is_new = completion.complete(cloud.points, settings, progress)
+    for w in caught:      # one line each, in the CLI's own format
+        print(f"hifi3d complete: warning: {w.message}", file=sys.stderr)
     io.write_point_cloud(args.output, points, {"is_new": is_new.astype("u1")})
 
 
@@ -162,6 +167,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="element budget (tetrahedra or voxels): the automatic cell size coarsens to fit it, a "
                         "grid at --cell-size over it is refused")
     f.add_argument("--iterations", type=int, default=None, help="primal-dual iteration cap")
+    f.add_argument("--labels", choices=("views", "volume"), default="views",
+                   help="face classes: views (the views' class maps at full resolution, depth-tested, with the "
+                        "volume's label as a prior; the default) or volume (the volumetric solve's labels)")
     f.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     f.add_argument("--tiles", default="auto", metavar="auto|NxM",
                    help="solve the domain in N x M tiles of one lattice, welded into one mesh (auto, the default: "

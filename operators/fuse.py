@@ -29,7 +29,7 @@ CLASS_ATTRIBUTE = "hifi3d_class"
 _SETTINGS = HIFI3D_PG_fusion.__annotations__
 # The fusion settings a user chooses (panel and operator properties alike).
 FUSION_PROPERTIES = ("discretisation", "max_elements", "iterations", "resolution", "cell_size", "prior_model",
-                     "decimation")
+                     "labels", "decimation")
 # How the volume is split and where the tiles run (not FusionSettings: the job's, not the solver's).
 TILE_PROPERTIES = ("tiles", "tiles_x", "tiles_y", "workers")
 # Class Priors: Blender's identifiers (scripts pass them) -> the core's prior_model names.
@@ -63,8 +63,8 @@ def fusion_settings(values, device: str, **overrides):
     settings = fusion.FusionSettings(discretisation=chosen["discretisation"], max_elements=chosen["max_elements"],
                                      iterations=chosen["iterations"] or None, resolution=chosen["resolution"] or None,
                                      cell_size=chosen["cell_size"] or None,
-                                     prior_model=PRIOR_MODELS[chosen["prior_model"]], decimation=chosen["decimation"],
-                                     device=device)
+                                     prior_model=PRIOR_MODELS[chosen["prior_model"]], labels=chosen["labels"],
+                                     decimation=chosen["decimation"], device=device)
     settings.validate()
     return settings
 
@@ -156,6 +156,7 @@ class HIFI3D_OT_fuse_depth(JobOperator, bpy.types.Operator):
     resolution: _SETTINGS["resolution"]
     cell_size: _SETTINGS["cell_size"]
     prior_model: _SETTINGS["prior_model"]
+    labels: _SETTINGS["labels"]
     decimation: _SETTINGS["decimation"]
     tiles: _SETTINGS["tiles"]
     tiles_x: _SETTINGS["tiles_x"]

@@ -73,11 +73,12 @@ def test_fusion_stage_takes_the_panel_settings_and_the_operators_own(scene, core
     seen = core_settings
     panel = scene.hifi3d.fusion
     panel.max_elements, panel.iterations, panel.prior_model, panel.decimation = 50_000, 30, 'non_metric', 0.5
-    panel.resolution, panel.cell_size = 7000, 0.2
+    panel.resolution, panel.cell_size, panel.labels = 7000, 0.2, 'volume'
     assert bpy.ops.hifi3d.run_pipeline(resolution=3000, complete=False, texture=False) == {'CANCELLED'}
     assert bpy.ops.hifi3d.run_pipeline(complete=False, texture=False) == {'CANCELLED'}
-    assert [(s.resolution, s.cell_size, s.max_elements, s.iterations, s.prior_model, s.decimation) for s in seen] == \
-        [(3000, None, 50_000, 30, "non-metric", 0.5), (None, None, 50_000, 30, "non-metric", 0.5)]
+    assert [(s.resolution, s.cell_size, s.max_elements, s.iterations, s.prior_model, s.labels, s.decimation)
+            for s in seen] == [(3000, None, 50_000, 30, "non-metric", "volume", 0.5),
+                               (None, None, 50_000, 30, "non-metric", "volume", 0.5)]
 
 
 def test_a_refused_texture_stage_refuses_before_rendering(scene, private_tmp):

@@ -243,18 +243,26 @@ class FusionProblem:
         return mesh
 
     # -- voxel grid -----------------------------------------------------------------------------
-    def solve_grid(self, progress):
+    def solve_grid_block(self, progress):
+        """The grid's solution before extraction, (x (*shape, L), mean SDF (*shape), result, state
+        estimate): tiles crop and weld it themselves."""
         shape = tuple(int(s) for s in self.size)
         n = int(np.prod(shape))
         est = self._check_memory(n, n)
         centres = np.stack(np.meshgrid(*[np.arange(s) + 0.5 for s in shape], indexing="ij"), -1).reshape(-1, 3)
         rho, sdf, sdf_count = self._costs(centres, progress.sub(0.0, 0.2))
         rho = self._boundary_bias(rho, centres, np.ones(n))
-        el = grid_elements(shape, self.device)
         cap = self.settings.iterations or _GRID_ITERATIONS
-        result = self._solve(el, rho, None, cap, progress.sub(0.2, 0.95))
-        x = result.state.x.cpu().numpy()
-        mesh, shares = extract_grid(x, shape, self.labels, self.h, self.origin, _mean_sdf(sdf, sdf_count))
+        result = self._solve(grid_elements(shape, self.device), rho, None, cap, progress.sub(0.2, 1.0))
+        x = result.state.x.cpu().numpy().reshape(*shape, self.L)
+        return x, _mean_sdf(sdf, sdf_count).reshape(shape), result, est
+
+    def solve_grid(self, progress):
+        shape = tuple(int(s) for s in self.size)
+        n = int(np.prod(shape))
+        x, sdf, result, est = self.solve_grid_block(progress.sub(0.0, 0.95))
+        x = x.reshape(n, self.L)
+        mesh, shares = extract_grid(x, shape, self.labels, self.h, self.origin, sdf.reshape(-1))
         self.info.update(levels=1, h_min=round(self.h, 6), h_max=round(self.h, 6))
         return self._finish(mesh, shares, x, n, n, result.iterations, result, est)
 

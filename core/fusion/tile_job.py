@@ -25,8 +25,7 @@ from ..progress import as_progress
 from ..types import SemanticMesh, ViewSet
 from .data_term import sample_costs
 from .domain import Lattice
-from .grid import grid_elements
-from .pipeline import _GRID_ITERATIONS, FusionProblem, _mean_sdf
+from .pipeline import FusionProblem
 from .settings import FusionSettings
 from .solver import SolverResult
 from .tiling import MAX_TILES, Tile, neighbours, parse_tiles, split, tile_surface, weld
@@ -69,19 +68,6 @@ class _TileProblem(FusionProblem):
         own = float(np.median(seen)) if len(seen) else 1.0
         return rho * (own / self.view_scale), sdf, sdf_count
 
-    def solve_block(self, progress):
-        """The grid solution over the whole block (as FusionProblem.solve_grid, without its extraction)."""
-        shape = tuple(int(s) for s in self.size)
-        n = int(np.prod(shape))
-        est = self._check_memory(n, n)
-        centres = np.stack(np.meshgrid(*[np.arange(s) + 0.5 for s in shape], indexing="ij"), -1).reshape(-1, 3)
-        rho, sdf, sdf_count = self._costs(centres, progress.sub(0.0, 0.2))
-        rho = self._boundary_bias(rho, centres, np.ones(n))
-        result = self._solve(grid_elements(shape, self.device), rho, None, self.settings.iterations or _GRID_ITERATIONS,
-                             progress.sub(0.2, 1.0))
-        x = result.state.x.cpu().numpy().reshape(*shape, self.L)
-        return x, _mean_sdf(sdf, sdf_count).reshape(shape), result, est
-
 
 def read_tile_views(source: str, indices: Sequence[int]) -> ViewSet:
     """The views ``indices`` of the scene at ``source``: only those, from a views folder."""
@@ -107,7 +93,7 @@ def solve_tile(source: str, settings: FusionSettings, lattice: Lattice, tile: Ti
             (sx, sy), nz = tile.solved, lattice.size[2]
             block = lattice.cells((sx[0], sy[0], 0), (sx[1], sy[1], nz))
             problem = _TileProblem(read_tile_views(source, indices), settings, torch_device(settings.device), block)
-            x, sdf, result, est = problem.solve_block(as_progress(None))
+            x, sdf, result, est = problem.solve_grid_block(as_progress(None))
             cx, cy = tile.crop()
             x, sdf = np.ascontiguousarray(x[cx, cy]), np.ascontiguousarray(sdf[cx, cy])
         return TileSolution(tile.index, (tile.core[0][0], tile.core[1][0]), x, sdf,

@@ -30,3 +30,14 @@ def core_settings(hifi3d_addon, monkeypatch):
 
     monkeypatch.setattr(fusion, "fuse", fuse)
     return seen
+
+
+@pytest.fixture(scope="module")
+def views_folder(tmp_path_factory):
+    """A views folder of a box on the ground (8 views of 48x36, noisy depth) for the fusion tests."""
+    from hifi3d.core.io import write_views_folder
+    from hifi3d.core.synth.primitive_views import box_on_ground
+
+    folder = tmp_path_factory.mktemp("box_views")
+    write_views_folder(folder, box_on_ground(8, 48, 36, depth_noise=0.005, seed=4))
+    return folder

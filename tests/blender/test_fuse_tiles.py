@@ -10,18 +10,9 @@ import pytest
 torch = pytest.importorskip("torch")
 torch.set_num_threads(1)   # the test machine's cores are shared; threads only add contention here
 
-from hifi3d.core.io import write_views_folder  # noqa: E402
-from hifi3d.core.synth.primitive_views import box_on_ground  # noqa: E402
 
 ADDON = "bl_ext.hifi3d_test.hifi3d"
 FAST = dict(discretisation='grid', resolution=3000, iterations=60)
-
-
-@pytest.fixture(scope="module")
-def views_folder(tmp_path_factory):
-    folder = tmp_path_factory.mktemp("box_views")
-    write_views_folder(folder, box_on_ground(8, 48, 36, depth_noise=0.005, seed=4))
-    return folder
 
 
 @pytest.fixture

@@ -179,6 +179,18 @@ def views_meeting(viewset: ViewSet, lattice: Lattice, tile: Tile, settings: Fusi
     return out
 
 
+def _unfit_tile(plan, views, lattice, settings) -> Optional[str]:
+    """Why the first tile that cannot be solved cannot be, or None."""
+    for t, v in zip(plan, views):
+        cells = int(np.prod([b - a for a, b in t.solved]) * lattice.size[2])
+        if settings.max_elements and cells > settings.max_elements:
+            return (f"{t.name} has {cells:,} cells (overlap included), over max_elements "
+                    f"({settings.max_elements:,}); use more tiles or raise max_elements")
+        if not v:
+            return f"{t.name} is seen by no view; use fewer tiles"
+    return None
+
+
 def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = None, tiles="auto",
                overlap: int = DEFAULT_OVERLAP, runner=None, progress=None) -> SemanticMesh:
     """Fuse ``viewset`` (read from the scene folder ``source``, which the tile tasks read again) in ``tiles``
@@ -202,7 +214,8 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
         raise InputError(f"tiles need discretisation 'grid' (the FEM's adaptive mesh has no shared lattice), got "
                          f"'{settings.discretisation}'; set tiles to 1x1 or discretisation to 'grid'")
     start = time.perf_counter()
-    if counts == "auto":
+    auto = counts == "auto"
+    if auto:
         # Only what the element budget allows as one solve is split; the untiled run refuses the rest.
         try:
             problem = FusionProblem(viewset, settings, torch_device(settings.device))
@@ -214,22 +227,21 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
         # Asked for tiles, the element budget applies to each tile (and the memory guard to each worker).
         problem = FusionProblem(viewset, dataclasses.replace(settings, max_elements=None),
                                 torch_device(settings.device))
+    if counts != (1, 1):
+        progress(0.0, f"{counts[0]}x{counts[1]} tiles: the job's lattice")
+        lattice = job_lattice(problem, settings)
+        plan = split(lattice.size, counts, overlap)
+        views = [views_meeting(viewset, lattice, t, settings) for t in plan]
+        unfit = _unfit_tile(plan, views, lattice, settings)
+        if unfit and not auto:
+            raise InputError(unfit)
+        if unfit:
+            counts = (1, 1)         # no split serves: the untiled run gives its own answer
     if counts == (1, 1):
         mesh = fusion.fuse(viewset, settings, progress)     # the package's fuse, as every caller sees it
         mesh.info.update(tiles=[1, 1], per_tile_seconds=[mesh.info["seconds"]],
                          per_tile_peak_mb=[mesh.info["peak_memory_mb"]])
         return mesh
-    progress(0.0, f"{counts[0]}x{counts[1]} tiles: the job's lattice")
-    lattice = job_lattice(problem, settings)
-    plan = split(lattice.size, counts, overlap)
-    views = [views_meeting(viewset, lattice, t, settings) for t in plan]
-    for t, v in zip(plan, views):
-        cells = int(np.prod([b - a for a, b in t.solved]) * lattice.size[2])
-        if settings.max_elements and cells > settings.max_elements:
-            raise InputError(f"{t.name} has {cells:,} cells (overlap included), over max_elements "
-                             f"({settings.max_elements:,}); use more tiles or raise max_elements")
-        if not v:
-            raise InputError(f"{t.name} is seen by no view; use fewer tiles")
     tile_settings = dataclasses.replace(settings, bounds=None, cell_size=lattice.h, voxel_size=None, resolution=None,
                                         max_elements=None)
     results = runner.run(plan, lambda t, k: (solve_tile, str(source), tile_settings, lattice, t, views[k]),

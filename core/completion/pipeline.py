@@ -180,8 +180,9 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
         else np.zeros((0, 3), np.float32)
     border_tree = cKDTree(open_border) if len(open_border) else None
     added = []                                   # per level: new points (normalised)
+    filling = progress.sub(0.03, 1.0)           # after the checks and the border search, never back
     for li, (radius, passes) in enumerate(levels):
-        level_progress = progress.sub(li / len(levels), (li + 1) / len(levels))
+        level_progress = filling.sub(li / len(levels), (li + 1) / len(levels))
         coarser = np.concatenate(added) if added else np.zeros((0, 3), np.float32)
         added.append(_run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, radius, passes,
                                 coarser, level_progress))

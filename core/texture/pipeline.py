@@ -165,8 +165,7 @@ def _register(mesh, views, size, left_out, progress):
     """Views aligned to each other on a ``size``² prediction (twice the blend's resolution: on a grid
     as coarse as the pixels, interpolation pulls the shifts to whole texels by ~0.1 px); those
     matching nothing near their pose join ``left_out``. Returns (views, shift per aligned view)."""
-    aligned, report = register_views(views, lambda vs, p: build_operators(mesh, vs, size, 2, p), rounds=1,
-                                     progress=progress)
+    aligned, report = register_views(views, lambda vs, p: build_operators(mesh, vs, size, 2, p), progress=progress)
     for name, a in report.items():
         if a.hopeless:
             left_out[name] = f"its photo does not match the other views: {a.why}"
@@ -290,7 +289,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
         check_fits(views, int(size))        # first of all: even the agreement check scales with the views
     views, left_out, visible = check_agreement(mesh, views, progress.sub(0.0, 0.02))
     # Settled before the unwrap and the solve, which scale with the size.
-    size = texture_size(mesh, [v.camera for v in views], size)
+    size = texture_size(mesh, [v.camera for v in views], size, visible=visible)
     check_fits(views, size)
 
     unwrapped = mesh.uv is None

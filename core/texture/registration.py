@@ -134,11 +134,11 @@ def align_views(views: List[View], ops: List[ViewOperator]) -> Dict[str, Alignme
     return report
 
 
-def register_views(views: List[View], build_ops: Callable[[List[View], object], List[ViewOperator]], rounds: int = 2,
+def register_views(views: List[View], build_ops: Callable[[List[View], object], List[ViewOperator]], rounds: int = 1,
                    progress=None) -> Tuple[List[View], Dict[str, Alignment]]:
     """``views`` with aligned cameras after ``rounds`` of :func:`align_views`, each on operators that
     ``build_ops(views, progress)`` makes for the cameras of the round before (the prediction sharpens
-    as they align)."""
+    as they align). One round by default: later ones drift by ~0.03 px a round on exact cameras."""
     progress = as_progress(progress)
     total = {v.name: np.zeros(2) for v in views}
     report: Dict[str, Alignment] = {}

@@ -75,11 +75,12 @@ def check_scale(eff: float, size: int) -> None:
                          f"{auto_size(native)} (or automatic), or closer / higher-resolution photos")
 
 
-def texture_size(mesh: TriMesh, cameras, size: Union[int, str], progress=None) -> int:
+def texture_size(mesh: TriMesh, cameras, size: Union[int, str], progress=None, visible=None) -> int:
     """The texture size to bake: ``size`` checked against the photos, or the automatic one for ``"auto"``.
 
-    Cheap (one rasterisation per view, plus an unwrap at a small size when the mesh has no UVs), so
-    callers run it before anything that scales with the size."""
+    Cheap (one rasterisation per view unless ``visible`` gives the faces each camera sees, plus an
+    unwrap at a small size when the mesh has no UVs), so callers run it before anything that scales
+    with the size."""
     from .pipeline import unwrap    # the unwrap the bake will use (it checks the mesh can be unwrapped)
 
     if size != "auto":
@@ -88,7 +89,7 @@ def texture_size(mesh: TriMesh, cameras, size: Union[int, str], progress=None) -
     if mesh.uv is None:
         probe = min(probe, _PROBE_SIZE)
         mesh = unwrap(mesh, probe)
-    native = probe / native_scale(mesh, cameras, probe, progress)
+    native = probe / native_scale(mesh, cameras, probe, progress, visible)
     if size == "auto":
         chosen = auto_size(native)
         check_scale(chosen / native, chosen)

@@ -2,7 +2,8 @@
 
 Unknowns live at voxel centres; voxel s is also the element whose stencil is (s, s+e_x, s+e_y,
 s+e_z) with g = (-1,-1,-1), e_x, e_y, e_z (normalised units, cell size 1). At the upper border the
-missing difference is dropped (Neumann). Extraction Kuhn-splits the cubes between voxel centres
+missing difference is dropped (Neumann). The elements carry the grid's shape, so the solver
+applies that stencil by slicing. Extraction Kuhn-splits the cubes between voxel centres
 (padded by one free layer so the surface closes) and runs the shared marching tetrahedra.
 """
 from __future__ import annotations
@@ -30,7 +31,7 @@ def grid_elements(shape, device) -> Elements:
         g[:, 0, axis] = -hasf
         g[:, axis + 1, axis] = hasf
     vol = torch.ones(nx * ny * nz, device=device)
-    return Elements(idx, g, vol, nx * ny * nz)
+    return Elements(idx, g, vol, nx * ny * nz, grid_shape=(nx, ny, nz))
 
 
 def _kuhn_offsets():

@@ -4,7 +4,8 @@ The discretisation enters only through :class:`Elements`: every element has 4 ve
 constant gradient ``grad x = sum_a x[idx[a]] g[a]`` and a volume. P1 tetrahedra fill it with the
 barycentric gradients; the voxel grid fills it with forward-difference stencils (a voxel, its
 +x, +y, +z neighbours, g = (-1,-1,-1), e_x, e_y, e_z; zero rows at the border = Neumann). So grid
-and FEM run this one function.
+and FEM run this one function. A grid also gives its ``grid_shape``: its stencil is then applied
+by slicing (forward differences and their adjoint), equal to the sparse product to round-off.
 
 Unknowns: x (V, L) on the simplex, jump fields y (P, 3, E); duals lambda (L, 3, E) for the
 constraint grad x^i = (A y)^i. The surface cost phi(y) is handled by its proximal map (Moreau:
@@ -16,7 +17,7 @@ from __future__ import annotations
 
 import warnings
 from dataclasses import dataclass, field
-from typing import Optional
+from typing import Optional, Tuple
 
 import torch
 
@@ -30,6 +31,7 @@ class Elements:
     g: torch.Tensor        # (E, 4, 3) gradient coefficients
     vol: torch.Tensor      # (E,) element volume (normalised units, finest cell = 1)
     n_vertices: int
+    grid_shape: Optional[Tuple[int, int, int]] = None   # the voxel grid's (nx, ny, nz): vertex = element = voxel
 
     @property
     def n(self) -> int:
@@ -78,14 +80,25 @@ def incidence(n_labels: int, order, device) -> torch.Tensor:
     return M
 
 
-def project_simplex(v: torch.Tensor) -> torch.Tensor:
-    """Euclidean projection of each column (labels along dim 0) onto the probability simplex."""
-    u, _ = torch.sort(v, dim=0, descending=True)
-    css = u.cumsum(0) - 1
-    k = torch.arange(1, v.shape[0] + 1, device=v.device, dtype=v.dtype)[:, None]
-    r = ((u - css / k) > 0).sum(0, keepdim=True).clamp_min(1)
-    theta = css.gather(0, r - 1) / r.to(v.dtype)
-    return (v - theta).clamp_min(0)
+def project_simplex(v: torch.Tensor, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+    """Euclidean projection of each column (labels along dim 0) onto the probability simplex (into
+    ``out``, which may be ``v``).
+
+    The projection is (v - theta)_+ with theta = max_k (u_1 + ... + u_k - 1) / k over the values u
+    sorted in decreasing order (that mean rises while u_k lies above it, then falls). The few labels
+    are sorted by a bubble network of row-wise max / min: each row is small enough to stay in cache,
+    where torch.sort along the short axis streams the whole field many times (14x slower on CPU for
+    5 labels)."""
+    u = list(v.unbind(0))
+    n = len(u)
+    for i in range(n - 1):
+        for j in range(n - 1 - i):
+            u[j], u[j + 1] = torch.maximum(u[j], u[j + 1]), torch.minimum(u[j], u[j + 1])
+    total = u[0] - 1
+    theta = total.clone()
+    for k in range(1, n):
+        theta = torch.maximum(theta, total.add_(u[k]) / (k + 1))
+    return torch.sub(v, theta, out=out).clamp_(min=0)
 
 
 def initial_state(n_vertices, n_elements, n_labels, n_pairs, device) -> SolverState:
@@ -94,16 +107,12 @@ def initial_state(n_vertices, n_elements, n_labels, n_pairs, device) -> SolverSt
     return SolverState(x, z(n_pairs, 3, n_elements), z(n_labels, 3, n_elements))
 
 
-class _Operators:
-    """grad and its adjoint on label-major fields: x (L, V), gradients (L, 3, E).
+class _SparseGradient:
+    """grad on label-major fields, x (L, V) -> (L, 3, E), as sparse CSR products with the (3E x V)
+    stencil matrix and its transpose, built once per solve: about 2x faster on CPU than four gathers
+    plus four index_add_ scatters (which serialise on repeated vertex ids)."""
 
-    Both are sparse CSR products with the (3E x V) stencil matrix and its transpose, built once per
-    solve: about 2x faster on CPU than four gathers plus four index_add_ scatters (which serialise
-    on repeated vertex ids), for 12 values and column indices per element and direction."""
-
-    def __init__(self, el: Elements, M: torch.Tensor):
-        self.el, self.M = el, M
-        self.L, self.P = M.shape
+    def __init__(self, el: Elements):
         E, dev = el.n, el.idx.device
         rows = (torch.arange(3, device=dev)[:, None, None] * E + torch.arange(E, device=dev)[None, :, None])
         index = torch.stack([rows.expand(3, E, 4).reshape(-1), el.idx[None].expand(3, E, 4).reshape(-1)])
@@ -114,11 +123,67 @@ class _Operators:
             self.G = G.to_sparse_csr()
             self.Gt = G.t().coalesce().to_sparse_csr()
 
-    def grad(self, x):
-        return (self.G @ x.T).T.reshape(self.L, 3, -1)
+    def apply(self, x, out=None):
+        return (self.G @ x.T).T.reshape(x.shape[0], 3, -1)
 
-    def grad_adjoint(self, lam, weight):
-        return (self.Gt @ (lam * weight).reshape(self.L, -1).T).T
+    def adjoint(self, w, out=None, plus=None):
+        g = (self.Gt @ w.reshape(w.shape[0], -1).T).T
+        return g if plus is None else g.add_(plus)
+
+
+class _GridGradient:
+    """grad on a voxel grid: x (L, V) seen as (L, nx, ny, nz), three forward differences, zero in the
+    last layer of each axis (Neumann); the adjoint is the negative backward difference. Pure slicing
+    into preallocated buffers: no index reads, no sparse products."""
+
+    def __init__(self, shape):
+        self.shape = tuple(int(n) for n in shape)
+
+    def apply(self, x, out=None):
+        L = x.shape[0]
+        out = torch.empty(L, 3, x.shape[1], device=x.device, dtype=x.dtype) if out is None else out
+        v, o = x.view(L, *self.shape), out.view(L, 3, *self.shape)
+        for axis, n in enumerate(self.shape):
+            oa, d = o[:, axis], axis + 1
+            torch.sub(v.narrow(d, 1, n - 1), v.narrow(d, 0, n - 1), out=oa.narrow(d, 0, n - 1))
+            oa.narrow(d, n - 1, 1).zero_()
+        return out
+
+    def adjoint(self, w, out=None, plus=None):
+        """plus + G^T w, (L, 3, E) -> (L, V): per axis, w[s - e] - w[s], the last layer's w left out."""
+        L = w.shape[0]
+        out = torch.empty(L, w.shape[2], device=w.device, dtype=w.dtype) if out is None else out
+        o, wv = out.view(L, *self.shape), w.view(L, 3, *self.shape)
+        out.zero_() if plus is None else out.copy_(plus)
+        for axis, n in enumerate(self.shape):
+            if n < 2:
+                continue
+            wa, d = wv[:, axis], axis + 1
+            o.narrow(d, 0, n - 1).sub_(wa.narrow(d, 0, n - 1))
+            o.narrow(d, 1, n - 1).add_(wa.narrow(d, 0, n - 1))
+        return out
+
+
+class _Operators:
+    """grad, its adjoint and the jump map A on label-major fields: x (L, V), gradients (L, 3, E)."""
+
+    def __init__(self, el: Elements, M: torch.Tensor):
+        self.el, self.M = el, M
+        self.L, self.P = M.shape
+        self.stencil = _SparseGradient(el) if el.grid_shape is None else _GridGradient(el.grid_shape)
+
+    def grad(self, x, out=None):
+        """``out``: an (L, 3, E) buffer the result may be written into."""
+        return self.stencil.apply(x, out)
+
+    def grad_adjoint(self, lam, weight=None, out=None, plus=None):
+        """plus + G^T (weight * lam); ``weight`` None = unit volumes, ``plus`` None = 0."""
+        return self.stencil.adjoint(lam if weight is None else lam * weight, out, plus)
+
+    def residual_(self, r, y):
+        """r -= A y, in place."""
+        r.view(self.L, -1).addmm_(self.M, y.reshape(self.P, -1), alpha=-1)
+        return r
 
     def jumps(self, y):
         """(A y): (P, 3, E) -> (L, 3, E)."""
@@ -127,6 +192,11 @@ class _Operators:
     def jumps_adjoint(self, lam):
         """A^T lambda = lambda^j - lambda^i per pair: (L, 3, E) -> (P, 3, E)."""
         return (self.M.T @ lam.reshape(self.L, -1)).reshape(self.P, 3, -1)
+
+    def dual_step(self, y, lam, t, out):
+        """out = y + t A^T lambda."""
+        torch.addmm(y.reshape(self.P, -1), self.M.T, lam.reshape(self.L, -1), alpha=t, out=out.view(self.P, -1))
+        return out
 
 
 def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: int, state: Optional[SolverState] = None,
@@ -147,21 +217,25 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     tau_acc.index_add_(0, el.idx.reshape(-1), (el.vol[:, None] * el.g.abs().sum(2)).reshape(-1))
     tau = 1.0 / tau_acc.clamp_min(1e-12)
     tau_y = 0.5
+    # Unit volumes (the grid) weigh nothing: lambda enters the adjoint as it is.
+    weight = None if bool((el.vol == 1).all()) else el.vol
     vol = el.vol
     x_bar, y_bar = x.clone(), y.clone()
+    # Every iteration writes into these buffers (fresh large tensors cost page faults on CPU).
+    x_new, y_new = torch.empty_like(x), torch.empty_like(y)
+    r, a = torch.empty_like(lam), torch.empty_like(x)
     history = []
     gap, energy = float("inf"), float("inf")
     it = 0
     while it < max_iterations:
-        lam.addcmul_(sigma, ops.grad(x_bar) - ops.jumps(y_bar))
-        x_new = project_simplex(x - tau * (rho_t + ops.grad_adjoint(lam, vol)))
-        y_new = y + tau_y * ops.jumps_adjoint(lam)
-        w = y_new / tau_y
-        shapes.project_(w)
-        y_new.sub_(w, alpha=tau_y)
-        torch.sub(2 * x_new, x, out=x_bar)
-        torch.sub(2 * y_new, y, out=y_bar)
-        x, y = x_new, y_new
+        lam.addcmul_(sigma, ops.residual_(ops.grad(x_bar, out=r), y_bar))
+        v = ops.grad_adjoint(lam, weight, out=a, plus=rho_t)
+        x_new = project_simplex(torch.addcmul(x, tau, v, value=-1, out=x_new), out=x_new)
+        shapes.prox_(ops.dual_step(y, lam, tau_y, out=y_new), tau_y)
+        torch.lerp(x, x_new, 2.0, out=x_bar)
+        torch.lerp(y, y_new, 2.0, out=y_bar)
+        x, x_new = x_new, x
+        y, y_new = y_new, y
         it += 1
         if it % check_every == 0 or it == max_iterations:
             energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol)

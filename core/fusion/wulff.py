@@ -173,6 +173,7 @@ class ShapeBank:
             self.groups.append((kind, slice(start, stop), t([m.a for m in members])[:, None, None],
                                 t([m.b for m in members])[:, None], t([m.c for m in members])[:, :, None]))
             start = stop
+        self._centre_axes = [[k for k in range(3) if bool(group[4][:, k].any())] for group in self.groups]
 
     def project_(self, q: torch.Tensor) -> None:
         """Project q (P, 3, E) onto the pair shapes, in place."""
@@ -186,6 +187,24 @@ class ShapeBank:
                 xy.mul_(torch.clamp(a * torch.rsqrt((xy * xy).sum(1, keepdim=True).clamp_min(1e-24)), max=1.0))
                 d[:, 2].clamp_(-b, b)
             d.add_(c)
+
+    def prox_(self, q: torch.Tensor, t: float) -> None:
+        """q <- prox_{t phi}(q) = q - t Pi_W(q / t) = q - Pi_{tW}(q) (Moreau), in place: with d = q - t c,
+        the ball's residual is d (1 - t a / |d|)_+, the cylinder's that on d_xy and d_z minus d_z
+        clamped to +-t b. One pass fewer than projecting a copy, no copy, and the centres are
+        subtracted only along the axes where some centre is off zero."""
+        for (kind, sl, a, b, c), axes in zip(self.groups, self._centre_axes):
+            d = q[sl]
+            for k in axes:
+                d[:, k].sub_(c[:, k], alpha=t)
+            part = d if kind == "ball" else d[:, :2]
+            norm2 = torch.mul(part[:, 0], part[:, 0])
+            for k in range(1, part.shape[1]):
+                norm2.addcmul_(part[:, k], part[:, k])
+            part.mul_(norm2.clamp_min_(1e-24).rsqrt_().mul_(-t * a[:, 0]).add_(1).clamp_(min=0)[:, None])
+            if kind == "cylinder":
+                dz = d[:, 2]
+                dz.sub_(torch.maximum(torch.minimum(dz, t * b), -t * b))
 
     def support(self, y: torch.Tensor) -> torch.Tensor:
         """phi(y) summed over pairs: (P, 3, E) -> (E,)."""

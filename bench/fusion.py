@@ -34,6 +34,7 @@ import numpy as np
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 TSDF_FOOTPRINTS = (0.5, 1.0, 2.0)
+TILE_CELLS = 72 ** 3        # the solver floor's second grid: about one automatic city or one district tile
 DEGRADE = ["--depth-noise", "0.005", "--outliers", "0.01", "--wrong-class", "0.15", "--soft-classes", "--no-photos"]
 
 
@@ -328,27 +329,51 @@ def _copy_bandwidth() -> float:
 
 
 def _iteration_floor(resolution: int):
-    """Time of one solver iteration on a grid of ``resolution`` cells vs bytes touched / copy bandwidth."""
+    """One solver iteration on a cubic grid of about ``resolution`` cells (the urban priors, as fuse
+    prunes them), by the grid's slicing stencil and by the sparse (FEM) path on the same elements,
+    against the memory-bandwidth floor. Per iteration = (time of 2k iterations - time of k) / k, so
+    the set-up and the final gap check cancel; best of 3."""
+    import dataclasses
+
     import torch
 
     from hifi3d.core.fusion.grid import grid_elements
-    from hifi3d.core.fusion.solver import bytes_per_iteration, solve, state_bytes
-    from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, pair_shapes
+    from hifi3d.core.fusion.solver import bytes_per_iteration, floor_bytes_per_iteration, solve
+    from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, pair_shapes, redundant_pairs
 
     labels = ["free", "ground", "building", "roof", "vegetation"]
     n = int(round(np.cbrt(resolution)))
     el = grid_elements((n, n, n), "cpu")
-    bank = ShapeBank(pair_shapes(labels, URBAN_PRIORS, 0.3), "cpu")
-    rho = torch.randn(el.n_vertices, 5, generator=torch.Generator().manual_seed(0))
-    solve(el, rho, bank, 3, tol_gap=0, tol_energy=0, check_every=10**9)
-    t = time.perf_counter()
-    iters = 20
-    solve(el, rho, bank, iters, tol_gap=0, tol_energy=0, check_every=10**9)
-    per_iter = (time.perf_counter() - t) / iters
-    touched = bytes_per_iteration(el.n_vertices, el.n, 5, 10)
-    state = 2 * state_bytes(el.n_vertices, el.n, 5, 10)     # every state array read and written once
-    bw = _copy_bandwidth()
-    return el.n, per_iter, touched, state, bw
+    shapes = pair_shapes(labels, URBAN_PRIORS, 0.3)
+    bank = ShapeBank(shapes, "cpu", skip=redundant_pairs(shapes, len(labels)))
+    P = len(bank.order)
+    rho = torch.randn(el.n_vertices, len(labels), generator=torch.Generator().manual_seed(0))
+
+    def per_iteration(elements, k):
+        def run(its):
+            t = time.perf_counter()
+            solve(elements, rho, bank, its, tol_gap=0, tol_energy=0, check_every=10**9)
+            return time.perf_counter() - t
+        return min((run(2 * k) - run(k)) / k for _ in range(3))
+
+    grid = per_iteration(el, 10)
+    sparse = per_iteration(dataclasses.replace(el, grid_shape=None), 3)
+    touched = bytes_per_iteration(el.n, len(labels), P)
+    floor = floor_bytes_per_iteration(el.n_vertices, el.n, len(labels), P)
+    return el.n, grid, sparse, touched, floor, _copy_bandwidth()
+
+
+def _print_floors(resolution: int):
+    """The iteration against the floor on the --resolution grid and on one of about a district tile's size."""
+    import torch
+
+    for cells in sorted({resolution, TILE_CELLS}):
+        n, grid, sparse, touched, floor, bw = _iteration_floor(cells)
+        print(f"solver iteration on a {n:,}-voxel grid (5 labels, {torch.get_num_threads()} threads): "
+              f"{grid * 1e3:.1f} ms (sparse path {sparse * 1e3:.1f} ms). Copy bandwidth {bw / 1e9:.2f} GB/s. "
+              f"Estimated traffic {touched / 2**20:.0f} MiB -> {touched / bw * 1e3:.1f} ms "
+              f"({grid / (touched / bw):.1f}x); floor (every array streamed once) {floor / 2**20:.0f} MiB -> "
+              f"{floor / bw * 1e3:.1f} ms ({grid / (floor / bw):.1f}x)")
 
 
 # -- main ---------------------------------------------------------------------------------------
@@ -468,6 +493,7 @@ def main(argv=None):
                    help="also the automatic, 2x finer and pixel-footprint cell sizes on a crop (--crop)")
     p.add_argument("--crop", type=float, default=0.125, help="share of the focus box's ground area for --finer")
     p.add_argument("--cache", type=pathlib.Path, help="folder keeping the fused grid/FEM meshes for reruns")
+    p.add_argument("--floor-only", action="store_true", help="only the solver iteration against the bandwidth floor")
     p.add_argument("--worker", choices=("fem", "grid", "tsdf"), help=argparse.SUPPRESS)
     p.add_argument("--cell-size", type=float, default=0.0, help=argparse.SUPPRESS)
     p.add_argument("--views", type=int, help=argparse.SUPPRESS)
@@ -480,6 +506,12 @@ def main(argv=None):
 
     global CACHE
     CACHE = args.cache
+    if args.floor_only:
+        import torch
+
+        torch.set_num_threads(int(os.environ.get("HIFI3D_BENCH_THREADS", "2")))
+        _print_floors(args.resolution)
+        return 0
     tmp = pathlib.Path(tempfile.mkdtemp(prefix="hifi3d-bench-"))
     cities = args.city or [_make_city(tmp / f"city{seed}", seed, "MEDIUM", 32) for seed in args.seeds]
     import torch
@@ -510,11 +542,8 @@ def main(argv=None):
                 r = _child(city64, m, base_res * k, views=32, iterations=60, evaluate=False)
                 cells.append(f"{r['seconds']:.1f} / {r['peak_mb']:.0f} ({r['elements']:,} el)")
             print(f"| {m} | " + " | ".join(cells) + " |")
-    n, per_iter, touched, state, bw = _iteration_floor(args.resolution)
-    print(f"\nsolver iteration on a {n:,}-voxel grid (5 labels): {per_iter * 1e3:.1f} ms. Measured copy bandwidth "
-          f"{bw / 1e9:.2f} GB/s. Estimated traffic of the implementation {touched / 2**20:.0f} MiB -> "
-          f"{touched / bw * 1e3:.1f} ms ({per_iter / (touched / bw):.1f}x); state read+written once "
-          f"{state / 2**20:.0f} MiB -> floor {state / bw * 1e3:.1f} ms ({per_iter / (state / bw):.1f}x)")
+    print()
+    _print_floors(args.resolution)
     return 0
 
 

@@ -62,11 +62,18 @@ def state_bytes(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -
     return n_vertices * per_vertex + n_elements * per_element
 
 
-def bytes_per_iteration(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -> int:
-    """Estimated memory traffic of one iteration of :func:`solve` as written (each torch op streams its
-    operands and its temporary result: about 97 floats per element and label, 66 per element and
-    pair, 40 for stencils and ids, 16 per vertex and label)."""
-    return 4 * (n_elements * (97 * n_labels + 66 * n_pairs + 40) + n_vertices * 16 * n_labels)
+def bytes_per_iteration(n_cells: int, n_labels: int, n_pairs: int) -> int:
+    """Estimated memory traffic of one iteration of :func:`solve` on a grid of ``n_cells`` as written
+    (each torch op streams its operands and its result; the simplex network's rows stay in cache):
+    about 72 floats per cell and label, 46 per cell and pair."""
+    return 4 * n_cells * (72 * n_labels + 46 * n_pairs + 4)
+
+
+def floor_bytes_per_iteration(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int) -> int:
+    """The memory-bandwidth floor of one iteration: every array it must touch streamed once (x and its
+    extrapolation read and written, rho and tau read; lambda, y and its extrapolation read and
+    written, sigma read)."""
+    return 4 * (n_vertices * (5 * n_labels + 1) + n_elements * (6 * n_labels + 12 * n_pairs + 3))
 
 
 def incidence(n_labels: int, order, device) -> torch.Tensor:
@@ -185,16 +192,15 @@ class _Operators:
         r.view(self.L, -1).addmm_(self.M, y.reshape(self.P, -1), alpha=-1)
         return r
 
-    def jumps(self, y):
-        """(A y): (P, 3, E) -> (L, 3, E)."""
-        return (self.M @ y.reshape(self.P, -1)).reshape(self.L, 3, -1)
+    def jumps_adjoint(self, lam, out=None):
+        """A^T lambda = lambda^j - lambda^i per pair: (L, 3, E) -> (P, 3, E), into ``out`` when given."""
+        out = torch.empty(self.P, *lam.shape[1:], device=lam.device, dtype=lam.dtype) if out is None else out
+        torch.mm(self.M.T, lam.reshape(self.L, -1), out=out.view(self.P, -1))
+        return out
 
-    def jumps_adjoint(self, lam):
-        """A^T lambda = lambda^j - lambda^i per pair: (L, 3, E) -> (P, 3, E)."""
-        return (self.M.T @ lam.reshape(self.L, -1)).reshape(self.P, 3, -1)
-
-    def dual_step(self, y, lam, t, out):
-        """out = y + t A^T lambda."""
+    def dual_step(self, y, lam, t, out=None):
+        """y + t A^T lambda, into ``out`` when given."""
+        out = torch.empty_like(y) if out is None else out
         torch.addmm(y.reshape(self.P, -1), self.M.T, lam.reshape(self.L, -1), alpha=t, out=out.view(self.P, -1))
         return out
 
@@ -238,7 +244,7 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
         y, y_new = y_new, y
         it += 1
         if it % check_every == 0 or it == max_iterations:
-            energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol)
+            energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol, (r, y_new, a))
             gap = (energy - dual) / max(abs(energy), abs(dual), 1e-9)
             progress(it / max_iterations, f"primal-dual iteration {it}, gap {gap:.2e}")
             if stopped(history, it, energy, gap, tol_gap, tol_energy):
@@ -253,17 +259,19 @@ def stopped(history: list, it: int, energy: float, gap: float, tol_gap: float, t
     return gap < tol_gap or stalled
 
 
-def _bounds(ops, rho, shapes, x, y, lam, vol):
-    """A feasible primal energy and a dual lower bound.
+def _bounds(ops, rho, shapes, x, y, lam, vol, scratch=(None, None, None)):
+    """A feasible primal energy and a dual lower bound (``scratch``: free (L, 3, E), (P, 3, E) and
+    (L, V) buffers, or None).
 
     Primal: y is corrected by the least-norm fix A^T r / L of the residual r = grad x - A y (A A^T
     is the complete-graph Laplacian and r sums to zero over labels), so (x, y') is feasible.
     Dual: lambda is scaled per element into the Wulff constraints (they contain 0), which makes
     sum_v min_l (rho + G* lambda)_v a valid lower bound.
     """
-    r = ops.grad(x) - ops.jumps(y)
-    y_feasible = y + ops.jumps_adjoint(r) / ops.L
+    r_buf, y_buf, v_buf = scratch
+    r = ops.residual_(ops.grad(x, out=r_buf), y)
+    y_feasible = ops.dual_step(y, r, 1.0 / ops.L, out=y_buf)
     energy = (rho * x).sum() + (vol * shapes.support(y_feasible)).sum()
-    scale = 1.0 / shapes.gauge(ops.jumps_adjoint(lam)).clamp_min(1.0)
-    dual = (rho + ops.grad_adjoint(lam, vol * scale)).min(0).values.sum()
+    scale = shapes.gauge(ops.jumps_adjoint(lam, out=y_buf)).clamp_min_(1.0).reciprocal_()
+    dual = ops.grad_adjoint(lam, vol * scale, out=v_buf, plus=rho).amin(0).sum()
     return float(energy), float(dual)

@@ -191,53 +191,64 @@ class ShapeBank:
     def prox_(self, q: torch.Tensor, t: float) -> None:
         """q <- prox_{t phi}(q) = q - t Pi_W(q / t) = q - Pi_{tW}(q) (Moreau), in place: with d = q - t c,
         the ball's residual is d (1 - t a / |d|)_+, the cylinder's that on d_xy and d_z minus d_z
-        clamped to +-t b. One pass fewer than projecting a copy, no copy, and the centres are
-        subtracted only along the axes where some centre is off zero."""
+        clamped to +-t b. One pass fewer than projecting a copy, and no copy."""
         for (kind, sl, a, b, c), axes in zip(self.groups, self._centre_axes):
             d = q[sl]
             for k in axes:
                 d[:, k].sub_(c[:, k], alpha=t)
             part = d if kind == "ball" else d[:, :2]
-            norm2 = torch.mul(part[:, 0], part[:, 0])
-            for k in range(1, part.shape[1]):
-                norm2.addcmul_(part[:, k], part[:, k])
-            part.mul_(norm2.clamp_min_(1e-24).rsqrt_().mul_(-t * a[:, 0]).add_(1).clamp_(min=0)[:, None])
+            # rsqrt(0) = inf gives the factor 0, right for d = 0
+            part.mul_(_squared_norm(part).rsqrt_().mul_(-t * a[:, 0]).add_(1).clamp_(min=0)[:, None])
             if kind == "cylinder":
                 dz = d[:, 2]
-                dz.sub_(torch.maximum(torch.minimum(dz, t * b), -t * b))
+                dz.sub_(torch.clamp(dz, -t * b, t * b))
+
+    def _centre_dot(self, v, c, axes):
+        """<v, c> per pair and element, over the axes where some centre is off zero."""
+        out = torch.zeros(v.shape[0], v.shape[2], device=v.device, dtype=v.dtype)
+        for k in axes:
+            out.addcmul_(v[:, k], c[:, k])
+        return out
 
     def support(self, y: torch.Tensor) -> torch.Tensor:
         """phi(y) summed over pairs: (P, 3, E) -> (E,)."""
         total = torch.zeros(y.shape[2], device=y.device, dtype=y.dtype)
-        for kind, sl, a, b, c in self.groups:
+        for (kind, sl, a, b, c), axes in zip(self.groups, self._centre_axes):
             v = y[sl]
-            lin = (v * c).sum(1)
-            # (v * v).sum(1).sqrt(): torch's norm over the middle axis is several times slower on CPU.
+            cost = self._centre_dot(v, c, axes)
             if kind == "ball":
-                total += (a[:, 0] * (v * v).sum(1).sqrt() + lin).sum(0)
+                cost.addcmul_(_squared_norm(v).sqrt_(), a[:, 0])
             else:
-                xy = v[:, :2]
-                total += (a[:, 0] * (xy * xy).sum(1).sqrt() + b * v[:, 2].abs() + lin).sum(0)
+                cost.addcmul_(_squared_norm(v[:, :2]).sqrt_(), a[:, 0]).addcmul_(v[:, 2].abs(), b)
+            total += cost.sum(0)
         return total
 
     def gauge(self, q: torch.Tensor) -> torch.Tensor:
         """max over pairs of the gauge of q (P, 3, E): q / gauge lies on the boundary of W."""
         out = torch.zeros(q.shape[2], device=q.device, dtype=q.dtype)
-        for kind, sl, a, b, c in self.groups:
+        for (kind, sl, a, b, c), axes in zip(self.groups, self._centre_axes):
             v = q[sl]
             if kind == "ball":
-                g = _disc_gauge(v, c, a[:, 0])
+                g = self._disc_gauge(v, c, a[:, 0], axes)
             else:
-                g = _disc_gauge(v[:, :2], c[:, :2], a[:, 0])
-                gz = torch.where(v[:, 2] > 0, v[:, 2] / (b + c[:, 2]), -v[:, 2] / (b - c[:, 2]))
-                g = torch.maximum(g, gz)
-            out = torch.maximum(out, g.max(0).values)
+                g = self._disc_gauge(v[:, :2], c[:, :2], a[:, 0], [k for k in axes if k < 2])
+                # b +- c_z > 0, so the larger of the two quotients is the one of v_z's sign
+                vz = v[:, 2]
+                g = torch.maximum(g, torch.maximum(vz / (b + c[:, 2]), vz / (c[:, 2] - b)))
+            out = torch.maximum(out, g.amax(0))
         return out
 
+    def _disc_gauge(self, v, c, r, axes):
+        """Smallest t >= 0 with |v - t c| <= t r (origin strictly inside c + B(r)); r (P, 1)."""
+        k = r * r - (c * c).sum(1)
+        vc = self._centre_dot(v, c, axes)
+        root = torch.mul(vc, vc).addcmul_(_squared_norm(v), k).sqrt_()
+        return root.sub_(vc).div_(k)
 
-def _disc_gauge(v, c, r):
-    """Smallest t >= 0 with |v - t c| <= t r (origin strictly inside c + B(r))."""
-    k = r * r - (c * c).sum(1)
-    vc = (v * c).sum(1)
-    vv = (v * v).sum(1)
-    return (torch.sqrt(vc * vc + k * vv) - vc) / k
+
+def _squared_norm(v):
+    """|v|^2 over dim 1 as row products: torch's norm over the middle axis is several times slower on CPU."""
+    out = torch.mul(v[:, 0], v[:, 0])
+    for k in range(1, v.shape[1]):
+        out.addcmul_(v[:, k], v[:, k])
+    return out

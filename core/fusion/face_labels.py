@@ -19,23 +19,41 @@ from ..texture.raster import rasterize
 from ..types import Camera, SemanticMesh, ViewSet
 
 
-def visible_pixels(vertices: np.ndarray, faces: np.ndarray, camera: Camera, tolerance: float, every_pixel: bool):
+def in_view(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, camera: Camera) -> np.ndarray:
+    """Ids of the faces that may cover a pixel of ``camera`` or have their centre round to one: the
+    rest lie wholly behind it or wholly beyond one side of the image (outcodes, the exact trivial
+    reject of line clipping), so a view of a district rasterises its own part of the mesh, not all of it."""
+    w, h = camera.width - 0.5, camera.height - 0.5
+    with np.errstate(invalid="ignore"):
+        code = ((xy[:, 0] < -0.5).astype(np.uint8) << 1 | (xy[:, 0] > w) << 2 | (xy[:, 1] < -0.5) << 3
+                | (xy[:, 1] > h) << 4).astype(np.uint8)
+    code[~(z > 0)] = 1                # behind the camera: only a face wholly behind is rejected
+    c = code[faces]
+    return np.nonzero((c[:, 0] & c[:, 1] & c[:, 2]) == 0)[0]
+
+
+def visible_pixels(vertices: np.ndarray, faces: np.ndarray, camera: Camera, tolerance: float, every_pixel: bool,
+                   centres: np.ndarray = None):
     """(face ids, rows, cols, the mesh's depth there) of what ``camera`` sees of the mesh: each face's
     centre where it projects into the image no more than ``tolerance`` behind the mesh's own
     rasterised depth; with ``every_pixel`` also each hit pixel with the face it hits (a face's centre
-    is then only used where no pixel centre falls on the face)."""
+    is then only used where no pixel centre falls on the face). ``centres`` are the faces' centres
+    (computed when not given)."""
     xy, z = camera.project(vertices)
-    raster = rasterize(xy, z, faces, camera.height, camera.width)
-    uv, zc = camera.project(vertices[faces].mean(1))
+    near = in_view(xy, z, faces, camera)
+    raster = rasterize(xy, z, faces[near], camera.height, camera.width)
+    hit_face = np.where(raster.face >= 0, near[np.maximum(raster.face, 0)], -1)
+    centres = vertices[faces].mean(1) if centres is None else centres
+    uv, zc = camera.project(centres[near])
     c, r = np.rint(uv[:, 0]), np.rint(uv[:, 1])
     ok = (zc > 0) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
     idx = np.nonzero(ok)[0]
     c, r = c[idx].astype(np.int64), r[idx].astype(np.int64)
     seen = zc[idx] <= raster.depth[r, c] + tolerance
-    f, rows, cols, depth = idx[seen], r[seen], c[seen], zc[idx][seen]
+    f, rows, cols, depth = near[idx[seen]], r[seen], c[seen], zc[idx][seen]
     if every_pixel:
         pr, pc = np.nonzero(raster.hit)
-        pf = raster.face[pr, pc]
+        pf = hit_face[pr, pc]
         lone = ~np.isin(f, pf)
         f, rows, cols = np.r_[pf, f[lone]], np.r_[pr, rows[lone]], np.r_[pc, cols[lone]]
         depth = np.r_[raster.depth[pr, pc], depth[lone]]
@@ -53,8 +71,9 @@ def class_evidence(vertices: np.ndarray, faces: np.ndarray, viewset: ViewSet, to
     n_classes = len(viewset.labels) - 1
     scores = np.zeros((len(faces), n_classes))
     count = np.zeros(len(faces))
+    centres = vertices[faces].mean(1)
     for v in viewset.views:
-        f, rows, cols, depth = visible_pixels(vertices, faces, v.camera, tolerance, every_pixel)
+        f, rows, cols, depth = visible_pixels(vertices, faces, v.camera, tolerance, every_pixel, centres)
         p = v.class_probabilities(n_classes)[rows, cols].astype(np.float64)
         keep = p.sum(1) > 0                   # free/unknown pixels carry no class evidence
         if np.isfinite(depth_agreement) and v.depth is not None:
@@ -78,9 +97,8 @@ def nearest_seen(centres: np.ndarray, labels: np.ndarray, seen: np.ndarray) -> n
 
 def face_adjacency(faces: np.ndarray) -> sp.csr_matrix:
     """(F, F) 0/1 matrix of faces sharing an edge."""
-    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
-    _, edge_id = np.unique(edges, axis=0, return_inverse=True)
-    edge_id = edge_id.reshape(-1)
+    edges = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2).astype(np.int64), axis=1)
+    _, edge_id = np.unique(edges[:, 0] * (int(faces.max()) + 1) + edges[:, 1], return_inverse=True)   # 1-D keys sort 10x faster
     face = np.repeat(np.arange(len(faces)), 3)
     incidence = sp.csr_matrix((np.ones(len(face)), (face, edge_id)), shape=(len(faces), edge_id.max() + 1))
     adjacency = (incidence @ incidence.T).tocsr()

@@ -5,7 +5,8 @@ import pytest
 from hifi3d.core import SemanticMesh
 from hifi3d.core.errors import InputError
 from hifi3d.core.fusion import FusionSettings
-from hifi3d.core.fusion.face_labels import class_evidence, face_adjacency, view_labels, visible_pixels
+from hifi3d.core.fusion.face_labels import class_evidence, face_adjacency, in_view, view_labels, visible_pixels
+from hifi3d.core.texture.raster import rasterize
 from hifi3d.core.synth.primitive_views import box_on_ground
 
 
@@ -54,6 +55,25 @@ def test_only_faces_the_view_sees_get_its_pixels(scene):
             seen[f] = True
         assert not seen[under_box].any()
         assert seen[truth == 3].mean() > 0.95
+
+
+def test_the_view_culling_keeps_every_face_the_view_can_hit_or_round_its_centre_to(scene):
+    views, verts, faces, _ = scene
+    for v in views.views:
+        xy, z = v.camera.project(verts)
+        near = in_view(xy, z, faces, v.camera)
+        assert 0 < len(near) < len(faces)                       # the 6 m ground reaches out of every view
+        raster = rasterize(xy, z, faces, v.camera.height, v.camera.width)
+        assert np.isin(np.unique(raster.face[raster.hit]), near).all()
+        uv, zc = v.camera.project(verts[faces].mean(1))
+        c, r = np.rint(uv[:, 0]), np.rint(uv[:, 1])
+        rounds_in = (zc > 0) & (c >= 0) & (c < v.camera.width) & (r >= 0) & (r < v.camera.height)
+        assert np.isin(np.nonzero(rounds_in)[0], near).all()
+        kept = np.zeros(len(faces), bool)
+        kept[near] = True
+        outside = ~kept
+        assert np.all((xy[faces[outside]][..., 0] < -0.5).all(1) | (xy[faces[outside]][..., 0] > v.camera.width - 0.5).all(1)
+                      | (xy[faces[outside]][..., 1] < -0.5).all(1) | (xy[faces[outside]][..., 1] > v.camera.height - 0.5).all(1))
 
 
 def test_view_labels_fix_a_wrong_volumetric_label_and_keep_it_where_nothing_is_seen(scene):

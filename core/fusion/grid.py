@@ -3,7 +3,8 @@
 Unknowns live at voxel centres; voxel s is also the element whose stencil is (s, s+e_x, s+e_y,
 s+e_z) with g = (-1,-1,-1), e_x, e_y, e_z (normalised units, cell size 1). At the upper border the
 missing difference is dropped (Neumann). The elements carry the grid's shape, so the solver
-applies that stencil by slicing. Extraction Kuhn-splits the cubes between voxel centres
+applies that stencil by slicing. A solve is warm-started from the same problem on cells twice as
+large (:func:`coarse_costs`, :func:`prolong_state`). Extraction Kuhn-splits the cubes between voxel centres
 (padded by one free layer so the surface closes) and runs the shared marching tetrahedra.
 """
 from __future__ import annotations
@@ -14,7 +15,7 @@ import numpy as np
 import torch
 
 from .extraction import marching_tetrahedra
-from .solver import Elements
+from .solver import Elements, SolverState
 
 
 def grid_elements(shape, device) -> Elements:
@@ -32,6 +33,42 @@ def grid_elements(shape, device) -> Elements:
         g[:, axis + 1, axis] = hasf
     vol = torch.ones(nx * ny * nz, device=device)
     return Elements(idx, g, vol, nx * ny * nz, grid_shape=(nx, ny, nz))
+
+
+def coarse_shape(shape):
+    """The grid of cells twice as large that covers ``shape`` (odd sizes rounded up)."""
+    return tuple(-(-int(n) // 2) for n in shape)
+
+
+def coarse_costs(rho: np.ndarray, shape) -> np.ndarray:
+    """Data (V, L) of the grid of cells twice as large: the 8 children's costs summed (a missing child
+    adds 0), / 4 because a coarse unit face stands for 4 fine faces, so data and surface cost keep
+    the fine problem's balance."""
+    coarse, L = coarse_shape(shape), rho.shape[1]
+    full = np.zeros((2 * coarse[0], 2 * coarse[1], 2 * coarse[2], L), np.float32)
+    full[:shape[0], :shape[1], :shape[2]] = rho.reshape(*shape, L)
+    return full.reshape(coarse[0], 2, coarse[1], 2, coarse[2], 2, L).sum((1, 3, 5)).reshape(-1, L) / 4
+
+
+def prolong_state(state: SolverState, shape) -> SolverState:
+    """A solver state on ``shape`` from one on :func:`coarse_shape` (shape): x and lambda copied to
+    the 8 children; the jumps y kept on the children whose forward difference crosses a block face
+    (where the copied x jumps), 0 inside the blocks."""
+    coarse, n = coarse_shape(shape), int(np.prod(shape))
+
+    def children(t):        # (..., cx, cy, cz) -> (..., nx, ny, nz)
+        for axis in range(3):
+            t = t.repeat_interleave(2, dim=t.dim() - 3 + axis)
+        return t[..., :shape[0], :shape[1], :shape[2]]
+
+    L, P, dev = state.x.shape[1], state.y.shape[0], state.x.device
+    x = children(state.x.T.reshape(L, *coarse)).reshape(L, n).T.contiguous()
+    lam = children(state.lam.reshape(L, 3, *coarse)).reshape(L, 3, n).contiguous()
+    odd = [torch.arange(s, device=dev) % 2 == 1 for s in shape]
+    crossing = torch.stack([odd[0][:, None, None].expand(*shape), odd[1][None, :, None].expand(*shape),
+                            odd[2][None, None, :].expand(*shape)])
+    y = (children(state.y.reshape(P, 3, *coarse)) * crossing).reshape(P, 3, n)
+    return SolverState(x, y, lam)
 
 
 def _kuhn_offsets():

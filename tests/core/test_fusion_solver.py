@@ -52,9 +52,9 @@ def test_a_grid_solve_equals_the_sparse_solve_to_round_off():
     runs = [solve(e, rho, _urban_bank(), 150, tol_gap=0, tol_energy=0, check_every=50) for e in (el, _sparse(el))]
     grid, sparse = runs
     assert grid.iterations == sparse.iterations == 150
-    assert (grid.state.x - sparse.state.x).abs().max() < 1e-5
-    assert (grid.state.y - sparse.state.y).abs().max() < 1e-5
-    assert grid.energy == pytest.approx(sparse.energy, rel=1e-5) and grid.gap == pytest.approx(sparse.gap, abs=1e-5)
+    assert (grid.state.x - sparse.state.x).abs().max() < 2e-6
+    assert (grid.state.y - sparse.state.y).abs().max() < 4e-6
+    assert grid.energy == pytest.approx(sparse.energy, rel=1e-5) and grid.gap == pytest.approx(sparse.gap, abs=1e-6)
 
 
 def test_the_in_place_prox_is_the_moreau_residual_of_the_projection(rng):
@@ -77,3 +77,31 @@ def test_simplex_projection_into_itself_equals_the_copy(rng):
     copy = project_simplex(v)
     assert project_simplex(v, out=v) is v and torch.equal(v, copy)
     assert torch.allclose(copy.sum(0), torch.ones(200, dtype=torch.float64))
+
+
+def test_a_coarse_state_prolongs_to_a_fine_one_that_keeps_the_constraint_and_the_data(rng):
+    """Cells twice as large: their data sum the children's / 4, and a coarse state with grad x = A y
+    becomes a fine one with grad x = A y (x copied, y on the block faces)."""
+    from hifi3d.core.fusion.grid import coarse_costs, coarse_shape, prolong_state
+    from hifi3d.core.fusion.solver import SolverState
+
+    shape = (7, 6, 5)
+    coarse = coarse_shape(shape)
+    assert coarse == (4, 3, 3)
+    rho = rng.normal(size=(int(np.prod(shape)), 5)).astype(np.float32)
+    rc = coarse_costs(rho, shape)
+    assert rc.shape == (36, 5) and np.allclose(rc.sum(0), rho.sum(0) / 4, atol=1e-4)
+    assert np.allclose(rc[0], rho.reshape(*shape, 5)[:2, :2, :2].sum((0, 1, 2)) / 4, atol=1e-5)
+
+    bank = ShapeBank(pair_shapes(LABELS, URBAN_PRIORS, 0.3), "cpu")          # every pair: A A^T = 5 I - 1 1^T
+    M = incidence(5, bank.order, "cpu")
+    labels = torch.tensor(rng.integers(0, 5, int(np.prod(coarse))))
+    x = torch.nn.functional.one_hot(labels, 5).float()
+    ops = _Operators(grid_elements(coarse, "cpu"), M)
+    y = ops.jumps_adjoint(ops.grad(x.T.contiguous())) / 5
+    assert torch.allclose(ops.residual_(ops.grad(x.T.contiguous()), y), torch.zeros(1), atol=1e-6)
+    fine = prolong_state(SolverState(x, y, torch.zeros(5, 3, x.shape[0])), shape)
+    assert fine.x.shape == (210, 5) and torch.equal(fine.x.reshape(*shape, 5)[1, 3, 4], x.reshape(*coarse, 5)[0, 1, 2])
+    fine_ops = _Operators(grid_elements(shape, "cpu"), M)
+    residual = fine_ops.residual_(fine_ops.grad(fine.x.T.contiguous()), fine.y)
+    assert residual.abs().max() < 1e-6 and fine.y.abs().sum() > 0

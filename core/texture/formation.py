@@ -148,6 +148,14 @@ class SparseChain:
         return x
 
 
+def adjoint(A, x):
+    """``Aᵀ x`` for a CSR matrix or a :class:`SparseChain` without forming ``Aᵀ``: scipy's transpose
+    of a CSR factor is a free CSC view, whereas a CSR copy of it costs a sort of all non-zeros."""
+    for f in getattr(A, "factors", [A]):
+        x = f.T @ x
+    return x
+
+
 @dataclass
 class ViewOperator:
     """Rows of ``A`` are the usable LR pixels of one view (``pixels`` = flat index y·W + x);
@@ -280,12 +288,12 @@ class StackedOperator:
 
     def coverage(self) -> np.ndarray:
         """ω = Σ_i A_iᵀ c_i per texel."""
-        return np.asarray(self.A.T @ self.weight, np.float32)
+        return np.asarray(adjoint(self.A, self.weight), np.float32)
 
     def back_project(self, eps_rel: float = 1e-6) -> np.ndarray:
         """Weighted back-projection t⁰ = Σ Aᵀ C y / ω (the blend), zero where unobserved."""
         omega = self.coverage()
-        num = self.A.T @ (self.weight[:, None] * self.y)
+        num = adjoint(self.A, self.weight[:, None] * self.y)
         eps = eps_rel * max(float(omega.max()), 1e-12)
         return (num / (omega[:, None] + eps)).astype(np.float32)
 
@@ -299,7 +307,7 @@ def best_footprint(ops: List[ViewOperator]) -> np.ndarray:
     """f = max_i A_iᵀ 1: LR-pixel area per texel in the best view (1/s² at native scale s)."""
     out = np.zeros(ops[0].n_texels, np.float32)
     for o in ops:
-        np.maximum(out, np.asarray(o.A.T @ np.ones(o.A.shape[0], np.float32)), out=out)
+        np.maximum(out, np.asarray(adjoint(o.A, np.ones(o.A.shape[0], np.float32))), out=out)
     return out
 
 

@@ -153,6 +153,10 @@ class SparseViews:
             r = _SparseMatmul.apply(r, Mt, M)
         return r
 
+    def back_projection(self) -> torch.Tensor:
+        """Σ_i A_iᵀ C_i y_i, same layout as a texture: the data gradient at t = 0, without the forward product."""
+        return self._image(self._adjoint(self.c * self.y))
+
     def data_grad(self, t: torch.Tensor) -> torch.Tensor:
         """g = Σ_i A_iᵀ C_i (A_i t − y_i), same layout as ``t``."""
         flat = t.permute(0, 2, 3, 1).reshape(-1, 3)
@@ -217,7 +221,7 @@ class MVSR(nn.Module):
         unit = 1.0 / self.scale ** 2
         omega = views.omega
         aux = torch.cat([mask, torch.log1p(omega / unit)], 1)
-        rhs_data = -views.data_grad(torch.zeros_like(t_sip))      # Σ Aᵀ C y
+        rhs_data = views.back_projection()
         t = t_sip
         for k in range(self.steps):
             g = (views.data_grad(t)) / (omega + 0.1 * unit)

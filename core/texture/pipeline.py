@@ -30,10 +30,12 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 # more of it is left to the prior.
 TV_WEIGHT = {2: 4e-3, 4: 1e-2}
 # Polish iterations per scale (learned), on the same generated scenes. x4, 8 views: 40 / 80 / 150
-# gave 29.50 / 29.48 / 29.46 dB. x2, 8 views: 40 / 120 / 200 / 300 gave 33.54 / 34.04 / 34.25 / 34.41
+# gave 29.50 / 29.48 / 29.46 dB; on the reference bench's bumpy spheres (Cycles, box / Blackman-Harris)
+# 10 / 20 / 40 gave 26.04 / 26.08 / 26.08 and 24.73 / 24.71 / 24.66 dB, so x4 stops at 20 (half
+# the polish's time). x2, 8 views: 40 / 120 / 200 / 300 gave 33.54 / 34.04 / 34.25 / 34.41
 # against 33.96 for TV alone (1 view: 30.54 at 40, 30.65 at 120; TV 29.96): the x2 network's
 # estimate is a better start than a finished result, so x2 runs the variational solver's full count.
-POLISH_ITERATIONS = {2: 300, 4: 40}
+POLISH_ITERATIONS = {2: 300, 4: 20}
 
 
 @dataclass
@@ -231,7 +233,7 @@ def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
     pad = (-h) % 4
     x = F.pad(torch.cat([t_lr, mask_lr], 1), (0, pad, 0, pad), mode="replicate")
     lr_tile = max(64, (tile // s) // 4 * 4)
-    with torch.no_grad():
+    with torch.inference_mode():
         t_sip = tiled(lambda z: model.sip(z[:, :3], z[:, 3:]), x, lr_tile, 32, s)
         t_sip = t_sip[..., :h * s, :h * s]
         if t_sip.shape[-1] != mask.shape[-1]:
@@ -258,7 +260,8 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, ite
                       torch.from_numpy(layout.same_chart_down())[None, None].to(device), seams)
     weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
     lam = weight * float(omega[observed].mean())
-    return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress)
+    with torch.inference_mode():
+        return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress)
 
 
 def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], method: str = "learned",

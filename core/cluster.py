@@ -7,7 +7,9 @@ module imports neither it nor torch, so an address that does not answer fails at
 Both runners call ``run(tiles, solve, surface, needs, progress)``: ``solve(tile, k)`` and
 ``surface(tile)`` give (function, *arguments), and a surface task also takes the solutions of the
 tiles ``needs(tile)`` names (their indices; None for one beyond the split). Progress reports tiles
-solved / total and the time left at the rate so far.
+solved / total and the time left at the rate so far. ``map(fn, shared, each)`` runs
+``fn(*shared, *arguments)`` for each arguments tuple of ``each`` and returns the results in order
+(a cluster receives ``shared`` once, not once a task).
 """
 from __future__ import annotations
 
@@ -64,6 +66,9 @@ class InProcess:
                     del solutions[n]
         return [results[k] for k in range(len(tiles))]
 
+    def map(self, fn, shared, each):
+        return [fn(*shared, *args) for args in each]
+
 
 class OnCluster:
     """Runs the tasks on a Dask cluster through ``client``; a failed task fails the run with its error
@@ -114,6 +119,19 @@ class OnCluster:
             self.client.cancel(everything, force=True)
             raise
         return [results[k] for k in range(len(tiles))]
+
+    def map(self, fn, shared, each):
+        run_id = uuid.uuid4().hex[:8]
+        common = self.client.scatter(list(shared), broadcast=True)
+        futures = [self.client.submit(fn, *common, *args, key=f"hifi3d-{fn.__name__}-{k}-{run_id}", pure=False)
+                   for k, args in enumerate(each)]
+        try:
+            return self.client.gather(futures)
+        except BaseException:
+            self.client.cancel(futures, force=True)
+            raise
+        finally:
+            self.client.cancel(common, force=True)
 
 
 def _readable(path: str) -> bool:

@@ -125,18 +125,21 @@ def potts_labels(unary: np.ndarray, faces: np.ndarray, smoothness: float, sweeps
 
 
 def view_labels(mesh: SemanticMesh, viewset: ViewSet, tolerance: float, prior_weight: float = 1.0,
-                smoothness: float = 0.5, floor: float = 0.2, agreement: float = 1.0) -> np.ndarray:
+                smoothness: float = 0.5, floor: float = 0.2, agreement: float = 1.0, evidence=None) -> np.ndarray:
     """Labels 1..C of ``mesh``'s faces: the log-score sums of the pixels that see each face and whose
     measured depth lies within ``agreement * tolerance`` of the mesh's (:func:`class_evidence`,
     probabilities clipped at ``floor``) + ``prior_weight`` for the mesh's own (volumetric) label,
     smoothed by :func:`potts_labels`. ``tolerance`` is the cell size. The weights are the best of a
     sweep on a generated city (seed 101; docs/benchmarks.md). ``mesh.vertices + mesh.offset`` must be
-    in the views' frame."""
+    in the views' frame. ``evidence(vertices, faces, tolerance, floor, depth_agreement)`` may stand in
+    for :func:`class_evidence` over ``viewset`` (a tiled job sums it over groups of views on its workers)."""
     if len(mesh.faces) == 0 or all(v.classes is None for v in viewset.views):
         return mesh.face_labels
     vertices = mesh.vertices.astype(np.float64) + mesh.offset
-    scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor,
-                               depth_agreement=agreement * tolerance)
+    if evidence is None:
+        scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor, depth_agreement=agreement * tolerance)
+    else:
+        scores, _ = evidence(vertices, mesh.faces, tolerance, floor, agreement * tolerance)
     unary = with_prior(scores, mesh.face_labels, prior_weight)
     return (1 + potts_labels(unary, mesh.faces, smoothness)).astype(np.int32)
 

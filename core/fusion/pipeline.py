@@ -220,14 +220,15 @@ class FusionProblem:
             return nonmetric.unknowns(n_vertices, n_elements, self.L, self.P)
         return int(n_vertices * self.L + n_elements * 3 * (self.L + self.P))
 
-    def _finish(self, mesh: SemanticMesh, shares, x, n_vertices, n_elements, iterations, result, est):
+    def _finish(self, mesh: SemanticMesh, shares, x, n_vertices, n_elements, iterations, result, est, evidence=None):
         """Smooth, label the faces by their final normals (extraction.label_by_orientation), relabel them
-        from the views with that label as a prior (settings.labels), decimate."""
+        from the views with that label as a prior (settings.labels; ``evidence`` as in
+        face_labels.view_labels), decimate."""
         mesh = smooth(mesh, self.settings.smoothing_steps)
         mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
         if self.settings.labels == "views":
             start = time.perf_counter()
-            mesh.face_labels = view_labels(mesh, self.viewset, self.h)
+            mesh.face_labels = view_labels(mesh, self.viewset, self.h, evidence=evidence)
             self.info["label_seconds"] = round(time.perf_counter() - start, 3)
         mesh = decimate(mesh, self.settings.decimation)
         mesh.class_names = list(self.class_names)

@@ -24,8 +24,9 @@ from ..memory import PeakMemory, usable_bytes
 from ..progress import as_progress
 from ..types import SemanticMesh, ViewSet
 from .data_term import sample_costs
-from .domain import Lattice
-from .pipeline import FusionProblem
+from .domain import Lattice, to_local
+from .face_labels import class_evidence
+from .pipeline import FusionProblem, views_with_depth
 from .settings import FusionSettings
 from .solver import SolverResult
 from .tiling import MAX_TILES, Tile, neighbours, parse_tiles, split, tile_surface, weld
@@ -35,6 +36,8 @@ from .tiling import MAX_TILES, Tile, neighbours, parse_tiles, split, tile_surfac
 DEFAULT_OVERLAP = 4
 # Samples of the lattice that estimate the job's median view count (the data term's normalisation).
 _SCALE_SAMPLES = 50_000
+# Views per task of the final face labelling: a fixed split, so that every runner sums the same parts.
+_LABEL_VIEWS_PER_TASK = 32
 
 
 @dataclass
@@ -115,6 +118,27 @@ def surface_task(tile: Tile, lattice: Lattice, class_names, *solutions: Optional
     own = solutions[0]
     stats = dataclasses.replace(own, x=None, sdf=None)
     return tile_surface(tile, lattice.size, blocks, class_names, lattice.h, lattice.origin), stats
+
+
+def evidence_task(vertices, faces, tolerance, floor, depth_agreement, lattice: Lattice, source: str,
+                  indices: Sequence[int]):
+    """Task: the class evidence (face_labels.class_evidence) of the views ``indices`` of the scene at ``source``
+    that have depth, in the lattice's solving frame (as the untiled job labels with its own views)."""
+    views = to_local(views_with_depth(read_tile_views(source, indices)), lattice.world_origin, lattice.rotation)
+    return class_evidence(vertices, faces, views, tolerance, floor, depth_agreement=depth_agreement)
+
+
+def evidence_on(runner, lattice: Lattice, source: str, n_views: int):
+    """face_labels.view_labels' ``evidence``, summed over groups of the scene's views run as tasks on ``runner``:
+    the welded mesh's labelling is spread over the workers instead of rasterising every view here."""
+    groups = [list(range(k, min(k + _LABEL_VIEWS_PER_TASK, n_views))) for k in range(0, n_views, _LABEL_VIEWS_PER_TASK)]
+
+    def evidence(vertices, faces, tolerance, floor, depth_agreement):
+        parts = runner.map(evidence_task, (vertices, faces, tolerance, floor, depth_agreement, lattice),
+                           [(source, g) for g in groups])
+        return sum(p[0] for p in parts), sum(p[1] for p in parts)
+
+    return evidence
 
 
 # -- planning on the coordinator ----------------------------------------------------------------
@@ -257,7 +281,8 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
                           sum(s.energy for s in stats))
     undecided = sum(s.undecided for s in stats)
     mesh = problem._finish(mesh, shares, np.ones((1, problem.L)), cells, cells, result.iterations, result,
-                           max(s.state_mb for s in stats) * 2**20)
+                           max(s.state_mb for s in stats) * 2**20,
+                           evidence_on(runner, lattice, str(source), len(viewset.views)))
     mesh.info.update(undecided_fraction=round(undecided / cells, 5), tiles=list(counts), overlap_cells=overlap,
                      per_tile_seconds=[s.seconds for s in stats], per_tile_peak_mb=[s.peak_mb for s in stats],
                      per_tile_views=[s.views for s in stats], seconds=round(time.perf_counter() - start, 3),

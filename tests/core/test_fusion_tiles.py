@@ -196,6 +196,21 @@ def test_a_tiled_run_is_watertight_labelled_and_reports_its_tiles(in_process):
     assert len(mesh.info["per_tile_seconds"]) == len(mesh.info["per_tile_peak_mb"]) == 4
 
 
+def test_the_labelling_evidence_summed_over_groups_of_views_is_that_of_all_views(scene, in_process, monkeypatch):
+    from hifi3d.core.cluster import InProcess
+    from hifi3d.core.fusion.face_labels import class_evidence
+
+    monkeypatch.setattr(tile_job, "_LABEL_VIEWS_PER_TASK", 5)           # 12 views: groups of 5, 5 and 2
+    problem = FusionProblem(read_scene(scene), FusionSettings(**TINY), torch.device("cpu"))
+    lattice = tile_job.job_lattice(problem, FusionSettings(**TINY))
+    local = (in_process.vertices.astype(np.float64) + in_process.offset - lattice.world_origin) @ lattice.rotation.T
+    grouped = tile_job.evidence_on(InProcess(), lattice, str(scene), 12)(local, in_process.faces, 0.1, 0.2, 0.1)
+    whole = class_evidence(local, in_process.faces, problem.viewset, 0.1, 0.2, depth_agreement=0.1)
+    assert whole[1].sum() > 0.5 * len(in_process.faces)
+    np.testing.assert_allclose(grouped[0], whole[0], rtol=1e-9, atol=1e-9)
+    np.testing.assert_array_equal(grouped[1], whole[1])
+
+
 @pytest.fixture(scope="module")
 def cluster():
     pytest.importorskip("distributed")

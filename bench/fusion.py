@@ -1,7 +1,7 @@
 """Semantic fusion benchmark: voxel grid and adaptive FEM vs Open3D TSDF + per-face label voting.
 
     .venv/bin/python bench/fusion.py [--city DIR ...] [--seeds 23 24] [--no-fem] [--no-scaling]
-        [--finer [--crop 0.125]] [--cache DIR]
+        [--finer [--crop 0.125]] [--cache DIR] [--floor-only]
 
 DIR is what tools/make_city_views.py writes (views/, views_clean/, ground_truth.ply/.json); without
 --city the script renders one city per seed (MEDIUM, 32 views, 320x240, 0.5 % depth noise, 1 %

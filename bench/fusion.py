@@ -331,8 +331,8 @@ def _copy_bandwidth() -> float:
 def _iteration_floor(resolution: int):
     """One solver iteration on a cubic grid of about ``resolution`` cells (the urban priors, as fuse
     prunes them), by the grid's slicing stencil and by the sparse (FEM) path on the same elements,
-    against the memory-bandwidth floor. Per iteration = (time of 2k iterations - time of k) / k, so
-    the set-up and the final gap check cancel; best of 3."""
+    against the memory-bandwidth floor. Per iteration = (best time of 3k iterations - best time of k)
+    / 2k over 3 runs each, so the set-up and the final gap check cancel."""
     import dataclasses
 
     import torch
@@ -354,10 +354,10 @@ def _iteration_floor(resolution: int):
             t = time.perf_counter()
             solve(elements, rho, bank, its, tol_gap=0, tol_energy=0, check_every=10**9)
             return time.perf_counter() - t
-        return min((run(2 * k) - run(k)) / k for _ in range(3))
+        return (min(run(3 * k) for _ in range(3)) - min(run(k) for _ in range(3))) / (2 * k)
 
     grid = per_iteration(el, 10)
-    sparse = per_iteration(dataclasses.replace(el, grid_shape=None), 3)
+    sparse = per_iteration(dataclasses.replace(el, grid_shape=None), 5)
     touched = bytes_per_iteration(el.n, len(labels), P)
     floor = floor_bytes_per_iteration(el.n_vertices, el.n, len(labels), P)
     return el.n, grid, sparse, touched, floor, _copy_bandwidth()

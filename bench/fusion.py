@@ -331,8 +331,8 @@ def _copy_bandwidth() -> float:
 def _iteration_floor(resolution: int):
     """One solver iteration on a cubic grid of about ``resolution`` cells (the urban priors, as fuse
     prunes them), by the grid's slicing stencil and by the sparse (FEM) path on the same elements,
-    against the memory-bandwidth floor. Per iteration = (best time of 3k iterations - best time of k)
-    / 2k over 3 runs each, so the set-up and the final gap check cancel."""
+    against the memory-bandwidth floor. Per iteration: the best of the intervals between the solver's
+    gap checks (every 25 iterations, the check included, as fuse runs it), so the set-up is left out."""
     import dataclasses
 
     import torch
@@ -349,15 +349,14 @@ def _iteration_floor(resolution: int):
     P = len(bank.order)
     rho = torch.randn(el.n_vertices, len(labels), generator=torch.Generator().manual_seed(0))
 
-    def per_iteration(elements, k):
-        def run(its):
-            t = time.perf_counter()
-            solve(elements, rho, bank, its, tol_gap=0, tol_energy=0, check_every=10**9)
-            return time.perf_counter() - t
-        return (min(run(3 * k) for _ in range(3)) - min(run(k) for _ in range(3))) / (2 * k)
+    def per_iteration(elements, every=25, checks=3):
+        stamps = []
+        solve(elements, rho, bank, every * checks, tol_gap=0, tol_energy=0, check_every=every,
+              progress=lambda *_: stamps.append(time.perf_counter()))
+        return min(b - a for a, b in zip(stamps, stamps[1:])) / every
 
-    grid = per_iteration(el, 10)
-    sparse = per_iteration(dataclasses.replace(el, grid_shape=None), 5)
+    grid = per_iteration(el)
+    sparse = per_iteration(dataclasses.replace(el, grid_shape=None))
     touched = bytes_per_iteration(el.n, len(labels), P)
     floor = floor_bytes_per_iteration(el.n_vertices, el.n, len(labels), P)
     return el.n, grid, sparse, touched, floor, _copy_bandwidth()

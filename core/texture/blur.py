@@ -3,13 +3,12 @@
 The blur is the Gaussian (sigma in photo pixels) that the image-formation operator convolves with
 the pixel's box. One photo cannot tell a blurred camera from a blurred texture, but views that see
 the same surface at other scales and angles can: a texture reconstructed from some views with the
-right sigma predicts the others best. The estimate holds views out in turn, on a square of the
+right sigma predicts the others best. The estimate holds views out in turn, on a window of the
 texture where many views see detail, at about two texels per photo pixel and 4×4 samples per
-pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture and the
-estimate reads low). Where the views share too little of one square (small views of an object
-seen from around, whose kernels must stay on the surface), it solves on blobs of the texels two
-views share instead, the texels their kernels read around them included (across chart borders
-too), and tests narrower blurs only.
+pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture: at 1 % of
+the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45).
+On generated relief patches at x4 (8 views, 8-bit-like noise, 49 cases of 0 to 2 px) it was within
+0.1 px in 46; smooth fbm noise textures read up to 0.24 px for an unblurred camera.
 """
 from __future__ import annotations
 
@@ -18,7 +17,6 @@ from typing import List, Optional, Union
 
 import numpy as np
 import scipy.sparse as sp
-from scipy.optimize import minimize_scalar
 
 from ..errors import InputError
 from ..types import Camera, TriMesh, View
@@ -26,17 +24,13 @@ from .formation import (MAX_BLUR, SparseChain, StackedOperator, ViewOperator, bl
                         kernel_matrices, rasterize_view, texel_coords, usable_pixels)
 
 Blur = Union[str, float]      # "auto", or sigma in LR pixels (0 = the pixel's box alone)
-WINDOW = 64                   # texels per side of the square the estimate solves for, or in blobs
+WINDOW = 64                   # texels per side of the window the estimate solves for
 MU = 3e-4                     # smoothness weight relative to the mean coverage
 CG_ITERATIONS = 150           # at most, per solve
 CG_TOLERANCE = 2e-3           # relative residual where a solve stops
 FOLDS = 4
-COARSE = (0.0, 0.5, 1.0, 1.5, 2.0)   # sigmas tried first (scaled to the widest tested)
-# In turn until the views share enough pixels to score: (the views share much of a square, the
-# widest blur tested). Small views of a curved object share little once the kernel must stay on
-# the surface, the less the wider it is.
-ATTEMPTS = ((True, MAX_BLUR), (False, MAX_BLUR), (False, 1.0), (False, 0.6))
-TOLERANCE = 0.015             # LR pixels: the search's tolerance in sigma
+COARSE = (0.0, 0.5, 1.0, 1.5, 2.0)
+TOLERANCE = 0.03              # LR pixels: the search stops when its bracket is this narrow
 MIN_PIXELS = 200              # held-out pixels the estimate needs to score
 NOISE_SAMPLES = 3             # columns of unit noise sent through each solve
 SAMPLES = 4                   # per photo pixel and axis in the estimate
@@ -89,19 +83,18 @@ def _cells(sigma: float) -> int:
     return SAMPLES if sigma < 1.0 else SAMPLES // 2
 
 
-def _levels(widest: float):
-    """Each cell size with the widest sigma it serves, up to ``widest``."""
-    return ((SAMPLES, min(widest, 1.0)),) + (((SAMPLES // 2, widest),) if widest >= 1.0 else ())
+# Each cell size with the widest sigma it serves.
+_LEVELS = ((SAMPLES, 1.0), (SAMPLES // 2, MAX_BLUR))
 
 
 @dataclass
 class _Probe:
-    """One view's pixels the estimate uses: per cell size, the cells of the widest blur it serves
+    """One view's pixels inside the window: per cell size, the cells of the widest blur it serves
     and their texel taps."""
 
     pixels: np.ndarray
     width: int
-    cells: dict                # cells per pixel -> (cell indices, cells × unknown texels CSR)
+    cells: dict                # cells per pixel -> (cell indices, cells × window texels CSR)
     y: np.ndarray
     c: np.ndarray
 
@@ -121,18 +114,24 @@ def _crop(camera: Camera, x0: int, y0: int, x1: int, y1: int) -> Camera:
     return Camera(K, camera.world_from_camera, x1 - x0, y1 - y0)
 
 
-def _cell_taps(mesh, ras, pixels, grid, p: int, sigma: float, size: int, region: np.ndarray):
-    """(cells of ``pixels``' kernels at ``sigma``, their texel taps as CSR over the ``size``²
-    texture, the pixels whose kernel reads only texels of ``region``)."""
+def _window_cells(mesh, ras, pixels, grid, p: int, sigma: float, size: int, window):
+    """(cells, their taps inside the window as CSR, pixels whose kernel reads only window texels)."""
+    (x0, y0), n = window, WINDOW
     H, W = grid
     Ky, Kx, cells = kernel_matrices(pixels, W, p, sigma)
-    S = cell_matrix(mesh, ras, cells, (H * p, W * p), SAMPLES // p, size)
-    outside = (S @ (~region.reshape(-1)).astype(np.float32)) > 0
-    return cells, S, (Ky @ (Kx @ outside.astype(np.float32))) == 0
+    S = cell_matrix(mesh, ras, cells, (H * p, W * p), SAMPLES // p, size).tocoo()
+    tx, ty = S.col % size - x0, S.col // size - y0
+    inside = (tx >= 0) & (tx < n) & (ty >= 0) & (ty < n)
+    outside = np.bincount(S.row[~inside], minlength=len(cells)) > 0
+    keep = (Ky @ (Kx @ outside.astype(np.float32))) == 0
+    S = sp.csr_matrix((S.data[inside], (S.row[inside], ty[inside] * n + tx[inside])), shape=(len(cells), n * n),
+                      dtype=np.float32)
+    return cells, S, keep
 
 
-def _raster(mesh: TriMesh, view: View, faces: np.ndarray):
-    """(view cropped to where ``faces`` project, its SAMPLES× raster, the crop's corner) or None."""
+def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray) -> Optional[_Probe]:
+    """The view cropped to where the window's faces project, its pixels whose widest kernel reads
+    only window texels."""
     cam = view.camera
     xy, z = cam.project(mesh.vertices[np.unique(mesh.faces[faces])])
     xy = xy[z > 0]
@@ -141,97 +140,55 @@ def _raster(mesh: TriMesh, view: View, faces: np.ndarray):
     margin = blur_reach(MAX_BLUR) + 2
     lo = np.maximum(np.floor(xy.min(0)) - margin, 0).astype(int)
     hi = np.minimum(np.ceil(xy.max(0)) + margin + 1, [cam.width, cam.height]).astype(int)
-    if np.any(hi - lo < 3):
+    if np.any(hi - lo < 2 * margin + 1):
         return None
     crop = _crop(cam, lo[0], lo[1], hi[0], hi[1])
-    return crop, rasterize_view(mesh, crop.scaled(SAMPLES))[0], lo
-
-
-def _probe(mesh: TriMesh, view: View, raster, size: int, region: np.ndarray, widest: float,
-           strict: bool) -> Optional[_Probe]:
-    """The view's pixels whose ``widest`` kernel stays on the surface and reads only texels of the
-    region (``strict``), or whose box reads some: their kernels then read texels around it, across
-    chart borders too, and those are solved for as well."""
-    crop, ras, (x0, y0) = raster
-    pixels, c = usable_pixels(mesh, crop, ras, SAMPLES, widest)
+    ras, _ = rasterize_view(mesh, crop.scaled(SAMPLES))
+    pixels, c = usable_pixels(mesh, crop, ras, SAMPLES, MAX_BLUR)
     grid = (crop.height, crop.width)
-    if strict:
-        keep = np.ones(len(pixels), bool)
-        for p, sigma in _levels(widest):
-            keep &= _cell_taps(mesh, ras, pixels, grid, p, sigma, size, region)[2]
-    else:
-        box = cell_matrix(mesh, ras, pixels, grid, SAMPLES, size).tocoo()
-        keep = np.bincount(box.row[region.reshape(-1)[box.col]], minlength=len(pixels)) > 0
+    keep = np.ones(len(pixels), bool)
+    for p, sigma in _LEVELS:     # a cell with a tap outside the window reads texels not solved for
+        keep &= _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[2]
     if not keep.any():
         return None
     pixels, c = pixels[keep], c[keep]
-    cells = {p: _cell_taps(mesh, ras, pixels, grid, p, sigma, size, region)[:2] for p, sigma in _levels(widest)}
-    image = np.asarray(view.image[y0:y0 + crop.height, x0:x0 + crop.width, :3], np.float32)
+    cells = {p: _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[:2] for p, sigma in _LEVELS}
+    image = np.asarray(view.image[lo[1]:hi[1], lo[0]:hi[0], :3], np.float32)
     return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c)
 
 
-def _unknowns(probes: List[_Probe], size: int) -> sp.csr_matrix:
-    """Restrict the probes' taps to the texels any of them reads (in place), and return GᵀG for
-    forward differences between those texels' grid neighbours."""
-    texels = np.unique(np.concatenate([S.indices for p in probes for _, S in p.cells.values()]))
-    for p in probes:
-        for level, (cells, S) in p.cells.items():
-            p.cells[level] = (cells, sp.csr_matrix((S.data, np.searchsorted(texels, S.indices), S.indptr),
-                                                   shape=(S.shape[0], len(texels))))
-    pairs = []
-    for step, ok in ((1, texels % size < size - 1), (size, texels < size * (size - 1))):
-        at = np.searchsorted(texels, texels + step).clip(max=len(texels) - 1)
-        both = ok & (texels[at] == texels + step)
-        pairs.append((np.flatnonzero(both), at[both]))
-    a, b = (np.concatenate(x) for x in zip(*pairs))
-    m = len(a)
-    G = sp.csr_matrix((np.r_[-np.ones(m), np.ones(m)].astype(np.float32), (np.r_[np.arange(m), np.arange(m)], np.r_[a, b])),
-                      shape=(m, len(texels)))
-    return (G.T @ G).tocsr()
+def _window(mesh: TriMesh, size: int, detail: np.ndarray, seen: np.ndarray):
+    """Top-left texel of the WINDOW² square (in the ``size``² texture) where the views see the most
+    detail: ``detail`` and ``seen`` (views per texel) are given on a coarser square grid."""
+    from scipy.ndimage import uniform_filter
 
-
-def _score(size: int, detail: np.ndarray, seen: np.ndarray) -> np.ndarray:
-    """Per texel of the ``size``² texture: detail times the views that see it (``detail`` and
-    ``seen`` are given on a coarser square grid), 0 where fewer than two do."""
     g = detail.shape[0]
-    cell = np.minimum((np.arange(size) + 0.5) * g / size, g - 1).astype(int)
-    return (detail * np.minimum(seen, 8) * (seen >= 2))[np.ix_(cell, cell)]
+    w = max(1, int(round(WINDOW * g / size)))
+    score = uniform_filter(detail * np.minimum(seen, 8) * (seen >= 2), w, mode="constant")
+    cy, cx = np.unravel_index(int(np.argmax(score)), score.shape)
+    half = WINDOW / 2
+    x0 = int(np.clip(round((cx + 0.5) * size / g - half), 0, size - WINDOW))
+    y0 = int(np.clip(round((cy + 0.5) * size / g - half), 0, size - WINDOW))
+    return x0, y0
 
 
-def _window(score: np.ndarray) -> np.ndarray:
-    """The WINDOW² square (a texel mask) where the views see the most detail."""
-    from scipy.ndimage import uniform_filter
-
-    size = score.shape[0]
-    n = min(WINDOW, size)
-    cy, cx = np.unravel_index(int(np.argmax(uniform_filter(score, n, mode="constant"))), score.shape)
-    y0, x0 = (int(np.clip(c - n // 2, 0, size - n)) for c in (cy, cx))
-    region = np.zeros_like(score, bool)
-    region[y0:y0 + n, x0:x0 + n] = True
-    return region
-
-
-def _blobs(score: np.ndarray) -> np.ndarray:
-    """The WINDOW² texels (a mask, in blobs anywhere) where the views see the most detail: where
-    views overlap little (small views of an object seen from around), what two views share is
-    strips across charts, which no square holds."""
-    from scipy.ndimage import uniform_filter
-
-    score = uniform_filter(score, WINDOW // 8, mode="constant")
-    budget = min(WINDOW * WINDOW, int((score > 0).sum()))
-    if budget == 0:
-        return np.zeros_like(score, bool)
-    return score >= np.partition(score.reshape(-1), -budget)[-budget]
-
-
-def _faces_in(mesh: TriMesh, size: int, region: np.ndarray) -> np.ndarray:
-    """Faces whose texel bounding box holds a texel of ``region`` (a summed-area table)."""
+def _faces_in(mesh: TriMesh, size: int, window) -> np.ndarray:
     x, y = texel_coords(mesh.uv, size)
-    table = np.pad(region.astype(np.int64).cumsum(0).cumsum(1), ((1, 0), (1, 0)))
-    x0, x1 = (np.clip(np.floor(f(1)), 0, size - 1).astype(int) for f in (x.min, x.max))
-    y0, y1 = (np.clip(np.floor(f(1)), 0, size - 1).astype(int) for f in (y.min, y.max))
-    x1, y1 = x1 + 1, y1 + 1
-    return np.flatnonzero(table[y1, x1] - table[y0, x1] - table[y1, x0] + table[y0, x0] > 0)
+    (x0, y0), n = window, WINDOW
+    hit = (x.max(1) >= x0 - 1) & (x.min(1) <= x0 + n) & (y.max(1) >= y0 - 1) & (y.min(1) <= y0 + n)
+    return np.flatnonzero(hit)
+
+
+def _laplacian(t: np.ndarray, n: int) -> np.ndarray:
+    """GᵀG t for forward differences on the n×n window (t: (n², 3))."""
+    T = t.reshape(n, n, -1)
+    gx, gy = np.diff(T, axis=1), np.diff(T, axis=0)
+    out = np.zeros_like(T)
+    out[:, :-1] -= gx
+    out[:, 1:] += gx
+    out[:-1] -= gy
+    out[1:] += gy
+    return out.reshape(t.shape)
 
 
 class _Stack:
@@ -251,8 +208,8 @@ class _Stack:
 class _Folds:
     """Hold-out prediction error of a sigma: reconstruct from the other views, predict the held-out."""
 
-    def __init__(self, probes: List[_Probe], laplacian: sp.csr_matrix, widest: float):
-        self.probes, self.laplacian = probes, laplacian
+    def __init__(self, probes: List[_Probe]):
+        self.probes = probes
         n = len(probes)
         self.folds = [list(range(k, n, min(FOLDS, n))) for k in range(min(FOLDS, n))]
         self.solved = [dict() for _ in self.folds]     # per fold: sigma -> reconstruction
@@ -262,23 +219,24 @@ class _Folds:
                      for p in probes]
         # The held-out pixels scored are the same for every sigma (else the error jumps as they change):
         # those whose widest kernel reads only texels the other views cover well.
-        chains = [SparseChain(p.operator(widest)) for p in probes]
+        widest = [SparseChain(p.operator(MAX_BLUR)) for p in probes]
         self.good = []
         for held in self.folds:
             train = _Stack([probes[i] for i in range(n) if i not in held],
-                           [chains[i] for i in range(n) if i not in held])
+                           [widest[i] for i in range(n) if i not in held])
             cover = train.adjoint(train.c)[:, 0]
             known = (cover > 0.3 * np.median(cover[cover > 0])).astype(np.float32)
-            held_op = _Stack([probes[h] for h in held], [chains[h] for h in held])
+            held_op = _Stack([probes[h] for h in held], [widest[h] for h in held])
             self.good.append(held_op.forward(known[:, None])[:, 0] > 0.999)
         self.scored = sum(int(g.sum()) for g in self.good)
 
-    def _solve(self, op: _Stack, data: np.ndarray, mu: float, x: np.ndarray) -> np.ndarray:
+    @staticmethod
+    def _solve(op: _Stack, data: np.ndarray, mu: float, x: np.ndarray) -> np.ndarray:
         """Jacobi-preconditioned CG on (AᵀCA + μ GᵀG) t = AᵀC y (each column), warm-started at ``x``."""
         def H(v):
-            return op.adjoint(op.c * op.forward(v)) + mu * (self.laplacian @ v)
+            return op.adjoint(op.c * op.forward(v)) + mu * _laplacian(v, WINDOW)
         b = op.adjoint(op.c * data)
-        m_inv = 1.0 / (op.adjoint(op.c) + mu * self.laplacian.diagonal()[:, None] + 1e-12)
+        m_inv = 1.0 / (op.adjoint(op.c) + 8 * mu)
         r = b - H(x)
         z = m_inv * r
         d = z
@@ -315,7 +273,7 @@ class _Folds:
             # Warm-started at the nearest sigma solved so far, and solved to a tolerance, so that the
             # error does not depend on the order in which sigmas are tried.
             near = min(self.solved[k], key=lambda s: abs(s - sigma), default=None)
-            x0 = np.zeros((self.laplacian.shape[0], 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
+            x0 = np.zeros((WINDOW * WINDOW, 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
             t = self._solve(op, np.concatenate([self.data[i] for i in train]), mu, x0)
             self.solved[k][sigma] = t
             held_op = _Stack([self.probes[h] for h in held], [chains[h] for h in held])
@@ -331,31 +289,25 @@ class _Folds:
 
 def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarray, seen: np.ndarray,
                   progress=None) -> BlurEstimate:
-    """Estimate the camera blur on part of the ``size``² texture (about two texels per photo
+    """Estimate the camera blur on a window of the ``size``² texture (about two texels per photo
     pixel); ``detail`` and ``seen`` (per texel of a coarser square grid: contrast, and how many
-    views see it) choose the part."""
+    views see it) choose the window."""
     if len(views) < 2:
         return BlurEstimate(0.0, "box: one view cannot tell camera blur from texture blur")
-    score = _score(size, detail, seen)
-    for i, (shared, widest) in enumerate(ATTEMPTS):
-        if i == 0 or shared != ATTEMPTS[i - 1][0]:
-            region = (_window if shared else _blobs)(score)
-            faces = _faces_in(mesh, size, region)
-            rasters = []
-            for k, v in enumerate(views):
-                if progress is not None:
-                    progress(0.2 * k / len(views), f"estimating the camera blur: view {k + 1}/{len(views)}")
-                rasters.append(_raster(mesh, v, faces))
-        probes = [p for p in (_probe(mesh, v, r, size, region, widest, shared) for v, r in zip(views, rasters)
-                              if r is not None) if p is not None]
-        if len(probes) < 2:
-            continue
-        folds = _Folds(probes, _unknowns(probes, size), widest)
-        if folds.scored >= MIN_PIXELS:
-            break
-    else:
+    window = _window(mesh, size, detail, seen)
+    faces = _faces_in(mesh, size, window)
+    probes = []
+    for i, v in enumerate(views):
+        if progress is not None:
+            progress(0.2 * i / len(views), f"estimating the camera blur: view {i + 1}/{len(views)}")
+        p = _probe(mesh, v, size, window, faces)
+        if p is not None:
+            probes.append(p)
+    if len(probes) < 2:
         return BlurEstimate(0.0, "box: too few views see the same detail to estimate the blur")
-    coarse = [widest * s / MAX_BLUR for s in COARSE]
+    folds = _Folds(probes)
+    if folds.scored < MIN_PIXELS:
+        return BlurEstimate(0.0, "box: too few views see the same detail to estimate the blur")
     tried = {}
 
     def error(sigma):
@@ -366,11 +318,17 @@ def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarra
             tried[sigma] = folds.error(sigma)
         return tried[sigma]
 
-    k = int(np.argmin([error(s) for s in coarse]))
-    # Brent's parabolic steps inside the coarse bracket (the error is smooth in sigma).
-    minimize_scalar(error, bounds=(coarse[max(k - 1, 0)], coarse[min(k + 1, len(coarse) - 1)]), method="bounded",
-                    options={"xatol": TOLERANCE})
+    k = int(np.argmin([error(s) for s in COARSE]))
+    a, b = COARSE[max(k - 1, 0)], COARSE[min(k + 1, len(COARSE) - 1)]
+    golden = (5 ** 0.5 - 1) / 2
+    c, d = b - golden * (b - a), a + golden * (b - a)
+    while b - a > TOLERANCE:
+        if error(c) < error(d):
+            b, d = d, c
+            c = b - golden * (b - a)
+        else:
+            a, c = c, d
+            d = a + golden * (b - a)
     best = min(tried, key=tried.get)
     lowest = tried[best]
-    how = "estimated" if widest == MAX_BLUR else f"estimated up to {widest:g} px: the views share too little to test wider"
-    return BlurEstimate(float(best), how, sorted((s, e / lowest) for s, e in tried.items()))
+    return BlurEstimate(float(best), "estimated", sorted((s, e / lowest) for s, e in tried.items()))

@@ -25,6 +25,8 @@ MIN_LOOP = 10             # shorter loops are sampling gaps, never open borders
 STUMP = 10.0              # spacings within which a thin part's far face ends at the same rim
 CONE = 1.0                # tan of the half-angle of the view across the empty side (45 degrees: a
                           # hole's far rim on a curved surface lies below the tangent plane)
+ACROSS = 40               # the view across samples the surface at 1/ACROSS of the reach, or at 2
+                          # spacings if coarser: enough to see a far rim, and a bounded count per rim point
 
 
 def boundary(points: np.ndarray, tree: cKDTree):
@@ -62,7 +64,7 @@ def _sees_across(rim, empty, points, tree, reach, near, chunk=512):
     return seen
 
 
-def open_border_points(cloud: np.ndarray, spacing: float, reach: float, max_points: int = 200_000) -> np.ndarray:
+def open_border_points(cloud: np.ndarray, spacing: float, reach: float, max_points: int = 100_000) -> np.ndarray:
     """(M, 3) boundary points of ``cloud`` on open borders: loops across which nothing lies within
     ``reach`` (the largest hole to fill). Large clouds are voxel-subsampled to about ``max_points``
     first (a border is a curve; its shape survives)."""
@@ -77,7 +79,7 @@ def open_border_points(cloud: np.ndarray, spacing: float, reach: float, max_poin
     rim_tree = cKDTree(rim)
     loop = connected_components(rim_tree.sparse_distance_matrix(rim_tree, LINK * spacing, output_type="coo_matrix"),
                                 directed=False)[1]
-    coarse = points[descriptor.voxel_subsample(points, 2 * spacing)]
+    coarse = points[descriptor.voxel_subsample(points, max(2 * spacing, reach / ACROSS))]
     coarse_tree = cKDTree(coarse)
     blind = ~_sees_across(rim, empty, coarse, coarse_tree, reach, 3 * spacing)
     if blind.any():

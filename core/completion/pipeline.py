@@ -71,6 +71,10 @@ UNEVEN = 1.4
 # The coarsest trained cells must be at least this many sampling spacings wide; below, sampling gaps
 # look like holes everywhere and the cloud is refused.
 SPARSEST = 0.8
+# The sector tests (``surface_fit.enclosed``) sample the surface at this many points per test radius:
+# enough for every sector to hold some, and a bounded count per candidate at every radius (the
+# input-only test at ``hole_reach`` would otherwise see thousands of points per candidate on fine levels).
+SECTOR_SAMPLES = 12
 
 
 @dataclass
@@ -250,15 +254,17 @@ def _check_density(settings, cfg, spacing, count, progress):
 def _run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, radius, passes, coarser, progress):
     base = cloud[descriptor.voxel_subsample(cloud, descriptor.level_spacing(radius, cfg))]
     level_new = np.zeros((0, 3), np.float32)
-    recent = None                                # points of the previous pass: where to look again
+    recent = base[borders.boundary(base, cKDTree(base))[0]]   # where to look: hole rims, then each pass's fill
+    if len(coarser):
+        recent = np.concatenate([recent, coarser])
     for p in range(passes):
         support = np.concatenate([base, level_new])
         queries = support[descriptor.voxel_subsample(support, radius / 2)]
         if len(coarser) and p == 0:
             queries = np.concatenate([queries, coarser[descriptor.voxel_subsample(coarser, radius / 2)]])
-        if recent is not None:
-            near = cKDTree(recent).query(queries, distance_upper_bound=radius)[0] < radius
-            queries = queries[near]
+        if len(recent) == 0:
+            break
+        queries = queries[cKDTree(recent).query(queries, distance_upper_bound=radius)[0] < radius]
         pass_progress = progress.sub(p / passes, (p + 1) / passes)
         found = _predict_new(model, cfg, settings, support, base, queries, radius, input_tree, border_tree,
                              spacing, pass_progress)
@@ -325,7 +331,10 @@ def _on_surface(candidates, strong, support, support_tree, base, radius, cell, s
     own next ring: a hole is observed surface all round, an open border has none beyond it."""
     if len(candidates) == 0:
         return candidates, np.zeros(0, bool)
-    normals = surface_fit.pca_normals(support, support_tree)
+    # the snap and the far-face test (after a snap of up to ``max_shift``) look no farther round a candidate
+    reach = max(settings.fit_radius, 1.0) * radius + settings.max_shift * cell
+    near = cKDTree(candidates).query(support, distance_upper_bound=reach)[0] < reach
+    normals = surface_fit.pca_normals(support, support_tree, where=near)
     candidates, ok, fitted = surface_fit.project(candidates, support, normals, support_tree,
                                                  settings.fit_radius * radius, max_shift=settings.max_shift * cell,
                                                  band=settings.sheet_band * cell,
@@ -334,13 +343,12 @@ def _on_surface(candidates, strong, support, support_tree, base, radius, cell, s
     candidates, fitted, strong = candidates[ok], fitted[ok], strong[ok]
     if len(candidates) == 0 or not settings.min_sectors:
         return candidates, np.zeros(len(candidates), bool)
-    # both tests look a level radius or more around each point: one support point per cell is enough
-    coarse = descriptor.voxel_subsample(support, cell)
+    coarse = descriptor.voxel_subsample(support, settings.enclosure * radius / SECTOR_SAMPLES)
     tree = cKDTree(support[coarse])
     keep = surface_fit.enclosed(candidates, fitted, support[coarse], tree, settings.enclosure * radius,
                                 settings.min_sectors)
     if settings.reach_sectors and keep.any():
-        observed = base[descriptor.voxel_subsample(base, 2 * cell)]
+        observed = base[descriptor.voxel_subsample(base, settings.hole_reach / SECTOR_SAMPLES)]
         keep[keep] = surface_fit.enclosed(candidates[keep], fitted[keep], observed, cKDTree(observed),
                                           settings.hole_reach, settings.reach_sectors, belt=settings.reach_belt)
     rim = strong & ~keep

@@ -60,9 +60,17 @@ def _tangent_frame(n: np.ndarray):
     return t1, np.cross(n, t1)
 
 
-def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12) -> np.ndarray:
-    """(N, 3) unoriented unit normals: smallest principal axis of each point's k nearest neighbours."""
-    return _nearest_pca(points, points, tree, neighbours)[2][:, :, 0].astype(np.float32)
+def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12, where: np.ndarray | None = None) -> np.ndarray:
+    """(N, 3) unoriented unit normals: smallest principal axis of each point's k nearest neighbours.
+
+    Only at the points ``where`` (a mask; zero elsewhere) when just those are needed: on a dense
+    cloud the others would cost most of the time."""
+    if where is None:
+        return _nearest_pca(points, points, tree, neighbours)[2][:, :, 0].astype(np.float32)
+    normals = np.zeros((len(points), 3), np.float32)
+    if where.any():
+        normals[where] = _nearest_pca(points[where], points, tree, neighbours)[2][:, :, 0]
+    return normals
 
 
 def _moments(ci, w, rel, normals, count):

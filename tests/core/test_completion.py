@@ -55,6 +55,27 @@ def test_known_hole_is_filled_on_the_surface(holed_blob):
     assert m["stray"] <= STRAY_BAR
 
 
+def test_queries_look_only_near_hole_rims(monkeypatch, holed_blob):
+    # a neighbourhood without a rim has no missing surface: the first pass of a level queries within a
+    # level radius of the rims, later passes near the previous pass's fill
+    from hifi3d.core.completion import descriptor, pipeline
+
+    observed, removed, gt, dense = holed_blob
+    asked, everywhere = [], []
+    predict = pipeline._predict_new
+
+    def spy(model, cfg, settings, support, base, queries, radius, *rest):
+        asked.append(cKDTree(removed).query(queries)[0] / radius)
+        everywhere.append(len(descriptor.voxel_subsample(support, radius / 2)))
+        return predict(model, cfg, settings, support, base, queries, radius, *rest)
+
+    monkeypatch.setattr(pipeline, "_predict_new", spy)
+    complete(observed)
+    distance = np.concatenate(asked)
+    assert np.mean(distance < 2) > 0.9
+    assert len(distance) < 0.5 * sum(everywhere)
+
+
 def test_points_floating_beside_thin_wings_are_dropped():
     # a generated airplane (never trained on: other seed): without the floating test most new points
     # sit beside the thin wings (measured precision 0.17 / 0.79 without / with it)
@@ -142,13 +163,13 @@ def test_filled_holes_are_numbered_largest_first_and_input_points_are_zero():
 
 def test_a_sparse_cloud_gets_few_points_outside_its_holes():
     # 5k points of a generated superquadric (never trained on: other seed): random sampling leaves gaps
-    # that look like holes to the network (measured stray 0.22 / 0.00 without / with the region filter,
-    # hole recall 0.84 both)
+    # that look like holes to the network; most are never queried (no rim near them), the region filter
+    # drops the fills of the rest (measured stray 0.021 / 0.00 without / with it, hole recall 0.84 both)
     observed, removed, gt, dense = _holed(1701, "superquadric", points=5000, hole_count=2)
     default = CompletionSettings().min_hole_points
     metrics = _ablation("min_hole_points", (0, default), observed, removed, gt, dense)
     base, filtered = metrics[0], metrics[default]
-    assert base["stray"] > 0.1
+    assert base["stray"] > 0.01
     assert filtered["stray"] < 0.5 * base["stray"]
     assert filtered["hole_recall@1%"] >= base["hole_recall@1%"] - 0.02
 

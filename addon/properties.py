@@ -88,7 +88,9 @@ class HIFI3D_PG_texture(bpy.types.PropertyGroup):
                        items=(
         ('AUTO', "Auto", "Estimated from the photos (each view predicted from the others)"),
         ('BOX', "Box", "A sharp pixel: the pixel's area and nothing more"),
-        ('GAUSSIAN', "Gaussian", "The pixel's area blurred by a Gaussian of Blur Sigma pixels")))
+        ('GAUSSIAN', "Gaussian", "The pixel's area blurred by a Gaussian of Blur Sigma pixels"),
+        ('BLACKMAN_HARRIS', "Blackman-Harris (Cycles default)",
+         "Cycles' default pixel filter: a Blackman-Harris window of filter width 1.5 pixels")))
     blur_sigma: FloatProperty(name="Blur Sigma", default=0.5, min=0.0, max=2.0, precision=2,
                               description="Width of the camera's Gaussian blur in photo pixels (Camera Blur Gaussian)")
     method: EnumProperty(name="Method", default='learned', description="How the photos are combined into the texture",

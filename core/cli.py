@@ -115,6 +115,7 @@ def _texture_size(text: str):
 def _cmd_texture(args, progress) -> None:
     from . import io, texture
     from .io.atomic import atomic_writes
+    from .texture.blur import blur_setting, blur_sigma, describe_blur
 
     blur = texture.parse_blur(args.blur)
     mesh = io.read_obj(args.mesh)
@@ -137,11 +138,11 @@ def _cmd_texture(args, progress) -> None:
     for name, why in result.left_out.items():
         print(f"hifi3d texture: warning: view '{name}' left out: {why}", file=sys.stderr)
     if not args.quiet:
-        print(f"hifi3d texture: camera blur: Gaussian sigma {result.blur:.2f} px over the pixel's box "
-              f"({result.blur_how})", file=sys.stderr)
+        print(f"hifi3d texture: camera blur: {describe_blur(result.blur)} ({result.blur_how})", file=sys.stderr)
     shifts = {name: [round(d, 3) for d in shift] for name, shift in result.shifts.items()}
     stats = {"method": result.method, "size": size, "scale": round(result.scale, 3),
-             "blur_sigma": round(result.blur, 3), "blur": result.blur_how, "views": len(photos) - len(result.left_out),
+             "blur_sigma": round(blur_sigma(result.blur), 3),
+             "blur_setting": blur_setting(result.blur), "blur": result.blur_how, "views": len(photos) - len(result.left_out),
              "views_left_out": result.left_out, "view_shifts_px": shifts, "seconds": round(result.seconds, 2)}
     with atomic_writes(args.output, _statistics(args)) as (png_tmp, json_tmp):
         io.write_texture_png(png_tmp, result.texture)
@@ -201,8 +202,10 @@ def build_parser() -> argparse.ArgumentParser:
     t.add_argument("--output", required=True, help="output .png, sRGB, OBJ UV convention; a .json with "
                                                    "statistics (camera blur, views left out) is written beside it")
     t.add_argument("--blur", default="auto", help="camera blur: auto (estimated from the views, the default), box "
-                                                 "(the pixel's area alone) or gaussian:SIGMA (a Gaussian of SIGMA "
-                                                 "photo pixels, 0 to 2, over the pixel's area)")
+                                                 "(the pixel's area alone), gaussian:SIGMA (a Gaussian of SIGMA "
+                                                 "photo pixels, 0 to 2, over the pixel's area) or "
+                                                 "blackman-harris:WIDTH (Cycles' default pixel filter, filter width "
+                                                 "WIDTH photo pixels, up to 3; Cycles renders with 1.5)")
     t.add_argument("--method", choices=("learned", "variational", "blend"), default="learned")
     t.add_argument("--device", choices=("cpu", "cuda"), default="cpu")
     t.set_defaults(run=_cmd_texture, outputs=_texture_outputs)

@@ -25,6 +25,7 @@ from ..core.types import TriMesh, View
 
 UV_NAME = "hifi3d_uv"
 SETTINGS = ("source", "folder", "size", "custom_size", "method", "blur", "blur_sigma")
+CYCLES_FILTER = "blackman-harris:1.5"   # Cycles' default pixel filter, as the core's blur setting
 _PG = HIFI3D_PG_texture.__annotations__
 
 
@@ -37,7 +38,7 @@ class BakeInputs:
     views: List[View]
     size: int
     method: str
-    blur: object        # the core's blur setting: "auto" or a Gaussian sigma in photo pixels
+    blur: object        # the core's blur setting: "auto", a Gaussian sigma in photo pixels, or a window
     device: str
 
 
@@ -124,7 +125,10 @@ def size_setting(size: str, custom_size: int):
 
 
 def blur_setting(blur: str, sigma: float):
-    """The Camera Blur choice as the core takes it: "auto", or a Gaussian sigma (0 = the pixel's box)."""
+    """The Camera Blur choice as the core takes it: "auto", a Gaussian sigma (0 = the pixel's box), or
+    Cycles' default pixel filter."""
+    if blur == 'BLACKMAN_HARRIS':
+        return CYCLES_FILTER
     return "auto" if blur == 'AUTO' else 0.0 if blur == 'BOX' else float(sigma)
 
 
@@ -161,6 +165,8 @@ def compute_bake(inputs: BakeInputs, progress):
 
 def apply_bake(context, result) -> str:
     """Main thread: the image, its material and (if new) the UV map on the object; returns the summary."""
+    from ..core.texture.blur import describe_blur
+
     inputs, res = result
     obj = bpy.data.objects.get(inputs.object_name)
     if obj is None:
@@ -181,7 +187,8 @@ def apply_bake(context, result) -> str:
         for slot in obj.material_slots:
             slot.link = 'OBJECT'
             slot.material = mat
-    blur = "" if res.method == "blend" else f", camera blur {res.blur:.2f} px ({res.blur_how})"
+    kernel = f"{res.blur:.2f} px" if isinstance(res.blur, float) else describe_blur(res.blur)
+    blur = "" if res.method == "blend" else f", camera blur {kernel} ({res.blur_how})"
     left_out = f"; views left out: {', '.join(res.left_out)}" if res.left_out else ""
     if res.shifts:
         blur += f", views aligned by up to {max(np.hypot(*s) for s in res.shifts.values()):.2f} px"

@@ -1,7 +1,7 @@
 """The camera blur setting and its estimation from the views (hold-out prediction).
 
 The blur is the Gaussian (sigma in photo pixels) that the image-formation operator convolves with
-the pixel's box. One photo cannot tell a blurred camera from a blurred texture, but views that see
+the pixel's box, or, given, the Blackman-Harris window Cycles renders with by default. One photo cannot tell a blurred camera from a blurred texture, but views that see
 the same surface at other scales and angles can: a texture reconstructed from some views with the
 right sigma predicts the others best. The estimate holds views out in turn, on a window of the
 texture where many views see detail, at about two texels per photo pixel and 4×4 samples per
@@ -20,10 +20,12 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..types import Camera, TriMesh, View
-from .formation import (MAX_BLUR, SparseChain, StackedOperator, ViewOperator, blur_reach, cell_matrix,
-                        kernel_matrices, rasterize_view, texel_coords, usable_pixels)
+from .formation import (MAX_BLUR, MAX_WINDOW, BlackmanHarris, SparseChain, StackedOperator, ViewOperator, blur_reach,
+                        cell_matrix, kernel_matrices, rasterize_view, texel_coords, usable_pixels)
 
-Blur = Union[str, float]      # "auto", or sigma in LR pixels (0 = the pixel's box alone)
+Blur = Union[str, float, BlackmanHarris]   # "auto", sigma in LR pixels (0 = the pixel's box alone), or a window
+FORMS = ("auto, box or gaussian:SIGMA (SIGMA in photo pixels, 0 to {:g}), or blackman-harris:WIDTH (Cycles' "
+         "filter width in photo pixels, above 0 up to {:g}; Cycles renders with 1.5)").format(MAX_BLUR, MAX_WINDOW)
 WINDOW = 64                   # texels per side of the window the estimate solves for
 MU = 3e-4                     # smoothness weight relative to the mean coverage
 CG_ITERATIONS = 150           # at most, per solve
@@ -37,42 +39,68 @@ SAMPLES = 4                   # per photo pixel and axis in the estimate
 
 
 def parse_blur(text) -> Blur:
-    """``auto``, ``box`` or ``gaussian:SIGMA`` (also a bare number) -> the ``blur`` setting."""
+    """``auto``, ``box``, ``gaussian:SIGMA`` (also a bare number) or ``blackman-harris:WIDTH`` -> the
+    ``blur`` setting."""
     if not isinstance(text, str):
         return check_blur(text)
     word = text.strip().lower()
     if word in ("auto", "box"):
         return "auto" if word == "auto" else 0.0
-    number = word[len("gaussian:"):] if word.startswith("gaussian:") else word
+    window = word.startswith("blackman-harris:")
+    number = word.partition(":")[2] if window or word.startswith("gaussian:") else word
     try:
-        sigma = float(number)
+        value = float(number)
     except ValueError:
-        raise InputError(f"blur '{text}' is not understood; use auto, box or gaussian:SIGMA (SIGMA in photo "
-                         f"pixels, 0 to {MAX_BLUR:g})") from None
-    return check_blur(sigma)
+        raise InputError(f"blur '{text}' is not understood; use {FORMS}") from None
+    return check_blur(BlackmanHarris(value) if window else value)
 
 
 def check_blur(blur) -> Blur:
-    """The ``blur`` setting, checked: "auto" or a sigma in [0, MAX_BLUR] LR pixels."""
+    """The ``blur`` setting, checked: "auto", a sigma in [0, MAX_BLUR] LR pixels, or a Blackman-Harris
+    window of width in (0, MAX_WINDOW]."""
     if isinstance(blur, str):
         if blur == "auto":
             return blur
         return parse_blur(blur)
+    if isinstance(blur, BlackmanHarris):
+        if not (0.0 < blur.width <= MAX_WINDOW):        # also NaN
+            raise InputError(f"blur blackman-harris width {blur.width:g} is out of range; choose above 0 up to "
+                             f"{MAX_WINDOW:g} photo pixels (Cycles renders with 1.5)")
+        return blur
     try:
         sigma = float(blur)
     except (TypeError, ValueError):
         raise InputError(f"blur {blur!r} must be 'auto' or a sigma in photo pixels") from None
-    if not (0.0 <= sigma <= MAX_BLUR):
+    if not (0.0 <= sigma <= MAX_BLUR):       # also NaN
         raise InputError(f"blur sigma {sigma:g} is out of range; choose 0 (box) to {MAX_BLUR:g} photo pixels")
     return sigma
 
 
+def describe_blur(blur) -> str:
+    """The camera kernel in words, for reports."""
+    if isinstance(blur, BlackmanHarris):
+        return f"Blackman-Harris window of filter width {blur.width:.2f} px"
+    return f"Gaussian sigma {blur:.2f} px over the pixel's box" if blur > 0 else "the pixel's box"
+
+
+def blur_sigma(blur) -> float:
+    """The Gaussian sigma of the camera kernel (for a window: of the box ⊛ Gaussian as wide)."""
+    return blur.sigma if isinstance(blur, BlackmanHarris) else float(blur)
+
+
+def blur_setting(blur) -> str:
+    """The camera kernel as the setting that gives it (``box``, ``gaussian:SIGMA``, ``blackman-harris:WIDTH``)."""
+    if isinstance(blur, BlackmanHarris):
+        return str(blur)
+    return f"gaussian:{blur:.3g}" if blur > 0 else "box"
+
+
 @dataclass
 class BlurEstimate:
-    """The sigma used, how it was found ("given", "estimated", or why it could not be) and the
-    hold-out errors of the sigmas tried (relative to the best)."""
+    """The blur used (a sigma, or a window given), how it was found ("given", "estimated", or why it
+    could not be) and the hold-out errors of the sigmas tried (relative to the best)."""
 
-    sigma: float
+    sigma: Union[float, BlackmanHarris]
     how: str
     tried: List[tuple] = field(default_factory=list)
 

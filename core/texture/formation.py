@@ -8,9 +8,10 @@ depth jump and not at grazing angles get a row; their confidence ``c`` is ``|cos
 next to a silhouette or an occlusion edge. The adjoint is the CSR transpose.
 
 Camera blur: the pixel's box convolved with a Gaussian of ``blur`` LR pixels (optics, the
-sensor's filter), shared by all views. ``A_i = K_y K_x S_i`` then: ``S_i`` averages the samples
-of cells 1/p of an LR pixel wide, and the separable kernel ``K`` weighs each cell by the integral
-of box ⊛ Gaussian over it. Cells are as fine as the samples (p = q) while the Gaussian is narrow
+sensor's filter), or the Blackman-Harris window Cycles weighs its samples by (its default pixel
+filter), shared by all views. ``A_i = K_y K_x S_i`` then: ``S_i`` averages the samples of cells
+1/p of an LR pixel wide, and the separable kernel ``K`` weighs each cell by the integral of the
+kernel over it. Cells are as fine as the samples (p = q) while the Gaussian is narrow
 and coarser once it is wide; pixels whose kernel reaches off the surface get no row.
 """
 from __future__ import annotations
@@ -35,6 +36,43 @@ DEPTH_JUMP = 0.01
 EDGE_WEIGHT = 0.5
 BLUR_SUPPORT = 2.5        # the Gaussian is cut at this many sigmas (1 % of its mass per side)
 MAX_BLUR = 2.0            # LR pixels: the widest camera blur modelled
+MAX_WINDOW = 3.0          # LR pixels: the widest Blackman-Harris filter width modelled
+BLACKMAN_HARRIS = (0.35875, 0.48829, 0.14128, 0.01168)
+
+
+@dataclass(frozen=True)
+class BlackmanHarris:
+    """Cycles' Blackman-Harris pixel filter of filter width ``width`` LR pixels. Cycles doubles the
+    width for this window (scene/film.cpp ``filter_table``), so it weighs radiance over ±``width``
+    from the pixel's centre, separably, instead of over the pixel's box."""
+
+    width: float
+
+    def __str__(self):
+        return f"blackman-harris:{self.width:g}"
+
+    def integral(self, x: np.ndarray) -> np.ndarray:
+        """∫ window from −width to ``x`` (unnormalised; the whole window integrates to a0 · 2 width)."""
+        span = 2.0 * self.width
+        x = np.clip(x, -self.width, self.width)
+        z = 2 * np.pi * (x / span + 0.5)
+        a0, a1, a2, a3 = BLACKMAN_HARRIS
+        return a0 * (x + self.width) + span / (2 * np.pi) * (-a1 * np.sin(z) + a2 / 2 * np.sin(2 * z)
+                                                               - a3 / 3 * np.sin(3 * z))
+
+    @property
+    def sigma(self) -> float:
+        """The Gaussian sigma whose box ⊛ Gaussian has this window's variance (0.30 px at width 1.5):
+        how wide the kernel is, for the cell size."""
+        a0, a1, a2, a3 = BLACKMAN_HARRIS
+        # Variance of the window over (2 width)²: ∫ x² w / ∫ w, w a cosine sum on [−1/2, 1/2].
+        rel = 1 / 12 + sum((-1) ** k * a / (2 * (np.pi * k) ** 2) for k, a in enumerate((a1, a2, a3), 1)) / a0
+        return float(np.sqrt(max(rel * (2 * self.width) ** 2 - 1 / 12, 0.0)))
+
+
+def is_box(blur) -> bool:
+    """The pixel's box alone (no kernel wider than the pixel)."""
+    return not isinstance(blur, BlackmanHarris) and blur <= 0
 
 
 def texel_coords(uv: np.ndarray, size: int):
@@ -87,22 +125,29 @@ def _depth_jumps(depth: np.ndarray, q: int) -> np.ndarray:
     return jump.reshape(H, q, W, q).any(axis=(1, 3))
 
 
-def cells_per_pixel(blur: float, q: int) -> int:
-    """Cells per LR pixel and axis for a blur of ``blur`` LR pixels on a q×q sensor: the coarsest
+def cells_per_pixel(blur, q: int) -> int:
+    """Cells per LR pixel and axis for a blur of ``blur`` LR pixels on a q×q sensor (a window: its
+    equivalent sigma): the coarsest
     divisor p of q with p·blur ≥ 2, else q (the samples themselves). A cell stands for its mean,
     so coarse cells misweigh detail inside them: against views rendered at q = 8, p·blur = 1.5 left
     3x the mean error of p = q (x4; at blur 0.3 the pixel box alone errs 2x more), p·blur ≥ 2 about 1.5x."""
-    if blur <= 0:
+    if is_box(blur):
         return 1
-    return next((p for p in range(1, q + 1) if q % p == 0 and p * blur >= 2.0), q)
+    spread = blur.sigma if isinstance(blur, BlackmanHarris) else blur
+    return next((p for p in range(1, q + 1) if q % p == 0 and p * spread >= 2.0), q)
 
 
-def blur_kernel(blur: float, p: int):
-    """(first cell offset, weights) along one axis: the integral of box ⊛ Gaussian(``blur``) over
-    each cell 1/p of an LR pixel wide, from ``first`` cells before the pixel's own; they sum to 1.
-    The Gaussian ends at ``BLUR_SUPPORT`` sigmas beyond the box."""
-    if blur <= 0:
+def blur_kernel(blur, p: int):
+    """(first cell offset, weights) along one axis: the integral of box ⊛ Gaussian(``blur``), or of
+    a :class:`BlackmanHarris` window, over each cell 1/p of an LR pixel wide, from ``first`` cells
+    before the pixel's own; they sum to 1. The Gaussian ends at ``BLUR_SUPPORT`` sigmas beyond the box."""
+    if is_box(blur):
         return 0, np.full(p, 1.0 / p, np.float32)
+    if isinstance(blur, BlackmanHarris):
+        reach = int(np.ceil(p * (blur.width - 0.5)))
+        edges = (np.arange(-reach, p + reach + 1)) / p - 0.5      # cell edges, LR pixels from the centre
+        w = np.diff(blur.integral(edges))
+        return -reach, (w / w.sum()).astype(np.float32)
     reach = int(np.ceil(p * BLUR_SUPPORT * blur))
     u = (np.arange(-reach, p + reach) + 0.5) / p - 0.5          # cell centres, LR pixels from the centre
 
@@ -119,8 +164,10 @@ def blur_kernel(blur: float, p: int):
     return -reach, (w / w.sum()).astype(np.float32)
 
 
-def blur_reach(blur: float) -> int:
+def blur_reach(blur) -> int:
     """LR pixels beyond its own that a pixel's blur kernel reads."""
+    if isinstance(blur, BlackmanHarris):
+        return int(np.ceil(blur.width - 0.5))
     return int(np.ceil(BLUR_SUPPORT * blur)) if blur > 0 else 0
 
 
@@ -191,7 +238,7 @@ def cell_matrix(mesh: TriMesh, ras, cells: np.ndarray, grid: tuple, m: int, size
     return S
 
 
-def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur: float):
+def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur):
     """(K_y, K_x, cells): the separable blur from the cells (flat in the (H·p, W·p) grid) to ``pixels``."""
     first, w = blur_kernel(blur, p)
     taps = np.arange(len(w))
@@ -210,7 +257,7 @@ def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur: float):
     return Ky, Kx, cells
 
 
-def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur: float = 0.0):
+def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur=0.0):
     """(flat pixel indices, confidence c) of the LR pixels that get a row, from the q×q raster ``ras``
     (the reach of a ``blur`` kernel must stay on the surface)."""
     H, W = camera.height, camera.width
@@ -236,13 +283,13 @@ def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur: float = 0.0)
 
 
 def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
-                        image: Optional[np.ndarray] = None, blur: float = 0.0) -> ViewOperator:
+                        image: Optional[np.ndarray] = None, blur=0.0) -> ViewOperator:
     """Sparse operator of one view for a ``size``² texture, sampled q×q per LR pixel, with a camera
-    blur of ``blur`` LR pixels (0: the pixel's box alone)."""
+    blur of ``blur`` LR pixels (0: the pixel's box alone) or a :class:`BlackmanHarris` window."""
     H, W = camera.height, camera.width
     ras, _ = rasterize_view(mesh, camera.scaled(q))     # the virtual sensor q times finer (spec §2.1)
     pixels, weight = usable_pixels(mesh, camera, ras, q, blur)
-    if blur > 0:
+    if not is_box(blur):
         p = cells_per_pixel(blur, q)
         Ky, Kx, cells = kernel_matrices(pixels, W, p, blur)
         A = SparseChain([Ky, Kx, cell_matrix(mesh, ras, cells, (H * p, W * p), q // p, size)])
@@ -252,10 +299,10 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
     return ViewOperator(A, pixels, weight, (H, W), y)
 
 
-def operator_nnz_estimate(cameras: List[Camera], q: int, blur: float = 0.0) -> int:
+def operator_nnz_estimate(cameras: List[Camera], q: int, blur=0.0) -> int:
     """Upper bound on the non-zeros of all views' operators (4 taps per sample, plus the blur kernel)."""
     per_pixel = 4 * q * q
-    if blur > 0:
+    if not is_box(blur):
         p = cells_per_pixel(blur, q)
         taps = len(blur_kernel(blur, p)[1])
         per_pixel += (p + 1) * taps
@@ -311,9 +358,10 @@ def best_footprint(ops: List[ViewOperator]) -> np.ndarray:
     return out
 
 
-def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int, blur: float = 0.0) -> np.ndarray:
+def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int, blur=0.0) -> np.ndarray:
     """Our own renderer (Route A): area-sample a textured mesh q×q per pixel, black background;
-    ``blur`` (LR pixels) weighs the samples by box ⊛ Gaussian instead of the box alone."""
+    ``blur`` (LR pixels, or a :class:`BlackmanHarris` window) weighs the samples by its kernel
+    instead of the box alone."""
     H, W = camera.height, camera.width
     ras, _ = rasterize_view(mesh, camera.scaled(q))
     face = ras.face.reshape(-1)
@@ -325,7 +373,7 @@ def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int, blur
     flat = texture.reshape(-1, texture.shape[-1])
     out = np.zeros((face.size, texture.shape[-1]), np.float32)
     out[hit] = np.einsum("ij,ijk->ik", wts, flat[cols])
-    if blur <= 0:
+    if is_box(blur):
         return out.reshape(H, q, W, q, -1).mean(axis=(1, 3))
     first, w = blur_kernel(blur, q)
     img = out.reshape(H * q, W * q, -1)

@@ -54,8 +54,9 @@ class TextureSettings:
     cg_iterations: Optional[int] = None  # CG iterations per MVA step (None: as trained)
     register: bool = True               # align each view to the others (sub-pixel shift) before solving
     seams: bool = True                  # couple texels across UV seams through the mesh's edges
-    blur: Blur = "auto"                 # camera blur: "auto" (estimated from the views), or the Gaussian's
-    #                                     sigma in photo pixels convolved with the pixel's box (0 = box alone)
+    blur: Blur = "auto"                 # camera blur: "auto" (estimated from the views), the Gaussian's sigma in
+    #                                     photo pixels convolved with the pixel's box (0 = box alone), or a
+    #                                     BlackmanHarris window (Cycles' pixel filter)
 
 
 @dataclass
@@ -71,7 +72,8 @@ class TextureResult:
     scale: float                # effective scale N / N0 (N0: where a texel covers one photo pixel)
     method: str
     seconds: float
-    blur: float = 0.0           # the camera blur used (Gaussian sigma, photo pixels; 0 = the pixel's box)
+    blur: object = 0.0          # the camera blur used (Gaussian sigma, photo pixels; 0 = the pixel's box;
+    #                             or a BlackmanHarris window)
     blur_how: str = "given"     # "given", "estimated", or why it was not estimated (then box)
     left_out: Dict[str, str] = field(default_factory=dict)   # views left out: name -> why
     shifts: Dict[str, tuple] = field(default_factory=dict)   # aligned views: name -> (dx, dy) photo pixels
@@ -146,7 +148,7 @@ def _to_image(t):
     return t[0].permute(1, 2, 0).detach().cpu().numpy().astype(np.float32)
 
 
-def build_operators(mesh: TriMesh, views: List[View], size: int, q: int, progress, blur: float = 0.0) -> list:
+def build_operators(mesh: TriMesh, views: List[View], size: int, q: int, progress, blur=0.0) -> list:
     """Every view's operator, two views at a time: the rasteriser and the sparse assembly are numpy
     calls that release the GIL, so threads use both cores (~1.6x on 2 cores). Progress (and thus
     cancellation) comes from the calling thread as the views complete."""

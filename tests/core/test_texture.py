@@ -350,6 +350,72 @@ def test_blur_setting():
         check_blur(-0.5)
 
 
+def test_blackman_harris_setting():
+    from hifi3d.core.texture import check_blur, parse_blur
+    from hifi3d.core.texture.formation import BlackmanHarris
+
+    assert parse_blur("Blackman-Harris:1.5") == BlackmanHarris(1.5) == check_blur("blackman-harris:1.5")
+    for bad, message in (("blackman-harris:0", "out of range"), ("blackman-harris:-1", "out of range"),
+                         ("blackman-harris:nan", "out of range"), ("blackman-harris:4", "out of range"),
+                         ("blackman-harris:", "not understood"), ("blackman-harris:wide", "not understood")):
+        with pytest.raises(InputError, match=f"blur .*{message}"):
+            parse_blur(bad)
+
+
+def _point_sampled_window(width: float, n: int):
+    """Cycles' window (its filter width doubled) at n points per pixel: (first offset, weights)."""
+    k = np.arange(-int(np.ceil(width * n)), n + int(np.ceil(width * n)))
+    x = (k + 0.5) / n - 0.5
+    z = 2 * np.pi * (x / (2 * width) + 0.5)
+    w = np.where(np.abs(x) < width, 0.35875 - 0.48829 * np.cos(z) + 0.14128 * np.cos(2 * z) - 0.01168 * np.cos(3 * z), 0)
+    return int(k[0]), w / w.sum()
+
+
+@pytest.mark.parametrize("width", [1.5, 0.8])
+def test_blackman_harris_kernel_integrates_the_window(width):
+    from hifi3d.core.texture.formation import BlackmanHarris, blur_kernel, blur_reach
+
+    kernel = BlackmanHarris(width)
+    first, w = blur_kernel(kernel, 4)
+    assert abs(w.sum() - 1) < 1e-6 and np.allclose(w, w[::-1], atol=1e-7) and len(w) == 4 - 2 * first
+    assert -first <= 4 * blur_reach(kernel)
+    fine_first, fine = _point_sampled_window(width, 4 * 64)     # 64 points per cell, summed per cell
+    on = fine > 0
+    cells = np.bincount((fine_first + np.flatnonzero(on)) // 64 - first, weights=fine[on], minlength=len(w))
+    np.testing.assert_allclose(w, cells, atol=2e-4)
+    x = (fine_first + np.arange(len(fine)) + 0.5) / 256 - 0.5
+    assert abs(kernel.sigma - np.sqrt(max((fine * x * x).sum() - 1 / 12, 0))) < 1e-3     # box ⊛ Gaussian as wide
+
+
+def test_blackman_harris_operator_matches_a_supersampled_window():
+    """A_i t with the window against the photo filtered by Cycles' window at 16×16 point samples."""
+    from hifi3d.core.texture.formation import BlackmanHarris, bilinear_taps, texel_coords
+
+    size, q = 128, 16
+    gt = procedural_texture(size, 7, "bricks")
+    mesh, cam = quad(), frontal_camera(size, 4, 0.3, 0.1)
+    ras, _ = rasterize_view(mesh, cam.scaled(q))
+    face = ras.face.reshape(-1)
+    uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3), mesh.uv[np.maximum(face, 0)])
+    cols, wts = bilinear_taps(*texel_coords(uv, size), size)
+    img = np.where((face >= 0)[:, None], np.einsum("ij,ijk->ik", wts, gt.reshape(-1, 3)[cols]), 0)
+    img = img.reshape(cam.height * q, cam.width * q, 3)
+    first, w = _point_sampled_window(1.5, q)
+    for axis, n in ((1, cam.width), (0, cam.height)):
+        pad = [(0, 0)] * 3
+        pad[axis] = (-first, len(w))
+        padded = np.moveaxis(np.pad(img, pad), axis, 0)
+        img = np.moveaxis(sum(wk * padded[k:k + q * n:q] for k, wk in enumerate(w)), 0, axis)
+    photo = img.reshape(-1, 3)
+    op = build_view_operator(mesh, cam, size, 4, None, blur=BlackmanHarris(1.5))
+    box = build_view_operator(mesh, cam, size, 4)
+    assert len(op.pixels) > 200
+    np.testing.assert_allclose(op.A @ np.ones(size * size, np.float32), 1.0, atol=1e-5)
+    err = np.abs(op.A @ gt.reshape(-1, 3) - photo[op.pixels]).mean()
+    rows = np.searchsorted(box.pixels, op.pixels)
+    assert err < 0.1 * np.abs(box.A @ gt.reshape(-1, 3) - photo[box.pixels])[rows].mean() and err < 2e-3
+
+
 @pytest.mark.parametrize("sigma", [0.4, 1.5])
 def test_blurred_operator_predicts_blurred_photos(rng, sigma):
     """A_i t against our renderer's box ⊛ Gaussian at 8×8 samples; the chain's adjoint is its transpose."""

@@ -8,7 +8,10 @@ texture where many views see detail, at about two texels per photo pixel and 4×
 pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture: at 1 % of
 the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45).
 On generated relief patches at x4 (8 views, 8-bit-like noise, 49 cases of 0 to 2 px) it was within
-0.1 px in 46; smooth fbm noise textures read up to 0.24 px for an unblurred camera.
+0.1 px in 46; smooth fbm noise textures read up to 0.24 px for an unblurred camera. Cycles' default
+pixel filter (a Blackman-Harris window, about as wide as box ⊛ Gaussian 0.3) is tried too and kept
+when it predicts better: on such patches seen through that window it won in 2 of 4, and lost (to
+Gaussian 0.22-0.29) in the others; through box ⊛ Gaussian 0 / 0.3 / 0.5 it lost in all 4.
 """
 from __future__ import annotations
 
@@ -36,6 +39,7 @@ TOLERANCE = 0.03              # LR pixels: the search stops when its bracket is 
 MIN_PIXELS = 200              # held-out pixels the estimate needs to score
 NOISE_SAMPLES = 3             # columns of unit noise sent through each solve
 SAMPLES = 4                   # per photo pixel and axis in the estimate
+CYCLES_FILTER = BlackmanHarris(1.5)   # Cycles' default pixel filter, tried besides the Gaussians
 
 
 def parse_blur(text) -> Blur:
@@ -105,10 +109,10 @@ class BlurEstimate:
     tried: List[tuple] = field(default_factory=list)
 
 
-def _cells(sigma: float) -> int:
-    """Cells per photo pixel and axis for ``sigma``: each sample its own while the kernel is narrow,
+def _cells(blur) -> int:
+    """Cells per photo pixel and axis for ``blur``: each sample its own while the kernel is narrow,
     half as many from 1 px on (where the kernel is long and the difference small)."""
-    return SAMPLES if sigma < 1.0 else SAMPLES // 2
+    return SAMPLES if blur_sigma(blur) < 1.0 else SAMPLES // 2
 
 
 # Each cell size with the widest sigma it serves.
@@ -126,10 +130,10 @@ class _Probe:
     y: np.ndarray
     c: np.ndarray
 
-    def operator(self, sigma: float):
-        p = _cells(sigma)
+    def operator(self, blur):
+        p = _cells(blur)
         known, S = self.cells[p]
-        Ky, Kx, cells = kernel_matrices(self.pixels, self.width, p, sigma)
+        Ky, Kx, cells = kernel_matrices(self.pixels, self.width, p, blur)
         at = np.searchsorted(known, cells)
         Kx = sp.csr_matrix((Kx.data, at[Kx.indices], Kx.indptr), shape=(Kx.shape[0], len(known)))
         return Ky, Kx, S
@@ -240,7 +244,7 @@ class _Folds:
         self.probes = probes
         n = len(probes)
         self.folds = [list(range(k, n, min(FOLDS, n))) for k in range(min(FOLDS, n))]
-        self.solved = [dict() for _ in self.folds]     # per fold: sigma -> reconstruction
+        self.solved = [dict() for _ in self.folds]     # per fold: blur -> reconstruction
         # Unit noise goes through the same solves: see ``error``.
         rng = np.random.default_rng(0)
         self.data = [np.concatenate([p.y, rng.standard_normal((len(p.y), NOISE_SAMPLES), np.float32)], 1)
@@ -283,13 +287,13 @@ class _Folds:
             rz = rz_new
         return x
 
-    def error(self, sigma: float) -> float:
+    def error(self, sigma) -> float:
         """The held-out prediction error over what noise alone would leave: the error is the
         texture's misfit plus the photos' noise σn² times (1 + u), u being what the reconstruction
         carries of the others' noise into the prediction; u shrinks as sigma grows (a wider kernel
         averages it away), which alone pulls the estimate up on smooth textures. Unit noise sent
         through the same solve measures u; the misfit vanishing at the true sigma, that sigma
-        minimises error / (1 + u) whatever σn."""
+        minimises error / (1 + u) whatever σn. ``sigma`` may also be a window."""
         chains = [SparseChain(p.operator(sigma)) for p in self.probes]
         everything = _Stack(self.probes, chains)
         omega = everything.adjoint(everything.c)[:, 0]
@@ -300,7 +304,7 @@ class _Folds:
             op = _Stack([self.probes[i] for i in train], [chains[i] for i in train])
             # Warm-started at the nearest sigma solved so far, and solved to a tolerance, so that the
             # error does not depend on the order in which sigmas are tried.
-            near = min(self.solved[k], key=lambda s: abs(s - sigma), default=None)
+            near = min(self.solved[k], key=lambda s: abs(blur_sigma(s) - blur_sigma(sigma)), default=None)
             x0 = np.zeros((WINDOW * WINDOW, 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
             t = self._solve(op, np.concatenate([self.data[i] for i in train]), mu, x0)
             self.solved[k][sigma] = t
@@ -358,5 +362,8 @@ def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarra
             a, c = c, d
             d = a + golden * (b - a)
     best = min(tried, key=tried.get)
-    lowest = tried[best]
-    return BlurEstimate(float(best), "estimated", sorted((s, e / lowest) for s, e in tried.items()))
+    # Cycles renders through its window, which no box ⊛ Gaussian matches: it is a candidate too.
+    window = folds.error(CYCLES_FILTER)
+    lowest = min(tried[best], window)
+    scores = sorted((s, e / lowest) for s, e in tried.items()) + [(CYCLES_FILTER, window / lowest)]
+    return BlurEstimate(CYCLES_FILTER if window < tried[best] else float(best), "estimated", scores)

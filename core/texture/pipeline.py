@@ -15,7 +15,7 @@ from ..memory import check_memory
 from ..progress import as_progress
 from ..types import TriMesh, View
 from .agreement import check_agreement
-from .blur import COARSE, Blur, BlurEstimate, check_blur, estimate_blur
+from .blur import COARSE, CYCLES_FILTER, Blur, BlurEstimate, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
 from .layout import UVLayout, agreeing_seams, push_pull, uv_layout, xatlas_unwrap
@@ -129,7 +129,7 @@ def unwrap(mesh: TriMesh, size: int) -> TriMesh:
 
 def _estimate_bytes(views, size, q, method, blur: Blur) -> float:
     # "auto": the widest operator it may choose (the finest cells serve blurs up to 1 px); blend: the box.
-    sigmas = (0.0,) if method == "blend" else COARSE + (0.95,) if blur == "auto" else (blur,)
+    sigmas = (0.0,) if method == "blend" else COARSE + (0.95, CYCLES_FILTER) if blur == "auto" else (blur,)
     nnz = max(operator_nnz_estimate([v.camera for v in views], q, s) for s in sigmas)
     ops = nnz * 12 * (2 if method == "blend" else 3)            # CSR values + indices, A and Aᵀ
     per_texture = size * size * 3 * 4

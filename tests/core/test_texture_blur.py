@@ -29,4 +29,4 @@ def test_estimate_recovers_a_known_sigma():
     sigma = 0.7
     estimate = _estimate(8422, sigma)
     assert estimate.how == "estimated" and abs(estimate.sigma - sigma) <= 0.15
-    assert min(e for _, e in estimate.tried) == 1.0 and len(estimate.tried) <= 14
+    assert min(e for _, e in estimate.tried) == 1.0 and len(estimate.tried) <= 15

@@ -8,8 +8,9 @@ Both runners call ``run(tiles, solve, surface, needs, progress)``: ``solve(tile,
 ``surface(tile)`` give (function, *arguments), and a surface task also takes the solutions of the
 tiles ``needs(tile)`` names (their indices; None for one beyond the split). Progress reports tiles
 solved / total and the time left at the rate so far. ``map(fn, shared, each)`` runs
-``fn(*shared, *arguments)`` for each arguments tuple of ``each`` and returns the results in order
-(a cluster receives ``shared`` once, not once a task).
+``fn(*shared, *arguments)`` for each arguments tuple of ``each`` and yields the results in order,
+one at a time, so that a caller summing them never holds them all (a cluster receives ``shared``
+once, not once a task).
 """
 from __future__ import annotations
 
@@ -67,7 +68,7 @@ class InProcess:
         return [results[k] for k in range(len(tiles))]
 
     def map(self, fn, shared, each):
-        return [fn(*shared, *args) for args in each]
+        return (fn(*shared, *args) for args in each)
 
 
 class OnCluster:
@@ -126,9 +127,11 @@ class OnCluster:
         futures = [self.client.submit(fn, *common, *args, key=f"hifi3d-{fn.__name__}-{k}-{run_id}", pure=False)
                    for k, args in enumerate(each)]
         try:
-            return self.client.gather(futures)
+            for k in range(len(futures)):
+                yield futures[k].result()
+                futures[k] = None               # its result may leave the worker
         except BaseException:
-            self.client.cancel(futures, force=True)
+            self.client.cancel([f for f in futures if f is not None], force=True)
             raise
         finally:
             self.client.cancel(common, force=True)

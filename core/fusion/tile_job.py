@@ -134,9 +134,11 @@ def evidence_on(runner, lattice: Lattice, source: str, n_views: int):
     groups = [list(range(k, min(k + _LABEL_VIEWS_PER_TASK, n_views))) for k in range(0, n_views, _LABEL_VIEWS_PER_TASK)]
 
     def evidence(vertices, faces, tolerance, floor, depth_agreement):
-        parts = runner.map(evidence_task, (vertices, faces, tolerance, floor, depth_agreement, lattice),
-                           [(source, g) for g in groups])
-        return sum(p[0] for p in parts), sum(p[1] for p in parts)
+        scores = count = 0
+        for part_scores, part_count in runner.map(evidence_task, (vertices, faces, tolerance, floor, depth_agreement,
+                                                                  lattice), [(source, g) for g in groups]):
+            scores, count = scores + part_scores, count + part_count      # in order: the same sums on any runner
+        return scores, count
 
     return evidence
 

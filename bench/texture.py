@@ -34,6 +34,7 @@ from hifi3d.core.io import read_image, read_obj  # noqa: E402
 from hifi3d.core.colour import linear_to_srgb
 from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
+from hifi3d.core.texture.blur import blur_setting  # noqa: E402
 from hifi3d.core.texture.formation import render_view  # noqa: E402
 from hifi3d.core.texture.layout import uv_layout, xatlas_unwrap  # noqa: E402
 from hifi3d.core.texture.pipeline import WEIGHTS_DIR, native_scale  # noqa: E402
@@ -307,7 +308,7 @@ def blur_table(sigmas=(0.0, 0.5, 1.0, 1.5), seeds=(9301, 9302, 9303), methods=("
                     cells.append(psnr_ssim(res.texture, gt, mask)[0])
                     estimate = res.blur if blur == "auto" else estimate
                 rows.append(cells)
-                print(f"| {method} | {sigma} | {seed} | {estimate:.2f} | " + " | ".join(f"{c:.2f}" for c in cells) +
+                print(f"| {method} | {sigma} | {seed} | {blur_setting(estimate)} | " + " | ".join(f"{c:.2f}" for c in cells) +
                       " |", flush=True)
             mean = np.mean(rows, 0)
             print(f"| {method} | {sigma} | **mean** | - | " + " | ".join(f"{c:.2f}" for c in mean) + " |", flush=True)
@@ -395,7 +396,7 @@ def reference_table(seeds=(20002, 20004), filters=("box", "blackman-harris:1.5")
                 settings.blur = true_blur
                 res = super_resolve(mesh, views, TEXELS, method, settings)
                 scores[label] = [psnr_ssim(res.texture, gt, m)[0] for m in masks] + [gain(res.texture, gt, masks[0])]
-                print(f"{label} {kind} seed {seed} (blur {res.blur:.2f}): " +
+                print(f"{label} {kind} seed {seed} (blur {blur_setting(res.blur)}): " +
                       " / ".join(f"{c:.2f}" for c in scores[label][:3]) + f" gain {scores[label][3]:.3f}", flush=True)
             rows.append((kind, seed, scores))
     print(f"\nx{scale}, {n_views} Cycles views, {TEXELS}² surface-continuous texture; PSNR dB over all observed "

@@ -258,12 +258,12 @@ def _run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, ra
     if len(coarser):
         recent = np.concatenate([recent, coarser])
     for p in range(passes):
+        if len(recent) == 0:
+            break
         support = np.concatenate([base, level_new])
         queries = support[descriptor.voxel_subsample(support, radius / 2)]
         if len(coarser) and p == 0:
             queries = np.concatenate([queries, coarser[descriptor.voxel_subsample(coarser, radius / 2)]])
-        if len(recent) == 0:
-            break
         queries = queries[cKDTree(recent).query(queries, distance_upper_bound=radius)[0] < radius]
         pass_progress = progress.sub(p / passes, (p + 1) / passes)
         found = _predict_new(model, cfg, settings, support, base, queries, radius, input_tree, border_tree,

@@ -65,11 +65,10 @@ def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12, where: 
 
     Only at the points ``where`` (a mask; zero elsewhere) when just those are needed: on a dense
     cloud the others would cost most of the time."""
-    if where is None:
-        return _nearest_pca(points, points, tree, neighbours)[2][:, :, 0].astype(np.float32)
+    at = np.ones(len(points), bool) if where is None else where
     normals = np.zeros((len(points), 3), np.float32)
-    if where.any():
-        normals[where] = _nearest_pca(points[where], points, tree, neighbours)[2][:, :, 0]
+    if at.any():
+        normals[at] = _nearest_pca(points[at], points, tree, neighbours)[2][:, :, 0]
     return normals
 
 

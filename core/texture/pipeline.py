@@ -31,11 +31,11 @@ WEIGHTS_DIR = Path(__file__).resolve().parent / "weights"
 TV_WEIGHT = {2: 4e-3, 4: 1e-2}
 # Polish iterations per scale (learned), on the same generated scenes. x4, 8 views: 40 / 80 / 150
 # gave 29.50 / 29.48 / 29.46 dB; on the reference bench's bumpy spheres (Cycles, box / Blackman-Harris)
-# 10 / 20 / 40 gave 26.04 / 26.08 / 26.08 and 24.73 / 24.71 / 24.66 dB, so x4 stops at 20 (half
-# the polish's time). x2, 8 views: 40 / 120 / 200 / 300 gave 33.54 / 34.04 / 34.25 / 34.41
+# 10 / 20 / 40 gave 26.04 / 26.08 / 26.08 and 24.73 / 24.71 / 24.66 dB, but the demo's sphere
+# (x4.5, 8 views of 128²) 33.65 at 20 against 33.87 at 40, so x4 keeps 40. x2, 8 views: 40 / 120 / 200 / 300 gave 33.54 / 34.04 / 34.25 / 34.41
 # against 33.96 for TV alone (1 view: 30.54 at 40, 30.65 at 120; TV 29.96): the x2 network's
 # estimate is a better start than a finished result, so x2 runs the variational solver's full count.
-POLISH_ITERATIONS = {2: 300, 4: 20}
+POLISH_ITERATIONS = {2: 300, 4: 40}
 
 
 @dataclass

@@ -5,8 +5,10 @@ the real ``bl_ext.<repo>.hifi3d`` module name, so ``__package__``, preferences a
 ``extension_path_user`` behave as in an installed extension. Call :func:`isolate_user_resources`
 before ``import bpy`` so nothing touches the user's Blender configuration.
 """
+import atexit
 import os
 import pathlib
+import shutil
 import tempfile
 
 REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -14,7 +16,16 @@ REPO_ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 def isolate_user_resources() -> None:
     """Point Blender's user folders at a temporary directory (must run before ``import bpy``)."""
-    os.environ.setdefault("BLENDER_USER_RESOURCES", tempfile.mkdtemp(prefix="hifi3d-blender-user-"))
+    if "BLENDER_USER_RESOURCES" not in os.environ:
+        folder = tempfile.mkdtemp(prefix="hifi3d-blender-user-")
+        os.environ["BLENDER_USER_RESOURCES"] = folder
+        atexit.register(shutil.rmtree, folder, ignore_errors=True)
+
+
+def _remove_link_folder(link: pathlib.Path) -> None:
+    """Unlink first, so that removing the folder can never reach the repository behind the link."""
+    link.unlink(missing_ok=True)
+    shutil.rmtree(link.parent, ignore_errors=True)
 
 
 def enable_extension(repo_module: str = "hifi3d_dev"):
@@ -23,7 +34,9 @@ def enable_extension(repo_module: str = "hifi3d_dev"):
     import bpy
 
     src_parent = pathlib.Path(tempfile.mkdtemp(prefix="hifi3d-src-"))
-    (src_parent / "hifi3d").symlink_to(REPO_ROOT)
+    link = src_parent / "hifi3d"
+    link.symlink_to(REPO_ROOT)
+    atexit.register(_remove_link_folder, link)
     repos = bpy.context.preferences.extensions.repos
     repo = repos.new(name=f"HiFi3D {repo_module}", module=repo_module, custom_directory=str(src_parent),
                      source='USER')

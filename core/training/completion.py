@@ -111,6 +111,12 @@ def parse_args(argv):
 RUN_SETTINGS = ("seed", "shapes", "val_shapes", "steps", "batch", "lr", "width", "init", "eval_every")
 
 
+def _card_of(weights):
+    """The JSON card beside ``weights`` (kept in the new card, so the chain of runs is recorded)."""
+    card = Path(weights).with_suffix(".json") if weights else None
+    return json.loads(card.read_text()) if card and card.exists() else None
+
+
 def main(argv=None):
     argv = list(sys.argv[1:] if argv is None else argv)
     args = parse_args(argv)
@@ -158,7 +164,7 @@ def main(argv=None):
         order_rng.bit_generator.state = state["order_rng"]
         torch.set_rng_state(state["torch_rng"])
         step, best, history, runs = state["step"], state["best"], state["history"], state["runs"]
-        pos_weight = state["pos_weight"]
+        pos_weight, init_card = state["pos_weight"], state.get("init_card", _card_of(args.init))
         if state["train_pairs"] != len(train["V_in"]):
             log(f"the cached data changed since the checkpoint ({state['train_pairs']} -> {len(train['V_in'])} "
                 "train pairs): the run continues on the new data, not exactly")
@@ -166,7 +172,7 @@ def main(argv=None):
     else:
         if args.init:
             model.load_state_dict(torch.load(args.init, map_location="cpu", weights_only=True))
-        step, best, history, runs = 0, None, [], []
+        step, best, history, runs, init_card = 0, None, [], [], _card_of(args.init)
         if args.init:  # the initial weights are the best so far until a step beats them
             best = {"step": 0, **evaluate(model, val, disk, device)}
             history.append({**best, "loss": None})
@@ -189,11 +195,14 @@ def main(argv=None):
                                    "holes.degrade noise up to 0.3 % of the diagonal",
                           **asdict(gcfg), "gt_points": completion_data.GT_POINTS},
             "data": {"train_pairs": int(len(train["V_in"])), "val_pairs": int(len(val["V_in"])),
+                     "generation_seconds": round(sum(run["data_seconds"] for run in runs), 1),
                      "directory": str(data_dir)},
             "training": {"steps": args.steps, "steps_done": step, "batch": args.batch, "lr": args.lr,
                          "optimizer": "Adam + cosine", "init": args.init, "pos_weight": pos_weight,
+                         "seconds": round(sum(run.get("seconds", 0) for run in runs), 1),
                          "torch": torch.__version__},
-            "runs": runs, "best_checkpoint": best, "validation_history": history,
+            "command": runs[0]["command"], "runs": runs, "init": init_card,
+            "best_checkpoint": best, "validation_history": history,
             "trained_only_on": "generated shapes (core.synth.shapes procedural families and deformed primitives); "
                                "no pymeshlab or Blender meshes",
         }
@@ -204,6 +213,7 @@ def main(argv=None):
         torch.save({"model": model.state_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
                     "order_rng": order_rng.bit_generator.state, "torch_rng": torch.get_rng_state(),
                     "step": step, "best": best, "history": history, "runs": runs, "pos_weight": pos_weight,
+                    "init_card": init_card,
                     "train_pairs": int(len(train["V_in"])),
                     "settings": {name: getattr(args, name) for name in RUN_SETTINGS}}, tmp)
         tmp.replace(ckpt_path)

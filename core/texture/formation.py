@@ -3,9 +3,9 @@
 ``A_i = D_q · W_i``: the view is rasterised on a virtual sensor ``q`` times finer than the camera
 (``K^(q)`` keeps the q×q samples symmetric inside each LR pixel), every sample reads the texture
 bilinearly at its perspective-correct UV (``W_i``), and each LR pixel averages its q² samples
-(``D_q``, pixel-area integration). Only LR pixels whose samples all hit the surface without a
-depth jump and not at grazing angles get a row; their confidence ``c`` is ``|cos θ|^a``, less
-next to a silhouette or an occlusion edge. The adjoint is the CSR transpose.
+(``D_q``, pixel-area integration). Only LR pixels whose samples all hit the surface and not at
+grazing angles get a row; their confidence ``c`` is ``|cos θ|^a``, less on and next to a
+silhouette or an occlusion edge. The adjoint is the CSR transpose.
 
 Camera blur: the pixel's box convolved with a Gaussian of ``blur`` LR pixels (optics, the
 sensor's filter), or the Blackman-Harris window Cycles weighs its samples by (its default pixel
@@ -30,9 +30,10 @@ from .raster import rasterize
 GRAZING_DEG = 80.0
 WEIGHT_EXPONENT = 1.0
 DEPTH_JUMP = 0.01
-# Confidence of the pixels next to a silhouette or an occlusion edge (relative). They are exact
-# under exact cameras (x4, 8 views: dropping them, as a 1-pixel erosion does, lost 1.3 dB) but
-# the first to mix in background when a pose is off, so they count for less.
+# Confidence of the pixels next to a silhouette or on and next to an occlusion edge (relative).
+# They are exact under exact cameras, since each sample reads its own surface (x4, 8 views: dropping
+# them lost 1.3 dB at silhouettes, and 1.1-1.6 dB where the depth-jump test fires along the smooth
+# silhouettes of bumpy spheres), but the first to mix in another surface when a pose is off.
 EDGE_WEIGHT = 0.5
 BLUR_SUPPORT = 2.5        # the Gaussian is cut at this many sigmas (1 % of its mass per side)
 MAX_BLUR = 2.0            # LR pixels: the widest camera blur modelled
@@ -259,12 +260,12 @@ def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur):
 
 def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur=0.0):
     """(flat pixel indices, confidence c) of the LR pixels that get a row, from the q×q raster ``ras``
-    (the reach of a ``blur`` kernel must stay on the surface)."""
+    (the reach of a ``blur`` kernel must stay on the surface; it may cross an occlusion edge, which
+    the samples resolve)."""
     H, W = camera.height, camera.width
-    all_hit = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
-    surface = all_hit & ~_depth_jumps(ras.depth, q)
+    surface = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
     valid = surface.copy()
-    edge = surface & ~binary_erosion(surface, iterations=1, border_value=0)
+    edge = surface & ~binary_erosion(surface & ~_depth_jumps(ras.depth, q), iterations=1, border_value=0)
     reach = blur_reach(blur)
     if reach:
         valid &= binary_erosion(surface, structure=np.ones((2 * reach + 1,) * 2, bool), border_value=0)

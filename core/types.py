@@ -92,15 +92,17 @@ class Camera:
     def to_camera(self, points: np.ndarray) -> np.ndarray:
         """World points (N, 3) to camera coordinates (N, 3)."""
         T = self.camera_from_world
-        return np.asarray(points, np.float64) @ T[:3, :3].T + T[:3, 3]
+        out = np.asarray(points, np.float64) @ T[:3, :3].T
+        out += T[:3, 3]
+        return out
 
     def project(self, points: np.ndarray):
         """World points (N, 3) -> (pixels (N, 2), z-depth (N,)). Points behind have z <= 0."""
         pc = self.to_camera(points)
         z = pc[:, 2]
         with np.errstate(divide="ignore", invalid="ignore"):
-            uvw = pc @ self.K.T
-            uv = uvw[:, :2] / uvw[:, 2:3]
+            uv = pc @ self.K[:2].T
+            uv /= (pc @ self.K[2])[:, None]      # in place: this runs on millions of samples per view
         return uv, z
 
     def unproject(self, pixels: np.ndarray, depth: np.ndarray) -> np.ndarray:

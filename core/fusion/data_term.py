@@ -50,6 +50,13 @@ def _class_costs(view, n_classes: int, min_p: float):
     return nll.astype(np.float32)
 
 
+def _ray_weight(offsets: np.ndarray) -> np.ndarray:
+    """|o| / max_i |o_i| per row: the ray's length per cell it crosses (by columns: row-wise norms and
+    maxima over 3 entries run several times slower in numpy)."""
+    x, y, z = np.abs(offsets).T
+    return np.sqrt(x * x + y * y + z * z) / np.maximum(np.maximum(x, y), z).clip(1e-12)
+
+
 def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: float,
                  params: DataTermParameters, progress=None, spacing=None):
     """Costs (N, n_labels) float64 of the samples ``points`` (N, 3), normalised by the median number of
@@ -66,6 +73,8 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
     n = len(points)
     n_classes = n_labels - 1
     rho = np.zeros((n, n_labels), np.float64)
+    free = np.zeros(n, np.float64)         # 1-D votes, written into rho once at the end
+    occupied = np.zeros(n, np.float64)     # (the vote every occupied label shares)
     count = np.zeros(n, np.int32)
     sdf = np.zeros(n, np.float64)
     sdf_count = np.zeros(n, np.int32)
@@ -84,32 +93,32 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
             sel = np.nonzero(inside)[0]
             if len(sel) == 0:
                 continue
+            at = s + sel                                    # unique indices: plain += accumulates
             r, c = row[sel].astype(np.int64), col[sel].astype(np.int64)
             d = depth[r, c].astype(np.float64)
-            off = P[sel] - cam.center
-            w = np.linalg.norm(off, axis=1) / np.abs(off).max(1).clip(1e-12)
+            w = _ray_weight(P[sel] - cam.center)
             dist = z[sel] - d
             eps = np.maximum(params.band_cells * cell, params.band_relative * d)
             valid = d > 0
             front = valid & (dist >= -eps) & (dist < 0)
             behind = valid & (dist >= 0) & (dist < eps)
             ray = valid & (dist < -eps)
-            block = rho[s:s + _CHUNK]
-            occ = params.beta * w * (front.astype(np.float64) - behind)
-            block[sel, 1:] += occ[:, None]
-            free = -params.beta * params.eta * w * ray
+            occupied[at] += params.beta * w * (front.astype(np.float64) - behind)
+            vote = -params.beta * params.eta * w * ray
             if sky.any():
-                free -= params.gamma * params.kappa * w * sky[r, c]
-            block[sel, 0] += free
+                vote -= params.gamma * params.kappa * w * sky[r, c]
+            free[at] += vote
             if cls is not None:
-                s_near = spacing[s + sel]
+                s_near = spacing[at]
                 near = behind & (dist < params.class_band_cells * cell * s_near)
-                block[sel[near], 1:] += (params.gamma / s_near[near])[:, None] * cls[r[near], c[near]]
-            count[s + sel] += valid & (dist < eps)
+                rho[at[near], 1:] += (params.gamma / s_near[near])[:, None] * cls[r[near], c[near]]
+            count[at] += valid & (dist < eps)
             band = front | behind
-            sdf[s + sel[band]] += dist[band] / eps[band]
-            sdf_count[s + sel[band]] += 1
+            sdf[at[band]] += dist[band] / eps[band]
+            sdf_count[at[band]] += 1
         progress((k + 1) / len(viewset.views), f"data term: view {k + 1}/{len(viewset.views)}")
+    rho[:, 0] += free
+    rho[:, 1:] += occupied[:, None]
     seen = count[count > 0]
     scale = float(np.median(seen)) if len(seen) else 1.0
     return rho / scale, count, sdf, sdf_count

@@ -197,13 +197,20 @@ class FusionProblem:
     def _solver(self):
         return nonmetric if self.settings.prior_model == "non-metric" else solver
 
+    def state_bytes(self, n_vertices: int, n_elements: int) -> int:
+        """The solver's estimate for this problem's labels, prior model and discretisation."""
+        if self._solver is solver:
+            return solver.state_bytes(n_vertices, n_elements, self.L, self.P,
+                                      grid=self.settings.discretisation == "grid")
+        return nonmetric.state_bytes(n_vertices, n_elements, self.L, self.P)
+
     def _check_memory(self, n_vertices, n_elements):
         """The solver's state estimate, refused over the memory with the cell size that fits: exact for
         the grid (cells scale as h^-3); for the FEM, whose elements crowd near the surfaces (about
         h^-2), an estimate from that scaling."""
-        est = self._solver.state_bytes(n_vertices, n_elements, self.L, self.P)
+        est = self.state_bytes(n_vertices, n_elements)
         if self.settings.discretisation == "grid":
-            cells = int(usable_bytes() // self._solver.state_bytes(1, 1, self.L, self.P))
+            cells = int(usable_bytes() // self.state_bytes(1, 1))
             fit = f"{round_up(grid_cell_size(self.extent, self.h, self.settings.margin_cells, max(cells, 1)))} m"
         else:
             fit = f"about {round_up(self.h * np.sqrt(max(est / usable_bytes(), 1.0)))} m"

@@ -148,14 +148,14 @@ def evidence_on(runner, lattice: Lattice, source: str, n_views: int):
 def _tile_bytes(problem: FusionProblem, size, counts, overlap: int) -> float:
     """The solver's state for the largest tile of a split (core plus overlap on both sides)."""
     cells = np.prod([min(-(-int(size[a]) // counts[a]) + 2 * overlap, int(size[a])) for a in (0, 1)]) * int(size[2])
-    return problem._solver.state_bytes(int(cells), int(cells), problem.L, problem.P)
+    return problem.state_bytes(int(cells), int(cells))
 
 
 def choose_tiles(problem: FusionProblem, overlap: int, budget: float) -> Tuple[int, int]:
     """The fewest tiles (the squarest of those) whose largest tile fits ``budget`` bytes; (1, 1) when the
     single solve does, or when no split does (the single solve then refuses with the cell size that fits)."""
     size = problem.size
-    if problem._solver.state_bytes(int(np.prod(size)), int(np.prod(size)), problem.L, problem.P) <= budget:
+    if problem.state_bytes(int(np.prod(size)), int(np.prod(size))) <= budget:
         return (1, 1)
     fits = [(n * m, abs(np.log(size[0] / n) - np.log(size[1] / m)), (n, m))
             for n in range(1, MAX_TILES + 1) for m in range(1, MAX_TILES + 1)

@@ -1,9 +1,11 @@
 """KAPLAN training: cached data shards, exact resume from a checkpoint, training data like the task."""
+import json
+
 import numpy as np
 import pytest
 import torch
 
-from hifi3d.core.completion import descriptor
+from hifi3d.core.completion import descriptor, pipeline
 from hifi3d.core.errors import InputError
 from hifi3d.core.synth import shapes
 from hifi3d.core.training import completion, completion_data, completion_eval
@@ -56,3 +58,7 @@ def test_resume_continues_exactly(tmp_path, monkeypatch):
         assert torch.equal(value, split["model"][name]), name
     assert once["history"] == split["history"]
     assert [run["start_step"] for run in split["runs"]] == [0, 5]
+    card = json.loads((tmp_path / "split" / "kaplan_unet.json").read_text())
+    assert "--stop-step" in card["command"] and "--resume" in card["runs"][1]["command"]
+    assert card["training"]["steps_done"] == 8 and card["radii"] == list(completion_data.RADII)
+    pipeline.load_model(str(tmp_path / "split" / "kaplan_unet.pt"), "cpu")  # drops into the pipeline

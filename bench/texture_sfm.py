@@ -158,10 +158,13 @@ def registration_stats(rec, cameras: dict, mesh, scale: float) -> dict:
 
 
 def sfm_workspace(images: Path, work: Path, cameras: dict, mesh, scale: float):
-    """(the undistorted PINHOLE workspace in the true frame, registration statistics)."""
+    """(the undistorted PINHOLE workspace in the true frame, registration statistics). Models already
+    mapped in ``work`` are reused (the largest), so that a re-run does not repeat the mapping."""
     import pycolmap
 
-    rec = align(reconstruct(images, work), cameras)
+    mapped = [pycolmap.Reconstruction(str(d)) for d in sorted((work / "sparse").glob("*")) if (d / "images.bin").exists()]
+    rec = max(mapped, key=lambda r: r.num_reg_images()) if mapped else reconstruct(images, work)
+    rec = align(rec, cameras)
     stats = registration_stats(rec, cameras, mesh, scale)
     aligned = work / "aligned"
     aligned.mkdir(parents=True, exist_ok=True)
@@ -293,8 +296,8 @@ def main():
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--work", default="/tmp/hifi3d-sfm", help="scenes, SfM workspaces, bakes and results.json")
     p.add_argument("--seeds", type=int, nargs="+", default=[1701, 1702])
-    p.add_argument("--methods", nargs="+", default=["blend", "variational", "learned"])
-    p.add_argument("--exact", nargs="+", choices=list(CONDITIONS), default=list(CONDITIONS),
+    p.add_argument("--methods", nargs="*", default=["blend", "variational", "learned"])
+    p.add_argument("--exact", nargs="*", choices=list(CONDITIONS), default=list(CONDITIONS),
                    help="the conditions baked with the exact cameras")
     p.add_argument("--table", action="store_true", help="print the tables from results.json, run nothing")
     args = p.parse_args()

@@ -493,7 +493,7 @@ def main(argv=None):
     p.add_argument("--crop", type=float, default=0.125, help="share of the focus box's ground area for --finer")
     p.add_argument("--cache", type=pathlib.Path, help="folder keeping the fused grid/FEM meshes for reruns")
     p.add_argument("--floor-only", action="store_true", help="only the solver iteration against the bandwidth floor")
-    p.add_argument("--worker", choices=("fem", "grid", "tsdf"), help=argparse.SUPPRESS)
+    p.add_argument("--worker", choices=("band", "fem", "grid", "tsdf"), help=argparse.SUPPRESS)
     p.add_argument("--cell-size", type=float, default=0.0, help=argparse.SUPPRESS)
     p.add_argument("--views", type=int, help=argparse.SUPPRESS)
     p.add_argument("--iterations", type=int, help=argparse.SUPPRESS)

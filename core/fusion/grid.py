@@ -10,6 +10,7 @@ large (:func:`coarse_costs`, :func:`prolong_state`). Extraction Kuhn-splits the 
 from __future__ import annotations
 
 from itertools import permutations
+from typing import Tuple
 
 import numpy as np
 import torch
@@ -50,25 +51,57 @@ def coarse_costs(rho: np.ndarray, shape) -> np.ndarray:
     return full.reshape(coarse[0], 2, coarse[1], 2, coarse[2], 2, L).sum((1, 3, 5)).reshape(-1, L) / 4
 
 
-def prolong_state(state: SolverState, shape) -> SolverState:
+def parent_cells(shape, cells: torch.Tensor) -> torch.Tensor:
+    """The flat ids on :func:`coarse_shape` (shape) of the cells twice as large holding ``cells`` (flat ids on shape)."""
+    coarse = coarse_shape(shape)
+    i, j, k = _unravel(cells, shape)
+    return ((i // 2) * coarse[1] + j // 2) * coarse[2] + k // 2
+
+
+def _unravel(cells: torch.Tensor, shape):
+    return cells // (shape[1] * shape[2]), (cells // shape[2]) % shape[1], cells % shape[2]
+
+
+def prolong_state(state: SolverState, shape, vertices=None, elements=None) -> SolverState:
     """A solver state on ``shape`` from one on :func:`coarse_shape` (shape): x and lambda copied to
     the 8 children; the jumps y kept on the children whose forward difference crosses a block face
-    (where the copied x jumps), 0 inside the blocks."""
-    coarse, n = coarse_shape(shape), int(np.prod(shape))
+    (where the copied x jumps), 0 inside the blocks. ``vertices`` / ``elements``: flat cell ids to
+    give x / (y, lambda) at (None = every cell)."""
+    dev = state.x.device
+    every = torch.arange(int(np.prod(shape)), device=dev)
+    vertices = every if vertices is None else vertices
+    elements = every if elements is None else elements
+    x = state.x[parent_cells(shape, vertices)]
+    at = parent_cells(shape, elements)
+    lam = state.lam[:, :, at]
+    crossing = torch.stack([c % 2 == 1 for c in _unravel(elements, shape)]).to(state.y.dtype)
+    return SolverState(x, state.y[:, :, at] * crossing, lam)
 
-    def children(t):        # (..., cx, cy, cz) -> (..., nx, ny, nz)
-        for axis in range(3):
-            t = t.repeat_interleave(2, dim=t.dim() - 3 + axis)
-        return t[..., :shape[0], :shape[1], :shape[2]]
 
-    L, P, dev = state.x.shape[1], state.y.shape[0], state.x.device
-    x = children(state.x.T.reshape(L, *coarse)).reshape(L, n).T.contiguous()
-    lam = children(state.lam.reshape(L, 3, *coarse)).reshape(L, 3, n).contiguous()
-    odd = [torch.arange(s, device=dev) % 2 == 1 for s in shape]
-    crossing = torch.stack([odd[0][:, None, None].expand(*shape), odd[1][None, :, None].expand(*shape),
-                            odd[2][None, None, :].expand(*shape)])
-    y = (children(state.y.reshape(P, 3, *coarse)) * crossing).reshape(P, 3, n)
-    return SolverState(x, y, lam)
+def band_elements(shape, free: torch.Tensor) -> Tuple[Elements, torch.Tensor, torch.Tensor]:
+    """The grid's elements that touch the ``free`` cells (flat ids): the free cells' own forward
+    differences and those of their -x, -y, -z neighbours; their vertices renumbered compactly, the
+    cells outside ``free`` marked fixed. Elements on fixed cells alone are left out: their x is
+    given, so their jumps add a constant. Returns the elements, their vertices' and their own
+    flat cell ids."""
+    dev = free.device
+    strides = (shape[1] * shape[2], shape[2], 1)
+    ijk = _unravel(free, shape)
+    behind = [free[ijk[a] > 0] - strides[a] for a in range(3)]
+    cells = torch.unique(torch.cat([free, *behind]))
+    cijk = _unravel(cells, shape)
+    stencil, g = [cells], torch.zeros(len(cells), 4, 3, device=dev)
+    for axis in range(3):
+        has = cijk[axis] < shape[axis] - 1
+        stencil.append(torch.where(has, cells + strides[axis], cells))
+        g[:, 0, axis] = -has.float()
+        g[:, axis + 1, axis] = has.float()
+    stencil = torch.stack(stencil, 1)
+    vertices, idx = torch.unique(stencil, return_inverse=True)
+    fixed = torch.ones(len(vertices), dtype=torch.bool, device=dev)
+    fixed[torch.searchsorted(vertices, free)] = False
+    el = Elements(idx, g, torch.ones(len(cells), device=dev), len(vertices), fixed=fixed)
+    return el, vertices, cells
 
 
 def _kuhn_offsets():

@@ -6,6 +6,7 @@ from typing import Optional
 
 import numpy as np
 import torch
+from scipy import ndimage
 
 from ..device import torch_device
 from ..errors import InputError
@@ -13,12 +14,14 @@ from ..memory import PeakMemory, check_memory, usable_bytes
 from ..progress import as_progress
 from ..types import SemanticMesh, ViewSet
 from . import fem, nonmetric, solver
+from .solver import SolverState
 from .data_term import sample_costs
 from .domain import (Lattice, aligned_floor, cell_size, domain_cells, fitting_size, grid_cell_size,
                      observed_bounds, pixel_footprint, round_up, solving_frame, to_local)
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
 from .face_labels import view_labels
-from .grid import coarse_costs, coarse_shape, extract_grid, grid_elements, prolong_state
+from .grid import (band_elements, coarse_costs, coarse_shape, extract_grid, grid_elements, parent_cells,
+                   prolong_state)
 from .settings import FusionSettings
 from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
 
@@ -40,6 +43,8 @@ def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=N
         problem = FusionProblem(viewset, settings, device)
         if settings.discretisation == "grid":
             mesh = problem.solve_grid(progress)
+        elif settings.discretisation == "band":
+            mesh = problem.solve_band(progress)
         else:
             mesh = problem.solve_fem(progress)
     mesh.info["seconds"] = round(time.perf_counter() - start, 3)
@@ -159,7 +164,7 @@ class FusionProblem:
         # aligned floor, a shift of 0.1 cells, so its refinement is too sensitive to that phase yet.
         fem_offset = 0.5 * (settings.discretisation == "fem")
         self.origin = lo - (settings.margin_cells + fem_offset) * h
-        if settings.discretisation == "grid":
+        if settings.discretisation in ("grid", "band"):
             self.origin[2] = aligned_floor(self.origin[2], h, self.surface[:, 2])
         self.size = np.ceil((hi - self.origin) / h + settings.margin_cells + fem_offset)
         if lattice is not None:     # the job's own cells: its margins and floor alignment are already in
@@ -183,10 +188,11 @@ class FusionProblem:
                                               self.h, self.settings.data, progress, spacing)
         return rho, sdf, sdf_count
 
-    def _boundary_bias(self, rho, points, mass):
-        """Weak prior where nothing is seen: free at the top of the domain, the floor class at the bottom."""
+    def _boundary_bias(self, rho, points, mass, height=None):
+        """Weak prior where nothing is seen: free at the top of the domain (``height`` cells tall, None =
+        this problem's), the floor class at the bottom."""
         b = self.settings.boundary_bias * mass
-        top = points[:, 2] > self.size[2] - 1.5
+        top = points[:, 2] > (self.size[2] if height is None else height) - 1.5
         rho[top, 0] -= b[top]
         if self.floor is not None:
             bottom = points[:, 2] < 1.5
@@ -261,18 +267,22 @@ class FusionProblem:
         centres = np.stack(np.meshgrid(*[np.arange(s) + 0.5 for s in shape], indexing="ij"), -1).reshape(-1, 3)
         rho, sdf, sdf_count = self._costs(centres, progress.sub(0.0, 0.2))
         rho = self._boundary_bias(rho, centres, np.ones(n))
-        cap = self.settings.iterations or _GRID_ITERATIONS
-        state, coarse, start = None, coarse_shape(shape), 0.2
-        if min(coarse) >= _GRID_COARSE_MIN and self._solver is solver:
-            # Warm start from cells twice as large (1/8 of the cost per iteration; the metric solver's state):
-            # on the benchmark city 100 coarse + 125 fine iterations instead of 175 fine, F@0.5 % 0.976 -> 0.981.
-            warm = self._solve(grid_elements(coarse, self.device), coarse_costs(rho, shape), None, cap,
-                               progress.sub(0.2, 0.3))
-            state, start = prolong_state(warm.state, shape), 0.3
-            self.info["coarse_iterations"] = int(warm.iterations)
-        result = self._solve(grid_elements(shape, self.device), rho, state, cap, progress.sub(start, 1.0))
+        result = self._warm_grid_solve(shape, rho, progress.sub(0.2, 1.0))
         x = result.state.x.cpu().numpy().reshape(*shape, self.L)
         return x, _mean_sdf(sdf, sdf_count).reshape(shape), result, est
+
+    def _warm_grid_solve(self, shape, rho, progress):
+        """Solve the grid ``shape`` on data ``rho``, warm-started from cells twice as large where that
+        grid is big enough (1/8 of the cost per iteration; the metric solver's state): on the benchmark
+        city 100 coarse + 125 fine iterations instead of 175 fine, F@0.5 % 0.976 -> 0.981."""
+        cap = self.settings.iterations or _GRID_ITERATIONS
+        state, coarse, start = None, coarse_shape(shape), 0.0
+        if min(coarse) >= _GRID_COARSE_MIN and self._solver is solver:
+            warm = self._solve(grid_elements(coarse, self.device), coarse_costs(rho, shape), None, cap,
+                               progress.sub(0.0, 0.15))
+            state, start = prolong_state(warm.state, shape), 0.15
+            self.info["coarse_iterations"] = int(warm.iterations)
+        return self._solve(grid_elements(shape, self.device), rho, state, cap, progress.sub(start, 1.0))
 
     def solve_grid(self, progress):
         shape = tuple(int(s) for s in self.size)
@@ -282,6 +292,94 @@ class FusionProblem:
         mesh, shares = extract_grid(x, shape, self.labels, self.h, self.origin, sdf.reshape(-1))
         self.info.update(levels=1, h_min=round(self.h, 6), h_max=round(self.h, 6))
         return self._finish(mesh, shares, x, n, n, result.iterations, result, est)
+
+    # -- narrow band on the grid ---------------------------------------------------------------
+    def _level_costs(self, shape, level, cells, progress, view_scale=None):
+        """(rho, mean signed distance, median view count) at the centres of ``cells`` (flat ids, None =
+        all) of the lattice ``shape`` of cells 2^level h on this problem's origin, in that lattice's
+        units; ``view_scale``: the view count to normalise by (None = these samples' own median, as a
+        full grid has it), so that a band's data weigh as they would in the whole lattice."""
+        h = self.h * 2 ** level
+        ids = np.arange(int(np.prod(shape))) if cells is None else cells
+        centres = np.stack(np.unravel_index(ids, shape), -1) + 0.5
+        rho, count, sdf, sdf_count = sample_costs(self.origin + centres * h, self.viewset, self.L, h,
+                                                  self.settings.data, progress)
+        seen = count[count > 0]
+        own = float(np.median(seen)) if len(seen) else 1.0
+        if view_scale is not None:
+            rho *= own / view_scale
+        rho = self._boundary_bias(rho, centres, np.ones(len(ids)), height=shape[2])
+        return rho, _mean_sdf(sdf, sdf_count), own
+
+    def _band(self, x, sdf, shape) -> np.ndarray:
+        """The flat ids of the cells of ``shape`` to solve, from the prolonged solution x (n, L) and mean
+        signed distance (n,): fractional cells, the cells on either side of a label change or of a
+        sign change of the signed distance, dilated by ``band_cells``."""
+        s = self.settings
+        x = x.reshape(*shape, self.L)
+        mark = x.max(-1) < s.band_share
+        label, sdf = x.argmax(-1), sdf.reshape(shape)
+        for axis in range(3):
+            lo, hi = (slice(None),) * axis + (slice(None, -1),), (slice(None),) * axis + (slice(1, None),)
+            with np.errstate(invalid="ignore"):
+                cut = (label[lo] != label[hi]) | (np.sign(sdf[lo]) * np.sign(sdf[hi]) < 0)
+            mark[lo] |= cut
+            mark[hi] |= cut
+        if s.band_cells:
+            mark = ndimage.binary_dilation(mark, np.ones((3, 3, 3), bool), iterations=int(s.band_cells))
+        return np.flatnonzero(mark)
+
+    def solve_band(self, progress):
+        """The grid on cells 2^band_levels times as large, then each finer level solved only in its band
+        (:meth:`_band`), the cells outside fixed at the coarser solution; extracted on the finest lattice."""
+        s = self.settings
+        shapes = [tuple(int(n) for n in self.size)]
+        for _ in range(s.band_levels):
+            shapes.append(coarse_shape(shapes[-1]))
+        n_fine, top = int(np.prod(shapes[0])), len(shapes) - 1
+        n_top = int(np.prod(shapes[top]))
+        # Refused before any work: the coarsest grid's state and the finest lattice's solution (x, its
+        # copy for extraction and the padded volume).
+        fine_bytes = 3 * 4 * self.L * n_fine
+        est = solver.state_bytes(n_top, n_top, self.L, self.P, grid=True) + fine_bytes
+        fit = round_up(self.h * float(np.cbrt(max(est / usable_bytes(), 1.0))))
+        check_memory(est, f"semantic fusion ({n_top:,} coarse cells, {n_fine:,} finest cells, {self.L} labels)",
+                     f"a cell_size of {fit} m or more fits")
+        cap = s.iterations or _GRID_ITERATIONS
+        levels = progress.sub(0.0, 0.95)
+        rho, sdf, view_scale = self._level_costs(shapes[top], top, None, levels.sub(0.0, 0.1))
+        result = self._warm_grid_solve(shapes[top], rho, levels.sub(0.1, 0.4))
+        state, iterations = result.state, result.iterations
+        history = [{"cells": n_top, "iterations": result.iterations, "gap": round(result.gap, 6)}]
+        for level in range(top - 1, -1, -1):
+            shape, stage = shapes[level], levels.sub(0.4 + 0.6 * (top - 1 - level) / top,
+                                                     0.4 + 0.6 * (top - level) / top)
+            n = int(np.prod(shape))
+            parents = parent_cells(shape, torch.arange(n, device=self.device))
+            x = state.x[parents]
+            sdf = sdf[parents.cpu().numpy()]
+            band = self._band(x.cpu().numpy(), sdf, shape)
+            free = torch.as_tensor(band, device=self.device)
+            el, vertices, cells = band_elements(shape, free)
+            est = max(est, self._check_memory(len(vertices), el.n) + fine_bytes)
+            rho_band, sdf_band, _ = self._level_costs(shape, level, band, stage.sub(0.0, 0.3), view_scale)
+            rho = np.zeros((len(vertices), self.L))
+            rho[torch.searchsorted(vertices, free).cpu().numpy()] = rho_band
+            result = self._solve(el, rho, prolong_state(state, shape, vertices, cells), cap, stage.sub(0.3, 1.0))
+            x[vertices] = result.state.x
+            sdf[band] = sdf_band
+            if level:       # the whole level's state, for the next one's prolongation and warm start
+                full = prolong_state(state, shape)
+                full.y[:, :, cells], full.lam[:, :, cells] = result.state.y, result.state.lam
+                state = SolverState(x, full.y, full.lam)
+            iterations += result.iterations
+            history.append({"cells": n, "band_cells": len(band), "elements": el.n, "iterations": result.iterations,
+                            "gap": round(result.gap, 6)})
+        x = x.cpu().numpy()
+        mesh, shares = extract_grid(x, shapes[0], self.labels, self.h, self.origin, sdf)
+        self.info.update(levels=history, h_min=round(self.h, 6), h_max=round(self.h * 2 ** top, 6),
+                         band_share=round(len(band) / n_fine, 5))
+        return self._finish(mesh, shares, x, len(band), el.n, iterations, result, est)
 
     # -- adaptive FEM ---------------------------------------------------------------------------
     def _nodal_costs(self, mesh, progress):

@@ -9,7 +9,7 @@ from ..errors import InputError
 from .data_term import DataTermParameters
 from .wulff import URBAN_PRIORS, WulffShape
 
-DISCRETISATIONS = ("fem", "grid")
+DISCRETISATIONS = ("band", "fem", "grid")
 PRIOR_MODELS = ("metric", "non-metric")
 LABEL_SOURCES = ("views", "volume")
 
@@ -36,6 +36,12 @@ class FusionSettings:
     rotated to z up (without ``bounds`` only), 'z' always takes +z as up; ``labels``: 'views' labels
     the final faces from the views' class maps at full image resolution, depth-tested, with the
     volumetric label as a prior (face_labels.py), 'volume' keeps the solver's labels.
+
+    ``discretisation``: 'grid' (every cell), 'fem' (adaptive tetrahedra) or 'band' (the grid on cells
+    2^``band_levels`` times as large, then each finer level solved only in the band where a surface
+    can be: cells whose prolonged solution is fractional (largest share under ``band_share``), at a
+    label change, or where the views' mean signed distance changes sign, dilated by ``band_cells``
+    cells; the cells outside keep the coarser solution).
     """
     discretisation: str = "grid"
     max_elements: Optional[int] = None
@@ -55,6 +61,9 @@ class FusionSettings:
     fem_coarse_level: int = 3
     fem_fine_level: int = 1
     fem_refinements: int = 2
+    band_levels: int = 1
+    band_cells: int = 2
+    band_share: float = 0.99
     tol_gap: float = 1e-3
     tol_energy: float = 2e-4
     smoothing_steps: int = 10
@@ -71,6 +80,18 @@ class FusionSettings:
     def validate(self):
         if self.discretisation not in DISCRETISATIONS:
             raise InputError(f"discretisation must be one of {DISCRETISATIONS}, got '{self.discretisation}'")
+        if self.discretisation == "band":
+            if not 1 <= self.band_levels <= 3:
+                raise InputError(f"band_levels is the number of coarser levels under the band, 1 to 3, got "
+                                 f"{self.band_levels}")
+            if int(self.band_cells) != self.band_cells or self.band_cells < 0:
+                raise InputError(f"band_cells is the band's dilation in cells, a whole number >= 0, got {self.band_cells}")
+            if not 0.5 < self.band_share <= 1.0:
+                raise InputError(f"band_share is the largest label share under which a cell is fractional, in "
+                                 f"(0.5, 1], got {self.band_share}")
+            if self.prior_model != "metric":
+                raise InputError("discretisation 'band' needs prior_model 'metric' (its warm start carries the "
+                                 "jump fields); use discretisation 'grid' for non-metric priors")
         if self.prior_model not in PRIOR_MODELS:
             raise InputError(f"prior_model must be one of {PRIOR_MODELS}, got '{self.prior_model}'")
         if self.max_elements is not None and self.max_elements < 1000:

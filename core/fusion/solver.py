@@ -6,6 +6,8 @@ barycentric gradients; the voxel grid fills it with forward-difference stencils 
 +x, +y, +z neighbours, g = (-1,-1,-1), e_x, e_y, e_z; zero rows at the border = Neumann). So grid
 and FEM run this one function. A grid also gives its ``grid_shape``: its stencil is then applied
 by slicing (forward differences and their adjoint), equal to the sparse product to round-off.
+Elements may mark ``fixed`` vertices (a narrow band's neighbours outside it): their x stays at the
+initial state's value, and the dual bound takes that value there instead of the simplex minimum.
 
 Unknowns: x (V, L) on the simplex, jump fields y (P, 3, E); duals lambda (L, 3, E) for the
 constraint grad x^i = (A y)^i. The surface cost phi(y) is handled by its proximal map (Moreau:
@@ -32,6 +34,7 @@ class Elements:
     vol: torch.Tensor      # (E,) element volume (normalised units, finest cell = 1)
     n_vertices: int
     grid_shape: Optional[Tuple[int, int, int]] = None   # the voxel grid's (nx, ny, nz): vertex = element = voxel
+    fixed: Optional[torch.Tensor] = None    # (V,) bool: vertices whose x stays as the initial state gives it
 
     @property
     def n(self) -> int:
@@ -238,6 +241,8 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
         lam.addcmul_(sigma, ops.residual_(ops.grad(x_bar, out=r), y_bar))
         v = ops.grad_adjoint(lam, weight, out=a, plus=rho_t)
         x_new = project_simplex(torch.addcmul(x, tau, v, value=-1, out=x_new), out=x_new)
+        if el.fixed is not None:      # Dirichlet: the fixed vertices keep their x
+            torch.where(el.fixed, x, x_new, out=x_new)
         shapes.prox_(ops.dual_step(y, lam, tau_y, out=y_new), tau_y)
         torch.lerp(x, x_new, 2.0, out=x_bar)
         torch.lerp(y, y_new, 2.0, out=y_bar)
@@ -245,7 +250,7 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
         y, y_new = y_new, y
         it += 1
         if it % check_every == 0 or it == max_iterations:
-            energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol, (r, y_new, a))
+            energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol, (r, y_new, a), el.fixed)
             gap = (energy - dual) / max(abs(energy), abs(dual), 1e-9)
             progress(it / max_iterations, f"primal-dual iteration {it}, gap {gap:.2e}")
             if stopped(history, it, energy, gap, tol_gap, tol_energy):
@@ -260,9 +265,10 @@ def stopped(history: list, it: int, energy: float, gap: float, tol_gap: float, t
     return gap < tol_gap or stalled
 
 
-def _bounds(ops, rho, shapes, x, y, lam, vol, scratch=(None, None, None)):
+def _bounds(ops, rho, shapes, x, y, lam, vol, scratch=(None, None, None), fixed=None):
     """A feasible primal energy and a dual lower bound (``scratch``: free (L, 3, E), (P, 3, E) and
-    (L, V) buffers, or None).
+    (L, V) buffers, or None; ``fixed``: vertices whose x is given, where the bound takes x's value
+    instead of the minimum over the simplex).
 
     Primal: y is corrected by the least-norm fix A^T r / L of the residual r = grad x - A y (A A^T
     is the complete-graph Laplacian and r sums to zero over labels), so (x, y') is feasible.
@@ -274,5 +280,9 @@ def _bounds(ops, rho, shapes, x, y, lam, vol, scratch=(None, None, None)):
     y_feasible = ops.dual_step(y, r, 1.0 / ops.L, out=y_buf)
     energy = (rho * x).sum() + (vol * shapes.support(y_feasible)).sum()
     scale = shapes.gauge(ops.jumps_adjoint(lam, out=y_buf)).clamp_min_(1.0).reciprocal_()
-    dual = ops.grad_adjoint(lam, vol * scale, out=v_buf, plus=rho).amin(0).sum()
+    v = ops.grad_adjoint(lam, vol * scale, out=v_buf, plus=rho)
+    lower = v.amin(0)
+    if fixed is not None:
+        lower = torch.where(fixed, (v * x).sum(0), lower)
+    dual = lower.sum()
     return float(energy), float(dual)

@@ -1,0 +1,98 @@
+"""The narrow-band grid: a band solve with the cells outside it fixed, against the full fine grid."""
+import numpy as np
+import pytest
+
+torch = pytest.importorskip("torch")
+torch.set_num_threads(1)   # shared cores: threads only add contention in tests
+
+from hifi3d.core import InputError  # noqa: E402
+from hifi3d.core.fusion import FusionSettings, fuse  # noqa: E402
+from hifi3d.core.fusion.grid import band_elements, coarse_shape, grid_elements, prolong_state  # noqa: E402
+from hifi3d.core.fusion.solver import SolverState, solve  # noqa: E402
+from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, pair_shapes, redundant_pairs  # noqa: E402
+from hifi3d.core.synth.primitive_views import box_on_ground  # noqa: E402
+
+LABELS = ["free", "ground", "building", "roof", "vegetation"]
+SHAPE = (9, 8, 7)
+
+
+def _bank():
+    shapes = pair_shapes(LABELS, URBAN_PRIORS, 0.3)
+    return ShapeBank(shapes, "cpu", skip=redundant_pairs(shapes, len(LABELS)))
+
+
+def _layered_costs():
+    """Ground under z = 3, free above, noise: a plane the solver must find."""
+    z = np.indices(SHAPE)[2].reshape(-1)
+    g = torch.Generator().manual_seed(5)
+    rho = torch.randn(int(np.prod(SHAPE)), 5, generator=g) * 0.5
+    rho[:, 1] += torch.tensor(np.where(z < 3, -1.0, 1.0), dtype=torch.float32)
+    return rho, z
+
+
+def test_a_band_over_every_cell_is_the_full_grid_solve():
+    rho, _ = _layered_costs()
+    el, vertices, cells = band_elements(SHAPE, torch.arange(rho.shape[0]))
+    assert not el.fixed.any() and torch.equal(vertices, cells) and el.n == rho.shape[0]
+    grid, band = (solve(e, rho, _bank(), 150, tol_gap=0, tol_energy=0, check_every=50)
+                  for e in (grid_elements(SHAPE, "cpu"), el))
+    assert (grid.state.x - band.state.x).abs().max() < 2e-6
+    assert band.energy == pytest.approx(grid.energy, rel=1e-5) and band.gap == pytest.approx(grid.gap, abs=1e-6)
+
+
+def test_cells_outside_the_band_stay_fixed_and_the_band_reaches_the_full_solution():
+    """Fixed at the full solve's own values, a band around the plane comes back to that solution, and
+    the dual bound (fixed cells at their value) closes on the band's energy."""
+    rho, z = _layered_costs()
+    bank = _bank()
+    full = solve(grid_elements(SHAPE, "cpu"), rho, bank, 600, tol_gap=1e-5, tol_energy=0)
+    free = torch.tensor(np.flatnonzero((z >= 1) & (z <= 4)))
+    el, vertices, cells = band_elements(SHAPE, free)
+    start = full.state.x[vertices].clone()
+    start[~el.fixed] = 1.0 / 5
+    fixed_rho = rho[vertices] * (~el.fixed)[:, None]     # the fixed cells' data add a constant
+    state = SolverState(start, torch.zeros(len(bank.order), 3, el.n),
+                        torch.zeros(5, 3, el.n))
+    band = solve(el, fixed_rho, bank, 600, state, tol_gap=1e-5, tol_energy=0)
+    assert torch.equal(band.state.x[el.fixed], start[el.fixed])
+    assert (band.state.x - full.state.x[vertices]).abs().max() < 0.02
+    assert 0 <= band.gap < 1e-4
+
+
+def test_a_partial_prolongation_is_the_full_one_at_those_cells(rng):
+    coarse = coarse_shape(SHAPE)
+    n, m = int(np.prod(SHAPE)), int(np.prod(coarse))
+    state = SolverState(*(torch.tensor(rng.normal(size=s), dtype=torch.float32) for s in ((m, 5), (4, 3, m), (5, 3, m))))
+    full = prolong_state(state, SHAPE)
+    vertices, elements = torch.tensor([0, 7, 100, n - 1]), torch.tensor([3, 50, n - 2])
+    part = prolong_state(state, SHAPE, vertices, elements)
+    assert torch.equal(part.x, full.x[vertices]) and torch.equal(part.y, full.y[:, :, elements])
+    assert torch.equal(part.lam, full.lam[:, :, elements])
+
+
+@pytest.fixture(scope="module")
+def box_fusions():
+    views = box_on_ground(8, 64, 48, depth_noise=0.005, wrong_class_fraction=0.1, seed=1)
+    small = dict(resolution=4000, bounds=((-2.2, -2.2, -0.5), (2.2, 2.2, 2.0)), iterations=200, labels="volume")
+    return {d: fuse(views, FusionSettings(discretisation=d, **small)) for d in ("grid", "band")}
+
+
+def test_the_band_extracts_the_full_grids_surface_within_a_cell(box_fusions):
+    from scipy.spatial import cKDTree
+
+    grid, band = box_fusions["grid"], box_fusions["band"]
+    h = grid.info["cell_size"]
+    assert band.is_watertight() and band.info["h_min"] == pytest.approx(h) and band.info["h_max"] == pytest.approx(2 * h)
+    assert band.info["elements"] < grid.info["elements"] and band.info["unknowns"] < grid.info["unknowns"]
+    assert 0 < band.info["band_share"] < 0.8
+    d, idx = cKDTree(grid.vertices[grid.faces].mean(1)).query(band.vertices[band.faces].mean(1))
+    assert np.percentile(d, 99) < h
+    assert (grid.face_labels[idx] == band.face_labels).mean() > 0.97
+
+
+@pytest.mark.parametrize("bad, word", [(dict(band_levels=0), "band_levels"), (dict(band_cells=-1), "band_cells"),
+                                       (dict(band_cells=1.5), "band_cells"), (dict(band_share=0.4), "band_share"),
+                                       (dict(prior_model="non-metric"), "prior_model")])
+def test_bad_band_settings_are_refused_by_name(bad, word):
+    with pytest.raises(InputError, match=word):
+        FusionSettings(discretisation="band", **bad).validate()

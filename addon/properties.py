@@ -28,6 +28,8 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
                            description="Views folder or COLMAP workspace to fuse (Source 'Views Folder' or 'COLMAP')")
     discretisation: EnumProperty(name="Discretisation", default='grid',
                                  description="How the volume is divided into unknowns", items=(
+        ('band', "Adaptive Band", "Voxel grid on cells twice as large, then the finest cells solved only in the "
+                                  "band where a surface can be (far fewer unknowns at fine cell sizes)"),
         ('fem', "Adaptive FEM", "P1 finite elements on an adaptive tetrahedral mesh (slightly more accurate "
                                 "class borders, but several times slower than the grid unless most of the "
                                 "volume is far from surfaces)"),

@@ -1,7 +1,7 @@
-"""Semantic fusion benchmark: voxel grid and adaptive FEM vs Open3D TSDF + per-face label voting.
+"""Semantic fusion benchmark: voxel grid, narrow band and adaptive FEM vs Open3D TSDF + per-face label voting.
 
     .venv/bin/python bench/fusion.py [--city DIR ...] [--seeds 23 24] [--no-fem] [--no-scaling]
-        [--finer [--crop 0.125]] [--cache DIR] [--floor-only]
+        [--finer] [--band] [--crop 0.125] [--cache DIR] [--floor-only]
 
 DIR is what tools/make_city_views.py writes (views/, views_clean/, ground_truth.ply/.json); without
 --city the script renders one city per seed (MEDIUM, 32 views, 320x240, 0.5 % depth noise, 1 %
@@ -10,7 +10,8 @@ and the FEM at the command line's defaults, each scored with its volumetric labe
 view labels (face_labels.view_labels, what ``fuse`` applies by default); TSDF at its best: at 0.5x,
 1x and 2x the views' pixel footprint and at the grid's cell size, each row with ratios to the best
 TSDF. ``--finer`` adds the automatic, 2x finer and pixel-footprint cell sizes on the central
-``--crop`` of the focus box, extrapolated to the full city. Every method runs in its own child
+``--crop`` of the focus box, extrapolated to the full city; ``--band`` the narrow band against the
+grid at those three sizes on the crop and on the full city (:func:`band_table`). Every method runs in its own child
 process; its peak memory is that process's peak during the method. ``--cache`` keeps the fused
 grid/FEM meshes, so a rerun only relabels and scores. Then a scaling table and the solver
 iteration time against the machine's memory-bandwidth floor.
@@ -480,6 +481,61 @@ def city_table(city: pathlib.Path, fem: bool, finer: bool, crop: float):
     return rows
 
 
+def band_table(city: pathlib.Path, rows: dict, crop: float):
+    """The narrow band against the grid at the same h_min: both at the automatic cell size, 2x finer and
+    the pixel footprint on the central ``crop`` of the focus box; the band also on the whole city at
+    the automatic size and at the pixel footprint (measured), where the grid's cost at the footprint
+    is extrapolated as in :func:`city_table` from its full automatic run in ``rows``. Then band /
+    grid: unknowns and seconds (view labelling included) as ratios, F and semantic accuracy as
+    differences (view labels, the default; volume labels in brackets)."""
+    from hifi3d.core.fusion.domain import pixel_footprint
+    from hifi3d.core.io import read_scene
+
+    grid_full, grid_views = rows["grid (defaults), volume labels"], rows["grid (defaults), view labels"]
+    grid_full = {**grid_full, "views": {k: grid_views[k] for k in grid_views if "@" in k}}
+    auto_h = grid_full["cell_size"]
+    sizes = {"automatic": auto_h, "2x finer": auto_h / 2,
+             "pixel footprint": pixel_footprint(read_scene(city / "views"))}
+    runs = {(m, name): _child(city, m, cell_size=h, crop=crop) for name, h in sizes.items() for m in ("grid", "band")}
+    table, pairs = {}, {}
+    for (m, name), r in runs.items():
+        table.update(_label_rows(f"{m} {name} (crop)", dict(r)))
+        pairs.setdefault(name + " (crop)", {})[m] = r
+    auto, scale = runs["grid", "automatic"], grid_full["elements"] / runs["grid", "automatic"]["elements"]
+    for name in ("automatic", "pixel footprint"):
+        band = _child(city, "band", cell_size=sizes[name])
+        table.update(_label_rows(f"band {name}: full city", dict(band)))
+        if name == "automatic":
+            label, grid = "grid automatic: full city", grid_full
+        else:
+            r = runs["grid", name]
+            label = f"grid {name}: full city, extrapolated"
+            grid = {k: grid_full[k] + (r[k] - auto[k]) * scale
+                    for k in ("elements", "unknowns", "peak_mb", "seconds", "label_seconds")}
+            grid["h_min"] = r["h_min"]
+        table[label] = {**grid, "seconds": grid["seconds"] + grid["label_seconds"]}
+        pairs[name + " (full city)"] = {"band": band, "grid": grid}
+    print(f"\n{city.name}: narrow band against the grid, on the central {crop:g} of the focus box and on the full city "
+          "(volume-label seconds are the fusion's, view-label ones include the labelling):")
+    print("| method | " + " | ".join(COLUMNS) + " |")
+    print("|---" * (len(COLUMNS) + 1) + "|")
+    for name, r in table.items():
+        print(f"| {name} | " + " | ".join(_cell(r, c) for c in COLUMNS) + " |")
+    print("\n| band / grid at the same h_min | h_min | unknowns | seconds | F@0.5 % - grid | sem@0.5 % - grid | "
+          "sem@1 % - grid |")
+    print("|---|---|---|---|---|---|---|")
+    for name, p in pairs.items():
+        b, g = p["band"], p["grid"]
+        seconds = (b["seconds"] + b["label_seconds"]) / (g["seconds"] + g["label_seconds"])
+
+        def diff(k):
+            if "views" not in g:
+                return "-"
+            return f"{b['views'][k] - g['views'][k]:+.3f} ({b[k] - g[k]:+.3f})"
+        print(f"| {name} | {_fmt(b['h_min'])} | {b['unknowns'] / g['unknowns']:.3f} | {seconds:.2f} | {diff('f@0.5')} | "
+              f"{diff('sem@0.5')} | {diff('sem@1.0')} |")
+
+
 def main(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     p.add_argument("--city", type=pathlib.Path, action="append", help="a make_city_views output folder (repeatable)")
@@ -492,6 +548,8 @@ def main(argv=None):
                    help="also the automatic, 2x finer and pixel-footprint cell sizes on a crop (--crop)")
     p.add_argument("--crop", type=float, default=0.125, help="share of the focus box's ground area for --finer")
     p.add_argument("--cache", type=pathlib.Path, help="folder keeping the fused grid/FEM meshes for reruns")
+    p.add_argument("--band", action="store_true",
+                   help="also the narrow band against the grid at the automatic, 2x finer and pixel-footprint sizes")
     p.add_argument("--floor-only", action="store_true", help="only the solver iteration against the bandwidth floor")
     p.add_argument("--worker", choices=("band", "fem", "grid", "tsdf"), help=argparse.SUPPRESS)
     p.add_argument("--cell-size", type=float, default=0.0, help=argparse.SUPPRESS)
@@ -522,7 +580,9 @@ def main(argv=None):
     for city in cities:
         t_city = time.perf_counter()
         print(f"\n{city.name}: the metric's ceiling: {json.dumps(ceiling(city))}")
-        city_table(city, not args.no_fem, args.finer, args.crop)
+        rows = city_table(city, not args.no_fem, args.finer, args.crop)
+        if args.band:
+            band_table(city, rows, args.crop)
         print(f"\n{city.name}: {time.perf_counter() - t_city:.0f} s for its table (child processes incl. evaluation)")
 
     if not args.no_scaling:

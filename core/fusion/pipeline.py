@@ -356,18 +356,24 @@ class FusionProblem:
                                                      0.4 + 0.6 * (top - level) / top)
             n = int(np.prod(shape))
             parents = parent_cells(shape, torch.arange(n, device=self.device))
-            x = state.x[parents]
-            sdf = sdf[parents.cpu().numpy()]
+            x, up = state.x[parents], parents.cpu().numpy()
+            sdf, rho = sdf[up], rho[up]
             band = self._band(x.cpu().numpy(), sdf, shape)
             free = torch.as_tensor(band, device=self.device)
             el, vertices, cells = band_elements(shape, free)
             est = max(est, self._check_memory(len(vertices), el.n) + fine_bytes)
             rho_band, sdf_band, _ = self._level_costs(shape, level, band, stage.sub(0.0, 0.3), view_scale)
-            rho = np.zeros((len(vertices), self.L))
-            rho[torch.searchsorted(vertices, free).cpu().numpy()] = rho_band
-            result = self._solve(el, rho, prolong_state(state, shape, vertices, cells), cap, stage.sub(0.3, 1.0))
+            # The cells outside the band add their data energy, the coarser level's data standing in for
+            # theirs, so that the gap is relative to the whole lattice's energy as on the grid.
+            rho[band], sdf[band] = rho_band, sdf_band
+            outside = np.ones(n, bool)
+            outside[band] = False
+            el.fixed_energy = float((rho[outside] * x.cpu().numpy()[outside]).sum())
+            rho_vertices = np.zeros((len(vertices), self.L))
+            rho_vertices[torch.searchsorted(vertices, free).cpu().numpy()] = rho_band
+            result = self._solve(el, rho_vertices, prolong_state(state, shape, vertices, cells), cap,
+                                 stage.sub(0.3, 1.0))
             x[vertices] = result.state.x
-            sdf[band] = sdf_band
             if level:       # the whole level's state, for the next one's prolongation and warm start
                 full = prolong_state(state, shape)
                 full.y[:, :, cells], full.lam[:, :, cells] = result.state.y, result.state.lam

@@ -35,6 +35,7 @@ class Elements:
     n_vertices: int
     grid_shape: Optional[Tuple[int, int, int]] = None   # the voxel grid's (nx, ny, nz): vertex = element = voxel
     fixed: Optional[torch.Tensor] = None    # (V,) bool: vertices whose x stays as the initial state gives it
+    fixed_energy: float = 0.0   # the constant energy of the cells left out, so the gap is relative to the whole
 
     @property
     def n(self) -> int:
@@ -250,7 +251,8 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
         y, y_new = y_new, y
         it += 1
         if it % check_every == 0 or it == max_iterations:
-            energy, dual = _bounds(ops, rho_t, shapes, x, y, lam, vol, (r, y_new, a), el.fixed)
+            energy, dual = (b + el.fixed_energy for b in _bounds(ops, rho_t, shapes, x, y, lam, vol, (r, y_new, a),
+                                                                 el.fixed))
             gap = (energy - dual) / max(abs(energy), abs(dual), 1e-9)
             progress(it / max_iterations, f"primal-dual iteration {it}, gap {gap:.2e}")
             if stopped(history, it, energy, gap, tol_gap, tol_energy):

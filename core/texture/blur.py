@@ -5,7 +5,9 @@ the pixel's box, or, given, the Blackman-Harris window Cycles renders with by de
 the same surface at other scales and angles can: a texture reconstructed from some views with the
 right sigma predicts the others best. The estimate holds views out in turn, on a window of the
 texture where many views see detail, at about two texels per photo pixel and 4×4 samples per
-pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture: at 1 % of
+pixel, with a weak smoothness term only. Where the views share too few pixels there (small views
+of an object seen from around, whose kernels must stay on the surface), it solves on a window four
+times as wide and tests blurs up to NARROW_BLUR only, whose kernels reach less far (a stronger prior absorbs blur into the texture: at 1 % of
 the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45).
 On generated relief patches at x4 (8 views, 8-bit-like noise, 49 cases of 0 to 2 px) it was within
 0.1 px in 46; smooth fbm noise textures read up to 0.24 px for an unblurred camera. Cycles' default
@@ -30,6 +32,11 @@ Blur = Union[str, float, BlackmanHarris]   # "auto", sigma in LR pixels (0 = the
 FORMS = ("auto, box or gaussian:SIGMA (SIGMA in photo pixels, 0 to {:g}), or blackman-harris:WIDTH (Cycles' "
          "filter width in photo pixels, above 0 up to {:g}; Cycles renders with 1.5)").format(MAX_BLUR, MAX_WINDOW)
 WINDOW = 64                   # texels per side of the window the estimate solves for
+# (texels per side of the window, the widest sigma tested) in turn, until enough held-out pixels score.
+# Small views of a sphere (49² pixels, x4, 8 Cycles views) share none on the first; on the second
+# they read Blackman-Harris 1.5 as Gaussian 0.28 / 0.35 (0.30 is as wide) and the box as 0.10.
+NARROW_BLUR = 0.6
+ATTEMPTS = ((WINDOW, MAX_BLUR), (4 * WINDOW, NARROW_BLUR))
 MU = 3e-4                     # smoothness weight relative to the mean coverage
 CG_ITERATIONS = 150           # at most, per solve
 CG_TOLERANCE = 2e-3           # relative residual where a solve stops
@@ -148,7 +155,7 @@ def _crop(camera: Camera, x0: int, y0: int, x1: int, y1: int) -> Camera:
 
 def _window_cells(mesh, ras, pixels, grid, p: int, sigma: float, size: int, window):
     """(cells, their taps inside the window as CSR, pixels whose kernel reads only window texels)."""
-    (x0, y0), n = window, WINDOW
+    x0, y0, n = window
     H, W = grid
     Ky, Kx, cells = kernel_matrices(pixels, W, p, sigma)
     S = cell_matrix(mesh, ras, cells, (H * p, W * p), SAMPLES // p, size).tocoo()
@@ -161,9 +168,9 @@ def _window_cells(mesh, ras, pixels, grid, p: int, sigma: float, size: int, wind
     return cells, S, keep
 
 
-def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray) -> Optional[_Probe]:
-    """The view cropped to where the window's faces project, its pixels whose widest kernel reads
-    only window texels."""
+def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray, widest: float) -> Optional[_Probe]:
+    """The view cropped to where the window's faces project, its pixels whose kernel of the
+    ``widest`` sigma tested stays on the surface and reads only window texels."""
     cam = view.camera
     xy, z = cam.project(mesh.vertices[np.unique(mesh.faces[faces])])
     xy = xy[z > 0]
@@ -176,51 +183,65 @@ def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray) -> O
         return None
     crop = _crop(cam, lo[0], lo[1], hi[0], hi[1])
     ras, _ = rasterize_view(mesh, crop.scaled(SAMPLES))
-    pixels, c = usable_pixels(mesh, crop, ras, SAMPLES, MAX_BLUR)
+    pixels, c = usable_pixels(mesh, crop, ras, SAMPLES, widest)
     grid = (crop.height, crop.width)
     keep = np.ones(len(pixels), bool)
-    for p, sigma in _LEVELS:     # a cell with a tap outside the window reads texels not solved for
+    levels = [(p, min(sigma, widest)) for p, sigma in _LEVELS]
+    for p, sigma in levels:     # a cell with a tap outside the window reads texels not solved for
         keep &= _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[2]
     if not keep.any():
         return None
     pixels, c = pixels[keep], c[keep]
-    cells = {p: _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[:2] for p, sigma in _LEVELS}
+    cells = {p: _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[:2] for p, sigma in levels}
     image = np.asarray(view.image[lo[1]:hi[1], lo[0]:hi[0], :3], np.float32)
     return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c)
 
 
-def _window(mesh: TriMesh, size: int, detail: np.ndarray, seen: np.ndarray):
-    """Top-left texel of the WINDOW² square (in the ``size``² texture) where the views see the most
-    detail: ``detail`` and ``seen`` (views per texel) are given on a coarser square grid."""
+def _window(mesh: TriMesh, size: int, detail: np.ndarray, seen: np.ndarray, side: int):
+    """(x0, y0, n): the top-left texel and side of the n² square (n = ``side`` at most, in the
+    ``size``² texture) where the views see the most detail: ``detail`` and ``seen`` (views per
+    texel) are given on a coarser square grid."""
     from scipy.ndimage import uniform_filter
 
+    n = min(side, size)
     g = detail.shape[0]
-    w = max(1, int(round(WINDOW * g / size)))
+    w = max(1, int(round(n * g / size)))
     score = uniform_filter(detail * np.minimum(seen, 8) * (seen >= 2), w, mode="constant")
     cy, cx = np.unravel_index(int(np.argmax(score)), score.shape)
-    half = WINDOW / 2
-    x0 = int(np.clip(round((cx + 0.5) * size / g - half), 0, size - WINDOW))
-    y0 = int(np.clip(round((cy + 0.5) * size / g - half), 0, size - WINDOW))
-    return x0, y0
+    half = n / 2
+    x0 = int(np.clip(round((cx + 0.5) * size / g - half), 0, size - n))
+    y0 = int(np.clip(round((cy + 0.5) * size / g - half), 0, size - n))
+    return x0, y0, n
 
 
 def _faces_in(mesh: TriMesh, size: int, window) -> np.ndarray:
     x, y = texel_coords(mesh.uv, size)
-    (x0, y0), n = window, WINDOW
+    x0, y0, n = window
     hit = (x.max(1) >= x0 - 1) & (x.min(1) <= x0 + n) & (y.max(1) >= y0 - 1) & (y.min(1) <= y0 + n)
     return np.flatnonzero(hit)
 
 
-def _laplacian(t: np.ndarray, n: int) -> np.ndarray:
-    """GᵀG t for forward differences on the n×n window (t: (n², 3))."""
-    T = t.reshape(n, n, -1)
-    gx, gy = np.diff(T, axis=1), np.diff(T, axis=0)
-    out = np.zeros_like(T)
-    out[:, :-1] -= gx
-    out[:, 1:] += gx
-    out[:-1] -= gy
-    out[1:] += gy
-    return out.reshape(t.shape)
+def _compact(probes: List[_Probe], n: int) -> sp.csr_matrix:
+    """Keep only the window texels some probe reads (in place), so that CG spends no iterations
+    smoothing texels no photo constrains; returns GᵀG of the forward differences between kept grid
+    neighbours (the smoothness term)."""
+    used = np.zeros(n * n, bool)
+    for p in probes:
+        for _, S in p.cells.values():
+            used[S.indices] = True
+    cols = np.flatnonzero(used)
+    for p in probes:
+        p.cells = {k: (cells, S[:, cols]) for k, (cells, S) in p.cells.items()}
+    at = np.full(n * n, -1)
+    at[cols] = np.arange(len(cols))
+    grid = at.reshape(n, n)
+    pairs = np.concatenate([np.stack([grid[:, :-1].ravel(), grid[:, 1:].ravel()], 1),
+                            np.stack([grid[:-1].ravel(), grid[1:].ravel()], 1)])
+    pairs = pairs[(pairs >= 0).all(1)]
+    rows = np.repeat(np.arange(len(pairs)), 2)
+    G = sp.csr_matrix((np.tile(np.float32([-1, 1]), len(pairs)), (rows, pairs.ravel())),
+                      shape=(len(pairs), len(cols)), dtype=np.float32)
+    return (G.T @ G).tocsr()
 
 
 class _Stack:
@@ -240,8 +261,8 @@ class _Stack:
 class _Folds:
     """Hold-out prediction error of a sigma: reconstruct from the other views, predict the held-out."""
 
-    def __init__(self, probes: List[_Probe]):
-        self.probes = probes
+    def __init__(self, probes: List[_Probe], side: int, widest: float):
+        self.probes, self.smooth = probes, _compact(probes, side)
         n = len(probes)
         self.folds = [list(range(k, n, min(FOLDS, n))) for k in range(min(FOLDS, n))]
         self.solved = [dict() for _ in self.folds]     # per fold: blur -> reconstruction
@@ -251,7 +272,7 @@ class _Folds:
                      for p in probes]
         # The held-out pixels scored are the same for every sigma (else the error jumps as they change):
         # those whose widest kernel reads only texels the other views cover well.
-        widest = [SparseChain(p.operator(MAX_BLUR)) for p in probes]
+        widest = [SparseChain(p.operator(widest)) for p in probes]
         self.good = []
         for held in self.folds:
             train = _Stack([probes[i] for i in range(n) if i not in held],
@@ -262,11 +283,10 @@ class _Folds:
             self.good.append(held_op.forward(known[:, None])[:, 0] > 0.999)
         self.scored = sum(int(g.sum()) for g in self.good)
 
-    @staticmethod
-    def _solve(op: _Stack, data: np.ndarray, mu: float, x: np.ndarray) -> np.ndarray:
+    def _solve(self, op: _Stack, data: np.ndarray, mu: float, x: np.ndarray) -> np.ndarray:
         """Jacobi-preconditioned CG on (AᵀCA + μ GᵀG) t = AᵀC y (each column), warm-started at ``x``."""
         def H(v):
-            return op.adjoint(op.c * op.forward(v)) + mu * _laplacian(v, WINDOW)
+            return op.adjoint(op.c * op.forward(v)) + mu * (self.smooth @ v)
         b = op.adjoint(op.c * data)
         m_inv = 1.0 / (op.adjoint(op.c) + 8 * mu)
         r = b - H(x)
@@ -305,7 +325,7 @@ class _Folds:
             # Warm-started at the nearest sigma solved so far, and solved to a tolerance, so that the
             # error does not depend on the order in which sigmas are tried.
             near = min(self.solved[k], key=lambda s: abs(blur_sigma(s) - blur_sigma(sigma)), default=None)
-            x0 = np.zeros((WINDOW * WINDOW, 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
+            x0 = np.zeros((self.smooth.shape[0], 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
             t = self._solve(op, np.concatenate([self.data[i] for i in train]), mu, x0)
             self.solved[k][sigma] = t
             held_op = _Stack([self.probes[h] for h in held], [chains[h] for h in held])
@@ -319,6 +339,24 @@ class _Folds:
         return err / (weight + noise)
 
 
+def _folds(mesh, views, size: int, detail, seen, side: int, widest: float, progress) -> Optional[_Folds]:
+    """The hold-out folds on the square of at most ``side`` texels where the views see the most
+    detail, for blurs up to ``widest``; None where fewer than MIN_PIXELS held-out pixels score."""
+    window = _window(mesh, size, detail, seen, side)
+    faces = _faces_in(mesh, size, window)
+    probes = []
+    for i, v in enumerate(views):
+        if progress is not None:
+            progress(0.2 * i / len(views), f"estimating the camera blur: view {i + 1}/{len(views)}")
+        p = _probe(mesh, v, size, window, faces, widest)
+        if p is not None:
+            probes.append(p)
+    if len(probes) < 2:
+        return None
+    folds = _Folds(probes, window[2], widest)
+    return folds if folds.scored >= MIN_PIXELS else None
+
+
 def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarray, seen: np.ndarray,
                   progress=None) -> BlurEstimate:
     """Estimate the camera blur on a window of the ``size``² texture (about two texels per photo
@@ -326,20 +364,13 @@ def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarra
     views see it) choose the window."""
     if len(views) < 2:
         return BlurEstimate(0.0, "box: one view cannot tell camera blur from texture blur")
-    window = _window(mesh, size, detail, seen)
-    faces = _faces_in(mesh, size, window)
-    probes = []
-    for i, v in enumerate(views):
-        if progress is not None:
-            progress(0.2 * i / len(views), f"estimating the camera blur: view {i + 1}/{len(views)}")
-        p = _probe(mesh, v, size, window, faces)
-        if p is not None:
-            probes.append(p)
-    if len(probes) < 2:
+    for side, widest in ATTEMPTS:
+        folds = _folds(mesh, views, size, detail, seen, side, widest, progress)
+        if folds is not None:
+            break
+    else:
         return BlurEstimate(0.0, "box: too few views see the same detail to estimate the blur")
-    folds = _Folds(probes)
-    if folds.scored < MIN_PIXELS:
-        return BlurEstimate(0.0, "box: too few views see the same detail to estimate the blur")
+    coarse = tuple(s * widest / MAX_BLUR for s in COARSE)
     tried = {}
 
     def error(sigma):
@@ -350,8 +381,8 @@ def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarra
             tried[sigma] = folds.error(sigma)
         return tried[sigma]
 
-    k = int(np.argmin([error(s) for s in COARSE]))
-    a, b = COARSE[max(k - 1, 0)], COARSE[min(k + 1, len(COARSE) - 1)]
+    k = int(np.argmin([error(s) for s in coarse]))
+    a, b = coarse[max(k - 1, 0)], coarse[min(k + 1, len(coarse) - 1)]
     golden = (5 ** 0.5 - 1) / 2
     c, d = b - golden * (b - a), a + golden * (b - a)
     while b - a > TOLERANCE:
@@ -366,4 +397,6 @@ def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarra
     window = folds.error(CYCLES_FILTER)
     lowest = min(tried[best], window)
     scores = sorted((s, e / lowest) for s, e in tried.items()) + [(CYCLES_FILTER, window / lowest)]
-    return BlurEstimate(CYCLES_FILTER if window < tried[best] else float(best), "estimated", scores)
+    how = "estimated" if widest == MAX_BLUR else \
+        f"estimated among blurs up to {widest:g} px (the views share too few pixels for wider kernels)"
+    return BlurEstimate(CYCLES_FILTER if window < tried[best] else float(best), how, scores)

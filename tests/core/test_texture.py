@@ -97,6 +97,54 @@ def test_a_slanted_plane_keeps_its_pixels_but_an_occluding_step_is_cut(q):
     assert weight[c, edge] <= EDGE_WEIGHT and weight[c, 2 * c - edge] <= EDGE_WEIGHT
 
 
+def _lat_long_sphere(rings=24, segments=48) -> TriMesh:
+    theta = np.linspace(0, np.pi, rings + 1)[1:-1]
+    phi = np.linspace(0, 2 * np.pi, segments, endpoint=False)
+    T, P = np.meshgrid(theta, phi, indexing="ij")
+    ring = 0.5 * np.stack([np.sin(T) * np.cos(P), np.sin(T) * np.sin(P), np.cos(T)], -1).reshape(-1, 3)
+    idx = np.arange(len(ring)).reshape(rings - 1, segments)
+    a, b = idx[:-1], np.roll(idx[:-1], -1, axis=1)
+    c, d = np.roll(idx[1:], -1, axis=1), idx[1:]
+    n = len(ring)
+    caps = [np.stack([np.full(segments, n), idx[0, (np.arange(segments) + 1) % segments], idx[0]], 1),
+            np.stack([np.full(segments, n + 1), idx[-1], idx[-1, (np.arange(segments) + 1) % segments]], 1)]
+    faces = np.concatenate([np.stack([a, b, c], -1).reshape(-1, 3), np.stack([a, c, d], -1).reshape(-1, 3)] + caps)
+    return TriMesh(np.concatenate([ring, [[0, 0, 0.5], [0, 0, -0.5]]]).astype(np.float32), faces)
+
+
+@pytest.mark.parametrize("blur", [0.0, "window"])
+def test_a_smooth_silhouette_keeps_its_pixels(blur):
+    # A small view of a sphere (48 pixels across, x4): inverse depth bends fast towards the silhouette,
+    # which the depth-jump test reads as an occlusion edge, yet every sample there reads the sphere
+    # itself, so the pixels keep their rows. (Dropping them cost 1.1-1.6 dB on Cycles views.)
+    from hifi3d.core.texture.formation import GRAZING_DEG, BlackmanHarris, blur_reach
+
+    blur = BlackmanHarris(1.5) if blur == "window" else blur
+    mesh = xatlas_unwrap(_lat_long_sphere(), 256, padding=4)
+    w = 60
+    f = (w / 2) / np.tan(np.arcsin(1 / 2.4) * 1.05)
+    cam = Camera(np.array([[f, 0, (w - 1) / 2], [0, f, (w - 1) / 2], [0, 0, 1]]),
+                 look_at(np.array([0.3, -0.4, 1.1]) / np.linalg.norm([0.3, -0.4, 1.1]) * 1.2, np.zeros(3),
+                         up=(0, 0, 1)), w, w)
+    q = 4
+    op = build_view_operator(mesh, cam, 256, q, blur=blur)
+    ras, _ = rasterize_view(mesh, cam.scaled(q))
+    on = ras.hit.reshape(w, q, w, q).all(axis=(1, 3))
+    reach = blur_reach(blur)
+    if reach:
+        on = binary_erosion(on, np.ones((2 * reach + 1,) * 2, bool), border_value=0)
+    # Rays against the sphere's normals at the pixel centres: the grazing ones are left out on purpose.
+    ys, xs = np.nonzero(on)
+    rays = np.linalg.solve(cam.K, np.stack([xs, ys, np.ones_like(xs)]).astype(float)).T
+    rays = rays @ cam.world_from_camera[:3, :3].T
+    rays /= np.linalg.norm(rays, axis=1, keepdims=True)
+    o = cam.center
+    t = -(rays @ o) - np.sqrt(np.maximum((rays @ o) ** 2 - (o @ o - 0.25), 0))
+    cos = np.abs(np.einsum("ij,ij->i", rays, (o + t[:, None] * rays) / 0.5))
+    expected = int((cos > np.cos(np.radians(GRAZING_DEG - 2))).sum())
+    assert on.sum() > 1000 and len(op.pixels) >= expected
+
+
 def test_uv_layout_gutter_and_push_pull():
     mesh = quad()
     mesh.uv = mesh.uv * 0.5 + 0.25                   # one chart in the middle of the texture

@@ -10,9 +10,9 @@ there), the product bakes the texture through its CLI (``python -m hifi3d textur
   JPEG 85, all with the exact cameras;
 - a COLMAP workspace made by pycolmap (CPU) from the photos of (b) and (c): SIFT extraction (one
   SIMPLE_RADIAL camera for all photos), exhaustive matching, incremental mapping; the reconstruction
-  is brought into the true frame by the similarity (Umeyama, ``pycolmap.estimate_sim3d``) between
-  its camera centres and the true ones, then ``pycolmap.undistort_images`` writes the PINHOLE
-  workspace the product reads.
+  is brought into the true frame by the similarity (Umeyama, ``pycolmap.estimate_sim3d``) from its
+  camera centres and the points their optical axes reach at the object's distance to the true ones,
+  then ``pycolmap.undistort_images`` writes the PINHOLE workspace the product reads.
 
 Scores: PSNR dB / SSIM of 8-bit sRGB against the true texture over the texels the exact cameras
 observe (the same texels for every run), and PSNR over the band of texels within 3 of a chart
@@ -107,17 +107,29 @@ def reconstruct(images: Path, work: Path):
     return max(models.values(), key=lambda r: r.num_reg_images())
 
 
-def align(rec, cameras: dict):
-    """Bring ``rec`` into the true frame: the similarity from its camera centres to the true ones."""
+def align(rec, cameras: dict, target: np.ndarray):
+    """Bring ``rec`` into the true frame: the similarity (Umeyama) from its camera centres to the true
+    ones, then the one that maps each camera's centre and the point its optical axis reaches at the
+    true distance to ``target`` onto the true ones. The axis points weigh an orientation error by what
+    it does to the photo; the centres alone leave the frame's rotation to their ~10 mm of error
+    (the cone's surface error: 0.66 px with the centres alone, 0.47 px with the axes)."""
     import pycolmap
 
     images = [im for im in rec.images.values() if im.has_pose and Path(im.name).stem in cameras]
-    src = np.array([im.projection_center() for im in images])
-    tgt = np.array([cameras[Path(im.name).stem].center for im in images])
-    sim = pycolmap.estimate_sim3d(src, tgt)
-    if sim is None:
-        raise RuntimeError("the similarity from the SfM camera centres to the true ones did not converge")
-    rec.transform(sim)
+    true = [cameras[Path(im.name).stem] for im in images]
+    for with_axes in (False, True):
+        src, tgt = [], []
+        for im, cam in zip(images, true):
+            src.append(im.projection_center())
+            tgt.append(cam.center)
+            if with_axes:
+                depth = float(np.linalg.norm(target - cam.center))
+                src.append(im.projection_center() + depth * im.cam_from_world().rotation.matrix()[2])
+                tgt.append(cam.center + depth * cam.forward)
+        sim = pycolmap.estimate_sim3d(np.array(src), np.array(tgt))
+        if sim is None:
+            raise RuntimeError("the similarity from the SfM cameras to the true ones did not converge")
+        rec.transform(sim)
     return rec
 
 
@@ -164,7 +176,8 @@ def sfm_workspace(images: Path, work: Path, cameras: dict, mesh, scale: float):
 
     mapped = [pycolmap.Reconstruction(str(d)) for d in sorted((work / "sparse").glob("*")) if (d / "images.bin").exists()]
     rec = max(mapped, key=lambda r: r.num_reg_images()) if mapped else reconstruct(images, work)
-    rec = align(rec, cameras)
+    lo, hi = mesh.bounds()
+    rec = align(rec, cameras, (lo + hi) / 2)
     stats = registration_stats(rec, cameras, mesh, scale)
     aligned = work / "aligned"
     aligned.mkdir(parents=True, exist_ok=True)
@@ -273,7 +286,7 @@ def print_tables(results: dict, methods):
                 blur = "-" if v is None or v["blur"].startswith("not used") else f"{v['blur_sigma']:.2f}"
                 cells.append("-" if v is None else f"{v['psnr']:.2f} ({blur})")
             print(f"| {seed} {r['object']} | {m} | " + " | ".join(cells) + " |")
-    print("\nSfM registration (pycolmap, CPU; after the similarity to the true camera centres)")
+    print("\nSfM registration (pycolmap, CPU; after the similarity to the true cameras' centres and axes)")
     print("| scene | photos | registered | reprojection px | centre error mm (of distance) | surface error px mean / "
           "p90 | surface error texels | focal error | camera |")
     print("|---|---|---|---|---|---|---|---|---|")

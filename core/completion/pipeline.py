@@ -32,13 +32,14 @@ Per level (radius r, coarse to fine) and pass:
    edge has no far face).
 
 Several passes per level grow a wide hole inward ring by ring, as each pass's points become
-support and queries of the next. Coarse points are kept only where no finer level added points,
+support and queries of the next. Ring by ring the fill drifts off the surface in the middle of a
+wide hole, so after its passes a level drops points that a fit of the *input* across the hole
+(where that is a smooth sheet) puts more than ``input_drift`` cells away. Coarse points are kept only where no finer level added points,
 so fine levels refine what coarse levels found. Connected regions of fewer than
 ``min_hole_points`` new points are then dropped (sampling-gap fills, not holes). Input points are
-never moved, removed or reordered. The default levels start at r = 0.1: with the 16-cell grid a
-0.2 level's cells (0.025 of the diagonal) are too coarse to place points on the surface, except for
-clouds so sparse (under about 4k points) that the finer levels cannot tell holes from sampling
-gaps (``_levels``).
+never moved, removed or reordered. The default levels start at r = 0.2: its cells (0.025 of the
+diagonal) place points only roughly, but its snap and enclosure span a hole several finer
+neighbourhoods wide, and the finer levels then refine what it found (``_merge_levels``).
 """
 from __future__ import annotations
 
@@ -82,8 +83,8 @@ class CompletionSettings:
     """Knobs of the completion; defaults were chosen on generated validation shapes only."""
 
     device: str = "cpu"
-    radii: tuple = (0.1, 0.05)           # level radii in units of the bounding-box diagonal
-    passes: tuple = (4, 4)               # passes per level (each grows about one ring into a wide hole)
+    radii: tuple = (0.2, 0.1, 0.05)      # level radii in units of the bounding-box diagonal
+    passes: tuple = (4, 4, 4)            # passes per level (each grows about one ring into a wide hole)
     min_cell: float = 1.3                # a level's cells must be at least this many input spacings wide
     sparse_radius: float = 0.2           # the one level of clouds too sparse for all of ``radii`` (a trained radius)
     valid_threshold: float = 0.5         # sigma(logit) above which a cell is predicted valid
@@ -107,6 +108,7 @@ class CompletionSettings:
     min_gap: float = 1.5                 # new points are at least this many (local) input spacings from the input
     max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
     min_hole_points: int = 15            # a connected region of fewer new points is a sampling gap, not a hole
+    input_drift: float = 1.0             # cells a point may lie off the input's own surface fitted at its hole's scale (0: no test)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -240,7 +242,8 @@ def _check_density(settings, cfg, spacing, count, progress):
                          f"diagonal apart, while the descriptor's coarsest cells ({coarsest_cell:.3g}) need spacings "
                          f"under {coarsest_cell / SPARSEST:.3g}, about {needed:,.0f} points on this surface; sample "
                          "the surface more densely (for a mesh, sample its faces, not its vertices)")
-    works = 2 * max(settings.radii) / cfg.grid / settings.min_cell       # the spacing the default levels need
+    finer = sorted(settings.radii)[-2] if len(settings.radii) > 1 else max(settings.radii)
+    works = 2 * finer / cfg.grid / settings.min_cell       # the spacing at which more than one level runs
     if spacing > works:
         needed = count * (spacing / works) ** 2
         message = (f"the point cloud is sparse for completion ({count:,} points about {spacing:.3g} of its diagonal "
@@ -272,6 +275,8 @@ def _run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, ra
             break
         level_new = np.concatenate([level_new, found])
         recent = found
+    if len(level_new) and settings.input_drift:
+        level_new = _off_input_surface_dropped(level_new, base, radius, 2 * radius / cfg.grid, settings)
     return level_new
 
 
@@ -318,6 +323,33 @@ def _predict_new(model, cfg, settings, support, base, queries, radius, input_tre
     if len(candidates) and settings.max_float:
         candidates = candidates[~surface_fit.floating(candidates, input_tree.data, input_tree, settings.max_float)]
     return candidates
+
+
+def _off_input_surface_dropped(candidates, base, radius, cell, settings):
+    """``candidates`` without those deep in a hole that lie more than ``input_drift`` cells off the
+    input's own surface fitted across the hole (twice their distance from it, at most ``radius``).
+
+    Ring by ring, a wide hole's fill is fitted to the previous rings' fill, so small errors add up
+    and the middle of the hole drifts off the surface. Where the input is a smooth sheet at that
+    scale (the quadric fits it within ``max_residual``), its fit does not drift; where it is not
+    (an edge, a thin tube within the span), the ring-by-ring fit is all there is and is kept.
+    Points near the rim were fitted to the input already."""
+    tree = cKDTree(base)
+    near_fit = settings.fit_radius * radius
+    fit = np.clip(2 * tree.query(candidates)[0], near_fit, radius)
+    scale = np.ceil(np.log(fit / near_fit) / np.log(1.5)).astype(np.int64)    # rim points: the snap's own fit
+    keep = np.ones(len(candidates), bool)
+    for step in np.unique(scale[scale > 0]):
+        at = np.flatnonzero(scale == step)
+        fit_radius = near_fit * 1.5 ** step
+        near = cKDTree(candidates[at]).query(base, distance_upper_bound=fit_radius)[0] < fit_radius
+        normals = surface_fit.pca_normals(base, tree, where=near)
+        snapped, smooth, _ = surface_fit.project(candidates[at], base, normals, tree, fit_radius, max_shift=np.inf,
+                                                 band=settings.sheet_band * cell,
+                                                 max_residual=settings.max_residual * cell, max_offset=np.inf)
+        at, snapped = at[smooth], snapped[smooth]
+        keep[at] = np.linalg.norm(snapped - candidates[at], axis=1) <= settings.input_drift * cell
+    return candidates[keep]
 
 
 def _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings):

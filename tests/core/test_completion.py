@@ -4,7 +4,7 @@ import pytest
 from scipy.spatial import cKDTree
 
 from hifi3d.core import InputError
-from hifi3d.core.completion import CompletionSettings, complete
+from hifi3d.core.completion import CompletionSettings, complete, descriptor
 from hifi3d.core.synth import shapes
 from hifi3d.core.training import completion_eval
 
@@ -35,11 +35,11 @@ def small_cloud():
     return cloud.astype(np.float32)
 
 
-def _ablation(setting, values, observed, removed, gt, dense):
-    """hole_metrics of the completion with ``setting`` at each of ``values``."""
+def _ablation(setting, values, observed, removed, gt, dense, **others):
+    """hole_metrics of the completion with ``setting`` at each of ``values`` (and ``others`` set)."""
     metrics = {}
     for value in values:
-        points, is_new = complete(observed, CompletionSettings(**{setting: value}))
+        points, is_new = complete(observed, CompletionSettings(**{setting: value}, **others))
         metrics[value] = completion_eval.hole_metrics(points, is_new, removed, gt, dense)
     return metrics
 
@@ -162,23 +162,24 @@ def test_filled_holes_are_numbered_largest_first_and_input_points_are_zero():
 
 
 def test_a_sparse_cloud_gets_few_points_outside_its_holes():
-    # 5k points of a generated superquadric (never trained on: other seed): random sampling leaves gaps
-    # that look like holes to the network; most are never queried (no rim near them), the region filter
-    # drops the fills of the rest (measured stray 0.021 / 0.00 without / with it, hole recall 0.84 both)
+    # 5k points of a generated superquadric (never trained on: other seed) at the 0.1 level, whose cells
+    # are near the sampling spacing: random sampling leaves gaps that look like holes to the network;
+    # most are never queried (no rim near them), the region filter drops the fills of the rest
+    # (measured stray 0.021 / 0.00 without / with it, hole recall 0.84 both)
     observed, removed, gt, dense = _holed(1701, "superquadric", points=5000, hole_count=2)
     default = CompletionSettings().min_hole_points
-    metrics = _ablation("min_hole_points", (0, default), observed, removed, gt, dense)
+    metrics = _ablation("min_hole_points", (0, default), observed, removed, gt, dense, radii=(0.1,), passes=(4,))
     base, filtered = metrics[0], metrics[default]
     assert base["stray"] > 0.01
     assert filtered["stray"] < 0.5 * base["stray"]
     assert filtered["hole_recall@1%"] >= base["hole_recall@1%"] - 0.02
 
 
-@pytest.mark.parametrize("count, radii", [(2000, [0.2]), (5000, [0.1]), (45000, [0.1, 0.05])])
+@pytest.mark.parametrize("count, radii", [(2000, [0.2]), (5000, [0.2]), (45000, [0.2, 0.1, 0.05])])
 def test_the_levels_follow_the_sampling_density(count, radii):
     # a level runs where its cells are wider than the sampling gaps (1.3 spacings: at 1.5 the 45k-point
     # blob would skip the fine level, which fills holes on thin parts); a 2k-point cloud runs the coarse
-    # trained radius alone
+    # level alone
     from hifi3d.core.completion.pipeline import _levels, load_model, point_spacing
 
     mesh = shapes.normalise_mesh(shapes.random_shape(np.random.default_rng(3), "blob"))
@@ -187,6 +188,32 @@ def test_the_levels_follow_the_sampling_density(count, radii):
     cfg = load_model(settings.weights, "cpu")[1]
     levels = _levels(settings, cfg, point_spacing(cloud, cKDTree(cloud)))
     assert [r for r, _ in levels] == radii
+
+
+def test_fill_that_drifted_off_a_smooth_surface_in_the_middle_of_a_wide_hole_is_dropped():
+    # a sphere with a cap-shaped hole 0.35 wide: fill on the sphere is kept, fill 2.4 cells above it (as
+    # ring-by-ring growth leaves the middle of a wide hole) is dropped; within a snap's fit radius of the
+    # rim the level's own snap fitted the fill to the input already, and it is not tested again
+    from hifi3d.core.completion.pipeline import _off_input_surface_dropped
+
+    rng = np.random.default_rng(12)
+    directions = rng.normal(size=(40_000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    in_cap = directions[:, 2] > np.cos(np.radians(30))
+    sphere = 0.35 * directions
+    base = sphere[~in_cap][descriptor.voxel_subsample(sphere[~in_cap], 0.1 / 16)]
+    depth = cKDTree(base).query(sphere[in_cap])[0]
+    deep = sphere[in_cap][(depth > 0.03) & (depth < 0.07)]
+    rim = sphere[in_cap][depth < 0.005]
+    cell = 2 * 0.1 / 16
+    candidates = np.concatenate([deep, deep * (1 + 2.4 * cell / 0.35), rim * (1 + 1.5 * cell / 0.35)])
+    kept = _off_input_surface_dropped(candidates.astype(np.float32), base, 0.1, cell, CompletionSettings())
+    kept_index = cKDTree(candidates).query(kept)[1]
+    share = np.bincount(np.searchsorted(np.cumsum([len(deep), len(deep), len(rim)]), kept_index, side="right"),
+                        minlength=3) / [len(deep), len(deep), len(rim)]
+    assert share[0] > 0.9          # on the surface
+    assert share[1] < 0.1          # drifted, deep in the hole
+    assert share[2] == 1.0         # near the rim
 
 
 def test_input_comes_first_bit_exact_at_any_scale_and_position(small_cloud):

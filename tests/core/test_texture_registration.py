@@ -1,8 +1,6 @@
-"""Per-view alignment: shifted principal points and a camera's focal error are found again, to a
-fraction of a pixel."""
+"""Per-view alignment: shifted principal points are found again, to a fraction of a pixel."""
 import numpy as np
 import pytest
-from scipy.spatial.transform import Rotation
 
 from hifi3d.core.synth.textures import procedural_texture
 from hifi3d.core.texture.formation import build_view_operator, render_view
@@ -16,22 +14,14 @@ def _quad() -> TriMesh:
     return TriMesh(v, f, (v[:, :2] + 0.5)[f])
 
 
-def _pyramid() -> TriMesh:
-    """A square pyramid (no base), UVs projected from above: depth for a focal error to show against."""
-    v = np.array([[-.5, -.5, 0], [.5, -.5, 0], [.5, .5, 0], [-.5, .5, 0], [0, 0, .45]], np.float32)
-    f = np.array([[0, 1, 4], [1, 2, 4], [2, 3, 4], [3, 0, 4]])
-    return TriMesh(v, f, (v[:, :2] + 0.5)[f])
-
-
-def _views(n=6, w=72, seed=0, mesh=None, ring=(0.35, 2.0)):
-    """``n`` views of a textured ``mesh`` (the quad) from a ring of (radius, height)."""
-    mesh, gt = mesh or _quad(), procedural_texture(256, seed)
+def _views(n=6, w=72, seed=0):
+    mesh, gt = _quad(), procedural_texture(256, seed)
     views = []
     for i in range(n):
         a = 2 * np.pi * i / n
-        eye = np.array([ring[0] * np.cos(a), ring[0] * np.sin(a), ring[1]])
+        eye = np.array([0.35 * np.cos(a), 0.35 * np.sin(a), 2.0])
         K = np.array([[110.0, 0, (w - 1) / 2], [0, 110.0, (w - 1) / 2], [0, 0, 1]])
-        cam = Camera(K, look_at(eye, np.array([0, 0, 0.15]), up=(0, 0, 1) if ring[0] > 0.5 else (0, 1, 0)), w, w)
+        cam = Camera(K, look_at(eye, np.zeros(3), up=(0, 1, 0)), w, w)
         views.append(View(f"v{i}", cam, image=render_view(mesh, cam, gt, 8)))
     return mesh, views
 
@@ -57,9 +47,9 @@ def test_jittered_principal_points_are_recovered_up_to_their_common_mean(amplitu
     assert all(a.converged for a in report.values())
     found = np.array([report[v.name].shift for v in views])
     residual = errors + found                      # what is left of each view's error
-    residual -= residual.mean(0)                   # a shift common to all views is barely observable here
+    residual -= residual.mean(0)                   # a shift common to all views is not observable
     assert np.abs(residual).max() < 0.1, residual
-    assert all(abs(a.scale) < 0.003 for a in report.values())
+    np.testing.assert_allclose(found.mean(0), 0.0, atol=1e-9)   # the cameras' mean stays where it was
 
 
 def test_exact_cameras_stay_put_and_an_exposure_difference_is_absorbed():
@@ -67,39 +57,11 @@ def test_exact_cameras_stay_put_and_an_exposure_difference_is_absorbed():
     views[1] = View(views[1].name, views[1].camera, image=views[1].image * 0.8)    # one view exposed darker
     aligned, report = register_views(views, _build(mesh), rounds=1)
     shifts = np.array([a.shift for a in report.values()])
-    assert np.abs(shifts).max() < 0.06, shifts
+    assert np.abs(shifts).max() < 0.05, shifts
     # The gain also takes up the prediction's lost contrast, so the darker view shows against the others.
     others = np.median([a.gain for name, a in report.items() if name != "v1"])
-    assert report["v1"].gain / others == pytest.approx(1 / 0.8, rel=0.05)
-    assert max(abs(a.scale) for a in report.values()) < 0.002      # nor does the focal length move
-
-
-def _image_error(mesh, truth, cameras):
-    """Per view, where the mesh's vertices land through ``cameras`` minus through ``truth`` (pixels)."""
-    return np.stack([c.project(mesh.vertices)[0] - t.camera.project(mesh.vertices)[0]
-                     for c, t in zip(cameras, truth)])
-
-
-def test_a_focal_error_shared_by_the_views_is_recovered():
-    mesh, views = _views(8, 96, seed=7, mesh=_pyramid(), ring=(1.6, 1.5))
-    rng = np.random.default_rng(8)
-    bad = []
-    for v in views:
-        K = v.camera.K.copy()
-        K[:2, :2] *= 1.01                          # one camera, its focal length 1 % long
-        axis = np.append(rng.normal(size=2), 0.0)
-        tilt = Rotation.from_rotvec(np.radians(0.25) * axis / np.linalg.norm(axis)).as_matrix()
-        pose = v.camera.world_from_camera.copy()
-        pose[:3, :3] = pose[:3, :3] @ tilt         # and turned by 0.25 deg, ~0.5 px in the image
-        bad.append(View(v.name, Camera(K, pose, v.camera.width, v.camera.height), image=v.image))
-    before = _image_error(mesh, views, [v.camera for v in bad])
-    aligned, report = register_views(bad, _build(mesh))
-    assert all(a.converged for a in report.values())
-    assert np.median([a.scale for a in report.values()]) == pytest.approx(1 / 1.01 - 1, abs=0.003)
-    left = _image_error(mesh, views, [v.camera for v in aligned])
-    # What a shift per view cannot take up (a rotation of the whole rig is not observable on a pyramid).
-    shape_before, shape_left = (np.abs(e - e.mean(1, keepdims=True)).max() for e in (before, left))
-    assert shape_before > 0.35 and shape_left < 0.2, (shape_before, shape_left)
+    assert report["v1"].gain / others == pytest.approx(1 / 0.8, rel=0.03)
+    assert [v.camera.K[0, 0] for v in aligned] == [v.camera.K[0, 0] for v in views]
 
 
 def test_the_bake_aligns_jittered_views_and_leaves_out_a_photo_of_something_else():

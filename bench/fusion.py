@@ -506,7 +506,7 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
         band = _child(city, "band", cell_size=sizes[name])
         table.update(_label_rows(f"band {name}: full city", dict(band)))
         if name == "automatic":
-            label, grid = "grid automatic: full city", grid_full
+            label, grid = "grid automatic: full city (volume-label scores, seconds with the view labels)", grid_full
         else:
             r = runs["grid", name]
             label = f"grid {name}: full city, extrapolated"
@@ -532,8 +532,8 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
             if "views" not in g:
                 return "-"
             return f"{b['views'][k] - g['views'][k]:+.3f} ({b[k] - g[k]:+.3f})"
-        print(f"| {name} | {_fmt(b['h_min'])} | {b['unknowns'] / g['unknowns']:.3f} | {seconds:.2f} | {diff('f@0.5')} | "
-              f"{diff('sem@0.5')} | {diff('sem@1.0')} |")
+        print(f"| {name} | {_fmt(b['h_min'])} | {b['unknowns'] / g['unknowns']:.3f} | {seconds:.2f} | "
+              f"{diff('f@0.5')} | {diff('sem@0.5')} | {diff('sem@1.0')} |")
 
 
 def main(argv=None):

@@ -52,7 +52,7 @@ def coarse_costs(rho: np.ndarray, shape) -> np.ndarray:
 
 
 def parent_cells(shape, cells: torch.Tensor) -> torch.Tensor:
-    """The flat ids on :func:`coarse_shape` (shape) of the cells twice as large holding ``cells`` (flat ids on shape)."""
+    """The flat ids on :func:`coarse_shape` (shape) of the cells twice as large that hold ``cells`` (flat ids)."""
     coarse = coarse_shape(shape)
     i, j, k = _unravel(cells, shape)
     return ((i // 2) * coarse[1] + j // 2) * coarse[2] + k // 2

@@ -85,7 +85,8 @@ class FusionSettings:
                 raise InputError(f"band_levels is the number of coarser levels under the band, 1 to 3, got "
                                  f"{self.band_levels}")
             if int(self.band_cells) != self.band_cells or self.band_cells < 0:
-                raise InputError(f"band_cells is the band's dilation in cells, a whole number >= 0, got {self.band_cells}")
+                raise InputError(f"band_cells is the band's dilation in cells, a whole number >= 0, got "
+                                 f"{self.band_cells}")
             if not 0.5 < self.band_share <= 1.0:
                 raise InputError(f"band_share is the largest label share under which a cell is fractional, in "
                                  f"(0.5, 1], got {self.band_share}")

@@ -62,7 +62,8 @@ def test_cells_outside_the_band_stay_fixed_and_the_band_reaches_the_full_solutio
 def test_a_partial_prolongation_is_the_full_one_at_those_cells(rng):
     coarse = coarse_shape(SHAPE)
     n, m = int(np.prod(SHAPE)), int(np.prod(coarse))
-    state = SolverState(*(torch.tensor(rng.normal(size=s), dtype=torch.float32) for s in ((m, 5), (4, 3, m), (5, 3, m))))
+    sizes = ((m, 5), (4, 3, m), (5, 3, m))
+    state = SolverState(*(torch.tensor(rng.normal(size=s), dtype=torch.float32) for s in sizes))
     full = prolong_state(state, SHAPE)
     vertices, elements = torch.tensor([0, 7, 100, n - 1]), torch.tensor([3, 50, n - 2])
     part = prolong_state(state, SHAPE, vertices, elements)
@@ -82,7 +83,8 @@ def test_the_band_extracts_the_full_grids_surface_within_a_cell(box_fusions):
 
     grid, band = box_fusions["grid"], box_fusions["band"]
     h = grid.info["cell_size"]
-    assert band.is_watertight() and band.info["h_min"] == pytest.approx(h) and band.info["h_max"] == pytest.approx(2 * h)
+    assert band.is_watertight() and band.info["h_min"] == pytest.approx(h)
+    assert band.info["h_max"] == pytest.approx(2 * h)
     assert band.info["elements"] < grid.info["elements"] and band.info["unknowns"] < grid.info["unknowns"]
     assert 0 < band.info["band_share"] < 0.8
     d, idx = cKDTree(grid.vertices[grid.faces].mean(1)).query(band.vertices[band.faces].mean(1))

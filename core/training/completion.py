@@ -96,6 +96,10 @@ def parse_args(argv):
     p.add_argument("--lr", type=float, default=5e-4)
     p.add_argument("--width", type=int, default=16)
     p.add_argument("--init", help="weights to fine-tune from (same width), e.g. the shipped kaplan_unet.pt")
+    p.add_argument("--primitive-share", type=float, default=completion_data.GeneratorConfig.primitive_share,
+                   help="share of shapes that are deformed primitives (0: procedural families only)")
+    p.add_argument("--scanner-share", type=float, default=completion_data.GeneratorConfig.scanner_share,
+                   help="share of hole variants with a scanner's occlusion shadow (0: random_holes only)")
     p.add_argument("--workers", type=int, default=1, help="processes for data generation")
     p.add_argument("--threads", type=int, default=1, help="torch threads")
     p.add_argument("--device", default="cpu")
@@ -108,7 +112,8 @@ def parse_args(argv):
 
 
 # settings a resumed run takes from its checkpoint: they define the run
-RUN_SETTINGS = ("seed", "shapes", "val_shapes", "steps", "batch", "lr", "width", "init", "eval_every")
+RUN_SETTINGS = ("seed", "shapes", "val_shapes", "steps", "batch", "lr", "width", "init", "eval_every",
+                "primitive_share", "scanner_share")
 
 
 def _card_of(weights):
@@ -131,13 +136,14 @@ def main(argv=None):
             raise InputError(f"--resume: no checkpoint at {ckpt_path}; start without resume first")
         state = torch.load(ckpt_path, map_location="cpu", weights_only=False)
         for name in RUN_SETTINGS:
-            setattr(args, name, state["settings"][name])
+            setattr(args, name, state["settings"].get(name, getattr(args, name)))
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)
     device = torch.device(args.device)
     data_dir = Path(args.data) if args.data else work / "data"
 
-    dcfg, gcfg = descriptor.DescriptorConfig(), completion_data.GeneratorConfig()
+    dcfg = descriptor.DescriptorConfig()
+    gcfg = completion_data.GeneratorConfig(primitive_share=args.primitive_share, scanner_share=args.scanner_share)
     val_set = completion_data.DataSet(data_dir, "val", args.seed + 1, VAL_FAMILIES, gcfg, dcfg)
     train_set = completion_data.DataSet(data_dir, "train", args.seed, shapes.TRAIN_FAMILIES, gcfg, dcfg)
     data_deadline = started + 60 * args.data_minutes if args.data_minutes is not None else deadline

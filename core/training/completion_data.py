@@ -45,15 +45,16 @@ class GeneratorConfig:
 
 
 def training_shape(rng: np.random.Generator, cfg: GeneratorConfig, families=shapes.TRAIN_FAMILIES):
-    """A procedural shape of ``families`` or, with ``cfg.primitive_share``, a deformed primitive."""
-    if rng.random() < cfg.primitive_share:
+    """A procedural shape of ``families`` or, with ``cfg.primitive_share``, a deformed primitive (a
+    share of 0 draws nothing, so the pairs of a procedural-only generator are reproduced)."""
+    if cfg.primitive_share and rng.random() < cfg.primitive_share:
         return shapes.deformed_primitive(rng)
     return shapes.random_shape(rng, str(rng.choice(families)))
 
 
 def hole_mask(scan, normals, occluders, rng, cfg: GeneratorConfig) -> np.ndarray:
-    """Removed mask of one variant: scanner shadow + balls, or ``random_holes``."""
-    if rng.random() < cfg.scanner_share:
+    """Removed mask of one variant: scanner shadow + balls, or ``random_holes`` (a share of 0 draws nothing)."""
+    if cfg.scanner_share and rng.random() < cfg.scanner_share:
         return scanner_holes(scan, normals, occluders, rng, cfg.shadow_fraction)
     return holes.random_holes(scan, rng)
 

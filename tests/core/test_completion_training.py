@@ -1,4 +1,5 @@
 """KAPLAN training: cached data shards, exact resume from a checkpoint, training data like the task."""
+import dataclasses
 import json
 
 import numpy as np
@@ -10,7 +11,17 @@ from hifi3d.core.errors import InputError
 from hifi3d.core.synth import shapes
 from hifi3d.core.training import completion, completion_data, completion_eval
 
-CFG = completion_data.GeneratorConfig(variants=1, queries_per_radius=4, input_points=(6_000, 8_000))
+
+@dataclasses.dataclass(frozen=True)
+class SmallConfig(completion_data.GeneratorConfig):
+    """Few pairs per shape, so that a training run takes seconds."""
+
+    variants: int = 1
+    queries_per_radius: int = 4
+    input_points: tuple = (6_000, 8_000)
+
+
+CFG = SmallConfig()
 DCFG = descriptor.DescriptorConfig()
 
 
@@ -45,7 +56,7 @@ def test_shards_are_reused_and_a_larger_count_only_adds_shards(tmp_path):
 
 
 def test_resume_continues_exactly(tmp_path, monkeypatch):
-    monkeypatch.setattr(completion_data, "GeneratorConfig", lambda: CFG)
+    monkeypatch.setattr(completion_data, "GeneratorConfig", SmallConfig)
     common = ["--data", str(tmp_path / "data"), "--shapes", "2", "--val-shapes", "1", "--steps", "8",
               "--batch", "8", "--eval-every", "2", "--checkpoint-every", "3"]
     completion.main(["--work", str(tmp_path / "once"), *common])

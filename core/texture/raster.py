@@ -46,15 +46,19 @@ def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, wid
 
     tri = xy[faces]                                    # (F, 3, 2)
     tz = z[faces]                                      # (F, 3)
-    x0 = np.maximum(np.ceil(tri[..., 0].min(1)), 0).astype(np.int64)
-    x1 = np.minimum(np.floor(tri[..., 0].max(1)), width - 1).astype(np.int64)
-    y0 = np.maximum(np.ceil(tri[..., 1].min(1)), 0).astype(np.int64)
-    y1 = np.minimum(np.floor(tri[..., 1].max(1)), height - 1).astype(np.int64)
+    # Over the 3 corners by columns: numpy's reductions along a length-3 axis run several times slower.
+    (ax, bx, cx), (ay, by, cy) = tri[..., 0].T, tri[..., 1].T
+    x0 = np.maximum(np.ceil(np.minimum(np.minimum(ax, bx), cx)), 0).astype(np.int64)
+    x1 = np.minimum(np.floor(np.maximum(np.maximum(ax, bx), cx)), width - 1).astype(np.int64)
+    y0 = np.maximum(np.ceil(np.minimum(np.minimum(ay, by), cy)), 0).astype(np.int64)
+    y1 = np.minimum(np.floor(np.maximum(np.maximum(ay, by), cy)), height - 1).astype(np.int64)
     nx, ny = x1 - x0 + 1, y1 - y0 + 1
     e1 = tri[:, 1] - tri[:, 0]
     e2 = tri[:, 2] - tri[:, 0]
     area2 = e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0]
-    keep = (nx > 0) & (ny > 0) & (np.abs(area2) > 1e-12) & np.all(tz > 0, 1) & np.all(np.isfinite(tri), (1, 2))
+    with np.errstate(invalid="ignore"):
+        finite = np.isfinite(ax + bx + cx + ay + by + cy)      # a NaN or an infinity anywhere spreads
+    keep = (nx > 0) & (ny > 0) & (np.abs(area2) > 1e-12) & (tz[:, 0] > 0) & (tz[:, 1] > 0) & (tz[:, 2] > 0) & finite
     # Per-face constants of the edge functions, in float32 (the heavy per-candidate part).
     with np.errstate(divide="ignore"):
         inv = np.where(keep, 1.0 / np.where(keep, area2, 1.0), 0.0)
@@ -100,15 +104,15 @@ def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, wid
         inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
         f, px, py, l0, l1, l2 = f[inside], px[inside], py[inside], l0[inside], l1[inside], l2[inside]
         # Perspective correction: screen-space weights divided by depth, renormalised.
-        w = np.stack([l0 * iz[f, 0], l1 * iz[f, 1], l2 * iz[f, 2]], 1)
-        wsum = w.sum(1)
+        w0, w1, w2 = l0 * iz[f, 0], l1 * iz[f, 1], l2 * iz[f, 2]
+        wsum = w0 + w1 + w2
         depth = 1.0 / wsum
         pix = py * width + px
         np.minimum.at(best_depth, pix, depth)
-        win = depth <= best_depth[pix]
+        win = np.nonzero(depth <= best_depth[pix])[0]
         pw = pix[win]
         best_face[pw] = f[win]
-        best_l[pw] = w[win] / wsum[win, None]
+        best_l[pw] = np.stack([w0[win], w1[win], w2[win]], 1) / wsum[win, None]
         if progress is not None:
             progress(start / max(len(ids), 1), "rasterising")
     best_depth[best_face < 0] = np.inf

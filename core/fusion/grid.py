@@ -4,7 +4,8 @@ Unknowns live at voxel centres; voxel s is also the element whose stencil is (s,
 s+e_z) with g = (-1,-1,-1), e_x, e_y, e_z (normalised units, cell size 1). At the upper border the
 missing difference is dropped (Neumann). The elements carry the grid's shape, so the solver
 applies that stencil by slicing. A solve is warm-started from the same problem on cells twice as
-large (:func:`coarse_costs`, :func:`prolong_state`). Extraction Kuhn-splits the cubes between voxel centres
+large (:func:`coarse_costs`, :func:`prolong_state`). A narrow band (:func:`band_elements`) is laid out in
+small bricks of cells (:func:`brick_elements`) so that it too is sliced, not a sparse product. Extraction Kuhn-splits the cubes between voxel centres
 (padded by one free layer so the surface closes) and runs the shared marching tetrahedra.
 """
 from __future__ import annotations
@@ -16,7 +17,7 @@ import numpy as np
 import torch
 
 from .extraction import marching_tetrahedra
-from .solver import Elements, SolverState
+from .solver import Bricks, Elements, SolverState
 
 
 def grid_elements(shape, device) -> Elements:
@@ -102,6 +103,72 @@ def band_elements(shape, free: torch.Tensor) -> Tuple[Elements, torch.Tensor, to
     fixed[torch.searchsorted(vertices, free)] = False
     el = Elements(idx, g, torch.ones(len(cells), device=dev), len(vertices), fixed=fixed)
     return el, vertices, cells
+
+
+def brick_elements(shape, free: torch.Tensor, size: int = 4) -> Tuple[Elements, torch.Tensor, torch.Tensor]:
+    """:func:`band_elements` laid out in the bricks of ``size``^3 cells that hold its vertices, so the
+    solver applies its stencil by slicing: every brick cell is a vertex and an element, the cells
+    that are not the band's elements masked out (their jumps and duals start and stay 0), those
+    that are not its free vertices fixed. Returns the elements, the flat cell id of every brick
+    cell (clamped into the lattice; ``el.fixed`` marks those outside the band) and the brick cells
+    that are the band's elements, in the band's element order."""
+    dev, n = free.device, int(np.prod(shape))
+    _, vertices, cells = band_elements(shape, free)
+    counts = tuple(-(-int(m) // size) for m in shape)
+    bijk = torch.stack(_unravel(vertices, shape), 1) // size
+    bricks = torch.unique((bijk[:, 0] * counts[1] + bijk[:, 1]) * counts[2] + bijk[:, 2])
+    brick_of = torch.full((int(np.prod(counts)),), -1, dtype=torch.long, device=dev)
+    brick_of[bricks] = torch.arange(len(bricks), device=dev)
+    origin = torch.stack(_unravel(bricks, counts), 1) * size                    # (B, 3)
+    local = torch.stack(torch.meshgrid(*(torch.arange(size, device=dev),) * 3, indexing="ij"), -1).reshape(-1, 3)
+    ijk = (origin[:, None, :] + local[None]).reshape(-1, 3)                     # (B s^3, 3)
+    extent = torch.tensor(shape, device=dev)
+    inside = (ijk < extent).all(1)
+    ijk_c = torch.minimum(ijk, extent - 1)
+    gid = (ijk_c[:, 0] * shape[1] + ijk_c[:, 1]) * shape[2] + ijk_c[:, 2]
+    is_free = torch.zeros(n, dtype=torch.bool, device=dev)
+    is_free[free] = True
+    is_element = torch.zeros(n, dtype=torch.bool, device=dev)
+    is_element[cells] = True
+    element = inside & is_element[gid]
+    E, s3 = len(ijk), size ** 3
+    own = torch.arange(E, device=dev)
+    brick, within = own // s3, own % s3
+    cb = origin // size
+    stencil, nexts, masks = [own], [], []
+    g = torch.zeros(E, 4, 3, device=dev)
+    for axis in range(3):
+        ahead = cb.clone()
+        ahead[:, axis] += 1
+        there = ahead[:, axis] < counts[axis]
+        ahead[:, axis].clamp_(max=counts[axis] - 1)
+        nb = torch.where(there, brick_of[(ahead[:, 0] * counts[1] + ahead[:, 1]) * counts[2] + ahead[:, 2]], -1)
+        has = element & (ijk[:, axis] < shape[axis] - 1)
+        stride = size ** (2 - axis)
+        last = local[:, axis].repeat(len(bricks)) == size - 1
+        assert bool((nb[brick[has & last]] >= 0).all()), "a band vertex outside the bricks"
+        nexts.append(nb.clamp(min=0))
+        masks.append(has.float())
+        ahead_id = torch.where(last, nexts[-1][brick] * s3 + within - (size - 1) * stride, own + stride)
+        stencil.append(torch.where(has, ahead_id, own))
+        g[:, 0, axis] = -has.float()
+        g[:, axis + 1, axis] = has.float()
+    fixed = ~(inside & is_free[gid])
+    layout = Bricks(size, torch.stack(nexts), torch.stack(masks).reshape(3, len(bricks), size, size, size))
+    el = Elements(torch.stack(stencil, 1), g, torch.ones(E, device=dev), E, fixed=fixed, bricks=layout)
+    position = torch.full((n,), -1, dtype=torch.long, device=dev)
+    position[gid[element]] = own[element]
+    return el, gid, position[cells]
+
+
+def prolong_to_bricks(state: SolverState, shape, gid: torch.Tensor, at: torch.Tensor) -> SolverState:
+    """:func:`prolong_state` onto the brick cells of :func:`brick_elements` (``gid``, ``at`` as it
+    returns them): x at every brick cell, the jumps and duals at the band's elements, 0 elsewhere."""
+    part = prolong_state(state, shape, gid, gid[at])
+    y = torch.zeros(*part.y.shape[:2], len(gid), device=gid.device, dtype=part.y.dtype)
+    lam = torch.zeros(*part.lam.shape[:2], len(gid), device=gid.device, dtype=part.lam.dtype)
+    y[:, :, at], lam[:, :, at] = part.y, part.lam
+    return SolverState(part.x, y, lam)
 
 
 def _kuhn_offsets():

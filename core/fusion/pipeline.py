@@ -20,14 +20,15 @@ from .domain import (Lattice, aligned_floor, cell_size, domain_cells, fitting_si
                      observed_bounds, pixel_footprint, round_up, solving_frame, to_local)
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
 from .face_labels import view_labels
-from .grid import (band_elements, coarse_costs, coarse_shape, extract_grid, grid_elements, parent_cells,
-                   prolong_state)
+from .grid import (brick_elements, coarse_costs, coarse_shape, extract_grid, grid_elements, parent_cells,
+                   prolong_state, prolong_to_bricks)
 from .settings import FusionSettings
 from .wulff import ShapeBank, free_interface_shapes, pair_shapes, redundant_pairs
 
 _MAX_SURFACE_POINTS = 200_000
 _GRID_ITERATIONS = 800
 _GRID_COARSE_MIN = 4       # cells per axis the warm-start grid needs at least
+_BAND_BRICK = 4            # the band's bricks (cells per axis): 3-4 pad a thin band least and iterate fastest
 _FEM_ITERATIONS = 400
 _FEM_COARSE_ITERATIONS = 75
 
@@ -360,8 +361,8 @@ class FusionProblem:
             sdf, rho = sdf[up], rho[up]
             band = self._band(x.cpu().numpy(), sdf, shape)
             free = torch.as_tensor(band, device=self.device)
-            el, vertices, cells = band_elements(shape, free)
-            est = max(est, self._check_memory(len(vertices), el.n) + fine_bytes)
+            el, gid, at = brick_elements(shape, free, _BAND_BRICK)
+            est = max(est, self._check_memory(el.n, el.n) + fine_bytes)
             rho_band, sdf_band, _ = self._level_costs(shape, level, band, stage.sub(0.0, 0.3), view_scale)
             # The cells outside the band add their data energy, the coarser level's data standing in for
             # theirs, so that the gap is relative to the whole lattice's energy as on the grid.
@@ -369,23 +370,23 @@ class FusionProblem:
             outside = np.ones(n, bool)
             outside[band] = False
             el.fixed_energy = float((rho[outside] * x.cpu().numpy()[outside]).sum())
-            rho_vertices = np.zeros((len(vertices), self.L))
-            rho_vertices[torch.searchsorted(vertices, free).cpu().numpy()] = rho_band
-            result = self._solve(el, rho_vertices, prolong_state(state, shape, vertices, cells), cap,
-                                 stage.sub(0.3, 1.0))
-            x[vertices] = result.state.x
+            gid_np, live = gid.cpu().numpy(), ~el.fixed
+            rho_vertices = rho[gid_np] * live.cpu().numpy()[:, None]
+            result = self._solve(el, rho_vertices, prolong_to_bricks(state, shape, gid, at), cap, stage.sub(0.3, 1.0))
+            x[gid[live]] = result.state.x[live]
             if level:       # the whole level's state, for the next one's prolongation and warm start
                 full = prolong_state(state, shape)
-                full.y[:, :, cells], full.lam[:, :, cells] = result.state.y, result.state.lam
+                full.y[:, :, gid[at]], full.lam[:, :, gid[at]] = result.state.y[:, :, at], result.state.lam[:, :, at]
                 state = SolverState(x, full.y, full.lam)
             iterations += result.iterations
-            history.append({"cells": n, "band_cells": len(band), "elements": el.n, "iterations": result.iterations,
+            history.append({"cells": n, "band_cells": len(band), "elements": len(at), "brick_cells": el.n,
+                            "iterations": result.iterations,
                             "gap": round(result.gap, 6)})
         x = x.cpu().numpy()
         mesh, shares = extract_grid(x, shapes[0], self.labels, self.h, self.origin, sdf)
         self.info.update(levels=history, h_min=round(self.h, 6), h_max=round(self.h * 2 ** top, 6),
                          band_share=round(len(band) / n_fine, 5))
-        return self._finish(mesh, shares, x, len(band), el.n, iterations, result, est)
+        return self._finish(mesh, shares, x, len(band), len(at), iterations, result, est)
 
     # -- adaptive FEM ---------------------------------------------------------------------------
     def _nodal_costs(self, mesh, progress):

@@ -6,6 +6,8 @@ barycentric gradients; the voxel grid fills it with forward-difference stencils 
 +x, +y, +z neighbours, g = (-1,-1,-1), e_x, e_y, e_z; zero rows at the border = Neumann). So grid
 and FEM run this one function. A grid also gives its ``grid_shape``: its stencil is then applied
 by slicing (forward differences and their adjoint), equal to the sparse product to round-off.
+A narrow band laid out in ``bricks`` of cells (:class:`Bricks`) is applied by slicing inside the
+bricks, the last layer's differences reaching into the neighbouring brick by one gather per axis.
 Elements may mark ``fixed`` vertices (a narrow band's neighbours outside it): their x stays at the
 initial state's value, and the dual bound takes that value there instead of the simplex minimum.
 
@@ -28,6 +30,16 @@ from .wulff import ShapeBank
 
 
 @dataclass
+class Bricks:
+    """A lattice in cubes of ``size``^3 cells, vertex = element = brick cell in (brick, i, j, k) order;
+    an element's differences are those of ``mask`` (3, B, s, s, s) (0 = left out), the +axis
+    neighbour of a brick's last layer the first layer of brick ``next[axis]``."""
+    size: int
+    next: torch.Tensor     # (3, B) int64
+    mask: torch.Tensor     # (3, B, s, s, s) float
+
+
+@dataclass
 class Elements:
     idx: torch.Tensor      # (E, 4) int64 vertex ids
     g: torch.Tensor        # (E, 4, 3) gradient coefficients
@@ -36,6 +48,7 @@ class Elements:
     grid_shape: Optional[Tuple[int, int, int]] = None   # the voxel grid's (nx, ny, nz): vertex = element = voxel
     fixed: Optional[torch.Tensor] = None    # (V,) bool: vertices whose x stays as the initial state gives it
     fixed_energy: float = 0.0   # the constant energy of the cells left out, so the gap is relative to the whole
+    bricks: Optional[Bricks] = None     # the band's brick layout, applied by slicing
 
     @property
     def n(self) -> int:
@@ -176,13 +189,52 @@ class _GridGradient:
         return out
 
 
+class _BrickGradient:
+    """grad on a lattice in bricks (:class:`Bricks`): forward differences by slicing inside each brick,
+    the last layer's against the next brick's first layer (one gather per axis), times the mask; the
+    adjoint scatters that layer back with one index_add_ per axis (each brick has one next brick)."""
+
+    def __init__(self, bricks: Bricks):
+        self.b = bricks
+        self.shape = (bricks.next.shape[1],) + (bricks.size,) * 3
+        self._w = None
+
+    def apply(self, x, out=None):
+        L, s = x.shape[0], self.b.size
+        out = torch.empty(L, 3, x.shape[1], device=x.device, dtype=x.dtype) if out is None else out
+        v, o = x.view(L, *self.shape), out.view(L, 3, *self.shape)
+        for axis in range(3):
+            oa, d = o[:, axis], axis + 2
+            torch.sub(v.narrow(d, 1, s - 1), v.narrow(d, 0, s - 1), out=oa.narrow(d, 0, s - 1))
+            torch.sub(v.narrow(d, 0, 1).index_select(1, self.b.next[axis]), v.narrow(d, s - 1, 1),
+                      out=oa.narrow(d, s - 1, 1))
+        return out.view(L, 3, *self.shape).mul_(self.b.mask).view(L, 3, -1)
+
+    def adjoint(self, w, out=None, plus=None):
+        L, s = w.shape[0], self.b.size
+        out = torch.empty(L, w.shape[2], device=w.device, dtype=w.dtype) if out is None else out
+        out.zero_() if plus is None else out.copy_(plus)
+        if self._w is None or self._w.shape != w.shape:      # reused: a fresh field per call costs page faults
+            self._w = torch.empty_like(w)
+        o, wv = out.view(L, *self.shape), torch.mul(w, self.b.mask.view(3, -1), out=self._w).view(L, 3, *self.shape)
+        for axis in range(3):
+            wa, d = wv[:, axis], axis + 2
+            o.sub_(wa)
+            o.narrow(d, 1, s - 1).add_(wa.narrow(d, 0, s - 1))
+            o.narrow(d, 0, 1).index_add_(1, self.b.next[axis], wa.narrow(d, s - 1, 1))
+        return out
+
+
 class _Operators:
     """grad, its adjoint and the jump map A on label-major fields: x (L, V), gradients (L, 3, E)."""
 
     def __init__(self, el: Elements, M: torch.Tensor):
         self.el, self.M = el, M
         self.L, self.P = M.shape
-        self.stencil = _SparseGradient(el) if el.grid_shape is None else _GridGradient(el.grid_shape)
+        if el.bricks is not None:
+            self.stencil = _BrickGradient(el.bricks)
+        else:
+            self.stencil = _SparseGradient(el) if el.grid_shape is None else _GridGradient(el.grid_shape)
 
     def grad(self, x, out=None):
         """``out``: an (L, 3, E) buffer the result may be written into."""

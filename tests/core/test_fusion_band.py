@@ -7,7 +7,8 @@ torch.set_num_threads(1)   # shared cores: threads only add contention in tests
 
 from hifi3d.core import InputError  # noqa: E402
 from hifi3d.core.fusion import FusionSettings, fuse  # noqa: E402
-from hifi3d.core.fusion.grid import band_elements, coarse_shape, grid_elements, prolong_state  # noqa: E402
+from hifi3d.core.fusion.grid import (band_elements, brick_elements, coarse_shape, grid_elements,  # noqa: E402
+                                     prolong_state, prolong_to_bricks)
 from hifi3d.core.fusion.solver import SolverState, solve  # noqa: E402
 from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, pair_shapes, redundant_pairs  # noqa: E402
 from hifi3d.core.synth.primitive_views import box_on_ground  # noqa: E402
@@ -57,6 +58,38 @@ def test_cells_outside_the_band_stay_fixed_and_the_band_reaches_the_full_solutio
     assert torch.equal(band.state.x[el.fixed], start[el.fixed])
     assert (band.state.x - full.state.x[vertices]).abs().max() < 0.02
     assert 0 <= band.gap < 1e-4
+
+
+@pytest.mark.parametrize("size", [3, 4])
+def test_the_band_in_bricks_is_the_sparse_band_solve(size):
+    """Sliced in bricks (which overhang the lattice: 13 x 11 x 10 cells), a band around the plane takes
+    the sparse stencil's steps to round-off, fixed cells and energy included."""
+    shape = (13, 11, 10)
+    z = np.indices(shape)[2].reshape(-1)
+    g = torch.Generator().manual_seed(7)
+    n = int(np.prod(shape))
+    rho = torch.randn(n, 5, generator=g) * 0.5
+    rho[:, 1] += torch.tensor(np.where(z < 4, -1.0, 1.0), dtype=torch.float32)
+    coarse = coarse_shape(shape)
+    m, bank = int(np.prod(coarse)), _bank()
+    state = SolverState(torch.softmax(torch.randn(m, 5, generator=g), 1),
+                        torch.randn(len(bank.order), 3, m, generator=g) * 0.1, torch.randn(5, 3, m, generator=g) * 0.1)
+    free = torch.tensor(np.flatnonzero((z >= 2) & (z <= 5)))
+    band = torch.zeros(n, 1)
+    band[free] = 1
+    el, vertices, cells = band_elements(shape, free)
+    bricks, gid, at = brick_elements(shape, free, size)
+    assert torch.equal(gid[at], cells) and bricks.n > el.n
+    sparse = solve(el, (rho * band)[vertices], bank, 150, prolong_state(state, shape, vertices, cells),
+                   tol_gap=0, tol_energy=0, check_every=50)
+    sliced = solve(bricks, (rho * band)[gid] * (~bricks.fixed)[:, None], bank, 150,
+                   prolong_to_bricks(state, shape, gid, at), tol_gap=0, tol_energy=0, check_every=50)
+    live = ~bricks.fixed
+    assert torch.equal(torch.sort(gid[live]).values, free)
+    at_vertex = torch.searchsorted(vertices, gid[live])
+    assert (sliced.state.x[live] - sparse.state.x[at_vertex]).abs().max() < 2e-6
+    assert (sliced.state.y[:, :, at] - sparse.state.y).abs().max() < 2e-6
+    assert sliced.energy == pytest.approx(sparse.energy, rel=1e-5) and sliced.gap == pytest.approx(sparse.gap, abs=1e-6)
 
 
 def test_a_partial_prolongation_is_the_full_one_at_those_cells(rng):

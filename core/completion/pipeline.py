@@ -218,17 +218,18 @@ def _levels(settings, cfg, spacing):
     """(radius, passes) per level, coarse to fine, for a cloud of this sampling spacing.
 
     A level needs cells wider than the sampling gaps (``min_cell`` spacings), else sparsity looks
-    like holes. A cloud too sparse for every level runs the coarsest one alone, or, when even its
-    cells are finer than 0.8 spacings (under about 4k points on a closed object), ``sparse_radius``,
-    whose wider cells see holes that the finer levels take for sampling gaps.
+    like holes. The coarsest level spans holes for the finer ones to refine; alone it places points
+    too roughly, so a cloud too sparse for the finer levels runs the coarsest of those alone, or,
+    when even its cells are finer than 0.8 spacings (under about 4k points on a closed object),
+    ``sparse_radius``, whose wider cells see holes that the finer levels take for sampling gaps.
     """
     levels = [(r, p) for r, p in zip(settings.radii, settings.passes)
               if 2 * r / cfg.grid >= settings.min_cell * spacing]
-    if levels:
+    if len(levels) > 1 or len(settings.radii) == 1 and levels:
         return levels
-    coarsest = max(settings.radii)
-    passes = settings.passes[list(settings.radii).index(coarsest)]
-    return [(coarsest if 2 * coarsest / cfg.grid >= 0.8 * spacing else settings.sparse_radius, passes)]
+    finer = sorted(settings.radii)[-2] if len(settings.radii) > 1 else settings.radii[0]
+    passes = settings.passes[list(settings.radii).index(finer)]
+    return [(finer if 2 * finer / cfg.grid >= 0.8 * spacing else settings.sparse_radius, passes)]
 
 
 def _check_density(settings, cfg, spacing, count, progress):

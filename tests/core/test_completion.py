@@ -175,11 +175,11 @@ def test_a_sparse_cloud_gets_few_points_outside_its_holes():
     assert filtered["hole_recall@1%"] >= base["hole_recall@1%"] - 0.02
 
 
-@pytest.mark.parametrize("count, radii", [(2000, [0.2]), (5000, [0.2]), (45000, [0.2, 0.1, 0.05])])
+@pytest.mark.parametrize("count, radii", [(2000, [0.2]), (5000, [0.1]), (45000, [0.2, 0.1, 0.05])])
 def test_the_levels_follow_the_sampling_density(count, radii):
     # a level runs where its cells are wider than the sampling gaps (1.3 spacings: at 1.5 the 45k-point
-    # blob would skip the fine level, which fills holes on thin parts); a 2k-point cloud runs the coarse
-    # level alone
+    # blob would skip the fine level, which fills holes on thin parts); the 0.2 level runs only above a
+    # finer one; a 2k-point cloud runs the coarse trained radius alone
     from hifi3d.core.completion.pipeline import _levels, load_model, point_spacing
 
     mesh = shapes.normalise_mesh(shapes.random_shape(np.random.default_rng(3), "blob"))

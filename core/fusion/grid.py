@@ -4,9 +4,10 @@ Unknowns live at voxel centres; voxel s is also the element whose stencil is (s,
 s+e_z) with g = (-1,-1,-1), e_x, e_y, e_z (normalised units, cell size 1). At the upper border the
 missing difference is dropped (Neumann). The elements carry the grid's shape, so the solver
 applies that stencil by slicing. A solve is warm-started from the same problem on cells twice as
-large (:func:`coarse_costs`, :func:`prolong_state`). A narrow band (:func:`band_elements`) is laid out in
-small bricks of cells (:func:`brick_elements`) so that it too is sliced, not a sparse product. Extraction Kuhn-splits the cubes between voxel centres
-(padded by one free layer so the surface closes) and runs the shared marching tetrahedra.
+large (:func:`coarse_costs`, :func:`prolong_state`). A narrow band (:func:`band_elements`) is laid
+out in small bricks of cells (:func:`brick_elements`) so that it too is sliced, not a sparse
+product. Extraction Kuhn-splits the cubes between voxel centres (padded by one free layer so the
+surface closes) and runs the shared marching tetrahedra.
 """
 from __future__ import annotations
 

@@ -205,10 +205,11 @@ class FusionProblem:
         return nonmetric if self.settings.prior_model == "non-metric" else solver
 
     def state_bytes(self, n_vertices: int, n_elements: int) -> int:
-        """The solver's estimate for this problem's labels, prior model and discretisation."""
+        """The solver's estimate for this problem's labels, prior model and discretisation (the grid and
+        the band's bricks apply their stencils by slicing, only the FEM builds the CSR matrices)."""
         if self._solver is solver:
             return solver.state_bytes(n_vertices, n_elements, self.L, self.P,
-                                      grid=self.settings.discretisation == "grid")
+                                      sliced=self.settings.discretisation != "fem")
         return nonmetric.state_bytes(n_vertices, n_elements, self.L, self.P)
 
     def _check_memory(self, n_vertices, n_elements):
@@ -342,7 +343,7 @@ class FusionProblem:
         # Refused before any work: the coarsest grid's state and the finest lattice's solution (x, its
         # copy for extraction and the padded volume).
         fine_bytes = 3 * 4 * self.L * n_fine
-        est = solver.state_bytes(n_top, n_top, self.L, self.P, grid=True) + fine_bytes
+        est = solver.state_bytes(n_top, n_top, self.L, self.P, sliced=True) + fine_bytes
         fit = round_up(self.h * float(np.cbrt(max(est / usable_bytes(), 1.0))))
         check_memory(est, f"semantic fusion ({n_top:,} coarse cells, {n_fine:,} finest cells, {self.L} labels)",
                      f"a cell_size of {fit} m or more fits")

@@ -71,12 +71,12 @@ class SolverResult:
     history: list = field(default_factory=list)
 
 
-def state_bytes(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int, grid: bool = False) -> int:
+def state_bytes(n_vertices: int, n_elements: int, n_labels: int, n_pairs: int, sliced: bool = False) -> int:
     """Bytes the solver holds (float32 state, its extrapolations and temporaries, the elements, and
-    the two CSR stencil matrices, which a ``grid`` applies by slicing instead)."""
+    the two CSR stencil matrices, which the grid and the band's bricks replace by slicing: ``sliced``)."""
     per_vertex = 4 * n_labels * 6
     per_element = 4 * (n_labels * 3 * 3 + n_pairs * 3 * 4 + 12 + 1 + 3) + 8 * 4 + 4 * 4 * n_labels
-    stencil = 0 if grid else 2 * 12 * 12
+    stencil = 0 if sliced else 2 * 12 * 12
     return n_vertices * per_vertex + n_elements * (per_element + stencil)
 
 

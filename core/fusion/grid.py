@@ -80,25 +80,29 @@ def prolong_state(state: SolverState, shape, vertices=None, elements=None) -> So
     return SolverState(x, state.y[:, :, at] * crossing, lam)
 
 
-def band_elements(shape, free: torch.Tensor) -> Tuple[Elements, torch.Tensor, torch.Tensor]:
-    """The grid's elements that touch the ``free`` cells (flat ids): the free cells' own forward
-    differences and those of their -x, -y, -z neighbours; their vertices renumbered compactly, the
-    cells outside ``free`` marked fixed. Elements on fixed cells alone are left out: their x is
-    given, so their jumps add a constant. Returns the elements, their vertices' and their own
-    flat cell ids."""
-    dev = free.device
+def _band_stencil(shape, free: torch.Tensor):
+    """The cells whose forward differences touch the ``free`` cells (the free cells and their -x, -y,
+    -z neighbours), their (cells, 4) stencils and which of the 3 differences each has."""
     strides = (shape[1] * shape[2], shape[2], 1)
     ijk = _unravel(free, shape)
-    behind = [free[ijk[a] > 0] - strides[a] for a in range(3)]
-    cells = torch.unique(torch.cat([free, *behind]))
+    cells = torch.unique(torch.cat([free, *(free[ijk[a] > 0] - strides[a] for a in range(3))]))
     cijk = _unravel(cells, shape)
-    stencil, g = [cells], torch.zeros(len(cells), 4, 3, device=dev)
+    has = [cijk[axis] < shape[axis] - 1 for axis in range(3)]
+    stencil = torch.stack([cells] + [torch.where(has[a], cells + strides[a], cells) for a in range(3)], 1)
+    return cells, stencil, has
+
+
+def band_elements(shape, free: torch.Tensor) -> Tuple[Elements, torch.Tensor, torch.Tensor]:
+    """The grid's elements that touch the ``free`` cells (flat ids), as a sparse stencil: their
+    vertices renumbered compactly, the cells outside ``free`` marked fixed. Elements on fixed cells
+    alone are left out: their x is given, so their jumps add a constant. Returns the elements,
+    their vertices' and their own flat cell ids."""
+    dev = free.device
+    cells, stencil, has = _band_stencil(shape, free)
+    g = torch.zeros(len(cells), 4, 3, device=dev)
     for axis in range(3):
-        has = cijk[axis] < shape[axis] - 1
-        stencil.append(torch.where(has, cells + strides[axis], cells))
-        g[:, 0, axis] = -has.float()
-        g[:, axis + 1, axis] = has.float()
-    stencil = torch.stack(stencil, 1)
+        g[:, 0, axis] = -has[axis].float()
+        g[:, axis + 1, axis] = has[axis].float()
     vertices, idx = torch.unique(stencil, return_inverse=True)
     fixed = torch.ones(len(vertices), dtype=torch.bool, device=dev)
     fixed[torch.searchsorted(vertices, free)] = False
@@ -107,14 +111,15 @@ def band_elements(shape, free: torch.Tensor) -> Tuple[Elements, torch.Tensor, to
 
 
 def brick_elements(shape, free: torch.Tensor, size: int = 4) -> Tuple[Elements, torch.Tensor, torch.Tensor]:
-    """:func:`band_elements` laid out in the bricks of ``size``^3 cells that hold its vertices, so the
+    """The elements of :func:`band_elements` laid out in the bricks of ``size``^3 cells that hold its vertices, so the
     solver applies its stencil by slicing: every brick cell is a vertex and an element, the cells
     that are not the band's elements masked out (their jumps and duals start and stay 0), those
     that are not its free vertices fixed. Returns the elements, the flat cell id of every brick
     cell (clamped into the lattice; ``el.fixed`` marks those outside the band) and the brick cells
     that are the band's elements, in the band's element order."""
     dev, n = free.device, int(np.prod(shape))
-    _, vertices, cells = band_elements(shape, free)
+    cells, stencil, _ = _band_stencil(shape, free)
+    vertices = torch.unique(stencil)
     counts = tuple(-(-int(m) // size) for m in shape)
     bijk = torch.stack(_unravel(vertices, shape), 1) // size
     bricks = torch.unique((bijk[:, 0] * counts[1] + bijk[:, 1]) * counts[2] + bijk[:, 2])

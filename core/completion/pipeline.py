@@ -227,9 +227,15 @@ def _levels(settings, cfg, spacing):
               if 2 * r / cfg.grid >= settings.min_cell * spacing]
     if len(levels) > 1 or len(settings.radii) == 1 and levels:
         return levels
-    finer = sorted(settings.radii)[-2] if len(settings.radii) > 1 else settings.radii[0]
+    finer = _finer_radius(settings)
     passes = settings.passes[list(settings.radii).index(finer)]
     return [(finer if 2 * finer / cfg.grid >= 0.8 * spacing else settings.sparse_radius, passes)]
+
+
+def _finer_radius(settings) -> float:
+    """The coarsest radius that may run alone: the second-coarsest level (the coarsest only spans holes
+    for the finer ones), or the only one."""
+    return sorted(settings.radii)[-2] if len(settings.radii) > 1 else settings.radii[0]
 
 
 def _check_density(settings, cfg, spacing, count, progress):
@@ -243,8 +249,7 @@ def _check_density(settings, cfg, spacing, count, progress):
                          f"diagonal apart, while the descriptor's coarsest cells ({coarsest_cell:.3g}) need spacings "
                          f"under {coarsest_cell / SPARSEST:.3g}, about {needed:,.0f} points on this surface; sample "
                          "the surface more densely (for a mesh, sample its faces, not its vertices)")
-    finer = sorted(settings.radii)[-2] if len(settings.radii) > 1 else max(settings.radii)
-    works = 2 * finer / cfg.grid / settings.min_cell       # the spacing at which more than one level runs
+    works = 2 * _finer_radius(settings) / cfg.grid / settings.min_cell       # the spacing at which more than one level runs
     if spacing > works:
         needed = count * (spacing / works) ** 2
         message = (f"the point cloud is sparse for completion ({count:,} points about {spacing:.3g} of its diagonal "
@@ -258,7 +263,8 @@ def _check_density(settings, cfg, spacing, count, progress):
 def _run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, radius, passes, coarser, progress):
     base = cloud[descriptor.voxel_subsample(cloud, descriptor.level_spacing(radius, cfg))]
     level_new = np.zeros((0, 3), np.float32)
-    recent = base[borders.boundary(base, cKDTree(base))[0]]   # where to look: hole rims, then each pass's fill
+    base_tree = cKDTree(base)
+    recent = base[borders.boundary(base, base_tree)[0]]   # where to look: hole rims, then each pass's fill
     if len(coarser):
         recent = np.concatenate([recent, coarser])
     for p in range(passes):
@@ -277,7 +283,7 @@ def _run_level(model, cfg, settings, cloud, input_tree, border_tree, spacing, ra
         level_new = np.concatenate([level_new, found])
         recent = found
     if len(level_new) and settings.input_drift:
-        level_new = _off_input_surface_dropped(level_new, base, radius, 2 * radius / cfg.grid, settings)
+        level_new = _off_input_surface_dropped(level_new, base, base_tree, radius, 2 * radius / cfg.grid, settings)
     return level_new
 
 
@@ -326,7 +332,7 @@ def _predict_new(model, cfg, settings, support, base, queries, radius, input_tre
     return candidates
 
 
-def _off_input_surface_dropped(candidates, base, radius, cell, settings):
+def _off_input_surface_dropped(candidates, base, tree, radius, cell, settings):
     """``candidates`` without those deep in a hole that lie more than ``input_drift`` cells off the
     input's own surface fitted across the hole (twice their distance from it, at most ``radius``).
 
@@ -334,8 +340,7 @@ def _off_input_surface_dropped(candidates, base, radius, cell, settings):
     and the middle of the hole drifts off the surface. Where the input is a smooth sheet at that
     scale (the quadric fits it within ``max_residual``), its fit does not drift; where it is not
     (an edge, a thin tube within the span), the ring-by-ring fit is all there is and is kept.
-    Points near the rim were fitted to the input already."""
-    tree = cKDTree(base)
+    Points near the rim were fitted to the input already. ``tree``: the KD-tree of ``base``."""
     near_fit = settings.fit_radius * radius
     fit = np.clip(2 * tree.query(candidates)[0], near_fit, radius)
     scale = np.ceil(np.log(fit / near_fit) / np.log(1.5)).astype(np.int64)    # rim points: the snap's own fit

@@ -207,7 +207,8 @@ def test_fill_that_drifted_off_a_smooth_surface_in_the_middle_of_a_wide_hole_is_
     rim = sphere[in_cap][depth < 0.005]
     cell = 2 * 0.1 / 16
     candidates = np.concatenate([deep, deep * (1 + 2.4 * cell / 0.35), rim * (1 + 1.5 * cell / 0.35)])
-    kept = _off_input_surface_dropped(candidates.astype(np.float32), base, 0.1, cell, CompletionSettings())
+    kept = _off_input_surface_dropped(candidates.astype(np.float32), base, cKDTree(base), 0.1, cell,
+                                      CompletionSettings())
     kept_index = cKDTree(candidates).query(kept)[1]
     share = np.bincount(np.searchsorted(np.cumsum([len(deep), len(deep), len(rim)]), kept_index, side="right"),
                         minlength=3) / [len(deep), len(deep), len(rim)]

@@ -5,10 +5,11 @@ the pixel's box, or, given, the Blackman-Harris window Cycles renders with by de
 the same surface at other scales and angles can: a texture reconstructed from some views with the
 right sigma predicts the others best. The estimate holds views out in turn, on a window of the
 texture where many views see detail, at about two texels per photo pixel and 4×4 samples per
-pixel, with a weak smoothness term only. Where the views share too few pixels there (small views
-of an object seen from around, whose kernels must stay on the surface), it solves on a window four
-times as wide and tests blurs up to NARROW_BLUR only, whose kernels reach less far (a stronger prior absorbs blur into the texture: at 1 % of
+pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture: at 1 % of
 the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45).
+Where the views share too few pixels there (small views of an object seen from around, whose
+kernels must stay on the surface), it solves on a window four times as wide and tests blurs up to
+NARROW_BLUR only, whose kernels reach less far.
 On generated relief patches at x4 (8 views, 8-bit-like noise, 49 cases of 0 to 2 px) it was within
 0.1 px in 46; smooth fbm noise textures read up to 0.24 px for an unblurred camera. Cycles' default
 pixel filter (a Blackman-Harris window, about as wide as box ⊛ Gaussian 0.3) is tried too and kept

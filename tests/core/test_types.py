@@ -72,6 +72,16 @@ def test_watertight_and_labels():
         TriMesh(v, [[0, 1, 7]])
 
 
+def test_edge_counts_are_the_sorted_rows_and_their_multiplicity():
+    rng = np.random.default_rng(3)
+    faces = rng.integers(0, 40, (300, 3))
+    edges, counts = TriMesh(rng.random((40, 3)), faces).edge_counts()
+    rows = np.sort(faces[:, [0, 1, 1, 2, 2, 0]].reshape(-1, 2), axis=1)
+    want, want_counts = np.unique(rows, axis=0, return_counts=True)
+    np.testing.assert_array_equal(edges, want)
+    np.testing.assert_array_equal(counts, want_counts)
+
+
 def test_label_map_probabilities():
     cam = Camera(np.diag([10.0, 10.0, 1.0]), np.eye(4), 3, 1)
     view = View("v", cam, classes=np.array([[0, 2, 255]], np.uint8))

@@ -36,8 +36,11 @@ from .tiling import MAX_TILES, Tile, neighbours, parse_tiles, split, tile_surfac
 DEFAULT_OVERLAP = 4
 # Samples of the lattice that estimate the job's median view count (the data term's normalisation).
 _SCALE_SAMPLES = 50_000
-# Views per task of the final face labelling: a fixed split, so that every runner sums the same parts.
-_LABEL_VIEWS_PER_TASK = 32
+# The final face labelling runs as at most this many tasks of at least this many views each: a split fixed by
+# the number of views alone, so that every runner sums the same parts; few enough that the per-task copies of
+# the welded mesh's scores stay small, enough that a city's 32 views keep two workers busy.
+_LABEL_TASKS = 16
+_LABEL_MIN_VIEWS = 8
 
 
 @dataclass
@@ -128,10 +131,16 @@ def evidence_task(vertices, faces, tolerance, floor, depth_agreement, lattice: L
     return class_evidence(vertices, faces, views, tolerance, floor, depth_agreement=depth_agreement)
 
 
+def label_groups(n_views: int) -> List[List[int]]:
+    """The views of each labelling task, in order."""
+    per_task = max(_LABEL_MIN_VIEWS, -(-n_views // _LABEL_TASKS))
+    return [list(range(k, min(k + per_task, n_views))) for k in range(0, n_views, per_task)]
+
+
 def evidence_on(runner, lattice: Lattice, source: str, n_views: int):
     """face_labels.view_labels' ``evidence``, summed over groups of the scene's views run as tasks on ``runner``:
     the welded mesh's labelling is spread over the workers instead of rasterising every view here."""
-    groups = [list(range(k, min(k + _LABEL_VIEWS_PER_TASK, n_views))) for k in range(0, n_views, _LABEL_VIEWS_PER_TASK)]
+    groups = label_groups(n_views)
 
     def evidence(vertices, faces, tolerance, floor, depth_agreement):
         scores = count = 0

@@ -200,7 +200,8 @@ def test_the_labelling_evidence_summed_over_groups_of_views_is_that_of_all_views
     from hifi3d.core.cluster import InProcess
     from hifi3d.core.fusion.face_labels import class_evidence
 
-    monkeypatch.setattr(tile_job, "_LABEL_VIEWS_PER_TASK", 5)           # 12 views: groups of 5, 5 and 2
+    monkeypatch.setattr(tile_job, "_LABEL_MIN_VIEWS", 5)                # 12 views: groups of 5, 5 and 2
+    assert [len(g) for g in tile_job.label_groups(12)] == [5, 5, 2]
     problem = FusionProblem(read_scene(scene), FusionSettings(**TINY), torch.device("cpu"))
     lattice = tile_job.job_lattice(problem, FusionSettings(**TINY))
     local = (in_process.vertices.astype(np.float64) + in_process.offset - lattice.world_origin) @ lattice.rotation.T
@@ -209,6 +210,13 @@ def test_the_labelling_evidence_summed_over_groups_of_views_is_that_of_all_views
     assert whole[1].sum() > 0.5 * len(in_process.faces)
     np.testing.assert_allclose(grouped[0], whole[0], rtol=1e-9, atol=1e-9)
     np.testing.assert_array_equal(grouped[1], whole[1])
+
+
+def test_the_labelling_tasks_depend_on_the_number_of_views_alone():
+    assert [len(g) for g in tile_job.label_groups(32)] == [8, 8, 8, 8]       # a city: both workers get some
+    assert [len(g) for g in tile_job.label_groups(512)] == [32] * 16          # a district: 16 tasks
+    groups = tile_job.label_groups(1000)
+    assert len(groups) == 16 and sum(groups, []) == list(range(1000))
 
 
 @pytest.fixture(scope="module")

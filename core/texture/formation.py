@@ -12,7 +12,8 @@ sensor's filter), or the Blackman-Harris window Cycles weighs its samples by (it
 filter), shared by all views. ``A_i = K_y K_x S_i`` then: ``S_i`` averages the samples of cells
 1/p of an LR pixel wide, and the separable kernel ``K`` weighs each cell by the integral of the
 kernel over it. Cells are as fine as the samples (p = q) while the Gaussian is narrow
-and coarser once it is wide; pixels whose kernel reaches off the surface get no row.
+and coarser once it is wide; pixels whose kernel reaches off the surface get no row. The chain is
+multiplied out where the product is the smaller.
 """
 from __future__ import annotations
 
@@ -195,6 +196,26 @@ class SparseChain:
             x = f @ x
         return x
 
+    def padded(self, n: int) -> "SparseChain":
+        """The same operator as ``n`` factors (identities in front), to stack with chains of ``n``."""
+        eye = sp.identity(self.shape[0], dtype=np.float32, format="csr")
+        return SparseChain([eye] * (n - len(self.factors)) + self.factors)
+
+
+def multiplied_out(chain: SparseChain):
+    """The chain with its factors multiplied together from the right while each product holds no
+    more non-zeros than the two factors it replaces (one CSR matrix when all are). A pixel's kernel
+    reads overlapping cells whose samples share texels, so at narrow blurs the products are smaller
+    (σ 0.35 at about 2 texels per pixel: 12.6M non-zeros against 44M), and each factor saved is a
+    sparse product and an intermediate vector less per application; wide kernels stay factored."""
+    factors = list(chain.factors)
+    while len(factors) > 1:
+        product = factors[-2] @ factors[-1]
+        if product.nnz > factors[-2].nnz + factors[-1].nnz:
+            break
+        factors[-2:] = [product.tocsr()]
+    return factors[0] if len(factors) == 1 else SparseChain(factors)
+
 
 def adjoint(A, x):
     """``Aᵀ x`` for a CSR matrix or a :class:`SparseChain` without forming ``Aᵀ``: scipy's transpose
@@ -207,7 +228,8 @@ def adjoint(A, x):
 @dataclass
 class ViewOperator:
     """Rows of ``A`` are the usable LR pixels of one view (``pixels`` = flat index y·W + x);
-    ``A`` is a CSR matrix, or a :class:`SparseChain` for a blurred camera."""
+    ``A`` is a CSR matrix, or a :class:`SparseChain` for a blurred camera whose product holds more
+    non-zeros than its factors."""
 
     A: object
     pixels: np.ndarray        # (m,) int64
@@ -293,7 +315,7 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
     if not is_box(blur):
         p = cells_per_pixel(blur, q)
         Ky, Kx, cells = kernel_matrices(pixels, W, p, blur)
-        A = SparseChain([Ky, Kx, cell_matrix(mesh, ras, cells, (H * p, W * p), q // p, size)])
+        A = multiplied_out(SparseChain([Ky, Kx, cell_matrix(mesh, ras, cells, (H * p, W * p), q // p, size)]))
     else:
         A = cell_matrix(mesh, ras, pixels, (H, W), q, size)
     y = None if image is None else np.asarray(image, np.float32).reshape(-1, image.shape[-1])[pixels, :3]
@@ -325,9 +347,11 @@ class StackedOperator:
 
     @staticmethod
     def of(ops: List[ViewOperator]) -> "StackedOperator":
-        if isinstance(ops[0].A, SparseChain):
-            n = len(ops[0].A.factors)
-            A = SparseChain([_stack([o.A.factors[k] for o in ops], k == n - 1) for k in range(n)])
+        chains = [o.A for o in ops if isinstance(o.A, SparseChain)]
+        if chains:
+            n = max(len(c.factors) for c in chains)
+            padded = [(o.A if isinstance(o.A, SparseChain) else SparseChain([o.A])).padded(n) for o in ops]
+            A = SparseChain([_stack([c.factors[k] for c in padded], k == n - 1) for k in range(n)])
         else:
             A = _stack([o.A for o in ops], True)
         w = np.concatenate([o.weight for o in ops])

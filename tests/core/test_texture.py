@@ -485,6 +485,26 @@ def test_blurred_operator_predicts_blurred_photos(rng, sigma):
     assert abs(float((op.A @ x) @ y) - float(x @ (op.A.T @ y))) <= 1e-5 * np.linalg.norm(op.A @ x) * np.linalg.norm(y)
 
 
+@pytest.mark.parametrize("scale, sigma, factors", [(2, 0.4, 1), (4, 0.4, 2), (4, 1.5, 3)])
+def test_blurred_operator_is_multiplied_out_where_smaller(rng, scale, sigma, factors):
+    """A narrow kernel over few texels per pixel becomes one matrix, a wide one stays factored;
+    either way the operator is the chain's product."""
+    from hifi3d.core.texture.formation import SparseChain, cell_matrix, kernel_matrices, rasterize_view, usable_pixels
+
+    size, q = 128, 4
+    mesh, cam = quad(), frontal_camera(size, scale, 0.3, 0.1)
+    op = build_view_operator(mesh, cam, size, q, blur=sigma)
+    assert len(getattr(op.A, "factors", [op.A])) == factors
+    ras, _ = rasterize_view(mesh, cam.scaled(q))
+    pixels, _ = usable_pixels(mesh, cam, ras, q, sigma)
+    p = 4 if sigma < 1 else 2
+    Ky, Kx, cells = kernel_matrices(pixels, cam.width, p, sigma)
+    chain = SparseChain([Ky, Kx, cell_matrix(mesh, ras, cells, (cam.height * p, cam.width * p), q // p, size)])
+    assert op.A.nnz <= chain.nnz
+    x = rng.random((size * size, 3)).astype(np.float32)
+    np.testing.assert_allclose(op.A @ x, chain @ x, rtol=1e-5, atol=1e-6)
+
+
 @pytest.mark.parametrize("sigma", [0.0, 1.2])
 def test_blur_estimate_recovers_a_known_sigma(sigma):
     """Eight views of a relief patch at x4 from varied distances and angles, blurred by a known Gaussian."""

@@ -318,6 +318,8 @@ def blur_table(sigmas=(0.0, 0.5, 1.0, 1.5), seeds=(9301, 9302, 9303), methods=("
 
 BAND = 3                                     # texels: the chart-border band scored apart
 REFERENCE_LAMBDAS = (3e-3, 1e-2)      # λ sweep of the reference (relative to mean coverage)
+# JPEG photos want more smoothing: their sweep goes further up.
+REFERENCE_LAMBDAS_JPEG = (1e-2, 3e-2, 1e-1)
 
 
 @contextlib.contextmanager
@@ -356,58 +358,77 @@ def gain(texture, gt, mask) -> float:
     return float((texture[mask] * gt[mask]).sum() / max(float((gt[mask] ** 2).sum()), 1e-12))
 
 
-def reference_table(seeds=(20002, 20004), filters=("box", "blackman-harris:1.5"), n_views=8, scale=4):
+# (label, Cycles pixel filter, lens blur + JPEG afterwards): conditions (a), (b) and (c) of issue 17.
+REFERENCE_CONDITIONS = (("box", "box", False), ("blackman-harris:1.5", "blackman-harris:1.5", False),
+                        ("blackman-harris:1.5 + lens blur 1 px + JPEG 85", "blackman-harris:1.5", True))
+
+
+def reference_table(seeds=(20002, 20004), conditions=REFERENCE_CONDITIONS, n_views=8, scale=4,
+                    methods=("blend+bicubic", "variational, seams uncoupled", "variational", "learned")):
     """The product against a plain TV solver with the exact camera (bench/texture_reference.py), on
     generated content: bumpy spheres unwrapped by xatlas carrying a surface-continuous 3D pattern
-    (so seams must not show), 8 Cycles views (emission, box or Blackman-Harris filter) at x4.
-    PSNR over all observed texels, the 3-texel chart-border band and the rest; the reference's λ
-    sweep is printed and its best λ per case is used."""
+    (so seams must not show), 8 Cycles views (emission, box or Blackman-Harris filter; (c) adds
+    texture_conditions' lens blur and JPEG to the Blackman-Harris photos) at x4. PSNR over all
+    observed texels, the 3-texel chart-border band and the rest; the reference's λ sweep is printed
+    and its best λ per case is used. The reference models (c) as the window convolved with the lens
+    blur, keeping pixels that reach off the surface (exact in front of the black world: the lens
+    kernel is 11 px wide on photos about 49 px across)."""
+    import tempfile
+
+    import texture_conditions as conditions_
     import texture_reference as reference
 
     from hifi3d.core.training.texture_scenes import solid_texture
 
     rows = []
-    for kind in filters:
-        for seed in seeds:
-            rng = np.random.default_rng(seed)
-            mesh = xatlas_unwrap(bumpy_sphere(rng), TEXELS, padding=8)
-            gt = solid_texture(mesh, TEXELS, seed)
-            cams = cameras_at_scale(mesh, n_views, TEXELS, scale, seed)
-            with cycles_filter(kind):
-                images = blender_render(mesh, gt, cams)
+    settings_of = {"blend+bicubic": ("blend", {}), "variational, seams uncoupled": ("variational", {"seams": False}),
+                   "variational": ("variational", {}), "learned": ("learned", {"weights_dir": WEIGHTS})}
+    for seed in seeds:
+        rng = np.random.default_rng(seed)
+        mesh = xatlas_unwrap(bumpy_sphere(rng), TEXELS, padding=8)
+        gt = solid_texture(mesh, TEXELS, seed)
+        cams = cameras_at_scale(mesh, n_views, TEXELS, scale, seed)
+        renders = {}
+        for label, kind, degrade in conditions:
+            if kind not in renders:
+                with cycles_filter(kind):
+                    renders[kind] = blender_render(mesh, gt, cams)
+            images = renders[kind]
+            ref_kind = kind
+            if degrade:
+                with tempfile.TemporaryDirectory(prefix="hifi3d-reference-") as tmp:
+                    images = [conditions_.lens_blur_jpeg(im, Path(tmp) / f"{i}.jpg") for i, im in enumerate(images)]
+                ref_kind = f"{kind}+lens:{conditions_.LENS_BLUR_PX:g}"
             views = [View(str(i), c, image=im) for i, (c, im) in enumerate(zip(cams, images))]
-            ref = reference.build(mesh, views, TEXELS, kind)
+            ref = reference.build(mesh, views, TEXELS, ref_kind, silhouettes=degrade)
             masks = regions(mesh, TEXELS, ref.observed)
             scores = {}
             best = None
-            for lam in REFERENCE_LAMBDAS:
+            for lam in REFERENCE_LAMBDAS_JPEG if degrade else REFERENCE_LAMBDAS:
                 t, its = reference.solve(ref, lam)
                 cells = [psnr_ssim(t, gt, m)[0] for m in masks] + [gain(t, gt, masks[0])]
-                print(f"reference {kind} seed {seed} λ {lam:g} ({its} iterations): " +
+                print(f"reference {label} seed {seed} λ {lam:g} ({its} iterations): " +
                       " / ".join(f"{c:.2f}" for c in cells[:3]) + f" gain {cells[3]:.3f}", flush=True)
                 best = cells if best is None or cells[0] > best[0] else best
+            del ref
             scores["plain TV reference (true filter, best λ)"] = best
-            true_blur = 0.0 if kind == "box" else "auto"
-            for label, method, settings in (
-                    ("blend+bicubic", "blend", TextureSettings(scale=scale)),
-                    ("variational, seams uncoupled", "variational", TextureSettings(scale=scale, seams=False)),
-                    ("variational", "variational", TextureSettings(scale=scale)),
-                    ("learned", "learned", TextureSettings(scale=scale, weights_dir=WEIGHTS))):
-                settings.blur = true_blur
+            for name in methods:
+                method, extra = settings_of[name]
+                settings = TextureSettings(scale=scale, blur=0.0 if kind == "box" else "auto", **extra)
                 res = super_resolve(mesh, views, TEXELS, method, settings)
-                scores[label] = [psnr_ssim(res.texture, gt, m)[0] for m in masks] + [gain(res.texture, gt, masks[0])]
-                print(f"{label} {kind} seed {seed} (blur {blur_setting(res.blur)}): " +
-                      " / ".join(f"{c:.2f}" for c in scores[label][:3]) + f" gain {scores[label][3]:.3f}", flush=True)
-            rows.append((kind, seed, scores))
+                scores[name] = [psnr_ssim(res.texture, gt, m)[0] for m in masks] + [gain(res.texture, gt, masks[0])]
+                print(f"{name} {label} seed {seed} (blur {blur_setting(res.blur)}): " +
+                      " / ".join(f"{c:.2f}" for c in scores[name][:3]) + f" gain {scores[name][3]:.3f}", flush=True)
+            rows.append((label, seed, scores))
     print(f"\nx{scale}, {n_views} Cycles views, {TEXELS}² surface-continuous texture; PSNR dB over all observed "
           f"texels / the {BAND}-texel chart-border band / the rest; gain in linear light; mean of seeds {list(seeds)}")
     print("| pixel filter | method | all observed | border band | interior | gain |")
     print("|---|---|---|---|---|---|")
-    for kind in filters:
-        sel = [r[2] for r in rows if r[0] == kind]
-        for label in sel[0]:
-            m = np.mean([s[label] for s in sel], 0)
-            print(f"| {kind} | {label} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[3]:.3f} |", flush=True)
+    for label, _, _ in conditions:
+        sel = [r[2] for r in rows if r[0] == label]
+        for name in sel[0]:
+            m = np.mean([s[name] for s in sel], 0)
+            print(f"| {label} | {name} | {m[0]:.2f} | {m[1]:.2f} | {m[2]:.2f} | {m[3]:.3f} |", flush=True)
     return rows
 
 
@@ -419,6 +440,11 @@ def main():
     p.add_argument("--validate", action="store_true")
     p.add_argument("--blur", action="store_true", help="the camera blur table (generated views, our renderer)")
     p.add_argument("--reference", action="store_true", help="against a plain TV solver with the exact camera")
+    p.add_argument("--conditions", nargs="+", choices=("a", "b", "c"), default=["a", "b", "c"],
+                   help="--reference: which of (a) box, (b) Blackman-Harris, (c) (b) + lens blur + JPEG")
+    p.add_argument("--methods", nargs="*", help="--reference: only these product rows (e.g. learned; none: the "
+                                                "reference alone)")
+    p.add_argument("--seeds", type=int, nargs="+", default=[20002, 20004], help="--reference: scene seeds")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])
     p.add_argument("--scales", type=int, nargs="+", default=[2, 4])
@@ -433,7 +459,9 @@ def main():
     elif args.blur:
         blur_table()
     elif args.reference:
-        reference_table()
+        chosen = tuple(REFERENCE_CONDITIONS["abc".index(c)] for c in args.conditions)
+        methods = {} if args.methods is None else {"methods": tuple(args.methods)}
+        reference_table(tuple(args.seeds), chosen, **methods)
     elif args.timing:
         timing()
     else:

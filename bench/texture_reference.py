@@ -23,8 +23,8 @@ from hifi3d.core.texture.raster import rasterize
 SUB = 4   # sub-samples per pixel and axis
 
 
-def filter_weights(kind: str, sub: int = SUB):
-    """(sub-sample offsets from the pixel's first own sub-sample, weights) of a separable pixel filter.
+def window_weights(kind: str, sub: int = SUB):
+    """(sub-sample offsets from the pixel's first own sub-sample, weights) of a separable pixel window.
 
     ``kind``: "box", "gaussian:SIGMA" (box ⊛ Gaussian, SIGMA in pixels) or "blackman-harris:WIDTH"
     (Cycles' pixel filter of filter width WIDTH, sampled separably: Cycles doubles the width for this
@@ -46,6 +46,34 @@ def filter_weights(kind: str, sub: int = SUB):
         w = np.where(np.abs(x) < width / 2, w, 0.0)
     keep = w > 0
     return k[keep], w[keep] / w[keep].sum()
+
+
+def lens_taps(sigma: float):
+    """(pixel offsets, weights) of the Gaussian lens blur as scipy.ndimage.gaussian_filter applies it
+    to a photo (bench/texture_conditions.lens_blur_jpeg): sampled at whole pixels, cut at 4 sigma."""
+    r = int(4.0 * sigma + 0.5)
+    j = np.arange(-r, r + 1)
+    g = np.exp(-0.5 * (j / sigma) ** 2)
+    return j, g / g.sum()
+
+
+def filter_weights(kind: str, sub: int = SUB):
+    """(sub-sample offsets, weights) of a photo pixel's filter: a window (see :func:`window_weights`),
+    optionally followed by a lens blur applied to the rendered photo, "WINDOW+lens:SIGMA" (pixels):
+    the window's taps shifted by whole pixels and weighted by the lens taps, so the kernel is the
+    window convolved with the photo's blur, exactly as the photo was made."""
+    window, _, lens = kind.partition("+")
+    k, w = window_weights(window, sub)
+    if not lens:
+        return k, w
+    name, _, arg = lens.partition(":")
+    if name != "lens" or float(arg or 0) <= 0:
+        raise ValueError(f"unknown lens blur {lens!r} in pixel filter {kind!r}; use WINDOW+lens:SIGMA, SIGMA > 0")
+    j, g = lens_taps(float(arg))
+    offsets = (k[None, :] + sub * j[:, None]).reshape(-1)
+    weights = (g[:, None] * w[None, :]).reshape(-1)
+    out = np.unique(offsets)
+    return out, np.bincount(np.searchsorted(out, offsets), weights)
 
 
 def view_matrix(mesh, camera, size: int, kind: str = "box", silhouettes: bool = False):

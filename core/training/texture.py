@@ -6,8 +6,10 @@ Stage A trains the single-image prior alone on LR blends (cheap); stage B trains
 jointly with random view subsets N ∈ {1, 2, 4, 8}; stage C (``--prior-steps``) trains the HR
 Refiner and its data-consistency weight on the frozen stage-B network (``--init`` resumes from a
 stage-B checkpoint). Validation (masked sRGB PSNR on held-out seeds ≥ 10000) picks the best
-checkpoint. Data: generated only: procedural textures (core.synth.textures, incl. dead leaves) and
-textures cut from Blender renders of random procedural 3D scenes (``--photo-textures``).
+checkpoint, which is written whenever it improves (``--init`` resumes from it). Data: generated only:
+procedural textures (core.synth.textures, incl. dead leaves) and textures cut from Blender renders
+of random procedural 3D scenes (``--photo-textures``); ``--degraded`` adds scenes photographed
+through camera windows, lens blur, exposure differences, noise, JPEG and residual pose error.
 """
 from __future__ import annotations
 
@@ -27,7 +29,7 @@ from ..synth.textures import procedural_texture
 from ..texture.layout import push_pull
 from ..texture.network import MVSR, SparseViews, srgb_encode
 from ..texture.pipeline import WEIGHTS_DIR
-from .texture_scenes import PatchScene, make_patch_scene, patch_geometry, patch_scene
+from .texture_scenes import PatchScene, make_degraded_scene, make_patch_scene, patch_geometry, patch_scene
 
 VIEW_COUNTS = (1, 2, 4, 8)
 VAL_SEED = 10000
@@ -160,9 +162,13 @@ def train(args) -> dict:
     if args.photo_scenes:
         textures = photo_textures(args.photo_textures, args.photo_scenes, P, photo_seed)
         scenes += [make_patch_scene(photo_seed + i, P, args.scale, 8, texture=t) for i, t in enumerate(textures)]
-    val = [make_patch_scene(VAL_SEED + i, P, args.scale, 8) for i in range(args.val_scenes)]
+    degraded_seed = args.seed * 100000 + 90000
+    scenes += [make_degraded_scene(degraded_seed + i, P, args.scale, 8) for i in range(args.degraded)]
+    # Validation under the training's conditions: degraded photos when the training has them.
+    make_val = make_degraded_scene if args.degraded else make_patch_scene
+    val = [make_val(VAL_SEED + i, P, args.scale, 8) for i in range(args.val_scenes)]
     print(f"data: {len(scenes)} train ({len(route_b)} Blender-rendered, {args.dead_leaves} dead leaves, "
-          f"{args.photo_scenes} photo textures) / "
+          f"{args.photo_scenes} photo textures, {args.degraded} degraded) / "
           f"{len(val)} val scenes in "
           f"{time.time() - t0:.0f} s", flush=True)
 
@@ -212,7 +218,65 @@ def train(args) -> dict:
                 score = metrics["mvsr_psnr_8view"] + metrics["mvsr_psnr_1view"]
                 if name != "sip" and score > best[0]:
                     best = (score, {k: v.clone() for k, v in model.state_dict().items()}, entry)
+                    save(best[1], best[2])
 
+    out_dir = Path(args.output_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    name = f"mvsr_x{args.scale}"
+    stages = {"sip": args.sip_steps, "joint": args.joint_steps, "prior": args.prior_steps}
+
+    def save(state, best_entry):
+        """Write the checkpoint ``state`` and its card (resumable with ``--init``)."""
+        torch.save({"scale": args.scale, "steps": model.steps, "prior": model.prior is not None,
+                    "state_dict": state}, out_dir / f"{name}.pt")
+        card = {
+            "model": f"MVSR (SIP-S + {model.steps}-step MVA{' + HR Refiner' if model.prior is not None else ''}), "
+                     f"x{args.scale}",
+            "parameters": sum(p.numel() for p in model.parameters()),
+            "data": (f"Route A: {args.scenes} training scenes (seeds {args.seed * 100000}..), procedural textures "
+                     f"{P}x{P} (core.synth.textures, all families) on relief patches, 8 views each rendered by our "
+                     f"area-sampling renderer (q={args.scale + 2}) + sRGB noise 1/255"
+                     + (f"; Route B: {len(route_b)} scenes of the same generator rendered by Blender Cycles "
+                        f"(tools/render_texture_scenes.py {args.blender_scenes_command})" if route_b else "")
+                     + (f"; {args.dead_leaves} Route A scenes with dead-leaves textures (seeds {leaves_seed}..)"
+                        if args.dead_leaves else "")
+                     + (f"; {args.photo_scenes} Route A scenes with textures cut from Blender renders of random "
+                        f"procedural 3D scenes (tools/render_photo_textures.py {args.photo_textures_command}; seeds "
+                        f"{photo_seed}..)" if args.photo_scenes else "")
+                     + (f"; {args.degraded} degraded Route A scenes (seeds {degraded_seed}..; "
+                        "core.training.texture_scenes.random_degradation: box, Blackman-Harris 1.5 px or that plus "
+                        "a lens blur of 0.3-1.5 px, JPEG 75-95, noise, exposure, residual pose error; the operator "
+                        "assumes the blur the estimate would read)" if args.degraded else "")
+                     + f"; validation: {args.val_scenes} {'degraded ' if args.degraded else ''}scenes, seeds "
+                       f"{VAL_SEED}.. (held-out seeds)"),
+            "seed": args.seed,
+            "steps": {**{k: stopped.get(k, n) for k, n in stages.items()}, "batch": args.batch, "planned": stages,
+                      "time_limit_minutes": args.max_minutes},
+            "best_checkpoint": best_entry,
+            "training_seconds": round(time.time() - t0, 1),
+            "device": f"cpu ({platform.processor() or platform.machine()}), torch {torch.__version__}, "
+                      f"{args.threads} thread(s), shared 2-core machine",
+            "validation_route_a": log[-1] if log else None,
+            "validation_log": log,
+            "command": "python -m hifi3d.core.training.texture " + " ".join(sys.argv[1:]),
+        }
+        if init_card is not None:  # resumed from a checkpoint: keep how that was made
+            card["init"] = {k: init_card.get(k) for k in ("command", "data", "steps", "best_checkpoint",
+                                                           "training_seconds", "device", "validation_log", "init")}
+        card_path = out_dir / f"{name}.json"
+        if card_path.exists():  # keep the Blender-rendered validation written by bench/texture.py
+            old = json.loads(card_path.read_text())
+            if "validation_blender" in old:
+                card["validation_blender"] = old["validation_blender"]
+        card_path.write_text(json.dumps(card, indent=2))
+        return card
+
+    if args.init:   # the starting point is the checkpoint to beat
+        entry = {"stage": "init", "step": 0, "seconds": time.time() - t0, **validate(model, val, args.scale)}
+        log.append(entry)
+        print(json.dumps(entry), flush=True)
+        best = (entry["mvsr_psnr_8view"] + entry["mvsr_psnr_1view"],
+                {k: v.clone() for k, v in model.state_dict().items()}, entry)
     run_stage("sip", args.sip_steps, model.sip.parameters(), args.lr)
     sip_params = list(model.sip.parameters())
     mva = [p for n, p in model.named_parameters() if n.startswith(("correction.", "mu"))
@@ -226,51 +290,9 @@ def train(args) -> dict:
         run_stage("prior", args.prior_steps, list(model.prior.parameters()) + [model.mu_prior], args.lr)
     if best[1] is not None:
         model.load_state_dict(best[1])
-    seconds = time.time() - t0
-
-    stages = {"sip": args.sip_steps, "joint": args.joint_steps, "prior": args.prior_steps}
-    out_dir = Path(args.output_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
-    name = f"mvsr_x{args.scale}"
-    torch.save({"scale": args.scale, "steps": model.steps, "prior": model.prior is not None,
-                "state_dict": model.state_dict()},
-               out_dir / f"{name}.pt")
-    card = {
-        "model": f"MVSR (SIP-S + {model.steps}-step MVA{' + HR Refiner' if model.prior is not None else ''}), "
-                 f"x{args.scale}",
-        "parameters": sum(p.numel() for p in model.parameters()),
-        "data": (f"Route A: {args.scenes} training scenes (seeds {args.seed * 100000}..), procedural textures "
-                 f"{P}x{P} (core.synth.textures, all families) on relief patches, 8 views each rendered by our "
-                 f"area-sampling renderer (q={args.scale + 2}) + sRGB noise 1/255"
-                 + (f"; Route B: {len(route_b)} scenes of the same generator rendered by Blender Cycles "
-                    f"(tools/render_texture_scenes.py {args.blender_scenes_command})" if route_b else "")
-                 + (f"; {args.dead_leaves} Route A scenes with dead-leaves textures (seeds {leaves_seed}..)"
-                    if args.dead_leaves else "")
-                 + (f"; {args.photo_scenes} Route A scenes with textures cut from Blender renders of random "
-                    f"procedural 3D scenes (tools/render_photo_textures.py {args.photo_textures_command}; seeds "
-                    f"{photo_seed}..)" if args.photo_scenes else "")
-                 + f"; validation: {args.val_scenes} scenes, seeds {VAL_SEED}.. (held-out seeds)"),
-        "seed": args.seed,
-        "steps": {**{k: stopped.get(k, n) for k, n in stages.items()}, "batch": args.batch, "planned": stages,
-                  "time_limit_minutes": args.max_minutes},
-        "best_checkpoint": best[2],
-        "training_seconds": round(seconds, 1),
-        "device": f"cpu ({platform.processor() or platform.machine()}), torch {torch.__version__}, "
-                  f"{args.threads} thread(s), shared 2-core machine",
-        "validation_route_a": log[-1] if log else None,
-        "validation_log": log,
-        "command": "python -m hifi3d.core.training.texture " + " ".join(sys.argv[1:]),
-    }
-    if init_card is not None:  # stage C resumed from a stage-A/B checkpoint: keep how that was made
-        card["init"] = {k: init_card.get(k) for k in ("command", "data", "steps", "best_checkpoint",
-                                                       "training_seconds", "device", "validation_log", "init")}
-    card_path = out_dir / f"{name}.json"
-    if card_path.exists():  # keep the Blender-rendered validation written by bench/texture.py
-        old = json.loads(card_path.read_text())
-        if "validation_blender" in old:
-            card["validation_blender"] = old["validation_blender"]
-    card_path.write_text(json.dumps(card, indent=2))
-    return card
+    if best[1] is None:   # no stage that validates ran: keep the model as it is
+        best = (best[0], model.state_dict(), log[-1] if log else None)
+    return save(best[1], best[2])
 
 
 def main(argv=None):
@@ -289,6 +311,9 @@ def main(argv=None):
     p.add_argument("--photo-textures", help="folder of tools/render_photo_textures.py renders to cut textures from")
     p.add_argument("--photo-textures-command", default="", help="how that folder was made (for the card)")
     p.add_argument("--photo-scenes", type=int, default=0, help="extra Route A scenes with those photo textures")
+    p.add_argument("--degraded", type=int, default=0,
+                   help="extra Route A scenes through camera windows, lens blur, JPEG, noise, exposure, pose error "
+                        "(validation then uses degraded scenes too)")
     p.add_argument("--init", help="start from this checkpoint (e.g. a stage-B mvsr_x4.pt); its .json card is kept")
     p.add_argument("--output-dir", default=str(WEIGHTS_DIR), help="where mvsr_x{s}.pt and its card go")
     p.add_argument("--lr", type=float, default=5e-4)

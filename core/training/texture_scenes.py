@@ -2,20 +2,26 @@
 
 Route A views are rendered by our own area-sampling renderer (fast, exact; an "inverse crime");
 Route B views of the same kind of scene are rendered by Blender (tools/render_texture_scenes.py),
-so the network also learns Cycles' sampling noise and filtering. Each scene holds, per view, the
+so the network also learns Cycles' sampling noise and filtering. Degraded Route A scenes
+(:func:`make_degraded_scene`) photograph through what real cameras add to that: Cycles' pixel window,
+a lens blur, exposure differences, sensor noise, JPEG and a residual pose error, while the operator
+assumes the blur the product would estimate. Each scene holds, per view, the
 HR operator (texture size P, q = s) and the LR operator (texture P/s, q = 2) with their data, so
 a training step can pick any view subset.
 """
 from __future__ import annotations
 
+import dataclasses
+import io
 from dataclasses import dataclass
-from typing import List
+from functools import reduce
+from typing import List, Optional
 
 import numpy as np
 
 from ..colour import linear_to_srgb, srgb_to_linear
 from ..synth.textures import procedural_texture
-from ..texture.formation import ViewOperator, build_view_operator, render_view
+from ..texture.formation import MAX_BLUR, BlackmanHarris, ViewOperator, build_view_operator, render_view
 from ..types import Camera, TriMesh, look_at
 
 
@@ -118,10 +124,19 @@ def patch_geometry(seed: int, texels: int, scale: int, n_views: int, texture=Non
     return texture, mesh, patch_cameras(rng, n_views, texels, scale), rng
 
 
-def patch_scene(texture: np.ndarray, mesh: TriMesh, cameras: List[Camera], images, scale: int) -> PatchScene:
-    """The HR and LR operators of a scene from its photos (ours or Blender's)."""
+def explicit(op: ViewOperator) -> ViewOperator:
+    """The operator with a blurred camera's chain ``K_y K_x S`` multiplied out (patches are small,
+    and a training batch stacks the views' matrices)."""
+    factors = getattr(op.A, "factors", None)
+    return op if factors is None else dataclasses.replace(op, A=reduce(lambda a, b: a @ b, factors).tocsr())
+
+
+def patch_scene(texture: np.ndarray, mesh: TriMesh, cameras: List[Camera], images, scale: int,
+                blur=0.0) -> PatchScene:
+    """The HR and LR operators of a scene from its photos (ours or Blender's); the HR operator
+    assumes the camera blur ``blur``, the LR one (the blend's) the pixel's box."""
     texels = texture.shape[0]
-    hr = [build_view_operator(mesh, cam, texels, scale, im) for cam, im in zip(cameras, images)]
+    hr = [explicit(build_view_operator(mesh, cam, texels, scale, im, blur)) for cam, im in zip(cameras, images)]
     lr = [build_view_operator(mesh, cam, texels // scale, 2, im) for cam, im in zip(cameras, images)]
     return PatchScene(texture, hr, lr)
 
@@ -131,3 +146,73 @@ def make_patch_scene(seed: int, texels: int, scale: int, n_views: int, texture=N
     texture, mesh, cameras, rng = patch_geometry(seed, texels, scale, n_views, texture)
     images = [add_noise(render_view(mesh, cam, texture, q=scale + 2), rng) for cam in cameras]
     return patch_scene(texture, mesh, cameras, images, scale)
+
+
+CYCLES_WINDOW = BlackmanHarris(1.5)    # Cycles' default pixel filter
+
+
+@dataclass(frozen=True)
+class Degradation:
+    """How the photos of one scene depart from the box model, and the blur the operator assumes."""
+
+    window: object = 0.0            # the pixel filter rendered with: 0 (box) or a BlackmanHarris
+    lens: float = 0.0               # Gaussian lens blur applied to the photo (LR pixels, linear light)
+    model_blur: object = 0.0        # the blur the HR operator assumes (a Gaussian sigma or a window)
+    jpeg: Optional[int] = None      # JPEG quality, None: 8-bit-like noise only
+    noise: float = 1.0 / 255        # sensor noise (sRGB sigma)
+    exposure: float = 0.0           # per-view gains drawn from 1 ± exposure
+    jitter: float = 0.0             # residual pose error: principal point shift up to ± jitter px
+
+
+def random_degradation(rng) -> Degradation:
+    """Box, Blackman-Harris 1.5 px or that plus a lens blur of 0.3-1.5 px (a third each). The operator
+    assumes what the blur estimate reads (a Gaussian of the photo's spread, off by up to -40 / +10 %,
+    or the window itself); JPEG 75-95 on two thirds of the scenes, noise 0.5-2/255, exposure ±0-8 %,
+    residual pose error up to 0.15 px (what the per-view alignment leaves)."""
+    kind = int(rng.integers(3))
+    window = 0.0 if kind == 0 else CYCLES_WINDOW
+    lens = float(rng.uniform(0.3, 1.5)) if kind == 2 else 0.0
+    spread = float(np.hypot(0.0 if kind == 0 else CYCLES_WINDOW.sigma, lens))
+    if kind == 1 and rng.random() < 0.5:
+        model_blur = CYCLES_WINDOW
+    elif kind == 0 and rng.random() < 0.5:
+        model_blur = 0.0
+    else:
+        model_blur = float(np.clip((spread or 0.1) * rng.uniform(0.6, 1.1), 0.05, MAX_BLUR))
+    return Degradation(window, lens, model_blur, int(rng.integers(75, 96)) if rng.random() < 2 / 3 else None,
+                       float(rng.uniform(0.5, 2.0)) / 255, float(rng.uniform(0.0, 0.08)), float(rng.uniform(0, 0.15)))
+
+
+def jpeg(image: np.ndarray, quality: int) -> np.ndarray:
+    """The linear photo through an 8-bit sRGB JPEG at ``quality`` and back."""
+    from PIL import Image
+
+    srgb = np.round(linear_to_srgb(image, clip=True) * 255).astype(np.uint8)
+    buffer = io.BytesIO()
+    Image.fromarray(srgb).save(buffer, format="JPEG", quality=quality)
+    decoded = np.asarray(Image.open(io.BytesIO(buffer.getvalue())).convert("RGB"), np.float32) / 255
+    return srgb_to_linear(decoded, clip=True)
+
+
+def degraded_photo(mesh: TriMesh, camera: Camera, texture: np.ndarray, scale: int, d: Degradation, rng):
+    """One photo under ``d``: rendered from a slightly shifted camera through the window, lens-blurred,
+    exposed, noisy and (maybe) JPEG-compressed."""
+    from scipy.ndimage import gaussian_filter
+
+    K = camera.K.copy()
+    K[:2, 2] += rng.uniform(-d.jitter, d.jitter, 2)
+    image = render_view(mesh, dataclasses.replace(camera, K=K), texture, scale + 2, d.window)
+    if d.lens > 0:
+        image = gaussian_filter(image, (d.lens, d.lens, 0))
+    image = image * np.float32(1 + rng.uniform(-d.exposure, d.exposure))
+    image = add_noise(image, rng, d.noise)
+    return jpeg(image, d.jpeg) if d.jpeg else image
+
+
+def make_degraded_scene(seed: int, texels: int, scale: int, n_views: int, texture=None,
+                        degradation: Optional[Degradation] = None) -> PatchScene:
+    """Degraded Route A: the scene's photos under a random :class:`Degradation` (or the given one)."""
+    texture, mesh, cameras, rng = patch_geometry(seed, texels, scale, n_views, texture)
+    d = random_degradation(rng) if degradation is None else degradation
+    images = [degraded_photo(mesh, cam, texture, scale, d, rng) for cam in cameras]
+    return patch_scene(texture, mesh, cameras, images, scale, d.model_blur)

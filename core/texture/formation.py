@@ -261,6 +261,28 @@ def cell_matrix(mesh: TriMesh, ras, cells: np.ndarray, grid: tuple, m: int, size
     return S
 
 
+def _unique_inverse(values: np.ndarray):
+    """``np.unique(values, return_inverse=True)`` (inverse flat) by a lookup table over the values'
+    span instead of a sort, when that span is no wider than the values are many (each kernel tap
+    names a strip or cell, so the taps outnumber the grid they fall in)."""
+    values = values.reshape(-1)
+    if values.size == 0 or int(values.max()) - int(values.min()) >= values.size:
+        return np.unique(values, return_inverse=True)
+    lo = int(values.min())
+    seen = np.zeros(int(values.max()) - lo + 1, bool)
+    seen[values - lo] = True
+    lookup = np.cumsum(seen, dtype=np.int64) - 1
+    return np.flatnonzero(seen) + lo, lookup[values - lo]
+
+
+def _rows_of_taps(w: np.ndarray, columns: np.ndarray, n_columns: int) -> sp.csr_matrix:
+    """CSR whose every row holds the kernel ``w`` at its ``len(w)`` ``columns`` (flat, increasing
+    within a row, as consecutive strips and cells are), built without a COO sort."""
+    rows = columns.size // len(w)
+    return sp.csr_matrix((np.tile(w, rows), columns.astype(np.int32), np.arange(rows + 1) * len(w)),
+                         shape=(rows, n_columns), dtype=np.float32)
+
+
 def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur):
     """(K_y, K_x, cells): the separable blur from the cells (flat in the (H·p, W·p) grid) to ``pixels``."""
     first, w = blur_kernel(blur, p)
@@ -269,14 +291,12 @@ def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur):
     py, px = np.divmod(pixels, W)
     # K_y: pixel <- (cell row, pixel column) partial sums; K_x: partial sum <- cells of its row.
     pairs = ((p * py)[:, None] + first + taps) * W + px[:, None]
-    strips, strip_of = np.unique(pairs, return_inverse=True)
-    Ky = sp.csr_matrix((np.tile(w, n), (np.repeat(np.arange(n), len(w)), strip_of.reshape(-1))),
-                       shape=(n, len(strips)), dtype=np.float32)
+    strips, strip_of = _unique_inverse(pairs)
+    Ky = _rows_of_taps(w, strip_of, len(strips))
     sy, sx = np.divmod(strips, W)
     flat = sy[:, None] * (W * p) + (p * sx)[:, None] + first + taps
-    cells, cell_of = np.unique(flat, return_inverse=True)
-    Kx = sp.csr_matrix((np.tile(w, len(strips)), (np.repeat(np.arange(len(strips)), len(w)), cell_of.reshape(-1))),
-                       shape=(len(strips), len(cells)), dtype=np.float32)
+    cells, cell_of = _unique_inverse(flat)
+    Kx = _rows_of_taps(w, cell_of, len(cells))
     return Ky, Kx, cells
 
 

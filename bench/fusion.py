@@ -208,7 +208,7 @@ def _run_method(args):
         info["label_seconds"] = time.perf_counter() - start
     out = {"method": args.method, "faces": len(mesh.faces), "watertight": bool(mesh.is_watertight()),
            **{k: info.get(k) for k in ("seconds", "label_seconds", "peak_mb", "elements", "unknowns", "iterations",
-                                       "gap", "h_min", "cell_size")}}
+                                       "coarse_iterations", "gap", "h_min", "cell_size")}}
     if args.evaluate:
         samples, labels = _truth_samples(city, truth, lo, hi)
         scores = _scores(mesh, [mesh.face_labels, *labelled.values()], samples, labels, lo, hi, diag, viewset.labels)
@@ -483,11 +483,11 @@ def city_table(city: pathlib.Path, fem: bool, finer: bool, crop: float):
 
 def band_table(city: pathlib.Path, rows: dict, crop: float):
     """The narrow band against the grid at the same h_min: both at the automatic cell size, 2x finer and
-    the pixel footprint on the central ``crop`` of the focus box; the band also on the whole city at
-    the automatic size and at the pixel footprint (measured), where the grid's cost at the footprint
-    is extrapolated as in :func:`city_table` from its full automatic run in ``rows``. Then band /
-    grid: unknowns and seconds (view labelling included) as ratios, F and semantic accuracy as
-    differences (view labels, the default; volume labels in brackets)."""
+    the pixel footprint on the central ``crop`` of the focus box, and on the whole city at the
+    automatic size (the grid's run in ``rows``) and at the pixel footprint (both measured: about 4 GB
+    for the grid). Then band / grid: unknowns and seconds (view labelling included) as ratios, F and
+    semantic accuracy as differences (view labels, the default; volume labels in brackets), and
+    the iterations of the finest level and of the coarser ones."""
     from hifi3d.core.fusion.domain import pixel_footprint
     from hifi3d.core.io import read_scene
 
@@ -501,19 +501,16 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
     for (m, name), r in runs.items():
         table.update(_label_rows(f"{m} {name} (crop)", dict(r)))
         pairs.setdefault(name + " (crop)", {})[m] = r
-    auto, scale = runs["grid", "automatic"], grid_full["elements"] / runs["grid", "automatic"]["elements"]
     for name in ("automatic", "pixel footprint"):
         band = _child(city, "band", cell_size=sizes[name])
         table.update(_label_rows(f"band {name}: full city", dict(band)))
         if name == "automatic":
-            label, grid = "grid automatic: full city (volume-label scores, seconds with the view labels)", grid_full
+            grid = grid_full
+            table["grid automatic: full city (volume-label scores, seconds with the view labels)"] = {
+                **grid, "seconds": grid["seconds"] + grid["label_seconds"]}
         else:
-            r = runs["grid", name]
-            label = f"grid {name}: full city, extrapolated"
-            grid = {k: grid_full[k] + (r[k] - auto[k]) * scale
-                    for k in ("elements", "unknowns", "peak_mb", "seconds", "label_seconds")}
-            grid["h_min"] = r["h_min"]
-        table[label] = {**grid, "seconds": grid["seconds"] + grid["label_seconds"]}
+            grid = _child(city, "grid", cell_size=sizes[name])
+            table.update(_label_rows(f"grid {name}: full city", dict(grid)))
         pairs[name + " (full city)"] = {"band": band, "grid": grid}
     print(f"\n{city.name}: narrow band against the grid, on the central {crop:g} of the focus box and on the full city "
           "(volume-label seconds are the fusion's, view-label ones include the labelling):")
@@ -522,8 +519,8 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
     for name, r in table.items():
         print(f"| {name} | " + " | ".join(_cell(r, c) for c in COLUMNS) + " |")
     print("\n| band / grid at the same h_min | h_min | unknowns | seconds | F@0.5 % - grid | sem@0.5 % - grid | "
-          "sem@1 % - grid |")
-    print("|---|---|---|---|---|---|---|")
+          "sem@1 % - grid | iterations band / grid: finest (coarser) |")
+    print("|---|---|---|---|---|---|---|---|")
     for name, p in pairs.items():
         b, g = p["band"], p["grid"]
         seconds = (b["seconds"] + b["label_seconds"]) / (g["seconds"] + g["label_seconds"])
@@ -532,8 +529,9 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
             if "views" not in g:
                 return "-"
             return f"{b['views'][k] - g['views'][k]:+.3f} ({b[k] - g[k]:+.3f})"
+        steps = " / ".join(f"{r['iterations']} ({r.get('coarse_iterations') or 0})" for r in (b, g))
         print(f"| {name} | {_fmt(b['h_min'])} | {b['unknowns'] / g['unknowns']:.3f} | {seconds:.2f} | "
-              f"{diff('f@0.5')} | {diff('sem@0.5')} | {diff('sem@1.0')} |")
+              f"{diff('f@0.5')} | {diff('sem@0.5')} | {diff('sem@1.0')} | {steps} |")
 
 
 def main(argv=None):

@@ -351,7 +351,7 @@ class FusionProblem:
         levels = progress.sub(0.0, 0.95)
         rho, sdf, view_scale = self._level_costs(shapes[top], top, None, levels.sub(0.0, 0.1))
         result = self._warm_grid_solve(shapes[top], rho, levels.sub(0.1, 0.4))
-        state, iterations = result.state, result.iterations
+        state = result.state
         history = [{"cells": n_top, "iterations": result.iterations, "gap": round(result.gap, 6)}]
         for level in range(top - 1, -1, -1):
             shape, stage = shapes[level], levels.sub(0.4 + 0.6 * (top - 1 - level) / top,
@@ -379,15 +379,16 @@ class FusionProblem:
                 full = prolong_state(state, shape)
                 full.y[:, :, gid[at]], full.lam[:, :, gid[at]] = result.state.y[:, :, at], result.state.lam[:, :, at]
                 state = SolverState(x, full.y, full.lam)
-            iterations += result.iterations
             history.append({"cells": n, "band_cells": len(band), "elements": len(at), "brick_cells": el.n,
                             "iterations": result.iterations,
                             "gap": round(result.gap, 6)})
         x = x.cpu().numpy()
         mesh, shares = extract_grid(x, shapes[0], self.labels, self.h, self.origin, sdf)
+        # As on the grid, ``iterations`` counts the finest level's and ``coarse_iterations`` the coarser ones'.
+        coarse_iterations = self.info.get("coarse_iterations", 0) + sum(lv["iterations"] for lv in history[:-1])
         self.info.update(levels=history, h_min=round(self.h, 6), h_max=round(self.h * 2 ** top, 6),
-                         band_share=round(len(band) / n_fine, 5))
-        return self._finish(mesh, shares, x, len(band), len(at), iterations, result, est)
+                         band_share=round(len(band) / n_fine, 5), coarse_iterations=coarse_iterations)
+        return self._finish(mesh, shares, x, len(band), len(at), result.iterations, result, est)
 
     # -- adaptive FEM ---------------------------------------------------------------------------
     def _nodal_costs(self, mesh, progress):

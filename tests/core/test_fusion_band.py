@@ -125,6 +125,17 @@ def test_the_band_extracts_the_full_grids_surface_within_a_cell(box_fusions):
     assert (grid.face_labels[idx] == band.face_labels).mean() > 0.97
 
 
+def test_the_band_stops_within_the_grids_fine_iterations(box_fusions):
+    """The band's gap is relative to the whole lattice's energy (the fixed cells' included), as the grid's
+    is: relative to the band's own energy alone it reads larger and the finest level runs 1.5x as long
+    (75 against 50 here; the gap is checked every 25 iterations). ``iterations`` counts the finest
+    level on both, ``coarse_iterations`` the levels under it."""
+    grid, band = box_fusions["grid"], box_fusions["band"]
+    assert band.info["iterations"] == band.info["levels"][-1]["iterations"]
+    assert band.info["coarse_iterations"] > band.info["levels"][0]["iterations"]    # its own warm start's too
+    assert band.info["iterations"] < 1.5 * grid.info["iterations"]
+
+
 @pytest.mark.parametrize("bad, word", [(dict(band_levels=0), "band_levels"), (dict(band_cells=-1), "band_cells"),
                                        (dict(band_cells=1.5), "band_cells"), (dict(band_share=0.4), "band_share"),
                                        (dict(prior_model="non-metric"), "prior_model")])

@@ -364,7 +364,7 @@ REFERENCE_CONDITIONS = (("box", "box", False), ("blackman-harris:1.5", "blackman
 
 
 def reference_table(seeds=(20002, 20004), conditions=REFERENCE_CONDITIONS, n_views=8, scale=4,
-                    methods=("blend+bicubic", "variational, seams uncoupled", "variational", "learned")):
+                    methods=("reference", "blend+bicubic", "variational, seams uncoupled", "variational", "learned")):
     """The product against a plain TV solver with the exact camera (bench/texture_reference.py), on
     generated content: bumpy spheres unwrapped by xatlas carrying a surface-continuous 3D pattern
     (so seams must not show), 8 Cycles views (emission, box or Blackman-Harris filter; (c) adds
@@ -401,18 +401,19 @@ def reference_table(seeds=(20002, 20004), conditions=REFERENCE_CONDITIONS, n_vie
                 ref_kind = f"{kind}+lens:{conditions_.LENS_BLUR_PX:g}"
             views = [View(str(i), c, image=im) for i, (c, im) in enumerate(zip(cams, images))]
             ref = reference.build(mesh, views, TEXELS, ref_kind, silhouettes=degrade)
-            masks = regions(mesh, TEXELS, ref.observed)
+            masks = regions(mesh, TEXELS, ref.observed)   # the scored texels: the reference's, for every row
             scores = {}
             best = None
-            for lam in REFERENCE_LAMBDAS_JPEG if degrade else REFERENCE_LAMBDAS:
+            for lam in (REFERENCE_LAMBDAS_JPEG if degrade else REFERENCE_LAMBDAS) if "reference" in methods else ():
                 t, its = reference.solve(ref, lam)
                 cells = [psnr_ssim(t, gt, m)[0] for m in masks] + [gain(t, gt, masks[0])]
                 print(f"reference {label} seed {seed} λ {lam:g} ({its} iterations): " +
                       " / ".join(f"{c:.2f}" for c in cells[:3]) + f" gain {cells[3]:.3f}", flush=True)
                 best = cells if best is None or cells[0] > best[0] else best
             del ref
-            scores["plain TV reference (true filter, best λ)"] = best
-            for name in methods:
+            if best is not None:
+                scores["plain TV reference (true filter, best λ)"] = best
+            for name in (m for m in methods if m != "reference"):
                 method, extra = settings_of[name]
                 settings = TextureSettings(scale=scale, blur=0.0 if kind == "box" else "auto", **extra)
                 res = super_resolve(mesh, views, TEXELS, method, settings)
@@ -442,8 +443,8 @@ def main():
     p.add_argument("--reference", action="store_true", help="against a plain TV solver with the exact camera")
     p.add_argument("--conditions", nargs="+", choices=("a", "b", "c"), default=["a", "b", "c"],
                    help="--reference: which of (a) box, (b) Blackman-Harris, (c) (b) + lens blur + JPEG")
-    p.add_argument("--methods", nargs="*", help="--reference: only these product rows (e.g. learned; none: the "
-                                                "reference alone)")
+    p.add_argument("--methods", nargs="+", help="--reference: only these rows (reference, blend+bicubic, "
+                                                "'variational, seams uncoupled', variational, learned)")
     p.add_argument("--seeds", type=int, nargs="+", default=[20002, 20004], help="--reference: scene seeds")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])

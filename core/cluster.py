@@ -189,6 +189,16 @@ def _importable_on_workers(client, distributed) -> None:
     client.register_plugin(PackageAlias(), name=f"hifi3d-package-{package}")
 
 
+def _import_tasks_on_workers(client, distributed) -> None:
+    """Each worker imports the tile tasks' module (torch, scipy) as the cluster starts, while the coordinator
+    reads the views, instead of before its first tile. The task is a function of that module, so the import
+    happens where every task's own does."""
+    from .fusion.tile_job import imported
+
+    for worker in client.scheduler_info()["workers"]:
+        distributed.fire_and_forget(client.submit(imported, workers=[worker], pure=False))
+
+
 def _distributed():
     """The optional ``distributed`` module, or None. Looked up by name: the extension does not ship it, and
     nothing imports it unless a cluster is asked for."""
@@ -240,6 +250,7 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
             runner = OnCluster(client, distributed)
             if scheduler and source is not None:
                 runner.check_readable(source)
+            _import_tasks_on_workers(client, distributed)
             yield runner
         finally:
             client.close()

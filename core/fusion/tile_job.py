@@ -75,6 +75,11 @@ class _TileProblem(FusionProblem):
         return rho * (own / self.view_scale), sdf, sdf_count
 
 
+def imported() -> bool:
+    """Task: nothing but this module's import, which a worker then no longer pays on its first tile."""
+    return True
+
+
 def read_tile_views(source: str, indices: Sequence[int]) -> ViewSet:
     """The views ``indices`` of the scene at ``source``: only those, from a views folder."""
     from ..io import read_scene, read_views_folder

@@ -163,6 +163,11 @@ class SparseViews:
         residual = self.c * (self._forward(flat) - self.y)
         return self._image(self._adjoint(residual))
 
+    def normal(self, t: torch.Tensor) -> torch.Tensor:
+        """Σ_i A_iᵀ C_i A_i t: the data term's Hessian applied to ``t`` (a CG step's product)."""
+        flat = t.permute(0, 2, 3, 1).reshape(-1, 3)
+        return self._image(self._adjoint(self.c * self._forward(flat)))
+
 
 class _SparseMatmul(torch.autograd.Function):
     """``M @ x`` whose backward uses the precomputed transpose (torch would transpose per call)."""
@@ -213,16 +218,17 @@ class MVSR(nn.Module):
 
     def _consistent(self, views, z, mu, omega, rhs_data, mask):
         """argmin_t ½‖C^½(A t − y)‖² + ½ μ ‖t − z‖², warm-started at z."""
-        return conjugate_gradient(lambda v: views.data_grad(v) + rhs_data + mu * v, rhs_data + mu * z, z,
-                                  1.0 / (omega + mu), self.cg_iterations) * mask
+        return conjugate_gradient(lambda v: views.normal(v) + mu * v, rhs_data + mu * z, z, 1.0 / (omega + mu),
+                                  self.cg_iterations) * mask
 
     def aggregate(self, t_sip: torch.Tensor, views: SparseViews, mask: torch.Tensor, tile=None):
-        """The MVA steps from the SIP estimate; ``tile`` (texels) runs the convolutions tile by tile."""
+        """The MVA steps from the SIP estimate; ``tile`` (texels) runs the convolutions tile by tile.
+        Textures are kept channels-last, the layout the operator's products return."""
         unit = 1.0 / self.scale ** 2
         omega = views.omega
-        aux = torch.cat([mask, torch.log1p(omega / unit)], 1)
+        aux = channels_last(torch.cat([mask, torch.log1p(omega / unit)], 1))
         rhs_data = views.back_projection()
-        t = t_sip
+        t = channels_last(t_sip)
         for k in range(self.steps):
             g = (views.data_grad(t)) / (omega + 0.1 * unit)
             x = torch.cat([srgb_encode(t), g, aux], 1)
@@ -256,11 +262,17 @@ def conjugate_gradient(H, b, x, m_inv, iterations: int):
     z = m_inv * r
     p = z
     rz = (r * z).sum(dims, keepdim=True)
-    for _ in range(iterations):
+    for k in range(iterations):
+        # In place where the autograd graph allows (at inference): each full-size temporary of a
+        # 2048² texture is ~50 MB of memory traffic.
         Hp = H(p)
         alpha = rz / (p * Hp).sum(dims, keepdim=True).clamp_min(1e-20)
-        x = x + alpha * p
-        r = r - alpha * Hp
+        if torch.is_grad_enabled():
+            x = x + alpha * p
+            r = r - alpha * Hp
+        else:
+            x = x.addcmul(alpha, p) if k == 0 else x.addcmul_(alpha, p)
+            r.addcmul_(alpha, Hp, value=-1.0)
         z = m_inv * r
         rz_new = (r * z).sum(dims, keepdim=True)
         p = z + rz_new / rz.clamp_min(1e-20) * p
@@ -268,23 +280,31 @@ def conjugate_gradient(H, b, x, m_inv, iterations: int):
     return x
 
 
+def channels_last(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in channels-last memory: the operator's products read and write textures that way, and
+    oneDNN's convolutions run 1.1-1.8x faster on it than on the default layout (2 CPU threads)."""
+    return x.contiguous(memory_format=torch.channels_last)
+
+
 def tiled(fn, x: torch.Tensor, tile: int, halo: int, scale: int = 1) -> torch.Tensor:
-    """Apply a convolutional ``fn`` (output ``scale``× the input size) tile by tile with a halo.
+    """Apply a convolutional ``fn`` (output ``scale``× the input size) tile by tile with a halo,
+    in channels-last memory.
 
     Bounds peak memory on 4k-8k textures; the halo covers the receptive field, so the result
     matches the untiled one. ``tile`` and ``halo`` must keep the network's size constraints.
     """
     B, _, H, W = x.shape
     if H <= tile and W <= tile:
-        return fn(x)
+        return channels_last(fn(channels_last(x)))
     out = None
     for y0 in range(0, H, tile):
         for x0 in range(0, W, tile):
             ya, yb = max(y0 - halo, 0), min(y0 + tile + halo, H)
             xa, xb = max(x0 - halo, 0), min(x0 + tile + halo, W)
-            o = fn(x[..., ya:yb, xa:xb])
+            o = fn(channels_last(x[..., ya:yb, xa:xb]))
             if out is None:
-                out = x.new_zeros(B, o.shape[1], H * scale, W * scale)
+                out = torch.empty(B, o.shape[1], H * scale, W * scale, dtype=o.dtype, device=o.device,
+                                  memory_format=torch.channels_last)     # the tiles cover it
             h, w = min(tile, H - y0), min(tile, W - x0)
             oy, ox = (y0 - ya) * scale, (x0 - xa) * scale
             out[..., y0 * scale:(y0 + h) * scale, x0 * scale:(x0 + w) * scale] = \

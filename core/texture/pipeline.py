@@ -234,7 +234,10 @@ def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
     h = t_lr.shape[-1]
     pad = (-h) % 4
     x = F.pad(torch.cat([t_lr, mask_lr], 1), (0, pad, 0, pad), mode="replicate")
-    lr_tile = max(64, (tile // s) // 4 * 4)
+    # LR tiles half as wide as the HR tile hold about as many activations as the correction's HR tiles
+    # (the SIP's 3·s² = 48 tail channels on a quarter of the texels against 16 channels), and at 2048²
+    # the SIP runs in one piece instead of four tiles whose 32-texel halos add half its work.
+    lr_tile = max(64, (tile // 2) // 4 * 4)
     with torch.inference_mode():
         t_sip = tiled(lambda z: model.sip(z[:, :3], z[:, 3:]), x, lr_tile, 32, s)
         t_sip = t_sip[..., :h * s, :h * s]
@@ -263,7 +266,8 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, ite
     weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
     lam = weight * float(omega[observed].mean())
     with torch.inference_mode():
-        return solve_tv(views, t0.to(device), D, lam, iterations, settings.tolerance, progress)
+        # In the default layout: its slicing and per-texel reductions over RGB run no faster channels-last.
+        return solve_tv(views, t0.to(device).contiguous(), D, lam, iterations, settings.tolerance, progress)
 
 
 def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], method: str = "learned",

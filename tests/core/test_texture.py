@@ -485,6 +485,19 @@ def test_blurred_operator_predicts_blurred_photos(rng, sigma):
     assert abs(float((op.A @ x) @ y) - float(x @ (op.A.T @ y))) <= 1e-5 * np.linalg.norm(op.A @ x) * np.linalg.norm(y)
 
 
+@pytest.mark.parametrize("span", [50, 10 ** 9])
+def test_unique_inverse_matches_numpy(rng, span):
+    """The lookup over a narrow span and the sort fallback over a wide one give numpy's answer."""
+    from hifi3d.core.texture.formation import _unique_inverse
+
+    values = rng.integers(-7, span, (400, 12))
+    unique, inverse = _unique_inverse(values)
+    expected, expected_inverse = np.unique(values, return_inverse=True)
+    np.testing.assert_array_equal(unique, expected)
+    np.testing.assert_array_equal(inverse.reshape(-1), expected_inverse.reshape(-1))
+    np.testing.assert_array_equal(unique[inverse].reshape(values.shape), values)
+
+
 @pytest.mark.parametrize("scale, sigma, factors", [(2, 0.4, 1), (4, 0.4, 2), (4, 1.5, 3)])
 def test_blurred_operator_is_multiplied_out_where_smaller(rng, scale, sigma, factors):
     """A narrow kernel over few texels per pixel becomes one matrix, a wide one stays factored;

@@ -242,8 +242,13 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
                                  "it, or check the address (tcp://host:port)") from None
             cluster = None
         else:
-            cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                               dashboard_address=":0", silence_logs=logging.CRITICAL)
+            import dask
+
+            # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which fixes glibc's mmap threshold: every large temporary
+            # of the solver is then mapped, faulted in and unmapped again (1.3-1.6x a run's time here).
+            with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+                cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                                   dashboard_address=":0", silence_logs=logging.CRITICAL)
             client = distributed.Client(cluster, set_as_default=False)
             _importable_on_workers(client, distributed)
         try:

@@ -70,7 +70,7 @@ def _cmd_fuse(args, progress) -> None:
             from .fusion.pipeline import check_viewset
             from .fusion.tile_job import DEFAULT_OVERLAP, fuse_tiles
 
-            viewset = io.read_scene(args.scene_dir)
+            viewset = io.read_scene(args.scene_dir, photos=False)
             try:
                 check_viewset(viewset)
             except InputError as err:

@@ -81,7 +81,7 @@ def _read_source(inputs: FuseInputs):
     if not (path / "views.json").is_file():
         raise InputError(f"Fuse Depth Maps: '{path}' has no views.json; set Folder to a views folder "
                          "(written by Render Views) or choose Source 'COLMAP Workspace'")
-    return read_views_folder(path)
+    return read_views_folder(path, photos=False)
 
 
 def gather_fuse(context, source: str, folder: str, settings, tiles: str = "auto", workers: int = 0) -> FuseInputs:

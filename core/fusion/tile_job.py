@@ -87,8 +87,8 @@ def read_tile_views(source: str, indices: Sequence[int]) -> ViewSet:
 
     path = Path(source)
     if (path / VIEWS_JSON).is_file():
-        return read_views_folder(path, only=indices)
-    scene = read_scene(path)
+        return read_views_folder(path, only=indices, photos=False)
+    scene = read_scene(path, photos=False)
     return ViewSet([scene.views[i] for i in indices], scene.class_names)
 
 

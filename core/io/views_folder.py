@@ -175,7 +175,7 @@ def _load_classes(path: Path, where: str, height: int, width: int, class_names) 
     raise InputError(f"{path}: {where}: classes must be a .npy or .png file")
 
 
-def _read_view(folder: Path, jpath: Path, index: int, entry, class_names, with_maps: bool) -> View:
+def _read_view(folder: Path, jpath: Path, index: int, entry, class_names, with_maps: bool, photos: bool) -> View:
     where = f"{jpath}: views[{index}]"
     if not isinstance(entry, dict):
         raise InputError(f"{where}: must be an object with name, width, height, K, world_from_camera, depth")
@@ -199,18 +199,20 @@ def _read_view(folder: Path, jpath: Path, index: int, entry, class_names, with_m
         classes_path = _file(folder, entry, "classes", where, required=False)
         if classes_path is not None:
             classes = _load_classes(classes_path, f"{field}.classes", height, width, class_names)
-    image_path = _file(folder, entry, "image", where, required=False)
+    image_path = _file(folder, entry, "image", where, required=False) if photos else None
     if image_path is not None:
         image = check_image(read_image(image_path, f"{field}.image"), height, width, f"{image_path}: {field}.image")
     return View(name=name, camera=camera, depth=depth, classes=classes, image=image)
 
 
-def read_views_folder(path, with_maps: bool = True, only: Optional[Sequence[int]] = None) -> ViewSet:
+def read_views_folder(path, with_maps: bool = True, only: Optional[Sequence[int]] = None,
+                      photos: bool = True) -> ViewSet:
     """Read and validate a views folder; raises InputError naming the file and field of any problem.
 
     ``with_maps=False`` neither reads nor requires the depth and class maps (cameras and photos only).
     ``only``: the indices of the views to read, in the folder's order; the others are neither read nor
-    checked (a tile of a tiled fusion reads just the views that see it)."""
+    checked (a tile of a tiled fusion reads just the views that see it). ``photos=False`` neither reads nor
+    checks the photos (fusion never looks at them)."""
     folder = Path(path)
     if not is_dir(folder):
         raise InputError(f"{folder}: views folder does not exist")
@@ -228,7 +230,7 @@ def read_views_folder(path, with_maps: bool = True, only: Optional[Sequence[int]
         if not 0 <= i < len(entries):
             raise InputError(f"{jpath}: views[{i}] does not exist (the folder has {len(entries)} views)")
         entry = entries[i]
-        view = _read_view(folder, jpath, i, entry, class_names, with_maps)
+        view = _read_view(folder, jpath, i, entry, class_names, with_maps, photos)
         if view.name in seen:
             raise InputError(f"{jpath}: views[{i}].name: {view.name!r} is already used by views[{seen[view.name]}]")
         seen[view.name] = i

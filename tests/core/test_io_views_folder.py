@@ -63,6 +63,14 @@ def test_reading_leaves_the_folder_untouched(folder):
     assert before == after
 
 
+def test_fusion_reads_no_photo_not_even_a_broken_one(folder):
+    (folder / "images" / "0000.png").write_bytes(b"\x89PNG\r\n\x1a\nbroken")
+    views = read_scene(folder, photos=False)
+    assert all(v.image is None for v in views) and views[0].depth is not None
+    with pytest.raises(InputError, match="cannot read"):
+        read_scene(folder)
+
+
 def test_writer_refuses_bad_views_before_writing_views_json(tmp_path):
     vs = sample_viewset()
     vs.views[1].depth = np.zeros((3, 3), np.float32)

@@ -27,7 +27,7 @@ import scipy.sparse as sp
 from ..errors import InputError
 from ..types import Camera, TriMesh, View
 from .formation import (MAX_BLUR, MAX_WINDOW, BlackmanHarris, SparseChain, StackedOperator, ViewOperator, blur_reach,
-                        cell_matrix, kernel_matrices, rasterize_view, texel_coords, usable_pixels)
+                        cell_matrix, kernel_matrices, multiplied_out, rasterize_view, texel_coords, usable_pixels)
 
 Blur = Union[str, float, BlackmanHarris]   # "auto", sigma in LR pixels (0 = the pixel's box alone), or a window
 FORMS = ("auto, box or gaussian:SIGMA (SIGMA in photo pixels, 0 to {:g}), or blackman-harris:WIDTH (Cycles' "
@@ -248,7 +248,7 @@ def _compact(probes: List[_Probe], n: int) -> sp.csr_matrix:
 class _Stack:
     """Some views' operators stacked (one product per factor), with the transposes made once."""
 
-    def __init__(self, probes: List[_Probe], chains: List[SparseChain]):
+    def __init__(self, probes: List[_Probe], chains: list):
         st = StackedOperator.of([ViewOperator(a, p.pixels, p.c, (0, 0)) for p, a in zip(probes, chains)])
         self.A, self.At, self.c = st.A, st.A.T, st.weight[:, None]
 
@@ -273,7 +273,7 @@ class _Folds:
                      for p in probes]
         # The held-out pixels scored are the same for every sigma (else the error jumps as they change):
         # those whose widest kernel reads only texels the other views cover well.
-        widest = [SparseChain(p.operator(widest)) for p in probes]
+        widest = [multiplied_out(SparseChain(p.operator(widest))) for p in probes]
         self.good = []
         for held in self.folds:
             train = _Stack([probes[i] for i in range(n) if i not in held],
@@ -315,7 +315,9 @@ class _Folds:
         averages it away), which alone pulls the estimate up on smooth textures. Unit noise sent
         through the same solve measures u; the misfit vanishing at the true sigma, that sigma
         minimises error / (1 + u) whatever σn. ``sigma`` may also be a window."""
-        chains = [SparseChain(p.operator(sigma)) for p in self.probes]
+        # Multiplied out where smaller: at about two texels per pixel the narrow kernels' products are
+        # a third of their factors, and each sigma's solves apply them hundreds of times.
+        chains = [multiplied_out(SparseChain(p.operator(sigma))) for p in self.probes]
         everything = _Stack(self.probes, chains)
         omega = everything.adjoint(everything.c)[:, 0]
         mu = MU * float(omega[omega > 0].mean())

@@ -20,6 +20,7 @@ import pathlib
 import socket
 import time
 import uuid
+from concurrent.futures import Future, ThreadPoolExecutor
 from contextlib import contextmanager
 from typing import Optional
 from urllib.parse import urlsplit
@@ -72,11 +73,17 @@ class InProcess:
 
 
 class OnCluster:
-    """Runs the tasks on a Dask cluster through ``client``; a failed task fails the run with its error
-    and cancels the rest."""
+    """Runs the tasks on a Dask cluster through ``client`` (or the Future of a local cluster still starting, and
+    its client); a failed task fails the run with its error and cancels the rest."""
 
     def __init__(self, client, distributed):
-        self.client, self.distributed = client, distributed
+        self._client, self.distributed = client, distributed
+
+    @property
+    def client(self):
+        if isinstance(self._client, Future):
+            self._client = self._client.result()[1]
+        return self._client
 
     def memory_per_worker(self) -> Optional[float]:
         limits = [w.get("memory_limit") or 0 for w in self.client.scheduler_info()["workers"].values()]
@@ -193,10 +200,29 @@ def _import_tasks_on_workers(client, distributed) -> None:
     """Each worker imports the tile tasks' module (torch, scipy) as the cluster starts, while the coordinator
     reads the views, instead of before its first tile. The task is a function of that module, so the import
     happens where every task's own does."""
-    from .fusion.tile_job import imported
+    from .fusion.tile_job import imported        # already imported by the caller's thread: imports are not
 
-    for worker in client.scheduler_info()["workers"]:
+    for worker in client.scheduler_info()["workers"]:    # safe to run in two threads at once
         distributed.fire_and_forget(client.submit(imported, workers=[worker], pure=False))
+
+
+def _start_local(workers: int, distributed):
+    """(cluster, client) of a new LocalCluster of ``workers`` single-threaded processes, their tile tasks imported."""
+    import dask
+
+    # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which fixes glibc's mmap threshold: every large temporary of the
+    # solver is then mapped, faulted in and unmapped again (1.3-1.6x a run's time here).
+    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+        cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
+                                           dashboard_address=":0", silence_logs=logging.CRITICAL)
+    try:
+        client = distributed.Client(cluster, set_as_default=False)
+        _importable_on_workers(client, distributed)
+        _import_tasks_on_workers(client, distributed)
+    except BaseException:
+        cluster.close()
+        raise
+    return cluster, client
 
 
 def _distributed():
@@ -240,27 +266,26 @@ def tile_runner(workers: int = 0, scheduler: Optional[str] = None, source=None):
                 reason = str(err).splitlines()[0][:200] if str(err) else type(err).__name__
                 raise InputError(f"scheduler {scheduler} does not answer as a Dask scheduler ({reason}); start "
                                  "it, or check the address (tcp://host:port)") from None
-            cluster = None
+            try:
+                runner = OnCluster(client, distributed)
+                if source is not None:
+                    runner.check_readable(source)
+                _import_tasks_on_workers(client, distributed)
+                yield runner
+            finally:
+                client.close()
         else:
-            import dask
+            # The local cluster starts beside the caller, which meanwhile reads the views and fixes the lattice.
+            from .fusion import tile_job  # noqa: F401  (here, not in the starting thread)
 
-            # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which fixes glibc's mmap threshold: every large temporary
-            # of the solver is then mapped, faulted in and unmapped again (1.3-1.6x a run's time here).
-            with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
-                cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
-                                                   dashboard_address=":0", silence_logs=logging.CRITICAL)
-            client = distributed.Client(cluster, set_as_default=False)
-            _importable_on_workers(client, distributed)
-        try:
-            runner = OnCluster(client, distributed)
-            if scheduler and source is not None:
-                runner.check_readable(source)
-            _import_tasks_on_workers(client, distributed)
-            yield runner
-        finally:
-            client.close()
-            if cluster is not None:
-                cluster.close()
+            with ThreadPoolExecutor(1) as starter:
+                started = starter.submit(_start_local, workers, distributed)
+                try:
+                    yield OnCluster(started, distributed)
+                finally:
+                    cluster, client = started.result()
+                    client.close()
+                    cluster.close()
     finally:
         quiet.setLevel(level)
 

@@ -1,7 +1,7 @@
 """City-scale fusion in tiles: seams against the untiled solve, a generated district, 1 km² on paper.
 
     .venv/bin/python bench/fusion_tiles.py [--seed 31] [--overlaps 2 4 8 16] [--blocks 4 4] [--workers 1 2]
-        [--no-seams] [--no-size] [--city DIR] [--district DIR] [--cell-size H]
+        [--no-seams] [--no-size] [--city DIR] [--district DIR] [--cell-size H] [--tiles NxM]
 
 Seams: one city as bench/fusion.py renders it (MEDIUM, 32 views, 320x240, its degradations), fused by
 the command line at its defaults untiled (--tiles 1x1), in 2x2 and 3x3 tiles, and in 2x2 at each
@@ -146,16 +146,20 @@ def make_district(out: pathlib.Path, seed: int, blocks, views_per_block: int):
 
 
 _BURN = "import numpy as np\na = np.random.default_rng(0).random((600, 600))\nfor _ in range(60): a = np.tanh(a @ a.T / 600)"
+# A memory-bound process: three 128 MB float32 arrays, far beyond the caches, added for a fixed amount of work.
+_STREAM = ("import numpy as np\na = np.ones(32_000_000, np.float32)\nb = np.ones_like(a)\nc = np.empty_like(a)\n"
+           "for _ in range(150): np.add(a, b, out=c)")
 
 
-def parallel_ceiling() -> float:
-    """What two single-threaded processes get over one on this machine now (a numpy burner): the most
-    two workers can give, the other users' load included."""
+def parallel_ceiling(script: str = _BURN) -> float:
+    """What two single-threaded processes running ``script`` get over one on this machine now: the most two
+    workers can give to compute-bound work (the numpy burner) or to memory-bound work (the stream), the
+    other users' load included."""
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 
     def burn(n):
         start = time.perf_counter()
-        procs = [subprocess.Popen([sys.executable, "-c", _BURN], env=env) for _ in range(n)]
+        procs = [subprocess.Popen([sys.executable, "-c", script], env=env) for _ in range(n)]
         for proc in procs:
             proc.wait()
         return time.perf_counter() - start
@@ -163,8 +167,8 @@ def parallel_ceiling() -> float:
     return 2 * burn(1) / burn(2)
 
 
-def size(district: pathlib.Path, blocks, cell_size: float, worker_counts, tmp: pathlib.Path):
-    tiles = f"{blocks[0]}x{blocks[1]}"
+def size(district: pathlib.Path, blocks, cell_size: float, worker_counts, tmp: pathlib.Path, tiles: str = ""):
+    tiles = tiles or f"{blocks[0]}x{blocks[1]}"
     rows = {}
     for w in worker_counts:
         stats, wall, rss = _fuse(district, tmp / f"district_{w}.ply", tiles, workers=w, cell_size=cell_size)
@@ -178,7 +182,8 @@ def size(district: pathlib.Path, blocks, cell_size: float, worker_counts, tmp: p
           f"{first['cell_size']} m, {sum(first['per_tile_views'])} tile-view loads of "
           f"{blocks[0] * blocks[1] * VIEWS_PER_BLOCK} views); load average at the end "
           f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
-    print(f"two single-threaded processes get {parallel_ceiling():.2f}x one on this machine now")
+    print(f"two single-threaded processes get {parallel_ceiling():.2f}x one on this machine now when compute-bound, "
+          f"{parallel_ceiling(_STREAM):.2f}x when they stream memory")
     print("| workers | wall s | speed-up | per-tile s (median / max) | per-tile peak MB (median / max) | "
           "coordinator MB | watertight |")
     print("|---|---|---|---|---|---|---|")
@@ -207,6 +212,7 @@ def main(argv=None):
     p.add_argument("--blocks", type=int, nargs=2, default=[4, 4])
     p.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="LocalCluster sizes of the district runs")
     p.add_argument("--cell-size", type=float, default=0.0, help="the district's cell size (default: the seams city's)")
+    p.add_argument("--tiles", default="", help="the district's tiles, NxM (default: one per block)")
     p.add_argument("--out", type=pathlib.Path, help="folder for the cities and meshes (default: a new temporary one)")
     p.add_argument("--no-seams", action="store_true")
     p.add_argument("--no-size", action="store_true")
@@ -232,7 +238,7 @@ def main(argv=None):
             subprocess.run([sys.executable, __file__, "--make-district", str(district), "--seed", str(args.seed),
                             "--blocks", *map(str, args.blocks)], check=True, capture_output=True)
             print(f"district rendered in {time.perf_counter() - start:.0f} s: {district}", flush=True)
-        size(district, args.blocks, h, args.workers, tmp)
+        size(district, args.blocks, h, args.workers, tmp, args.tiles)
     return 0
 
 

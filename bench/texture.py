@@ -318,8 +318,8 @@ def blur_table(sigmas=(0.0, 0.5, 1.0, 1.5), seeds=(9301, 9302, 9303), methods=("
 
 BAND = 3                                     # texels: the chart-border band scored apart
 REFERENCE_LAMBDAS = (3e-3, 1e-2)      # λ sweep of the reference (relative to mean coverage)
-# JPEG photos want more smoothing: their sweep goes further up.
-REFERENCE_LAMBDAS_JPEG = (1e-2, 3e-2, 1e-1)
+# JPEG photos may want more smoothing: their sweep goes one step further up.
+REFERENCE_LAMBDAS_JPEG = (3e-3, 1e-2, 3e-2)
 
 
 @contextlib.contextmanager

@@ -76,6 +76,9 @@ SPARSEST = 0.8
 # enough for every sector to hold some, and a bounded count per candidate at every radius (the
 # input-only test at ``hole_reach`` would otherwise see thousands of points per candidate on fine levels).
 SECTOR_SAMPLES = 12
+# The drift test's widest fit, in level radii: deep in a hole wider than a level radius, a fit of one
+# radius holds too little of the input to test a point (a faceted sphere's shadow kept its drifted middle).
+DRIFT_SPAN = 2.0
 
 
 @dataclass
@@ -333,8 +336,10 @@ def _predict_new(model, cfg, settings, support, base, queries, radius, input_tre
 
 
 def _off_input_surface_dropped(candidates, base, tree, radius, cell, settings):
-    """``candidates`` without those deep in a hole that lie more than ``input_drift`` cells off the
-    input's own surface fitted across the hole (twice their distance from it, at most ``radius``).
+    """``candidates`` without those deep in a hole that lie more than ``input_drift`` cells (per level
+    radius of the fit) off the input's own surface fitted across the hole, over twice their distance
+    from it: at most one radius, or at most ``DRIFT_SPAN`` radii where a fit of one radius holds too
+    little of the input to test the point.
 
     Ring by ring, a wide hole's fill is fitted to the previous rings' fill, so small errors add up
     and the middle of the hole drifts off the surface. Where the input is a smooth sheet at that
@@ -342,19 +347,24 @@ def _off_input_surface_dropped(candidates, base, tree, radius, cell, settings):
     (an edge, a thin tube within the span), the ring-by-ring fit is all there is and is kept.
     Points near the rim were fitted to the input already. ``tree``: the KD-tree of ``base``."""
     near_fit = settings.fit_radius * radius
-    fit = np.clip(2 * tree.query(candidates)[0], near_fit, radius)
-    scale = np.ceil(np.log(fit / near_fit) / np.log(1.5)).astype(np.int64)    # rim points: the snap's own fit
+    span = 2 * tree.query(candidates)[0]
     keep = np.ones(len(candidates), bool)
-    for step in np.unique(scale[scale > 0]):
-        at = np.flatnonzero(scale == step)
-        fit_radius = near_fit * 1.5 ** step
-        near = cKDTree(candidates[at]).query(base, distance_upper_bound=fit_radius)[0] < fit_radius
-        normals = surface_fit.pca_normals(base, tree, where=near)
-        snapped, smooth, _ = surface_fit.project(candidates[at], base, normals, tree, fit_radius, max_shift=np.inf,
-                                                 band=settings.sheet_band * cell,
-                                                 max_residual=settings.max_residual * cell, max_offset=np.inf)
-        at, snapped = at[smooth], snapped[smooth]
-        keep[at] = np.linalg.norm(snapped - candidates[at], axis=1) <= settings.input_drift * cell
+    untested = np.ones(len(candidates), bool)
+    for widest, beyond in ((radius, near_fit), (DRIFT_SPAN * radius, radius)):    # rim points: the snap's own fit
+        test = untested & (span > beyond)
+        scale = np.ceil(np.log(np.clip(span, near_fit, widest) / near_fit) / np.log(1.5)).astype(np.int64)
+        for step in np.unique(scale[test]):
+            at = np.flatnonzero(test & (scale == step))
+            fit_radius = near_fit * 1.5 ** step
+            near = cKDTree(candidates[at]).query(base, distance_upper_bound=fit_radius)[0] < fit_radius
+            normals = surface_fit.pca_normals(base, tree, where=near)
+            snapped, smooth, _ = surface_fit.project(candidates[at], base, normals, tree, fit_radius, max_shift=np.inf,
+                                                     band=settings.sheet_band * cell,
+                                                     max_residual=settings.max_residual * cell, max_offset=np.inf)
+            at, snapped = at[smooth], snapped[smooth]
+            keep[at] = np.linalg.norm(snapped - candidates[at], axis=1) \
+                <= settings.input_drift * cell * max(1.0, fit_radius / radius)
+            untested[at] = False
     return candidates[keep]
 
 

@@ -217,6 +217,35 @@ def test_fill_that_drifted_off_a_smooth_surface_in_the_middle_of_a_wide_hole_is_
     assert share[2] == 1.0         # near the rim
 
 
+def test_fill_that_drifted_deeper_than_a_level_radius_into_a_wide_hole_is_dropped(monkeypatch):
+    # a sphere with a cap-shaped hole 0.34 wide, fill 0.11-0.15 from its rim: a fit of one level radius
+    # (0.1) holds too little of the input there and left fill 3.5 cells above the surface in place
+    # (measured: all kept); the fit over twice the distance drops it and keeps the fill on the sphere
+    from hifi3d.core.completion import pipeline
+
+    rng = np.random.default_rng(13)
+    directions = rng.normal(size=(80_000, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    in_cap = directions[:, 2] > np.cos(np.radians(20))
+    sphere = 0.5 * directions
+    base = sphere[~in_cap][descriptor.voxel_subsample(sphere[~in_cap], 0.1 / 16)]
+    depth = cKDTree(base).query(sphere[in_cap])[0]
+    deep = sphere[in_cap][(depth > 0.11) & (depth < 0.15)]
+    deep = deep[descriptor.voxel_subsample(deep, 0.1 / 16)]
+    cell = 2 * 0.1 / 16
+    candidates = np.concatenate([deep, deep * (1 + 3.5 * cell / 0.5)]).astype(np.float32)
+
+    def kept_shares():
+        kept = pipeline._off_input_surface_dropped(candidates, base, cKDTree(base), 0.1, cell, CompletionSettings())
+        index = cKDTree(candidates).query(kept)[1]
+        return np.mean(index < len(deep)) * len(kept) / len(deep), np.mean(index >= len(deep)) * len(kept) / len(deep)
+
+    on_surface, drifted = kept_shares()
+    assert on_surface > 0.9 and drifted < 0.1
+    monkeypatch.setattr(pipeline, "DRIFT_SPAN", 1.0)
+    assert kept_shares()[1] > 0.9
+
+
 def test_input_comes_first_bit_exact_at_any_scale_and_position(small_cloud):
     cloud = small_cloud
     points, is_new = complete(cloud)

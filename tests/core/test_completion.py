@@ -190,21 +190,27 @@ def test_the_levels_follow_the_sampling_density(count, radii):
     assert [r for r, _ in levels] == radii
 
 
+def _sphere_with_a_cap_hole(seed: int, n: int, radius: float, cap_degrees: float):
+    """(the removed cap's points, the input around it subsampled at a 0.1 level's cell, each cap point's
+    distance to that input)."""
+    rng = np.random.default_rng(seed)
+    directions = rng.normal(size=(n, 3))
+    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
+    in_cap = directions[:, 2] > np.cos(np.radians(cap_degrees))
+    sphere = radius * directions
+    base = sphere[~in_cap][descriptor.voxel_subsample(sphere[~in_cap], 0.1 / 16)]
+    return sphere[in_cap], base, cKDTree(base).query(sphere[in_cap])[0]
+
+
 def test_fill_that_drifted_off_a_smooth_surface_in_the_middle_of_a_wide_hole_is_dropped():
     # a sphere with a cap-shaped hole 0.35 wide: fill on the sphere is kept, fill 2.4 cells above it (as
     # ring-by-ring growth leaves the middle of a wide hole) is dropped; within a snap's fit radius of the
     # rim the level's own snap fitted the fill to the input already, and it is not tested again
     from hifi3d.core.completion.pipeline import _off_input_surface_dropped
 
-    rng = np.random.default_rng(12)
-    directions = rng.normal(size=(40_000, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    in_cap = directions[:, 2] > np.cos(np.radians(30))
-    sphere = 0.35 * directions
-    base = sphere[~in_cap][descriptor.voxel_subsample(sphere[~in_cap], 0.1 / 16)]
-    depth = cKDTree(base).query(sphere[in_cap])[0]
-    deep = sphere[in_cap][(depth > 0.03) & (depth < 0.07)]
-    rim = sphere[in_cap][depth < 0.005]
+    cap, base, depth = _sphere_with_a_cap_hole(12, 40_000, 0.35, 30)
+    deep = cap[(depth > 0.03) & (depth < 0.07)]
+    rim = cap[depth < 0.005]
     cell = 2 * 0.1 / 16
     candidates = np.concatenate([deep, deep * (1 + 2.4 * cell / 0.35), rim * (1 + 1.5 * cell / 0.35)])
     kept = _off_input_surface_dropped(candidates.astype(np.float32), base, cKDTree(base), 0.1, cell,
@@ -223,14 +229,8 @@ def test_fill_that_drifted_deeper_than_a_level_radius_into_a_wide_hole_is_droppe
     # (measured: all kept); the fit over twice the distance drops it and keeps the fill on the sphere
     from hifi3d.core.completion import pipeline
 
-    rng = np.random.default_rng(13)
-    directions = rng.normal(size=(80_000, 3))
-    directions /= np.linalg.norm(directions, axis=1, keepdims=True)
-    in_cap = directions[:, 2] > np.cos(np.radians(20))
-    sphere = 0.5 * directions
-    base = sphere[~in_cap][descriptor.voxel_subsample(sphere[~in_cap], 0.1 / 16)]
-    depth = cKDTree(base).query(sphere[in_cap])[0]
-    deep = sphere[in_cap][(depth > 0.11) & (depth < 0.15)]
+    cap, base, depth = _sphere_with_a_cap_hole(13, 80_000, 0.5, 20)
+    deep = cap[(depth > 0.11) & (depth < 0.15)]
     deep = deep[descriptor.voxel_subsample(deep, 0.1 / 16)]
     cell = 2 * 0.1 / 16
     candidates = np.concatenate([deep, deep * (1 + 3.5 * cell / 0.5)]).astype(np.float32)

@@ -208,11 +208,11 @@ def _import_tasks_on_workers(client, distributed) -> None:
 
 def _start_local(workers: int, distributed):
     """(cluster, client) of a new LocalCluster of ``workers`` single-threaded processes, their tile tasks imported."""
-    import dask
+    config = importlib.import_module("dask.config")     # distributed's own dependency, looked up by name as it is
 
     # Dask's nanny sets MALLOC_TRIM_THRESHOLD_, which fixes glibc's mmap threshold: every large temporary of the
     # solver is then mapped, faulted in and unmapped again (1.3-1.6x a run's time here).
-    with dask.config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
+    with config.set({"distributed.nanny.pre-spawn-environ.MALLOC_TRIM_THRESHOLD_": None}):
         cluster = distributed.LocalCluster(n_workers=workers, threads_per_worker=1, processes=True,
                                            dashboard_address=":0", silence_logs=logging.CRITICAL)
     try:

@@ -200,9 +200,10 @@ def _import_tasks_on_workers(client, distributed) -> None:
     """Each worker imports the tile tasks' module (torch, scipy) as the cluster starts, while the coordinator
     reads the views, instead of before its first tile. The task is a function of that module, so the import
     happens where every task's own does."""
-    from .fusion.tile_job import imported        # already imported by the caller's thread: imports are not
+    # Already imported by the caller's thread (tile_runner): one module imported by two threads at once is not safe.
+    from .fusion.tile_job import imported
 
-    for worker in client.scheduler_info()["workers"]:    # safe to run in two threads at once
+    for worker in client.scheduler_info()["workers"]:
         distributed.fire_and_forget(client.submit(imported, workers=[worker], pure=False))
 
 

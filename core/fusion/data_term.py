@@ -12,11 +12,12 @@ classes) and leaves free space untouched, so class maps never push towards or aw
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import List, Optional
 
 import numpy as np
 
 from ..progress import as_progress
-from ..types import ViewSet
+from ..types import Camera, ViewSet
 
 _CHUNK = 1 << 18
 
@@ -50,6 +51,27 @@ def _class_costs(view, n_classes: int, min_p: float):
     return nll.astype(np.float32)
 
 
+@dataclass
+class ViewEvidence:
+    """One view's per-pixel inputs to the data term: its depth (0 where none was measured), centred class
+    costs (None without class maps) and sky mask (None where no pixel is sky)."""
+    camera: Camera
+    depth: np.ndarray
+    classes: Optional[np.ndarray]
+    sky: Optional[np.ndarray]
+
+
+def view_evidence(viewset: ViewSet, n_labels: int, params: DataTermParameters) -> List[ViewEvidence]:
+    """The views' :class:`ViewEvidence`, prepared once for all the calls of :func:`sample_costs` of a job
+    (about 6 ms a view of 320x240, paid again on every level otherwise)."""
+    out = []
+    for view in viewset.views:
+        sky = view.sky_mask()
+        out.append(ViewEvidence(view.camera, np.where(view.valid_depth(), view.depth, 0).astype(np.float32),
+                                _class_costs(view, n_labels - 1, params.min_probability), sky if sky.any() else None))
+    return out
+
+
 def _ray_weight(offsets: np.ndarray) -> np.ndarray:
     """|o| / max_i |o_i| per row: the ray's length per cell it crosses (by columns: row-wise norms and
     maxima over 3 entries run several times slower in numpy)."""
@@ -58,7 +80,7 @@ def _ray_weight(offsets: np.ndarray) -> np.ndarray:
 
 
 def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: float,
-                 params: DataTermParameters, progress=None, spacing=None):
+                 params: DataTermParameters, progress=None, spacing=None, evidence=None):
     """Costs (N, n_labels) float64 of the samples ``points`` (N, 3), normalised by the median number of
     views that observe a sample; that per-sample view count (N,); and the band's truncated signed
     distance summed over views (N,) with its view count (N,): sum of clip(dist / eps, -1, 1) over the
@@ -68,8 +90,11 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
     ``spacing`` (N,), optional: the distance between neighbouring samples in cells (default 1). Class
     evidence is a surface density (one class vote per pixel); a sample s cells from its neighbours
     takes it from a band s times as deep at 1/s the weight, so the evidence per unit of surface
-    stays that of one cell, and no surface slips between two coarse samples' class bands."""
+    stays that of one cell, and no surface slips between two coarse samples' class bands.
+
+    ``evidence``: the views' :func:`view_evidence` for these ``n_labels`` and ``params`` (None = prepared here)."""
     progress = as_progress(progress)
+    evidence = view_evidence(viewset, n_labels, params) if evidence is None else evidence
     n = len(points)
     n_classes = n_labels - 1
     rho = np.zeros((n, n_labels), np.float64)
@@ -79,11 +104,8 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
     sdf = np.zeros(n, np.float64)
     sdf_count = np.zeros(n, np.int32)
     spacing = np.ones(n) if spacing is None else np.maximum(np.asarray(spacing, np.float64), 1.0)
-    for k, view in enumerate(viewset.views):
-        cam = view.camera
-        depth = np.where(view.valid_depth(), view.depth, 0).astype(np.float32)
-        cls = _class_costs(view, n_classes, params.min_probability)
-        sky = view.sky_mask()
+    for k, view in enumerate(evidence):
+        cam, depth, cls, sky = view.camera, view.depth, view.classes, view.sky
         for s in range(0, n, _CHUNK):
             P = points[s:s + _CHUNK]
             uv, z = cam.project(P)
@@ -105,7 +127,7 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
             ray = valid & (dist < -eps)
             occupied[at] += params.beta * w * (front.astype(np.float64) - behind)
             vote = -params.beta * params.eta * w * ray
-            if sky.any():
+            if sky is not None:
                 vote -= params.gamma * params.kappa * w * sky[r, c]
             free[at] += vote
             if cls is not None:
@@ -116,7 +138,7 @@ def sample_costs(points: np.ndarray, viewset: ViewSet, n_labels: int, cell: floa
             band = front | behind
             sdf[at[band]] += dist[band] / eps[band]
             sdf_count[at[band]] += 1
-        progress((k + 1) / len(viewset.views), f"data term: view {k + 1}/{len(viewset.views)}")
+        progress((k + 1) / len(evidence), f"data term: view {k + 1}/{len(evidence)}")
     rho[:, 0] += free
     rho[:, 1:] += occupied[:, None]
     seen = count[count > 0]

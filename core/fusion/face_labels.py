@@ -33,24 +33,34 @@ def in_view(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, camera: Camera) ->
 
 
 def visible_pixels(vertices: np.ndarray, faces: np.ndarray, camera: Camera, tolerance: float, every_pixel: bool,
-                   centres: np.ndarray = None):
+                   centres: np.ndarray = None, planes: np.ndarray = None):
     """(face ids, rows, cols, the mesh's depth there) of what ``camera`` sees of the mesh: each face's
     centre where it projects into the image no more than ``tolerance`` behind the mesh's own
     rasterised depth; with ``every_pixel`` also each hit pixel with the face it hits (a face's centre
     is then only used where no pixel centre falls on the face). ``centres`` are the faces' centres
-    (computed when not given)."""
+    (computed when not given). ``planes`` (F, 4), the faces' planes n . x + d with n pointing out, given
+    for a closed mesh oriented outwards: the faces turned away from the camera (n . camera + d <= 0) are
+    not rasterised, since a face turned towards it hides each of them (a city's bottom cap and far
+    walls, half of the faces a view would scan).
+
+    Only the faces whose bounding box holds a pixel centre reach the rasteriser (the others cover no
+    pixel): at the pixel footprint most faces are smaller than a pixel (17 a pixel on the bench city)."""
     xy, z = camera.project(vertices)
     near = in_view(xy, z, faces, camera)
-    raster = rasterize(xy, z, faces[near], camera.height, camera.width)
-    hit_face = np.where(raster.face >= 0, near[np.maximum(raster.face, 0)], -1)
     centres = vertices[faces].mean(1) if centres is None else centres
-    uv, zc = camera.project(centres[near])
+    drawn = _holds_pixel_centre(xy, faces)
+    if planes is not None:
+        drawn &= planes @ np.r_[camera.center, 1.0] > 0
+    drawn = near[drawn[near]]
+    raster = rasterize(xy, z, faces[drawn], camera.height, camera.width)
+    hit_face = np.where(raster.face >= 0, drawn[np.maximum(raster.face, 0)], -1)
+    # Every face whose centre rounds into the image is one of ``near`` (in_view).
+    uv, zc = camera.project(centres)
     c, r = np.rint(uv[:, 0]), np.rint(uv[:, 1])
-    ok = (zc > 0) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height)
-    idx = np.nonzero(ok)[0]
+    idx = np.nonzero((zc > 0) & (c >= 0) & (c < camera.width) & (r >= 0) & (r < camera.height))[0]
     c, r = c[idx].astype(np.int64), r[idx].astype(np.int64)
     seen = zc[idx] <= raster.depth[r, c] + tolerance
-    f, rows, cols, depth = near[idx[seen]], r[seen], c[seen], zc[idx][seen]
+    f, rows, cols, depth = idx[seen], r[seen], c[seen], zc[idx][seen]
     if every_pixel:
         pr, pc = np.nonzero(raster.hit)
         pf = hit_face[pr, pc]
@@ -60,20 +70,36 @@ def visible_pixels(vertices: np.ndarray, faces: np.ndarray, camera: Camera, tole
     return f, rows, cols, depth
 
 
+def _holds_pixel_centre(xy: np.ndarray, faces: np.ndarray) -> np.ndarray:
+    """Which faces' bounding boxes hold a point of integer coordinates (a pixel centre), by columns."""
+    out = np.ones(len(faces), bool)
+    for axis in range(2):
+        a, b, c = (xy[:, axis][faces[:, k]] for k in range(3))
+        with np.errstate(invalid="ignore"):
+            out &= np.ceil(np.minimum(np.minimum(a, b), c)) <= np.floor(np.maximum(np.maximum(a, b), c))
+    return out
+
+
 def class_evidence(vertices: np.ndarray, faces: np.ndarray, viewset: ViewSet, tolerance: float, floor: float = 0.0,
-                   every_pixel: bool = True, depth_agreement: float = np.inf):
+                   every_pixel: bool = True, depth_agreement: float = np.inf, closed: bool = False):
     """(F, C) per-face sums over the views of the class probabilities at the pixels that see it
     (:func:`visible_pixels`), of their logarithms clipped at ``floor`` when ``floor`` > 0 (a confident
     wrong pixel then costs log(floor), not -inf), and (F,) the number of such pixels. With a finite
     ``depth_agreement`` a pixel only counts where its view measured a depth within that distance of
     the mesh's: where the mesh is off the true surface (a tree grown by a cell), the pixel shows
-    something else."""
+    something else. ``closed``: the mesh is watertight and oriented outwards (fusion's output), so
+    every view rasterises only the faces turned towards it (:func:`visible_pixels`)."""
     n_classes = len(viewset.labels) - 1
     scores = np.zeros((len(faces), n_classes))
     count = np.zeros(len(faces))
-    centres = vertices[faces].mean(1)
+    corners = vertices[faces]
+    centres = corners.mean(1)
+    planes = None
+    if closed:
+        normals = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+        planes = np.c_[normals, -np.einsum("ij,ij->i", normals, centres)]
     for v in viewset.views:
-        f, rows, cols, depth = visible_pixels(vertices, faces, v.camera, tolerance, every_pixel, centres)
+        f, rows, cols, depth = visible_pixels(vertices, faces, v.camera, tolerance, every_pixel, centres, planes)
         p = v.class_probabilities(n_classes)[rows, cols].astype(np.float64)
         keep = p.sum(1) > 0                   # free/unknown pixels carry no class evidence
         if np.isfinite(depth_agreement) and v.depth is not None:
@@ -137,7 +163,8 @@ def view_labels(mesh: SemanticMesh, viewset: ViewSet, tolerance: float, prior_we
         return mesh.face_labels
     vertices = mesh.vertices.astype(np.float64) + mesh.offset
     if evidence is None:
-        scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor, depth_agreement=agreement * tolerance)
+        scores, _ = class_evidence(vertices, mesh.faces, viewset, tolerance, floor, depth_agreement=agreement * tolerance,
+                                   closed=True)
     else:
         scores, _ = evidence(vertices, mesh.faces, tolerance, floor, agreement * tolerance)
     unary = with_prior(scores, mesh.face_labels, prior_weight)

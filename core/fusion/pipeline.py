@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from functools import cached_property
 from typing import Optional
 
 import numpy as np
@@ -15,7 +16,7 @@ from ..progress import as_progress
 from ..types import SemanticMesh, ViewSet
 from . import fem, nonmetric, solver
 from .solver import SolverState
-from .data_term import sample_costs
+from .data_term import sample_costs, view_evidence
 from .domain import (Lattice, aligned_floor, cell_size, domain_cells, fitting_size, grid_cell_size,
                      observed_bounds, pixel_footprint, round_up, solving_frame, to_local)
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
@@ -183,10 +184,15 @@ class FusionProblem:
                      "views_without_depth": skipped, "up": self.world_rotation[2].round(6).tolist()}
 
     # -- shared pieces --------------------------------------------------------------------------
+    @cached_property
+    def evidence(self):
+        """The views' data-term inputs (data_term.view_evidence), shared by every level's samples."""
+        return view_evidence(self.viewset, self.L, self.settings.data)
+
     def _costs(self, points_normalised, progress, spacing=None):
         """(rho, summed band signed distance, its view count) of the samples (``spacing``: see sample_costs)."""
         rho, _, sdf, sdf_count = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L,
-                                              self.h, self.settings.data, progress, spacing)
+                                              self.h, self.settings.data, progress, spacing, self.evidence)
         return rho, sdf, sdf_count
 
     def _boundary_bias(self, rho, points, mass, height=None):
@@ -305,7 +311,7 @@ class FusionProblem:
         ids = np.arange(int(np.prod(shape))) if cells is None else cells
         centres = np.stack(np.unravel_index(ids, shape), -1) + 0.5
         rho, count, sdf, sdf_count = sample_costs(self.origin + centres * h, self.viewset, self.L, h,
-                                                  self.settings.data, progress)
+                                                  self.settings.data, progress, evidence=self.evidence)
         seen = count[count > 0]
         own = float(np.median(seen)) if len(seen) else 1.0
         if view_scale is not None:

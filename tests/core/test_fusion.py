@@ -377,3 +377,35 @@ def test_view_labels_keep_the_geometry_and_label_as_well_as_the_volume(box_views
     right = {s: sum(((m.face_labels[r] == c).sum() for r, c in ((roof, 3), (wall, 2), (ground, 1))))
              for s, m in meshes.items()}
     assert right["views"] >= 0.99 * right["volume"] and right["views"] > 0.95 * (roof.sum() + wall.sum() + ground.sum())
+
+
+def test_a_fused_mesh_takes_the_same_class_evidence_from_its_front_faces_alone(box_views, box_meshes):
+    """Closed and oriented outwards, a fused mesh hides every face turned away from a view behind one
+    turned towards it: rasterising the front faces alone (closed=True) changes no face's evidence."""
+    from hifi3d.core.fusion.face_labels import class_evidence
+
+    mesh = box_meshes["grid"]
+    verts, h = mesh.vertices.astype(np.float64) + mesh.offset, mesh.info["cell_size"]
+    full, culled = (class_evidence(verts, mesh.faces, box_views, h, 0.2, depth_agreement=h, closed=closed)
+                    for closed in (False, True))
+    assert full[1].sum() > 0
+    for a, b in zip(full, culled):
+        np.testing.assert_array_equal(a, b)
+    # Turned inwards, the same faces all count as turned away: the culling does act.
+    inward = class_evidence(verts, mesh.faces[:, ::-1], box_views, h, 0.2, depth_agreement=h, closed=True)
+    assert not np.array_equal(inward[1], full[1])
+
+
+def test_the_views_prepared_once_give_every_call_the_same_data_term(box_views):
+    from hifi3d.core.fusion.data_term import DataTermParameters, sample_costs, view_evidence
+
+    lo, hi = (np.asarray(b) for b in BOX_BOUNDS)
+    pts = np.random.default_rng(4).uniform(lo, hi, (5000, 3))
+    params = DataTermParameters()
+    evidence = view_evidence(box_views, 5, params)
+    assert all(v.classes is not None for v in evidence)
+    fresh = sample_costs(pts, box_views, 5, 0.1, params)
+    for _ in range(2):
+        for a, b in zip(fresh, sample_costs(pts, box_views, 5, 0.1, params, evidence=evidence)):
+            np.testing.assert_array_equal(a, b)
+    assert (fresh[1] > 0).mean() > 0.5

@@ -49,11 +49,15 @@ def _case_table():
 _TABLE = _case_table()
 
 
-def _one_ring_scores(tets: np.ndarray, inside: np.ndarray, class_scores: np.ndarray) -> np.ndarray:
-    """Sum of the occupied class scores over each vertex's one-ring (the vertices it shares a tet with)."""
+def _one_ring_scores(tets: np.ndarray, inside: np.ndarray, class_scores: np.ndarray, rows: np.ndarray) -> np.ndarray:
+    """Sum of the occupied class scores over each vertex's one-ring (the vertices it shares a tet with),
+    at the vertices ``rows`` (V,) bool, 0 elsewhere (the others' sums are never read)."""
     n = len(class_scores)
-    rows, cols = np.repeat(tets, 4, axis=1).reshape(-1), np.tile(tets, (1, 4)).reshape(-1)
-    ring = sp.csr_matrix((np.ones(len(rows)), (rows, cols)), shape=(n, n))
+    sources = np.repeat(tets, 4, axis=1).reshape(-1)
+    targets = np.tile(tets, (1, 4)).reshape(-1)
+    wanted = rows[sources]
+    sources, targets = sources[wanted], targets[wanted]
+    ring = sp.csr_matrix((np.ones(len(sources)), (sources, targets)), shape=(n, n))
     ring.data[:] = 1.0                        # duplicates (shared by several tets) count once
     return ring @ (class_scores * inside[:, None])
 
@@ -71,39 +75,52 @@ def marching_tetrahedra(vertices: np.ndarray, tets: np.ndarray, occupancy: np.nd
     mid-edge)."""
     occ = occupancy.astype(np.float64)
     inside = occ > 0.5
-    mask = (inside[tets] * (1 << np.arange(4))).sum(1)
+    all_tets = tets
+    corner_inside = inside[tets]
+    # By columns: numpy's reductions along an axis of 3 or 4 entries run several times slower.
+    mask = corner_inside[:, 0] | corner_inside[:, 1] << 1 | corner_inside[:, 2] << 2 | corner_inside[:, 3] << 3
+    mask = mask.astype(np.int64)
     keep = (mask > 0) & (mask < 15)
-    ring_scores = _one_ring_scores(tets, inside, class_scores) if keep.any() else None
-    tets, mask = tets[keep], mask[keep]
+    tets, mask, corner_inside = tets[keep], mask[keep], corner_inside[keep]
     if len(tets) == 0:
         return SemanticMesh(np.zeros((0, 3)), np.zeros((0, 3), np.int64), face_labels=np.zeros(0, np.int32),
                             class_names=class_names), np.zeros((0, class_scores.shape[1]))
+    rows = np.zeros(len(vertices), bool)
+    rows[tets[corner_inside]] = True
+    ring_scores = _one_ring_scores(all_tets, inside, class_scores, rows)
     tri_edges = _TABLE[mask]                                   # (T, 2, 3) local edge ids
     has = tri_edges[:, :, 0] >= 0
     tet_of = np.broadcast_to(np.arange(len(tets))[:, None], has.shape)[has]
     local = tri_edges[has]                                     # (F, 3)
     ends = tets[tet_of[:, None, None], _EDGES[local]]          # (F, 3, 2) global vertex ids
-    lo, hi = ends.min(2), ends.max(2)
+    lo, hi = np.minimum(ends[..., 0], ends[..., 1]), np.maximum(ends[..., 0], ends[..., 1])
     keys, inverse = np.unique(lo * np.int64(len(vertices)) + hi, return_inverse=True)
     ea, eb = keys // len(vertices), keys % len(vertices)
     t = np.clip((0.5 - occ[ea]) / (occ[eb] - occ[ea]), 0.0, 1.0)[:, None]
     points = vertices[ea] * (1 - t) + vertices[eb] * t
     faces = inverse.reshape(-1, 3)
     # Orientation: normal against the occupancy gradient of the tet (towards free space).
-    X = vertices[tets].astype(np.float64)
+    X = vertices[tets].astype(np.float64, copy=False)
     E = (X[:, 1:] - X[:, :1]).transpose(0, 2, 1)              # columns a_k - a_0
     dodx = np.linalg.solve(E.transpose(0, 2, 1), (occ[tets[:, 1:]] - occ[tets[:, :1]]))  # E^T grad = diffs
     tri = points[faces]
     normal = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-    flip = (normal * dodx[tet_of]).sum(1) > 0
+    g = dodx[tet_of]
+    flip = normal[:, 0] * g[:, 0] + normal[:, 1] * g[:, 1] + normal[:, 2] * g[:, 2] > 0
     faces[flip] = faces[flip][:, ::-1]
     if sdf is not None:   # move the edge points only after orienting, so folds cannot flip a face
         sa, sb = sdf[ea], sdf[eb]
         agree = (np.sign(sb - sa) == np.sign(occ[eb] - occ[ea])) & (sa * sb < 0)
         ts = np.clip(sa / np.where(agree, sa - sb, 1.0), 0.0, 1.0)[:, None]
         points = np.where(agree[:, None], vertices[ea] * (1 - ts) + vertices[eb] * ts, points)
-    shares = (inside[tets][:, :, None] * ring_scores[tets]).sum(1)[tet_of]
-    shares /= shares.sum(1, keepdims=True).clip(1e-12)
+    around = corner_inside[:, 0, None] * ring_scores[tets[:, 0]]
+    for k in range(1, 4):
+        around += corner_inside[:, k, None] * ring_scores[tets[:, k]]
+    shares = around[tet_of]
+    total = shares[:, 0].copy()
+    for c in range(1, shares.shape[1]):
+        total += shares[:, c]
+    shares /= total.clip(1e-12)[:, None]
     return SemanticMesh(points * scale + offset, faces, face_labels=1 + shares.argmax(1),
                         class_names=class_names), shares
 

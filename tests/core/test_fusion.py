@@ -409,3 +409,31 @@ def test_the_views_prepared_once_give_every_call_the_same_data_term(box_views):
         for a, b in zip(fresh, sample_costs(pts, box_views, 5, 0.1, params, evidence=evidence)):
             np.testing.assert_array_equal(a, b)
     assert (fresh[1] > 0).mean() > 0.5
+
+
+def test_face_class_shares_sum_the_one_ring_of_their_tets_occupied_vertices():
+    """marching_tetrahedra's shares against a direct sum: per face, over its tet's occupied vertices, the
+    occupied vertices of their one-ring (each neighbour once) and their class scores."""
+    from scipy.spatial import Delaunay
+
+    from hifi3d.core.fusion.extraction import marching_tetrahedra
+
+    rng = np.random.default_rng(8)
+    points = rng.uniform(-1, 1, (400, 3))
+    tets = Delaunay(points).simplices.astype(np.int64)
+    occupancy = (np.linalg.norm(points, axis=1) < 0.6).astype(float)
+    scores = rng.uniform(0, 1, (len(points), 3))
+    mesh, shares = marching_tetrahedra(points, tets, occupancy, scores, ["free", "a", "b", "c"])
+    inside = occupancy > 0.5
+    ring = [set() for _ in points]
+    for tet in tets:
+        for v in tet:
+            ring[v].update(tet.tolist())
+    crossing = tets[(inside[tets].sum(1) > 0) & (inside[tets].sum(1) < 4)]
+    expected = []
+    for tet in crossing:
+        total = sum(scores[u] * inside[u] for v in tet if inside[v] for u in ring[v])
+        expected.append(total / total.sum())
+    assert len(mesh.faces) > 100 and mesh.is_watertight()
+    # A tet with 2 occupied vertices yields 2 faces: compare the set of distinct rows.
+    np.testing.assert_allclose(np.unique(shares.round(12), axis=0), np.unique(np.round(expected, 12), axis=0))

@@ -2,6 +2,7 @@
 from __future__ import annotations
 
 import time
+from contextlib import contextmanager
 from functools import cached_property
 from typing import Optional
 
@@ -40,7 +41,7 @@ def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=N
     settings.validate()
     progress = as_progress(progress)
     device = torch_device(settings.device)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     with PeakMemory() as peak:
         problem = FusionProblem(viewset, settings, device)
         if settings.discretisation == "grid":
@@ -50,6 +51,8 @@ def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=N
         else:
             mesh = problem.solve_fem(progress)
     mesh.info["seconds"] = round(time.perf_counter() - start, 3)
+    stages = mesh.info.setdefault("stage_cpu_seconds", {})
+    stages["other"] = round(time.process_time() - cpu - sum(stages.values()), 3)
     # measured (the views already loaded included); state_memory_mb is the solver's own estimate
     measured = peak.mb
     mesh.info["peak_memory_mb"] = round(measured if measured is not None else mesh.info["state_memory_mb"], 2)
@@ -189,10 +192,22 @@ class FusionProblem:
         """The views' data-term inputs (data_term.view_evidence), shared by every level's samples."""
         return view_evidence(self.viewset, self.L, self.settings.data)
 
+    @contextmanager
+    def _stage(self, name):
+        """Adds the block's CPU time (all threads) to info['stage_cpu_seconds'][name]: on a shared machine
+        the wall time measures the waiting too."""
+        start = time.process_time()
+        try:
+            yield
+        finally:
+            stages = self.info.setdefault("stage_cpu_seconds", {})
+            stages[name] = round(stages.get(name, 0.0) + time.process_time() - start, 3)
+
     def _costs(self, points_normalised, progress, spacing=None):
         """(rho, summed band signed distance, its view count) of the samples (``spacing``: see sample_costs)."""
-        rho, _, sdf, sdf_count = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L,
-                                              self.h, self.settings.data, progress, spacing, self.evidence)
+        with self._stage("data term"):
+            rho, _, sdf, sdf_count = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L,
+                                                  self.h, self.settings.data, progress, spacing, self.evidence)
         return rho, sdf, sdf_count
 
     def _boundary_bias(self, rho, points, mass, height=None):
@@ -232,9 +247,10 @@ class FusionProblem:
                      f"a cell_size of {fit} or more fits")
         return est
 
-    def _solve(self, el, rho, state, cap, progress):
-        return self._solver.solve(el, torch.as_tensor(rho, dtype=torch.float32, device=self.device), self.shapes,
-                                  cap, state, self.settings.tol_gap, self.settings.tol_energy, progress=progress)
+    def _solve(self, el, rho, state, cap, progress, finest=True):
+        with self._stage("finest solve" if finest else "coarser solves"):
+            return self._solver.solve(el, torch.as_tensor(rho, dtype=torch.float32, device=self.device), self.shapes,
+                                      cap, state, self.settings.tol_gap, self.settings.tol_energy, progress=progress)
 
     def _unknowns(self, n_vertices, n_elements):
         if self.settings.prior_model == "non-metric":
@@ -245,13 +261,17 @@ class FusionProblem:
         """Smooth, label the faces by their final normals (extraction.label_by_orientation), relabel them
         from the views with that label as a prior (settings.labels; ``evidence`` as in
         face_labels.view_labels), decimate."""
-        mesh = smooth(mesh, self.settings.smoothing_steps)
-        mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
+        with self._stage("smoothing"):
+            mesh = smooth(mesh, self.settings.smoothing_steps)
+        with self._stage("extraction"):
+            mesh = label_by_orientation(mesh, shares, free_interface_shapes(self.labels, self.settings.priors))
         if self.settings.labels == "views":
             start = time.perf_counter()
-            mesh.face_labels = view_labels(mesh, self.viewset, self.h, evidence=evidence)
+            with self._stage("view labels"):
+                mesh.face_labels = view_labels(mesh, self.viewset, self.h, evidence=evidence)
             self.info["label_seconds"] = round(time.perf_counter() - start, 3)
-        mesh = decimate(mesh, self.settings.decimation)
+        with self._stage("decimation"):
+            mesh = decimate(mesh, self.settings.decimation)
         mesh.class_names = list(self.class_names)
         mesh.vertices = (mesh.vertices @ self.world_rotation).astype(np.float32)   # R^T v, row-wise
         mesh.offset = self.world_origin
@@ -279,7 +299,7 @@ class FusionProblem:
         x = result.state.x.cpu().numpy().reshape(*shape, self.L)
         return x, _mean_sdf(sdf, sdf_count).reshape(shape), result, est
 
-    def _warm_grid_solve(self, shape, rho, progress):
+    def _warm_grid_solve(self, shape, rho, progress, finest=True):
         """Solve the grid ``shape`` on data ``rho``, warm-started from cells twice as large where that
         grid is big enough (1/8 of the cost per iteration; the metric solver's state): on the benchmark
         city 100 coarse + 125 fine iterations instead of 175 fine, F@0.5 % 0.976 -> 0.981."""
@@ -287,17 +307,18 @@ class FusionProblem:
         state, coarse, start = None, coarse_shape(shape), 0.0
         if min(coarse) >= _GRID_COARSE_MIN and self._solver is solver:
             warm = self._solve(grid_elements(coarse, self.device), coarse_costs(rho, shape), None, cap,
-                               progress.sub(0.0, 0.15))
+                               progress.sub(0.0, 0.15), finest=False)
             state, start = prolong_state(warm.state, shape), 0.15
             self.info["coarse_iterations"] = int(warm.iterations)
-        return self._solve(grid_elements(shape, self.device), rho, state, cap, progress.sub(start, 1.0))
+        return self._solve(grid_elements(shape, self.device), rho, state, cap, progress.sub(start, 1.0), finest)
 
     def solve_grid(self, progress):
         shape = tuple(int(s) for s in self.size)
         n = int(np.prod(shape))
         x, sdf, result, est = self.solve_grid_block(progress.sub(0.0, 0.95))
         x = x.reshape(n, self.L)
-        mesh, shares = extract_grid(x, shape, self.labels, self.h, self.origin, sdf.reshape(-1))
+        with self._stage("extraction"):
+            mesh, shares = extract_grid(x, shape, self.labels, self.h, self.origin, sdf.reshape(-1))
         self.info.update(levels=1, h_min=round(self.h, 6), h_max=round(self.h, 6))
         return self._finish(mesh, shares, x, n, n, result.iterations, result, est)
 
@@ -310,8 +331,9 @@ class FusionProblem:
         h = self.h * 2 ** level
         ids = np.arange(int(np.prod(shape))) if cells is None else cells
         centres = np.stack(np.unravel_index(ids, shape), -1) + 0.5
-        rho, count, sdf, sdf_count = sample_costs(self.origin + centres * h, self.viewset, self.L, h,
-                                                  self.settings.data, progress, evidence=self.evidence)
+        with self._stage("data term"):
+            rho, count, sdf, sdf_count = sample_costs(self.origin + centres * h, self.viewset, self.L, h,
+                                                      self.settings.data, progress, evidence=self.evidence)
         seen = count[count > 0]
         own = float(np.median(seen)) if len(seen) else 1.0
         if view_scale is not None:
@@ -356,40 +378,46 @@ class FusionProblem:
         cap = s.iterations or _GRID_ITERATIONS
         levels = progress.sub(0.0, 0.95)
         rho, sdf, view_scale = self._level_costs(shapes[top], top, None, levels.sub(0.0, 0.1))
-        result = self._warm_grid_solve(shapes[top], rho, levels.sub(0.1, 0.4))
+        result = self._warm_grid_solve(shapes[top], rho, levels.sub(0.1, 0.4), finest=False)
         state = result.state
         history = [{"cells": n_top, "iterations": result.iterations, "gap": round(result.gap, 6)}]
         for level in range(top - 1, -1, -1):
             shape, stage = shapes[level], levels.sub(0.4 + 0.6 * (top - 1 - level) / top,
                                                      0.4 + 0.6 * (top - level) / top)
-            n = int(np.prod(shape))
-            parents = parent_cells(shape, torch.arange(n, device=self.device))
-            x, up = state.x[parents], parents.cpu().numpy()
-            sdf, rho = sdf[up], rho[up]
-            band = self._band(x.cpu().numpy(), sdf, shape)
-            free = torch.as_tensor(band, device=self.device)
-            el, gid, at = brick_elements(shape, free, _BAND_BRICK)
-            est = max(est, self._check_memory(el.n, el.n) + fine_bytes)
+            with self._stage("band set-up"):
+                n = int(np.prod(shape))
+                parents = parent_cells(shape, torch.arange(n, device=self.device))
+                x, up = state.x[parents], parents.cpu().numpy()
+                sdf, rho = sdf[up], rho[up]
+                band = self._band(x.cpu().numpy(), sdf, shape)
+                free = torch.as_tensor(band, device=self.device)
+                el, gid, at = brick_elements(shape, free, _BAND_BRICK)
+                est = max(est, self._check_memory(el.n, el.n) + fine_bytes)
             rho_band, sdf_band, _ = self._level_costs(shape, level, band, stage.sub(0.0, 0.3), view_scale)
-            # The cells outside the band add their data energy, the coarser level's data standing in for
-            # theirs, so that the gap is relative to the whole lattice's energy as on the grid.
-            rho[band], sdf[band] = rho_band, sdf_band
-            outside = np.ones(n, bool)
-            outside[band] = False
-            el.fixed_energy = float((rho[outside] * x.cpu().numpy()[outside]).sum())
-            gid_np, live = gid.cpu().numpy(), ~el.fixed
-            rho_vertices = rho[gid_np] * live.cpu().numpy()[:, None]
-            result = self._solve(el, rho_vertices, prolong_to_bricks(state, shape, gid, at), cap, stage.sub(0.3, 1.0))
-            x[gid[live]] = result.state.x[live]
-            if level:       # the whole level's state, for the next one's prolongation and warm start
-                full = prolong_state(state, shape)
-                full.y[:, :, gid[at]], full.lam[:, :, gid[at]] = result.state.y[:, :, at], result.state.lam[:, :, at]
-                state = SolverState(x, full.y, full.lam)
+            with self._stage("band set-up"):
+                # The cells outside the band add their data energy, the coarser level's data standing in
+                # for theirs, so that the gap is relative to the whole lattice's energy as on the grid.
+                rho[band], sdf[band] = rho_band, sdf_band
+                outside = np.ones(n, bool)
+                outside[band] = False
+                el.fixed_energy = float((rho[outside] * x.cpu().numpy()[outside]).sum())
+                gid_np, live = gid.cpu().numpy(), ~el.fixed
+                rho_vertices = rho[gid_np] * live.cpu().numpy()[:, None]
+                warm = prolong_to_bricks(state, shape, gid, at)
+            result = self._solve(el, rho_vertices, warm, cap, stage.sub(0.3, 1.0), finest=level == 0)
+            with self._stage("band set-up"):
+                x[gid[live]] = result.state.x[live]
+                if level:       # the whole level's state, for the next one's prolongation and warm start
+                    full = prolong_state(state, shape)
+                    full.y[:, :, gid[at]] = result.state.y[:, :, at]
+                    full.lam[:, :, gid[at]] = result.state.lam[:, :, at]
+                    state = SolverState(x, full.y, full.lam)
             history.append({"cells": n, "band_cells": len(band), "elements": len(at), "brick_cells": el.n,
                             "iterations": result.iterations,
                             "gap": round(result.gap, 6)})
         x = x.cpu().numpy()
-        mesh, shares = extract_grid(x, shapes[0], self.labels, self.h, self.origin, sdf)
+        with self._stage("extraction"):
+            mesh, shares = extract_grid(x, shapes[0], self.labels, self.h, self.origin, sdf)
         # As on the grid, ``iterations`` counts the finest level's and ``coarse_iterations`` the coarser ones'.
         coarse_iterations = self.info.get("coarse_iterations", 0) + sum(lv["iterations"] for lv in history[:-1])
         self.info.update(levels=history, h_min=round(self.h, 6), h_max=round(self.h * 2 ** top, 6),
@@ -449,7 +477,7 @@ class FusionProblem:
             rho, sdf = self._nodal_costs(mesh, stage.sub(0.0, 0.3))
             el = mesh.elements(self.device)
             level_cap = cap if level == levels - 1 else min(cap, _FEM_COARSE_ITERATIONS)
-            result = self._solve(el, rho, state, level_cap, stage.sub(0.3, 0.95))
+            result = self._solve(el, rho, state, level_cap, stage.sub(0.3, 0.95), finest=level == levels - 1)
             state, total_it = result.state, total_it + result.iterations
             history.append({"elements": len(mesh.tets), "vertices": len(mesh.vertices),
                             "iterations": result.iterations, "gap": round(result.gap, 6)})
@@ -468,8 +496,9 @@ class FusionProblem:
         x = state.x.cpu().numpy()
         occ = 1.0 - x[:, 0]
         occ[mesh.boundary_vertices] = 0.0
-        out, shares = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h,
-                                          self.origin, sdf=sdf)
+        with self._stage("extraction"):
+            out, shares = marching_tetrahedra(mesh.vertices, mesh.tets, occ, x[:, 1:], self.labels, self.h,
+                                              self.origin, sdf=sdf)
         # Element sizes as the vertices' spacings (the 1st / 99th percentiles: the extremes are Delaunay
         # slivers and the domain's corners).
         spacing = np.percentile(np.cbrt(_lumped_mass(mesh)), [1, 99]) * self.h

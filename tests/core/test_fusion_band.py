@@ -142,3 +142,11 @@ def test_the_band_stops_within_the_grids_fine_iterations(box_fusions):
 def test_bad_band_settings_are_refused_by_name(bad, word):
     with pytest.raises(InputError, match=word):
         FusionSettings(discretisation="band", **bad).validate()
+
+
+def test_the_cpu_time_is_reported_per_stage(box_fusions):
+    grid, band = (box_fusions[d].info["stage_cpu_seconds"] for d in ("grid", "band"))
+    shared = {"data term", "coarser solves", "finest solve", "extraction", "smoothing", "decimation", "other"}
+    assert set(grid) == shared and set(band) == shared | {"band set-up"}
+    assert all(v >= -0.01 for v in (*grid.values(), *band.values()))
+    assert band["finest solve"] > 0 and grid["finest solve"] > 0 and band["band set-up"] > 0

@@ -136,7 +136,7 @@ def _fused(args, viewset, lo, hi):
     bounds = (lo.tolist(), hi.tolist()) if args.crop < 1 else None
     mesh = fuse(viewset, FusionSettings(discretisation=args.method, cell_size=args.cell_size or None, bounds=bounds,
                                         labels="volume"))
-    info = {k: v for k, v in mesh.info.items() if isinstance(v, (int, float, str))}
+    info = {k: v for k, v in mesh.info.items() if isinstance(v, (int, float, str)) or k == "stage_cpu_seconds"}
     info["peak_mb"] = info["peak_memory_mb"]
     mesh = SemanticMesh(mesh.vertices.astype(np.float64) + mesh.offset, mesh.faces, face_labels=mesh.face_labels)
     if path is not None:
@@ -203,12 +203,13 @@ def _run_method(args):
         info = {**mesh.info, "seconds": time.perf_counter() - start, "peak_mb": _rss_mb() - base}
     else:                       # the command line's defaults (automatic domain), at --cell-size if given
         mesh, info = _fused(args, viewset, lo, hi)
-        start = time.perf_counter()
+        start, cpu = time.perf_counter(), time.process_time()
         labelled["views"] = view_labels(mesh, viewset, info["cell_size"])
         info["label_seconds"] = time.perf_counter() - start
+        info["stage_cpu_seconds"] = {**info.get("stage_cpu_seconds", {}), "view labels": time.process_time() - cpu}
     out = {"method": args.method, "faces": len(mesh.faces), "watertight": bool(mesh.is_watertight()),
-           **{k: info.get(k) for k in ("seconds", "label_seconds", "peak_mb", "elements", "unknowns", "iterations",
-                                       "coarse_iterations", "gap", "h_min", "cell_size")}}
+           **{k: info.get(k) for k in ("seconds", "label_seconds", "stage_cpu_seconds", "peak_mb", "elements",
+                                       "unknowns", "iterations", "coarse_iterations", "gap", "h_min", "cell_size")}}
     if args.evaluate:
         samples, labels = _truth_samples(city, truth, lo, hi)
         scores = _scores(mesh, [mesh.face_labels, *labelled.values()], samples, labels, lo, hi, diag, viewset.labels)
@@ -532,6 +533,31 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
         steps = " / ".join(f"{r['iterations']} ({r.get('coarse_iterations') or 0})" for r in (b, g))
         print(f"| {name} | {_fmt(b['h_min'])} | {b['unknowns'] / g['unknowns']:.3f} | {seconds:.2f} | "
               f"{diff('f@0.5')} | {diff('sem@0.5')} | {diff('sem@1.0')} | {steps} |")
+    _print_stages({f"{m} {name}": p[m] for name, p in pairs.items() if "full city" in name for m in ("band", "grid")})
+
+
+STAGES = ("data term", "coarser solves", "finest solve", "band set-up", "extraction", "smoothing", "decimation", "other")
+
+
+def _print_stages(runs: dict):
+    """CPU seconds per stage (fuse's stage_cpu_seconds; the view labels as the bench applies them after the
+    fusion), the fusion's total without and with them, and band / grid per pair of columns."""
+    runs = {name: r["stage_cpu_seconds"] for name, r in runs.items() if r.get("stage_cpu_seconds")}
+    if not runs:
+        return
+    names = list(runs)
+    rows = {stage: [runs[n].get(stage, 0.0) for n in names] for stage in STAGES}
+    rows["fusion"] = [sum(runs[n].get(stage, 0.0) for stage in STAGES) for n in names]
+    rows["view labels"] = [runs[n].get("view labels", 0.0) for n in names]
+    rows["fusion + view labels"] = [a + b for a, b in zip(rows["fusion"], rows["view labels"])]
+    pairs = [(i, i + 1) for i in range(0, len(names) - 1, 2)]
+    print("\nCPU seconds per stage (all threads of the fusing process):")
+    print("| stage | " + " | ".join(names) + "".join(f" | band / grid, {names[a].split(' ', 1)[1]}" for a, _ in pairs)
+          + " |")
+    print("|---" * (1 + len(names) + len(pairs)) + "|")
+    for stage, values in rows.items():
+        ratios = "".join(f" | {values[a] / values[b]:.2f}" if values[b] else " | -" for a, b in pairs)
+        print(f"| {stage} | " + " | ".join(f"{v:.1f}" for v in values) + ratios + " |")
 
 
 def main(argv=None):

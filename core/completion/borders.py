@@ -2,13 +2,15 @@
 
 A boundary point has an empty side: in its tangent plane, its 24 nearest neighbours leave an
 angular gap wider than 120 degrees (for random sampling inside a surface the chance is
-24 (2/3)^23, 0.2 %). A hole is enclosed by surface: looking from a rim point across its empty
-side, the far side of the rim is in view within the hole's size. Past an open border (a range
-scan's silhouette, the cut edge of a shell) there is nothing. Boundary points linked within a few
-spacings form loops, and a loop is open where most of its points see nothing across. Fill next to
-an open border is never a hole's fill. The stump of a thin part that a hole cut off (a wing tip)
-sees nothing across either, but its two faces both end there: a rim point with an observed sheet
-parallel to its own just behind it is a stump, not an open border.
+24 (2/3)^23, 0.2 %). Boundary points linked within a few spacings form loops. A hole's rim
+surrounds the missing surface, so its points' empty sides face the loop's own centre; an open
+border (a range scan's silhouette, the cut edge of a shell) surrounds the observed surface, so its
+points' empty sides face away from it. That holds at every loop's own scale, however near another
+part of the shape lies across the border. A loop wider than the largest hole to fill across
+which nothing is seen within that reach (a shell cut wide open) is open too. Fill next to an open
+border is never a hole's fill. The stump of a thin part that a hole cut off (a wing tip) faces
+away from its loop's centre as well, but its two faces both end there: a rim point with an
+observed sheet parallel to its own just behind it is a stump, not an open border.
 """
 from __future__ import annotations
 
@@ -20,11 +22,14 @@ from . import descriptor, surface_fit
 
 NEIGHBOURS = 24
 MIN_GAP = 2 * np.pi / 3   # widest angular gap between tangent-plane neighbours of a boundary point
-LINK = 3.0                # boundary points within this many spacings form one loop
+LINK = 6.0                # boundary points within this many spacings form one loop (a scan's silhouette
+                          # is jagged: linked at 3, it falls apart into short, nearly straight pieces
+                          # whose centre tells nothing)
 MIN_LOOP = 10             # shorter loops are sampling gaps, never open borders
 STUMP = 10.0              # spacings within which a thin part's far face ends at the same rim
 CONE = 1.0                # tan of the half-angle of the view across the empty side (45 degrees: a
                           # hole's far rim on a curved surface lies below the tangent plane)
+WIDE = 1.5                # x reach: a loop this wide that sees nothing across is open (no hole to fill)
 ACROSS = 40               # the view across samples the surface at 1/ACROSS of the reach, or at 2
                           # spacings if coarser: enough to see a far rim, and a bounded count per rim point
 
@@ -65,9 +70,11 @@ def _sees_across(rim, empty, points, tree, reach, near, chunk=512):
 
 
 def open_border_points(cloud: np.ndarray, spacing: float, reach: float, max_points: int = 100_000) -> np.ndarray:
-    """(M, 3) boundary points of ``cloud`` on open borders: loops across which nothing lies within
-    ``reach`` (the largest hole to fill). Large clouds are voxel-subsampled to about ``max_points``
-    first (a border is a curve; its shape survives)."""
+    """(M, 3) boundary points of ``cloud`` on open borders: loops whose points' empty sides mostly
+    face away from the loop's centre, or wider than ``WIDE`` x ``reach`` (``reach``: the largest
+    hole to fill) with nothing in view across most of them within ``reach``; stump points count
+    for neither. Large clouds are voxel-subsampled to about ``max_points`` first (a border is a
+    curve; its shape survives)."""
     points = cloud
     if len(cloud) > max_points:
         spacing *= np.sqrt(len(cloud) / max_points)
@@ -81,12 +88,16 @@ def open_border_points(cloud: np.ndarray, spacing: float, reach: float, max_poin
                                 directed=False)[1]
     coarse = points[descriptor.voxel_subsample(points, max(2 * spacing, reach / ACROSS))]
     coarse_tree = cKDTree(coarse)
-    blind = ~_sees_across(rim, empty, coarse, coarse_tree, reach, 3 * spacing)
-    if blind.any():
-        normals = surface_fit.pca_normals(coarse, coarse_tree)
-        rim_normals = normals[coarse_tree.query(rim)[1]]
-        blind[blind] = ~surface_fit.two_sided(rim[blind], rim_normals[blind], coarse, normals, coarse_tree,
-                                              STUMP * spacing, 2 * spacing)
+    normals = surface_fit.pca_normals(coarse, coarse_tree)
+    stump = surface_fit.two_sided(rim, normals[coarse_tree.query(rim)[1]], coarse, normals, coarse_tree,
+                                  STUMP * spacing, 2 * spacing)
     count = np.bincount(loop)
-    is_open = (np.bincount(loop, blind) > count / 2) & (count >= MIN_LOOP)
+    centre = np.stack([np.bincount(loop, rim[:, axis]) for axis in range(3)], 1) / count[:, None]
+    inward = centre[loop] - rim
+    outward = np.einsum("nc,nc->n", empty, inward) < 0
+    width = 2 * np.sqrt(np.bincount(loop, (inward ** 2).sum(1)) / count)      # a round loop's diameter
+    blind = ~_sees_across(rim, empty, coarse, coarse_tree, reach, 3 * spacing)
+    faces_out = np.bincount(loop, outward & ~stump) > count / 2
+    wide_blind = (np.bincount(loop, blind & ~stump) > count / 2) & (width > WIDE * reach)
+    is_open = (faces_out | wide_blind) & (count >= MIN_LOOP)
     return rim[is_open[loop]].astype(np.float32)

@@ -21,11 +21,13 @@ Per level (radius r, coarse to fine) and pass:
    locally where the cloud is sparser than elsewhere: nothing was missing there) or float above
    it (``surface_fit.floating``: off the plane of their nearest input points, as beside a thin
    plate or in a concave corner);
-6. open borders: the input's boundary loops across which no observed surface lies within
-   ``hole_reach`` (a range scan's silhouette, a shell's cut edge; ``borders``) are not holes: a
-   candidate whose nearest observed point is about as near such a border is dropped, and every new
-   point must also be surrounded by the *input* within ``hole_reach`` (not only by the fill), so a
-   fill that slipped past a border cannot enclose the next pass's ring;
+6. open borders: the input's boundary loops whose empty side faces away from the loop's own centre
+   (a range scan's silhouette surrounds the observed surface, a hole's rim the missing one), or
+   that are wider than any hole to fill and see nothing across within ``hole_reach`` (a shell's
+   cut edge; ``borders``), are not holes: a candidate whose nearest observed point is about as
+   near such a border is dropped (on every path), and every new point must also be surrounded by
+   the *input* within ``hole_reach`` (not only by the fill), so a fill that slipped past a border
+   cannot enclose the next pass's ring;
 7. the rim path: where a hole has cut off the end of a thin part (a wing tip), nothing surrounds
    the missing piece, so points that ``rim_votes`` other queries agree on skip the enclosure test
    if the thin part's far face also ends at the rim (``surface_fit.two_sided``; an open sheet's
@@ -319,12 +321,13 @@ def _predict_new(model, cfg, settings, support, base, queries, radius, input_tre
     keep = votes >= settings.min_votes
     candidates, votes = _voxel_average(candidates[keep], max(spacing, radius / (2 * cfg.grid)), votes[keep])
     strong = votes >= settings.rim_votes if settings.rim_votes else np.zeros(len(candidates), bool)
-    candidates, rim = _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings)
+    candidates = _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings)
     if border_tree is not None and len(candidates):
-        # past an open border the nearest observed point is on that border (a thin part's stump is
-        # one too, but the rim path has found its far face)
+        # past an open border the nearest observed point is on that border; the rim path too, since
+        # a range scan's thin part can show a parallel sheet behind its silhouette (a stump's loop
+        # is a hole's rim, ``borders``)
         away = border_tree.query(candidates)[0] > input_tree.query(candidates)[0] + settings.border_gap * spacing
-        candidates = candidates[away | rim]
+        candidates = candidates[away]
     if len(candidates):
         distance, nearest = input_tree.query(candidates)
         local = _local_spacing(input_tree, nearest)
@@ -369,16 +372,15 @@ def _off_input_surface_dropped(candidates, base, tree, radius, cell, settings):
 
 
 def _on_surface(candidates, strong, support, support_tree, base, radius, cell, settings):
-    """(candidates snapped onto their observed sheet, kept where that sheet surrounds them or, if
-    ``strong``ly voted, where they continue a thin part whose two faces both end at the rim; which
-    of them took that rim path).
+    """Candidates snapped onto their observed sheet, kept where that sheet surrounds them or, if
+    ``strong``ly voted, where they continue a thin part whose two faces both end at the rim.
 
     Surrounded twice: by the support (input and this level's fill) within ``enclosure`` level
     radii, so a wide hole closes ring by ring, and by the input alone within ``hole_reach``, so
     that a fill that leaked past an open border (a range scan's silhouette) does not enclose its
     own next ring: a hole is observed surface all round, an open border has none beyond it."""
     if len(candidates) == 0:
-        return candidates, np.zeros(0, bool)
+        return candidates
     # the snap and the far-face test (after a snap of up to ``max_shift``) look no farther round a candidate
     reach = max(settings.fit_radius, 1.0) * radius + settings.max_shift * cell
     near = cKDTree(candidates).query(support, distance_upper_bound=reach)[0] < reach
@@ -390,7 +392,7 @@ def _on_surface(candidates, strong, support, support_tree, base, radius, cell, s
                                                  max_offset=settings.max_rim_offset, max_bend=settings.max_bend)
     candidates, fitted, strong = candidates[ok], fitted[ok], strong[ok]
     if len(candidates) == 0 or not settings.min_sectors:
-        return candidates, np.zeros(len(candidates), bool)
+        return candidates
     coarse = descriptor.voxel_subsample(support, settings.enclosure * radius / SECTOR_SAMPLES)
     tree = cKDTree(support[coarse])
     keep = surface_fit.enclosed(candidates, fitted, support[coarse], tree, settings.enclosure * radius,
@@ -405,7 +407,7 @@ def _on_surface(candidates, strong, support, support_tree, base, radius, cell, s
         observed = coarse[coarse < len(base)]
         keep[rim] = surface_fit.two_sided(candidates[rim], fitted[rim], support[observed], normals[observed],
                                           cKDTree(support[observed]), radius, settings.sheet_band * cell)
-    return candidates[keep], rim[keep]
+    return candidates[keep]
 
 
 def _missing_cells(predicted, V_in, settings):

@@ -46,6 +46,43 @@ def test_an_open_border_is_told_from_a_hole_rim():
     assert len(found) > 100 and outer.mean() > 0.95 and not rim.any()
 
 
+def test_a_border_with_another_part_across_it_is_still_open():
+    # two discs 0.2 apart, as a range scan sees two parts of one shape: from each facing edge the
+    # other disc lies in view within reach, yet both edges face away from their loops' centres
+    # (measured: all the facing edge points are judged open; seeing across alone judged them rims)
+    rng = np.random.default_rng(2)
+    first = _disc(rng, 20_000, hole=((-0.1, 0.0), 0.1))
+    second = _disc(rng, 20_000) + np.float32([1.2, 0.0, 0.0])
+    cloud = np.concatenate([first, second])
+    spacing = float(np.median(cKDTree(cloud).query(cloud, k=5)[0][:, 4])) / 1.13
+    found = borders.open_border_points(cloud, spacing, reach=0.3)
+    facing = (np.abs(found[:, 0] - 0.6) < 0.12) & (np.abs(found[:, 1]) < 0.2)
+    rim = np.linalg.norm(found[:, :2] - [-0.1, 0.0], axis=1) < 0.1 + 3 * spacing
+    edge = cloud[borders.boundary(cloud, cKDTree(cloud))[0]]
+    in_view = (np.abs(edge[:, 0] - 0.6) < 0.12) & (np.abs(edge[:, 1]) < 0.2)
+    assert facing.sum() >= 0.9 * in_view.sum() > 20 and not rim.any()
+
+
+def _cut_sphere(rng, count, height):
+    """Random samples of a sphere of radius 0.5 without its cap above ``height``."""
+    xyz = rng.normal(size=(count, 3))
+    xyz = 0.5 * xyz / np.linalg.norm(xyz, axis=1, keepdims=True)
+    return xyz[xyz[:, 2] < height].astype(np.float32)
+
+
+@pytest.mark.parametrize("height, is_open", [(0.2, True), (0.46, False)])
+def test_a_shell_cut_wider_than_any_hole_is_open_and_a_small_cut_is_a_hole(height, is_open):
+    # both rims face their own centre; only the wide one (0.92 across, nothing in view within
+    # reach) is wider than a hole to fill
+    cloud = _cut_sphere(np.random.default_rng(3), 30_000, height)
+    spacing = float(np.median(cKDTree(cloud).query(cloud, k=5)[0][:, 4])) / 1.13
+    found = borders.open_border_points(cloud, spacing, reach=0.3)
+    edge = cloud[borders.boundary(cloud, cKDTree(cloud))[0]]
+    rim = (edge[:, 2] > height - 3 * spacing).sum()
+    assert rim > 20
+    assert len(found) >= 0.9 * rim if is_open else len(found) == 0
+
+
 @pytest.fixture(scope="module")
 def open_scan():
     """A one-sided range scan of a deformed sphere (generated) with a ball hole inside it."""
@@ -59,6 +96,18 @@ def test_a_range_scan_keeps_its_open_border_open_and_its_hole_is_filled(open_sca
     assert m["fringe"] <= 0.01
     assert m["stray"] <= 0.02
     assert m["hole_recall@1%"] >= 0.9
+
+
+def test_a_range_scan_whose_silhouette_sees_other_parts_gets_no_fill_along_it():
+    # a generated union of primitives seen from one side: across its silhouette lie other
+    # primitives (measured: fringe 0.078, 1,982 new points, 82 % outside every hole when loops
+    # were judged by what they see across; 0, 257 and 0 with loops judged by the way they face)
+    c = next(completion_eval.open_scan_cases(1))
+    points, is_new = complete(c.observed)
+    m = completion_eval.hole_metrics(points, is_new, c.removed, c.gt, c.dense, border=c.border)
+    assert m["fringe"] <= 0.01
+    assert m["stray"] <= 0.02
+    assert m["new_points"] >= 100
 
 
 def test_a_cloud_without_holes_gets_almost_nothing_and_says_so():

@@ -218,8 +218,10 @@ class MVSR(nn.Module):
 
     def _consistent(self, views, z, mu, omega, rhs_data, mask):
         """argmin_t ½‖C^½(A t − y)‖² + ½ μ ‖t − z‖², warm-started at z."""
-        return conjugate_gradient(lambda v: views.normal(v) + mu * v, rhs_data + mu * z, z, 1.0 / (omega + mu),
-                                  self.cg_iterations) * mask
+        def H(v):
+            return views.normal(v) + mu * v if torch.is_grad_enabled() else views.normal(v).addcmul_(v, mu)
+
+        return conjugate_gradient(H, rhs_data + mu * z, z, 1.0 / (omega + mu), self.cg_iterations) * mask
 
     def aggregate(self, t_sip: torch.Tensor, views: SparseViews, mask: torch.Tensor, tile=None):
         """The MVA steps from the SIP estimate; ``tile`` (texels) runs the convolutions tile by tile.
@@ -258,24 +260,36 @@ class MVSR(nn.Module):
 def conjugate_gradient(H, b, x, m_inv, iterations: int):
     """Preconditioned CG on H x = b, one independent system per batch item (sums over C, H, W)."""
     dims = tuple(range(1, b.dim()))
+    # At inference every full-size array is a buffer updated in place (the autograd graph needs
+    # fresh ones): a fresh 2048² texture costs ~50 MB of page faults, as much as a pass over it.
+    inplace = not torch.is_grad_enabled()
     r = b - H(x)
     z = m_inv * r
-    p = z
-    rz = (r * z).sum(dims, keepdim=True)
+    p = z.clone() if inplace else z
+    work = torch.empty_like(r) if inplace else None
+
+    def dot(u, v):
+        return (torch.mul(u, v, out=work) if inplace else u * v).sum(dims, keepdim=True)
+
+    rz = dot(r, z)
     for k in range(iterations):
-        # In place where the autograd graph allows (at inference): each full-size temporary of a
-        # 2048² texture is ~50 MB of memory traffic.
         Hp = H(p)
-        alpha = rz / (p * Hp).sum(dims, keepdim=True).clamp_min(1e-20)
-        if torch.is_grad_enabled():
-            x = x + alpha * p
-            r = r - alpha * Hp
-        else:
+        alpha = rz / dot(p, Hp).clamp_min(1e-20)
+        if inplace:
             x = x.addcmul(alpha, p) if k == 0 else x.addcmul_(alpha, p)
+        else:
+            x = x + alpha * p
+        if k == iterations - 1:
+            break
+        if inplace:
             r.addcmul_(alpha, Hp, value=-1.0)
-        z = m_inv * r
-        rz_new = (r * z).sum(dims, keepdim=True)
-        p = z + rz_new / rz.clamp_min(1e-20) * p
+            z = torch.mul(m_inv, r, out=z)
+        else:
+            r = r - alpha * Hp
+            z = m_inv * r
+        rz_new = dot(r, z)
+        beta = rz_new / rz.clamp_min(1e-20)
+        p = p.mul_(beta).add_(z) if inplace else z + beta * p
         rz = rz_new
     return x
 

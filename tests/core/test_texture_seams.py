@@ -52,11 +52,12 @@ def test_seam_gradient_is_minus_the_adjoint_of_its_divergence():
     D = ChartGradient(torch.from_numpy(lay.same_chart_right())[None, None],
                       torch.from_numpy(lay.same_chart_down())[None, None], torch.from_numpy(lay.seams))
     g = torch.Generator().manual_seed(0)
-    t = torch.rand((1, 3, size, size), generator=g)
-    gx, gy, gs = D.grad(t)
-    px, py, ps = (torch.rand(a.shape, generator=g) for a in (gx, gy, gs))
-    lhs = float((gx * px).sum() + (gy * py).sum() + (gs * ps).sum())
-    rhs = -float((t * D.div(px, py, ps)).sum())
+    t = torch.rand((1, 3, size, size), generator=g, dtype=torch.float64)
+    gi, gs = D.grad(t)
+    p = torch.rand(gi.shape, generator=g, dtype=torch.float64) * D.mask   # div acts on fields that vanish off the chart pairs
+    ps = torch.rand(gs.shape, generator=g, dtype=torch.float64)
+    lhs = float((gi * p).sum() + (gs * ps).sum())
+    rhs = -float((t * D.div(p, ps)).sum())
     assert lhs == pytest.approx(rhs, rel=1e-5)
     # ∇ᵀ∇ ≼ 2·diag(degree), the bound the per-texel steps rely on, also for the worst direction.
     deg = D.degree()
@@ -66,6 +67,47 @@ def test_seam_gradient_is_minus_the_adjoint_of_its_divergence():
         v = v / v.norm()
     for w in (v, torch.rand((1, 3, size, size), generator=g)):
         assert float((-D.div(*D.grad(w)) * w).sum()) <= float((2 * deg * w * w).sum()) * (1 + 1e-5)
+
+
+def test_tv_solver_matches_the_plain_condat_vu_iteration():
+    """The solver's in-place, buffered iteration is the textbook one, written out of place here."""
+    import scipy.sparse as sp
+
+    from hifi3d.core.texture.network import SparseViews
+    from hifi3d.core.texture.variational import DUAL_STEP, solve_tv
+
+    size = 32
+    mesh = split_quad(size)
+    lay = uv_layout(mesh, size)
+    D = ChartGradient(torch.from_numpy(lay.same_chart_right())[None, None],
+                      torch.from_numpy(lay.same_chart_down())[None, None], torch.from_numpy(lay.seams))
+    rng = np.random.default_rng(5)
+    texels = np.flatnonzero(lay.mask)
+    rows = 400
+    A = sp.csr_matrix((rng.random(rows * 6), (np.repeat(np.arange(rows), 6), rng.choice(texels, rows * 6))),
+                      shape=(rows, size * size), dtype=np.float32)
+    A = sp.diags(1 / np.asarray(A.sum(1)).ravel()) @ A
+    views = SparseViews(A.tocsr().astype(np.float32), rng.uniform(0.5, 1, rows).astype(np.float32),
+                        rng.random((rows, 3)).astype(np.float32), (1, size, size))
+    t0 = torch.rand((1, 3, size, size), generator=torch.Generator().manual_seed(1))
+    lam, iterations = 0.02, 12
+    out = solve_tv(views, t0, D, lam, iterations, tol=0.0)
+
+    omega = views.omega
+    sigma = DUAL_STEP * float(omega[omega > 0].mean())
+    tau = 0.99 / (0.5 * omega + 2 * sigma * D.degree()).clamp_min(1e-12)
+    t, t_bar = t0.clone(), t0.clone()
+    p, ps = torch.zeros_like(D.grad(t)[0]), torch.zeros_like(D.grad(t)[1])
+    for _ in range(iterations):
+        gi, gs = D.grad(t_bar)
+        p = p + sigma * gi
+        p = p / torch.clamp(p.square().sum((1, 2), keepdim=True).sqrt() / lam, min=1.0)
+        ps = ps + sigma * gs
+        ps = ps / torch.clamp(ps.square().sum(1, keepdim=True).sqrt() / lam, min=1.0)
+        t_new = (t - tau * (views.data_grad(t) - D.div(p, ps))).clamp(0, 1)
+        t_bar, t = 2 * t_new - t, t_new
+    assert float((out - t).abs().max()) < 1e-5
+    assert float((out - t0).abs().max()) > 0.01            # it moved
 
 
 def test_solid_texture_is_continuous_across_seams():

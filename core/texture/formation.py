@@ -13,7 +13,7 @@ filter), shared by all views. ``A_i = K_y K_x S_i`` then: ``S_i`` averages the s
 1/p of an LR pixel wide, and the separable kernel ``K`` weighs each cell by the integral of the
 kernel over it. Cells are as fine as the samples (p = q) while the Gaussian is narrow
 and coarser once it is wide; pixels whose kernel reaches off the surface get no row. The chain is
-multiplied out where the product is the smaller.
+multiplied out where the product is the smaller, and its product drops the texels too faint to matter.
 """
 from __future__ import annotations
 
@@ -39,6 +39,13 @@ EDGE_WEIGHT = 0.5
 BLUR_SUPPORT = 2.5        # the Gaussian is cut at this many sigmas (1 % of its mass per side)
 MAX_BLUR = 2.0            # LR pixels: the widest camera blur modelled
 MAX_WINDOW = 3.0          # LR pixels: the widest Blackman-Harris filter width modelled
+# A blurred pixel's row keeps the texels that weigh at least this fraction of its largest. The kernel
+# is separable, so the corners of its square support weigh the product of two tails: at 3e-3 the
+# 2048² timing case's operator (Gaussian 0.56 px) loses 42 % of its non-zeros and 0.16 % of each
+# row's weight (at most 0.5 %), and every product with it as much time. On generated spheres at
+# about 2 texels per photo pixel (x4 network, 4 seeds) it moved PSNR by -0.015 to +0.019 dB; 1e-2
+# by -0.056 to +0.106 dB.
+PRUNE = 3e-3
 BLACKMAN_HARRIS = (0.35875, 0.48829, 0.14128, 0.01168)
 
 
@@ -217,6 +224,22 @@ def multiplied_out(chain: SparseChain):
     return factors[0] if len(factors) == 1 else SparseChain(factors)
 
 
+def pruned(A: sp.csr_matrix, rel: float = PRUNE) -> sp.csr_matrix:
+    """``A`` without the entries below ``rel`` times their row's largest, each row rescaled to its sum."""
+    counts = np.diff(A.indptr)
+    filled = counts > 0
+    starts = A.indptr[:-1][filled]
+    keep = A.data >= np.repeat(rel * np.maximum.reduceat(A.data, starts), counts[filled])
+    kept = np.zeros(A.shape[0], np.int64)
+    kept[filled] = np.add.reduceat(keep, starts, dtype=np.int64)
+    indptr = np.zeros(A.shape[0] + 1, A.indptr.dtype)
+    np.cumsum(kept, out=indptr[1:])
+    data = A.data[keep]
+    # Every filled row keeps its largest entry, so none is left empty.
+    data *= np.repeat(np.add.reduceat(A.data, starts) / np.add.reduceat(data, indptr[:-1][filled]), kept[filled])
+    return sp.csr_matrix((data, A.indices[keep], indptr), shape=A.shape)
+
+
 def adjoint(A, x):
     """``Aᵀ x`` for a CSR matrix or a :class:`SparseChain` without forming ``Aᵀ``: scipy's transpose
     of a CSR factor is a free CSC view, whereas a CSR copy of it costs a sort of all non-zeros."""
@@ -336,6 +359,7 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
         p = cells_per_pixel(blur, q)
         Ky, Kx, cells = kernel_matrices(pixels, W, p, blur)
         A = multiplied_out(SparseChain([Ky, Kx, cell_matrix(mesh, ras, cells, (H * p, W * p), q // p, size)]))
+        A = A if isinstance(A, SparseChain) else pruned(A, PRUNE)
     else:
         A = cell_matrix(mesh, ras, pixels, (H, W), q, size)
     y = None if image is None else np.asarray(image, np.float32).reshape(-1, image.shape[-1])[pixels, :3]

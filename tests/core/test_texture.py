@@ -255,6 +255,31 @@ def test_learned_network_is_view_order_invariant_and_tiles_exactly():
     assert float((ref - run([0, 1, 2], tile=64)).abs().max()) < 1e-4
 
 
+def test_conjugate_gradient_in_place_at_inference_is_the_autograd_iteration():
+    from hifi3d.core.texture.network import conjugate_gradient
+
+    g = torch.Generator().manual_seed(0)
+    M = torch.rand(48, 48, generator=g, dtype=torch.float64)
+    H = M @ M.T + 4 * torch.eye(48, dtype=torch.float64)
+
+    def apply(v):                                    # one system per batch item over its (3, 4, 4) values
+        return (v.reshape(2, -1) @ H).reshape(v.shape)
+
+    b = torch.rand(2, 3, 4, 4, generator=g, dtype=torch.float64)
+    x0 = torch.zeros_like(b)
+    m_inv = (1 / torch.diagonal(H)).reshape(1, 3, 4, 4)
+    with torch.no_grad():
+        fast = conjugate_gradient(apply, b, x0, m_inv, 30)
+    assert float(x0.abs().max()) == 0.0              # the start is not overwritten
+    b.requires_grad_(True)
+    plain = conjugate_gradient(apply, b, x0, m_inv, 30)
+    torch.testing.assert_close(fast, plain.detach(), rtol=1e-8, atol=1e-10)   # rounding only
+    exact = torch.linalg.solve(H, b.detach().reshape(2, -1).T).T.reshape(b.shape)
+    torch.testing.assert_close(fast, exact, rtol=1e-6, atol=1e-8)
+    plain.sum().backward()
+    assert b.grad is not None and torch.isfinite(b.grad).all()
+
+
 def test_dead_leaves_textures_have_a_natural_spectrum_and_keep_seeds():
     """Dead leaves: power spectrum ∝ f^-2..-4 like photographs; asked for by name only."""
     from hifi3d.core.synth.textures import FAMILIES
@@ -500,9 +525,10 @@ def test_unique_inverse_matches_numpy(rng, span):
 
 @pytest.mark.parametrize("scale, sigma, factors", [(2, 0.4, 1), (4, 0.4, 2), (4, 1.5, 3)])
 def test_blurred_operator_is_multiplied_out_where_smaller(rng, scale, sigma, factors):
-    """A narrow kernel over few texels per pixel becomes one matrix, a wide one stays factored;
-    either way the operator is the chain's product."""
-    from hifi3d.core.texture.formation import SparseChain, cell_matrix, kernel_matrices, rasterize_view, usable_pixels
+    """A narrow kernel over few texels per pixel becomes one matrix (without its faint texels), a
+    wide one stays factored; either way the operator is the chain's product."""
+    from hifi3d.core.texture.formation import (SparseChain, cell_matrix, kernel_matrices, multiplied_out, pruned,
+                                               rasterize_view, usable_pixels)
 
     size, q = 128, 4
     mesh, cam = quad(), frontal_camera(size, scale, 0.3, 0.1)
@@ -515,7 +541,39 @@ def test_blurred_operator_is_multiplied_out_where_smaller(rng, scale, sigma, fac
     chain = SparseChain([Ky, Kx, cell_matrix(mesh, ras, cells, (cam.height * p, cam.width * p), q // p, size)])
     assert op.A.nnz <= chain.nnz
     x = rng.random((size * size, 3)).astype(np.float32)
-    np.testing.assert_allclose(op.A @ x, chain @ x, rtol=1e-5, atol=1e-6)
+    exact = multiplied_out(chain)
+    np.testing.assert_allclose(exact @ x, chain @ x, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(op.A @ x, (exact if factors > 1 else pruned(exact)) @ x, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(op.A @ x, chain @ x, rtol=5e-3)      # pruning moves at most 0.5 % of a row
+
+
+def test_pruning_drops_only_faint_texels_and_keeps_each_rows_weight(rng):
+    """Entries below PRUNE of their row's largest go, the rest of the row is rescaled to its sum;
+    on a narrow blur's product that removes the corners of the kernel's square support."""
+    import scipy.sparse as sp
+
+    from hifi3d.core.texture.formation import (PRUNE, cell_matrix, kernel_matrices, pruned, rasterize_view,
+                                               usable_pixels)
+
+    raw = sp.csr_matrix((rng.random(60).astype(np.float32) ** 6, rng.integers(0, 40, 60), [0, 20, 20, 60]),
+                        shape=(3, 40))
+    raw.sum_duplicates()
+    dense, out = raw.toarray(), pruned(raw).toarray()
+    np.testing.assert_allclose(out.sum(1), dense.sum(1), rtol=1e-6)
+    np.testing.assert_array_equal(out > 0, (dense > 0) & (dense >= PRUNE * dense.max(1, keepdims=True)))
+    assert (out > 0).sum() < (dense > 0).sum()
+    for row in (0, 2):                              # the kept entries, scaled by one factor per row
+        kept = out[row] > 0
+        ratio = out[row, kept] / dense[row, kept]
+        np.testing.assert_allclose(ratio, ratio[0], rtol=1e-6)
+
+    size = 128
+    mesh, cam = quad(), frontal_camera(size, 2, 0.3, 0.1)
+    ras, _ = rasterize_view(mesh, cam.scaled(4))
+    pixels, _ = usable_pixels(mesh, cam, ras, 4, 0.5)
+    Ky, Kx, cells = kernel_matrices(pixels, cam.width, 4, 0.5)
+    product = Ky @ (Kx @ cell_matrix(mesh, ras, cells, (cam.height * 4, cam.width * 4), 1, size))
+    assert build_view_operator(mesh, cam, size, 4, blur=0.5).A.nnz < 0.8 * product.nnz
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1.2])

@@ -54,7 +54,8 @@ def test_seam_gradient_is_minus_the_adjoint_of_its_divergence():
     g = torch.Generator().manual_seed(0)
     t = torch.rand((1, 3, size, size), generator=g, dtype=torch.float64)
     gi, gs = D.grad(t)
-    p = torch.rand(gi.shape, generator=g, dtype=torch.float64) * D.mask   # div acts on fields that vanish off the chart pairs
+    # div acts on fields that vanish off the same-chart pairs (as the gradient's do)
+    p = torch.rand(gi.shape, generator=g, dtype=torch.float64) * D.mask
     ps = torch.rand(gs.shape, generator=g, dtype=torch.float64)
     lhs = float((gi * p).sum() + (gs * ps).sum())
     rhs = -float((t * D.div(p, ps)).sum())

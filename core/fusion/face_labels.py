@@ -156,7 +156,8 @@ def view_labels(mesh: SemanticMesh, viewset: ViewSet, tolerance: float, prior_we
     measured depth lies within ``agreement * tolerance`` of the mesh's (:func:`class_evidence`,
     probabilities clipped at ``floor``) + ``prior_weight`` for the mesh's own (volumetric) label,
     smoothed by :func:`potts_labels`. ``tolerance`` is the cell size. The weights are the best of a
-    sweep on a generated city (seed 101; docs/benchmarks.md). ``mesh.vertices + mesh.offset`` must be
+    sweep on a generated city (seed 101; docs/benchmarks.md). ``mesh`` is fusion's, closed and oriented
+    outwards (each view rasterises only its faces turned towards it), ``mesh.vertices + mesh.offset``
     in the views' frame. ``evidence(vertices, faces, tolerance, floor, depth_agreement)`` may stand in
     for :func:`class_evidence` over ``viewset`` (a tiled job sums it over groups of views on its workers)."""
     if len(mesh.faces) == 0 or all(v.classes is None for v in viewset.views):

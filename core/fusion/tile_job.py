@@ -69,7 +69,7 @@ class _TileProblem(FusionProblem):
 
     def _costs(self, points_normalised, progress, spacing=None):
         rho, count, sdf, sdf_count = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L,
-                                                  self.h, self.settings.data, progress, spacing)
+                                                  self.h, self.settings.data, progress, spacing, self.evidence)
         seen = count[count > 0]
         own = float(np.median(seen)) if len(seen) else 1.0
         return rho * (own / self.view_scale), sdf, sdf_count
@@ -133,7 +133,7 @@ def evidence_task(vertices, faces, tolerance, floor, depth_agreement, lattice: L
     """Task: the class evidence (face_labels.class_evidence) of the views ``indices`` of the scene at ``source``
     that have depth, in the lattice's solving frame (as the untiled job labels with its own views)."""
     views = to_local(views_with_depth(read_tile_views(source, indices)), lattice.world_origin, lattice.rotation)
-    return class_evidence(vertices, faces, views, tolerance, floor, depth_agreement=depth_agreement)
+    return class_evidence(vertices, faces, views, tolerance, floor, depth_agreement=depth_agreement, closed=True)
 
 
 def label_groups(n_views: int) -> List[List[int]]:

@@ -1,5 +1,10 @@
 """Coarse-to-fine KAPLAN completion: add points only where the network sees missing surface.
 
+A noisy scan (``denoise.noise_level`` above ``max_noise`` spacings) is first replaced by a working
+copy moved onto its local surface (``denoise``); descriptors, network, filters and the new points all
+come from that copy, and the output keeps the input's own points. Below that level the copy costs
+more than it buys (at a noise of 0.1 % of the diagonal it raised stray on the generated validation).
+
 Per level (radius r, coarse to fine) and pass:
 
 1. the level's support = the input, voxel-subsampled to half a cell, plus the points this level
@@ -60,7 +65,7 @@ from ..errors import InputError
 from ..memory import check_memory
 from ..progress import as_progress
 from ..types import coordinate_dtype
-from . import borders, descriptor, surface_fit
+from . import borders, denoise, descriptor, surface_fit
 
 WEIGHTS = Path(__file__).parent / "weights" / "kaplan_unet.pt"
 MIN_POINTS = 100
@@ -114,6 +119,7 @@ class CompletionSettings:
     max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
     min_hole_points: int = 15            # a connected region of fewer new points is a sampling gap, not a hole
     input_drift: float = 1.0             # cells a point may lie off the input's own surface fitted at its hole's scale (0: no test)
+    max_noise: float = 0.2               # noise level (``denoise.noise_level``, spacings) above which the completion works on a denoised copy (0: never)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -183,6 +189,11 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     cloud = ((original - centre) / diag).astype(np.float32)
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
+    if settings.max_noise and denoise.noise_level(cloud, input_tree, spacing) > settings.max_noise:
+        progress(0.01, "denoising a working copy of the scan")
+        cloud = denoise.denoised(cloud, input_tree, spacing)
+        input_tree = cKDTree(cloud)
+        spacing = point_spacing(cloud, input_tree)
 
     levels = _levels(settings, cfg, spacing)
     _check_density(settings, cfg, spacing, count, progress)

@@ -42,7 +42,7 @@ def _neighbour_chunks(candidates, tree, points, radius, chunk):
         yield s, x, idx, ci, points[idx].astype(np.float64) - x[ci]
 
 
-def _nearest_pca(queries: np.ndarray, points: np.ndarray, tree: cKDTree, neighbours: int):
+def nearest_pca(queries: np.ndarray, points: np.ndarray, tree: cKDTree, neighbours: int):
     """Centre (N, 3), ascending eigenvalues (N, 3) and axes (N, 3, 3) of each query's k nearest points' scatter."""
     k = min(neighbours, len(points))
     near = points[tree.query(queries, k=k)[1]].astype(np.float64)
@@ -68,7 +68,7 @@ def pca_normals(points: np.ndarray, tree: cKDTree, neighbours: int = 12, where: 
     at = np.ones(len(points), bool) if where is None else where
     normals = np.zeros((len(points), 3), np.float32)
     if at.any():
-        normals[at] = _nearest_pca(points[at], points, tree, neighbours)[2][:, :, 0]
+        normals[at] = nearest_pca(points[at], points, tree, neighbours)[2][:, :, 0]
     return normals
 
 
@@ -194,7 +194,7 @@ def floating(candidates: np.ndarray, points: np.ndarray, tree: cKDTree, max_heig
     (beside a thin plate, in a concave corner) sits above a patch of observed points that are all
     below it. Few neighbours keep the rim of a hole on a thin part's face nearer than the far face.
     """
-    centre, eigval, eigvec = _nearest_pca(candidates, points, tree, neighbours)
+    centre, eigval, eigvec = nearest_pca(candidates, points, tree, neighbours)
     height = np.abs(np.einsum("nc,nc->n", candidates - centre, eigvec[:, :, 0]))
     return height > max_height * np.sqrt(eigval[:, 2])
 

@@ -8,7 +8,7 @@ concave corners off, and fill grows off the rounded corner). The output keeps th
 
 The noise level is the median RMS distance of a point's ``PROBE`` nearest neighbours to their own
 plane, in sampling spacings: few neighbours keep a curved surface's own bend out of it (at most
-0.035 on the generated validation shapes without noise, 0.11-0.15 with a noise of 0.1 % of the
+0.035 on the generated validation shapes without noise, 0.11-0.16 with a noise of 0.1 % of the
 diagonal, 0.22-0.27 with 0.25 %).
 """
 from __future__ import annotations

@@ -93,26 +93,32 @@ def rasterize(xy: np.ndarray, z: np.ndarray, faces: np.ndarray, height: int, wid
         # One pixel of slack each side: the exact float32 test below decides, as for a full scan.
         xl = np.maximum(np.ceil(lo) - 1, x0[f_row]).astype(np.int64)
         n = np.maximum(np.minimum(np.floor(hi) + 1, x1[f_row]).astype(np.int64) - xl + 1, 0)
-        f = np.repeat(f_row, n)
-        px = np.repeat(xl, n) + np.arange(len(f)) - np.repeat(np.cumsum(n) - n, n)
-        py = np.repeat(y_row, n)
-        dxf = px.astype(np.float32) - ax[f]
-        dyf = py.astype(np.float32) - ay[f]
-        l1 = k1[f, 0] * dxf + k1[f, 1] * dyf
-        l2 = k2[f, 0] * dxf + k2[f, 1] * dyf
+        # What is constant along a row is computed per row and repeated over its candidates (the
+        # same float32 operations as per candidate, so the same bits), and the candidates outside
+        # the triangle are masked rather than compressed out of every array.
+        def along(per_row):
+            return np.repeat(per_row, n)
+
+        px = along(xl - (np.cumsum(n) - n)) + np.arange(int(n.sum()))
+        dxf = px.astype(np.float32) - along(ax[f_row])
+        dyf = y_row.astype(np.float32) - ay[f_row]
+        l1 = along(k1[f_row, 0]) * dxf + along(k1[f_row, 1] * dyf)
+        l2 = along(k2[f_row, 0]) * dxf + along(k2[f_row, 1] * dyf)
         l0 = 1.0 - l1 - l2
         inside = (l0 >= tol) & (l1 >= tol) & (l2 >= tol)
-        f, px, py, l0, l1, l2 = f[inside], px[inside], py[inside], l0[inside], l1[inside], l2[inside]
         # Perspective correction: screen-space weights divided by depth, renormalised.
-        w0, w1, w2 = l0 * iz[f, 0], l1 * iz[f, 1], l2 * iz[f, 2]
+        w0, w1, w2 = l0 * along(iz[f_row, 0]), l1 * along(iz[f_row, 1]), l2 * along(iz[f_row, 2])
         wsum = w0 + w1 + w2
-        depth = 1.0 / wsum
-        pix = py * width + px
+        with np.errstate(divide="ignore"):
+            depth = 1.0 / wsum
+        depth[~inside] = np.inf
+        pix = along(y_row * width) + px
         np.minimum.at(best_depth, pix, depth)
-        win = np.nonzero(depth <= best_depth[pix])[0]
+        win = np.flatnonzero((depth <= best_depth[pix]) & inside)
         pw = pix[win]
-        best_face[pw] = f[win]
-        best_l[pw] = np.stack([w0[win], w1[win], w2[win]], 1) / wsum[win, None]
+        best_face[pw] = along(f_row)[win]
+        for k, w in enumerate((w0, w1, w2)):
+            best_l[pw, k] = w[win] / wsum[win]
         if progress is not None:
             progress(start / max(len(ids), 1), "rasterising")
     best_depth[best_face < 0] = np.inf

@@ -547,6 +547,66 @@ def test_blurred_operator_is_multiplied_out_where_smaller(rng, scale, sigma, fac
     np.testing.assert_allclose(op.A @ x, chain @ x, rtol=5e-3)      # pruning moves at most 0.5 % of a row
 
 
+def _summed_operator(mesh, cam, size, q, blur):
+    """A view's operator as the plain sum over each pixel's kernel cells, their samples and the
+    samples' bilinear taps (float64, duplicates summed by scipy): the reference for the fast build."""
+    import scipy.sparse as sp
+
+    from hifi3d.core.texture.formation import (bilinear_taps, blur_kernel, cells_per_pixel, texel_coords,
+                                               usable_pixels)
+
+    ras, _ = rasterize_view(mesh, cam.scaled(q))
+    pixels, _ = usable_pixels(mesh, cam, ras, q, blur)
+    p = cells_per_pixel(blur, q)
+    m, (first, w) = q // p, blur_kernel(blur, p)
+    taps, i = first + np.arange(len(w)), np.arange(m)
+    py, px = np.divmod(pixels, cam.width)
+    rows = ((p * py)[:, None, None, None, None] + taps[:, None, None, None]) * m + i[:, None]     # (n, L, 1, m, 1)
+    cols = ((p * px)[:, None, None, None, None] + taps[:, None, None]) * m + i                    # (n, 1, L, 1, m)
+    sample = (rows * cam.width * q + cols).reshape(-1)
+    weight = np.broadcast_to((np.outer(w, w) / m ** 2)[:, :, None, None].astype(np.float64),
+                             (len(pixels), len(w), len(w), m, m)).reshape(-1)
+    uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3)[sample], mesh.uv[ras.face.reshape(-1)[sample]])
+    tap_cols, tap_weights = bilinear_taps(*texel_coords(uv, size), size)
+    A = sp.csr_matrix(((weight[:, None] * tap_weights).reshape(-1), (np.repeat(np.arange(len(sample)) // (len(w) ** 2 * m * m), 4), tap_cols.reshape(-1))),
+                      shape=(len(pixels), size * size))
+    A.sum_duplicates()
+    A.eliminate_zeros()
+    return pixels, A
+
+
+@pytest.mark.parametrize("q, blur", [(4, 0.5), (4, 1.2), (4, 0.0), (2, 0.0), (4, "window")])
+def test_operator_build_is_the_plain_sum_of_its_taps(q, blur):
+    """The fast build (CSR without COO sorts, products over compact texels, pruning after them) gives
+    the plainly summed operator of an unwrapped sphere with seams: the same non-zeros, values to 1e-6."""
+    import scipy.sparse as sp
+
+    from hifi3d.core.texture.formation import BlackmanHarris, SparseChain, is_box, pruned
+
+    blur = BlackmanHarris(1.5) if blur == "window" else blur
+    mesh, size, w = xatlas_unwrap(_lat_long_sphere(), 256, padding=4), 256, 40
+    f = (w / 2) / np.tan(np.arcsin(1 / 2.4) * 1.05)
+    cam = Camera(np.array([[f, 0, (w - 1) / 2], [0, f, (w - 1) / 2], [0, 0, 1]]),
+                 look_at(np.array([0.3, -0.4, 1.1]) / np.linalg.norm([0.3, -0.4, 1.1]) * 1.2, np.zeros(3),
+                         up=(0, 0, 1)), w, w)
+    op = build_view_operator(mesh, cam, size, q, blur=blur)
+    pixels, expected = _summed_operator(mesh, cam, size, q, blur)
+    np.testing.assert_array_equal(op.pixels, pixels)
+    assert len(pixels) > 300
+    chain = isinstance(op.A, SparseChain)
+    if not chain and not is_box(blur):
+        expected = pruned(expected)
+    got = op.A.factors[0] if chain else op.A
+    for factor in getattr(op.A, "factors", [])[1:]:
+        got = got @ factor
+    got = sp.csr_matrix(got, dtype=np.float64)
+    got.eliminate_zeros()
+    got.sort_indices()
+    np.testing.assert_array_equal(got.indptr, expected.indptr)
+    np.testing.assert_array_equal(got.indices, expected.indices)
+    np.testing.assert_allclose(got.data, expected.data, rtol=0, atol=1e-6)
+
+
 def test_pruning_drops_only_faint_texels_and_keeps_each_rows_weight(rng):
     """Entries below PRUNE of their row's largest go, the rest of the row is rescaled to its sum;
     on a narrow blur's product that removes the corners of the kernel's square support."""

@@ -186,14 +186,18 @@ def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray, wide
     ras, _ = rasterize_view(mesh, crop.scaled(SAMPLES))
     pixels, c = usable_pixels(mesh, crop, ras, SAMPLES, widest)
     grid = (crop.height, crop.width)
-    keep = np.ones(len(pixels), bool)
     levels = [(p, min(sigma, widest)) for p, sigma in _LEVELS]
-    for p, sigma in levels:     # a cell with a tap outside the window reads texels not solved for
-        keep &= _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[2]
+    # A cell with a tap outside the window reads texels not solved for.
+    found = {p: _window_cells(mesh, ras, pixels, grid, p, sigma, size, window) for p, sigma in levels}
+    keep = np.logical_and.reduce([k for _, _, k in found.values()])
     if not keep.any():
         return None
     pixels, c = pixels[keep], c[keep]
-    cells = {p: _window_cells(mesh, ras, pixels, grid, p, sigma, size, window)[:2] for p, sigma in levels}
+    cells = {}
+    for p, sigma in levels:     # the kept pixels' cells are among those found: their rows, not a second build
+        every, S, _ = found[p]
+        used = kernel_matrices(pixels, crop.width, p, sigma)[2]
+        cells[p] = (used, S[np.searchsorted(every, used)])
     image = np.asarray(view.image[lo[1]:hi[1], lo[0]:hi[0], :3], np.float32)
     return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c)
 

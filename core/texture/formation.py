@@ -282,7 +282,7 @@ def cell_matrix(mesh: TriMesh, ras, cells: np.ndarray, grid: tuple, m: int, size
 
     The samples' taps are gathered cell by cell into CSR directly (no COO sort); the mean over a
     cell's samples is a sparse product, which sums their shared texels faster than sorting the rows."""
-    Hc, Wc = grid
+    Wc = grid[1]
     i = np.arange(m)
     corner = cells * m if m == 1 else (cells // Wc) * (Wc * m * m) + (cells % Wc) * m   # a cell's first sample
     samples = (corner[:, None] + (i[:, None] * (Wc * m) + i).reshape(-1)).reshape(-1)

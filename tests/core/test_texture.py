@@ -568,7 +568,8 @@ def _summed_operator(mesh, cam, size, q, blur):
                              (len(pixels), len(w), len(w), m, m)).reshape(-1)
     uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3)[sample], mesh.uv[ras.face.reshape(-1)[sample]])
     tap_cols, tap_weights = bilinear_taps(*texel_coords(uv, size), size)
-    A = sp.csr_matrix(((weight[:, None] * tap_weights).reshape(-1), (np.repeat(np.arange(len(sample)) // (len(w) ** 2 * m * m), 4), tap_cols.reshape(-1))),
+    row = np.repeat(np.arange(len(sample)) // (len(w) ** 2 * m * m), 4)       # 4 taps per sample
+    A = sp.csr_matrix(((weight[:, None] * tap_weights).reshape(-1), (row, tap_cols.reshape(-1))),
                       shape=(len(pixels), size * size))
     A.sum_duplicates()
     A.eliminate_zeros()

@@ -45,12 +45,16 @@ def test_seam_pairs_join_the_texels_of_a_shared_edge():
     assert len(seam_pairs(one, size)) == 0
 
 
+def _split_quad_gradient(size):
+    """The layout of :func:`split_quad` and its seam-coupled gradient."""
+    lay = uv_layout(split_quad(size), size)
+    return lay, ChartGradient(torch.from_numpy(lay.same_chart_right())[None, None],
+                              torch.from_numpy(lay.same_chart_down())[None, None], torch.from_numpy(lay.seams))
+
+
 def test_seam_gradient_is_minus_the_adjoint_of_its_divergence():
     size = 32
-    mesh = split_quad(size)
-    lay = uv_layout(mesh, size)
-    D = ChartGradient(torch.from_numpy(lay.same_chart_right())[None, None],
-                      torch.from_numpy(lay.same_chart_down())[None, None], torch.from_numpy(lay.seams))
+    _, D = _split_quad_gradient(size)
     g = torch.Generator().manual_seed(0)
     t = torch.rand((1, 3, size, size), generator=g, dtype=torch.float64)
     gi, gs = D.grad(t)
@@ -78,10 +82,7 @@ def test_tv_solver_matches_the_plain_condat_vu_iteration():
     from hifi3d.core.texture.variational import DUAL_STEP, solve_tv
 
     size = 32
-    mesh = split_quad(size)
-    lay = uv_layout(mesh, size)
-    D = ChartGradient(torch.from_numpy(lay.same_chart_right())[None, None],
-                      torch.from_numpy(lay.same_chart_down())[None, None], torch.from_numpy(lay.seams))
+    lay, D = _split_quad_gradient(size)
     rng = np.random.default_rng(5)
     texels = np.flatnonzero(lay.mask)
     rows = 400

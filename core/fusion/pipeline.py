@@ -203,11 +203,15 @@ class FusionProblem:
             stages = self.info.setdefault("stage_cpu_seconds", {})
             stages[name] = round(stages.get(name, 0.0) + time.process_time() - start, 3)
 
+    def _samples(self, points, cell, progress, spacing=None):
+        """data_term.sample_costs of ``points`` (the solving frame) at ``cell``, on the prepared views."""
+        with self._stage("data term"):
+            return sample_costs(points, self.viewset, self.L, cell, self.settings.data, progress, spacing,
+                                self.evidence)
+
     def _costs(self, points_normalised, progress, spacing=None):
         """(rho, summed band signed distance, its view count) of the samples (``spacing``: see sample_costs)."""
-        with self._stage("data term"):
-            rho, _, sdf, sdf_count = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L,
-                                                  self.h, self.settings.data, progress, spacing, self.evidence)
+        rho, _, sdf, sdf_count = self._samples(self.origin + points_normalised * self.h, self.h, progress, spacing)
         return rho, sdf, sdf_count
 
     def _boundary_bias(self, rho, points, mass, height=None):
@@ -331,9 +335,7 @@ class FusionProblem:
         h = self.h * 2 ** level
         ids = np.arange(int(np.prod(shape))) if cells is None else cells
         centres = np.stack(np.unravel_index(ids, shape), -1) + 0.5
-        with self._stage("data term"):
-            rho, count, sdf, sdf_count = sample_costs(self.origin + centres * h, self.viewset, self.L, h,
-                                                      self.settings.data, progress, evidence=self.evidence)
+        rho, count, sdf, sdf_count = self._samples(self.origin + centres * h, h, progress)
         seen = count[count > 0]
         own = float(np.median(seen)) if len(seen) else 1.0
         if view_scale is not None:

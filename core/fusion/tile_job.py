@@ -68,8 +68,7 @@ class _TileProblem(FusionProblem):
         self.view_scale = lattice.view_scale
 
     def _costs(self, points_normalised, progress, spacing=None):
-        rho, count, sdf, sdf_count = sample_costs(self.origin + points_normalised * self.h, self.viewset, self.L,
-                                                  self.h, self.settings.data, progress, spacing, self.evidence)
+        rho, count, sdf, sdf_count = self._samples(self.origin + points_normalised * self.h, self.h, progress, spacing)
         seen = count[count > 0]
         own = float(np.median(seen)) if len(seen) else 1.0
         return rho * (own / self.view_scale), sdf, sdf_count

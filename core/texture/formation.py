@@ -398,14 +398,42 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
     return ViewOperator(A, pixels, weight, (H, W), y)
 
 
-def operator_nnz_estimate(cameras: List[Camera], q: int, blur=0.0) -> int:
-    """Upper bound on the non-zeros of all views' operators (4 taps per sample, plus the blur kernel)."""
-    per_pixel = 4 * q * q
+def kernel_width(blur) -> float:
+    """Photo pixels that one pixel's kernel spans along an axis."""
+    if is_box(blur):
+        return 1.0
+    if isinstance(blur, BlackmanHarris):
+        return 2.0 * blur.width
+    return 1.0 + 2.0 * BLUR_SUPPORT * blur
+
+
+def operator_nnz_estimate(mesh: TriMesh, cameras: List[Camera], size: int, q: int, blur=0.0,
+                          visible: Optional[List[np.ndarray]] = None) -> int:
+    """Upper bound on the non-zeros of all views' operators, from the mesh's footprint in each photo.
+
+    Per face: its pixels times the entries one pixel's row can hold there, the texels under its
+    kernel or the factored chain's taps, whichever is fewer (counting every pixel at the chain's
+    taps asked 3-8x the operators' size). ``visible``: per camera, the faces that win the depth
+    test; else every face in front of it, capped at the photo's pixels.
+    """
+    chain = 4 * q * q
     if not is_box(blur):
         p = cells_per_pixel(blur, q)
-        taps = len(blur_kernel(blur, p)[1])
-        per_pixel += (p + 1) * taps
-    return sum(per_pixel * c.width * c.height for c in cameras)
+        chain += (p + 1) * len(blur_kernel(blur, p)[1])
+    width = kernel_width(blur)
+    if mesh.uv is not None:
+        texels = _area(mesh.uv.astype(np.float64) * size)
+    else:                        # an unwrap packs the surface at one density, into at most the whole square
+        area = _area(mesh.vertices[mesh.faces])
+        texels = area * (size * size / max(area.sum(), 1e-30))
+    total = 0.0
+    for i, camera in enumerate(cameras):
+        pixels = projected_areas(mesh, camera, None if visible is None else visible[i])
+        seen = pixels > 0
+        side = np.sqrt(texels[seen] / pixels[seen])          # texels per photo pixel along an axis
+        entries = pixels[seen] @ np.minimum(chain, (side * width + 2.0) ** 2)
+        total += entries * min(1.0, camera.width * camera.height / max(pixels.sum(), 1e-30))
+    return int(np.ceil(total))
 
 
 def _stack(factors: list, last: bool):
@@ -486,23 +514,40 @@ def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int, blur
     return img.astype(np.float32)
 
 
+def _area(p: np.ndarray) -> np.ndarray:
+    """(F,) areas of triangles given as (F, 3, 2) or (F, 3, 3) corners."""
+    e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
+    if p.shape[-1] == 2:
+        return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+    return 0.5 * np.linalg.norm(np.cross(e1, e2), axis=1)
+
+
+def projected_areas(mesh: TriMesh, camera: Camera, visible: Optional[np.ndarray] = None) -> np.ndarray:
+    """Per face: its area in ``camera``'s photo, in pixels (0 where not ``visible``). Without it, the
+    faces in front of the camera that turn the more common way: on a closed mesh those facing it."""
+    xy, z = camera.project(mesh.vertices)
+    corners = xy[mesh.faces]
+    if visible is None:
+        e1, e2 = corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0]
+        turn = np.nan_to_num(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
+        ahead = (z[mesh.faces] > 0).all(axis=1)
+        way = np.sign(np.sum(np.where(ahead, np.maximum(turn, 0), 0)) - np.sum(np.where(ahead, np.maximum(-turn, 0), 0)))
+        visible = ahead & (np.sign(turn) == (way or 1))
+    pix = _area(corners)
+    return np.where(visible & np.isfinite(pix), pix, 0.0)
+
+
 def face_footprints(mesh: TriMesh, camera: Camera, size: int, visible: Optional[np.ndarray] = None) -> np.ndarray:
     """Per face: photo pixels per texel of a ``size``² texture in this view (0 where not visible).
 
     Cheap native-scale probe (one rasterisation at the photo's resolution, unless ``visible`` gives
     the faces that win the depth test somewhere): projected triangle area over UV triangle area.
     """
-    xy, z = camera.project(mesh.vertices)
     if visible is None:
+        xy, z = camera.project(mesh.vertices)
         ras = rasterize(xy, z, mesh.faces, camera.height, camera.width)
         visible = np.bincount(ras.face[ras.hit], minlength=len(mesh.faces)) > 0
-
-    def area(p):
-        e1, e2 = p[:, 1] - p[:, 0], p[:, 2] - p[:, 0]
-        return 0.5 * np.abs(e1[:, 0] * e2[:, 1] - e1[:, 1] * e2[:, 0])
-
-    pix = area(xy[mesh.faces])
-    tex = area(mesh.uv.astype(np.float64) * size)
+    pix = projected_areas(mesh, camera, visible)
+    tex = _area(mesh.uv.astype(np.float64) * size)
     with np.errstate(divide="ignore", invalid="ignore"):
-        out = np.where(visible & (tex > 0) & np.isfinite(pix), pix / tex, 0.0)
-    return out
+        return np.where((pix > 0) & (tex > 0), pix / tex, 0.0)

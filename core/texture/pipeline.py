@@ -15,7 +15,7 @@ from ..memory import check_memory
 from ..progress import as_progress
 from ..types import TriMesh, View
 from .agreement import check_agreement
-from .blur import COARSE, CYCLES_FILTER, Blur, BlurEstimate, check_blur, estimate_blur
+from .blur import Blur, BlurEstimate, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
 from .layout import UVLayout, agreeing_seams, push_pull, uv_layout, xatlas_unwrap
@@ -127,10 +127,11 @@ def unwrap(mesh: TriMesh, size: int) -> TriMesh:
     return xatlas_unwrap(mesh, size, padding=max(8, size // 256))
 
 
-def _estimate_bytes(views, size, q, method, blur: Blur) -> float:
-    # "auto": the widest operator it may choose (the finest cells serve blurs up to 1 px); blend: the box.
-    sigmas = (0.0,) if method == "blend" else COARSE + (0.95, CYCLES_FILTER) if blur == "auto" else (blur,)
-    nnz = max(operator_nnz_estimate([v.camera for v in views], q, s) for s in sigmas)
+def _estimate_bytes(mesh, views, size, q, method, blur: Blur, visible=None) -> float:
+    """``blur`` "auto" counts as the box, the narrowest it may choose: the estimate is checked again with
+    the blur it reads, before any operator is built."""
+    blur = 0.0 if method == "blend" or blur == "auto" else blur
+    nnz = operator_nnz_estimate(mesh, [v.camera for v in views], size, q, blur, visible)
     ops = nnz * 12 * (2 if method == "blend" else 3)            # CSR values + indices, A and Aᵀ
     per_texture = size * size * 3 * 4
     work = {"blend": 4, "variational": 12, "learned": 14}[method] * per_texture
@@ -289,17 +290,19 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
 
     device = torch_device(settings.device)
 
-    def check_fits(views, size):
-        # x4 (unless fixed) bounds the estimate, since the scale is only known after the probe.
-        check_memory(_estimate_bytes(views, size, settings.scale or 4, method, blur), f"a {size}x{size} {method} "
-                     f"texture from {len(views)} views", "choose a smaller texture size, fewer views or smaller photos")
+    def check_fits(views, size, blur, visible=None, scale=settings.scale or 4):
+        # x4 (unless fixed) bounds the estimate until the probe has measured the scale.
+        check_memory(_estimate_bytes(mesh, views, size, scale, method, blur, visible),
+                     f"a {size}x{size} {method} texture from {len(views)} views",
+                     "choose a smaller texture size, fewer views or smaller photos")
 
     if size != "auto":
-        check_fits(views, int(size))        # first of all: even the agreement check scales with the views
+        check_fits(views, int(size), blur)  # first of all: even the agreement check scales with the views
     views, left_out, visible = check_agreement(mesh, views, progress.sub(0.0, 0.02))
     # Settled before the unwrap and the solve, which scale with the size.
     size = texture_size(mesh, [v.camera for v in views], size, visible=visible)
-    check_fits(views, size)
+    check_fits(views, size, blur, visible)
+    faces_seen = dict(zip((v.name for v in views), visible))
 
     unwrapped = mesh.uv is None
     if unwrapped:
@@ -324,6 +327,8 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
                                  progress.sub(0.2, 0.3))
     else:
         estimate = BlurEstimate(blur, "given")
+    if blur == "auto" and method != "blend":
+        check_fits(views, size, estimate.sigma, [faces_seen[v.name] for v in views], scale)
     ops_hr = build_operators(mesh, views, size, scale, progress.sub(0.3, 0.5), estimate.sigma)
     footprint = best_footprint(ops_hr)
     stacked = StackedOperator.of(ops_hr)

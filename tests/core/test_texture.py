@@ -9,7 +9,8 @@ from hifi3d.core.errors import InputError  # noqa: E402
 from hifi3d.core.colour import decode_curve, encode_curve, linear_to_srgb  # noqa: E402
 from hifi3d.core.synth.textures import procedural_texture  # noqa: E402
 from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
-from hifi3d.core.texture.formation import EDGE_WEIGHT, build_view_operator, rasterize_view, render_view  # noqa: E402
+from hifi3d.core.texture.formation import (EDGE_WEIGHT, BlackmanHarris, build_view_operator, rasterize_view,  # noqa: E402
+                                           render_view)
 from hifi3d.core.texture.layout import push_pull, uv_layout, xatlas_unwrap  # noqa: E402
 from hifi3d.core.texture.network import srgb_decode, srgb_encode  # noqa: E402
 from hifi3d.core.texture.raster import rasterize  # noqa: E402
@@ -635,6 +636,47 @@ def test_pruning_drops_only_faint_texels_and_keeps_each_rows_weight(rng):
     Ky, Kx, cells = kernel_matrices(pixels, cam.width, 4, 0.5)
     product = Ky @ (Kx @ cell_matrix(mesh, ras, cells, (cam.height * 4, cam.width * 4), 1, size))
     assert build_view_operator(mesh, cam, size, 4, blur=0.5).A.nnz < 0.8 * product.nnz
+
+
+@pytest.mark.parametrize("blur", [0.0, 0.3, 1.0, BlackmanHarris(1.5)])
+def test_operator_size_estimate_bounds_the_operators_closely(blur):
+    """From the faces each view sees: at least the built operators' non-zeros, at most 2.6x (counting
+    every pixel of the photo at the chain's taps asked 3-8x)."""
+    from hifi3d.core.texture.agreement import visible_faces
+    from hifi3d.core.texture.formation import SparseChain, operator_nnz_estimate
+
+    mesh = xatlas_unwrap(_lat_long_sphere(), 512, 4)
+    cams = [v.camera for v in _orbit_views(mesh, n=3, width=128, depth=False, seed=2)]
+    built = sum(sum(f.nnz for f in A.factors) if isinstance(A, SparseChain) else A.nnz
+                for A in (build_view_operator(mesh, c, 512, 4, None, blur).A for c in cams))
+    seen = operator_nnz_estimate(mesh, cams, 512, 4, blur, [visible_faces(mesh, c) for c in cams])
+    assert built <= seen <= 2.6 * built
+    assert built <= operator_nnz_estimate(mesh, cams, 512, 4, blur) <= 3 * seen     # before any rasterisation
+
+
+def test_auto_blur_is_checked_against_memory_with_the_blur_it_reads(monkeypatch):
+    """The estimate first counts the box, the narrowest blur "auto" may choose, and again with the blur
+    read, before any full-size operator is built."""
+    from hifi3d.core import memory
+    from hifi3d.core.texture import pipeline
+    from hifi3d.core.texture.blur import BlurEstimate
+
+    mesh = xatlas_unwrap(_lat_long_sphere(), 256, 4)
+    views = _orbit_views(mesh, n=3, width=64, depth=False, seed=3)
+    box = pipeline._estimate_bytes(mesh, views, 256, 4, "variational", 0.0)
+    wide = pipeline._estimate_bytes(mesh, views, 256, 4, "variational", 2.0)
+    assert pipeline._estimate_bytes(mesh, views, 256, 4, "variational", "auto") == box < wide
+    monkeypatch.setattr(memory, "available_bytes", lambda: int((box + wide) / 2 / 0.8))
+    monkeypatch.setattr(pipeline, "estimate_blur", lambda *a: BlurEstimate(2.0, "estimated"))
+    build = pipeline.build_operators
+
+    def full_size_last(mesh, views, size, *rest):
+        assert size < 256, "the full-size operators were built before the memory check"
+        return build(mesh, views, size, *rest)
+
+    monkeypatch.setattr(pipeline, "build_operators", full_size_last)
+    with pytest.raises(InputError, match="a 256x256 variational texture from 3 views needs about"):
+        super_resolve(mesh, views, 256, "variational", TextureSettings(scale=4, register=False))
 
 
 @pytest.mark.parametrize("sigma", [0.0, 1.2])

@@ -153,7 +153,9 @@ def brick_elements(shape, free: torch.Tensor, size: int = 4) -> Tuple[Elements, 
         stride = size ** (2 - axis)
         last = local[:, axis].repeat(len(bricks)) == size - 1
         assert bool((nb[brick[has & last]] >= 0).all()), "a band vertex outside the bricks"
-        nexts.append(nb.clamp(min=0))
+        # a brick with no next brick is its own: its last layer's differences are masked, and the adjoint's
+        # border terms (solver._BrickGradient) go back out of the brick they went into
+        nexts.append(torch.where(nb >= 0, nb, torch.arange(len(bricks), device=dev)))
         masks.append(has.float())
         ahead_id = torch.where(last, nexts[-1][brick] * s3 + within - (size - 1) * stride, own + stride)
         stencil.append(torch.where(has, ahead_id, own))

@@ -33,7 +33,7 @@ from .wulff import ShapeBank
 class Bricks:
     """A lattice in cubes of ``size``^3 cells, vertex = element = brick cell in (brick, i, j, k) order;
     an element's differences are those of ``mask`` (3, B, s, s, s) (0 = left out), the +axis
-    neighbour of a brick's last layer the first layer of brick ``next[axis]``."""
+    neighbour of a brick's last layer the first layer of brick ``next[axis]`` (itself where there is none)."""
     size: int
     next: torch.Tensor     # (3, B) int64
     mask: torch.Tensor     # (3, B, s, s, s) float
@@ -190,39 +190,63 @@ class _GridGradient:
 
 
 class _BrickGradient:
-    """grad on a lattice in bricks (:class:`Bricks`): forward differences by slicing inside each brick,
-    the last layer's against the next brick's first layer (one gather per axis), times the mask; the
-    adjoint scatters that layer back with one index_add_ per axis (each brick has one next brick)."""
+    """grad on a lattice in bricks (:class:`Bricks`), x (L, V) in brick order. Per axis one forward
+    difference over the whole flat field at the axis's stride inside a brick (s^2, s, 1: one long
+    contiguous pass, where slicing inside the bricks runs on rows of s - 1 floats that barely
+    vectorise), then the last layer's, which reached into the next block, redone against the next
+    brick's first layer (one gather per axis). The adjoint slices inside the bricks (a flat shift
+    there would need the last layer taken back out: one pass more) and scatters the last layer to
+    the next brick (one index_add_ per axis; each brick has one next brick).
+
+    In the iteration the mask costs two passes over the dual field; most of its zeros lie on the
+    brick cells that are no element, whose duals the solver keeps at 0 by a zero step size. So
+    :meth:`differences` zeroes only the few masked differences of elements (the lattice's border,
+    ``border``), and :meth:`adjoint` takes w zero on the cells that are no element and takes the
+    border's terms back out; :meth:`apply` is the masked operator."""
 
     def __init__(self, bricks: Bricks):
         self.b = bricks
-        self.shape = (bricks.next.shape[1],) + (bricks.size,) * 3
-        self._w = None
+        B, s = bricks.next.shape[1], bricks.size
+        self.shape = (B,) + (s,) * 3
+        mask = bricks.mask.reshape(3, -1)
+        V = mask.shape[1]
+        self.elements = mask.amax(0) > 0                     # (V,) cells with a difference
+        self.border = torch.nonzero(((mask == 0) & self.elements).reshape(-1))[:, 0]     # into (3, V)
+        axis, cell = self.border // V, self.border % V
+        stride = s ** (2 - axis)
+        layer = (cell % s ** 3) // stride % s
+        ahead = bricks.next[axis, cell // s ** 3] * s ** 3 + cell % s ** 3 - (s - 1) * stride
+        self.border_cells, self.border_ahead = cell, torch.where(layer == s - 1, ahead, cell + stride)
 
-    def apply(self, x, out=None):
-        L, s = x.shape[0], self.b.size
-        out = torch.empty(L, 3, x.shape[1], device=x.device, dtype=x.dtype) if out is None else out
+    def differences(self, x, out=None):
+        """The forward differences, masked only at ``border``: on the cells that are no element they hold
+        finite values of no meaning."""
+        L, s, V = x.shape[0], self.b.size, x.shape[1]
+        out = torch.empty(L, 3, V, device=x.device, dtype=x.dtype) if out is None else out
         v, o = x.view(L, *self.shape), out.view(L, 3, *self.shape)
         for axis in range(3):
-            oa, d = o[:, axis], axis + 2
-            torch.sub(v.narrow(d, 1, s - 1), v.narrow(d, 0, s - 1), out=oa.narrow(d, 0, s - 1))
+            stride, d = s ** (2 - axis), axis + 2
+            torch.sub(x[:, stride:], x[:, :V - stride], out=out[:, axis, :V - stride])
             torch.sub(v.narrow(d, 0, 1).index_select(1, self.b.next[axis]), v.narrow(d, s - 1, 1),
-                      out=oa.narrow(d, s - 1, 1))
-        return out.view(L, 3, *self.shape).mul_(self.b.mask).view(L, 3, -1)
+                      out=o[:, axis].narrow(d, s - 1, 1))
+        return out.view(L, -1).index_fill_(1, self.border, 0).view(L, 3, V)
+
+    def apply(self, x, out=None):
+        return self.differences(x, out).view(x.shape[0], 3, *self.shape).mul_(self.b.mask).view(x.shape[0], 3, -1)
 
     def adjoint(self, w, out=None, plus=None):
+        """plus + G^T w for w (L, 3, V) that is 0 on the cells that are no element."""
         L, s = w.shape[0], self.b.size
         out = torch.empty(L, w.shape[2], device=w.device, dtype=w.dtype) if out is None else out
-        out.zero_() if plus is None else out.copy_(plus)
-        if self._w is None or self._w.shape != w.shape:      # reused: a fresh field per call costs page faults
-            self._w = torch.empty_like(w)
-        o, wv = out.view(L, *self.shape), torch.mul(w, self.b.mask.view(3, -1), out=self._w).view(L, 3, *self.shape)
+        torch.neg(w[:, 0], out=out) if plus is None else torch.sub(plus, w[:, 0], out=out)
+        out.sub_(w[:, 1]).sub_(w[:, 2])
+        o, wv = out.view(L, *self.shape), w.view(L, 3, *self.shape)
         for axis in range(3):
             wa, d = wv[:, axis], axis + 2
-            o.sub_(wa)
             o.narrow(d, 1, s - 1).add_(wa.narrow(d, 0, s - 1))
             o.narrow(d, 0, 1).index_add_(1, self.b.next[axis], wa.narrow(d, s - 1, 1))
-        return out
+        border = w.reshape(L, -1).index_select(1, self.border)
+        return out.index_add_(1, self.border_cells, border).index_add_(1, self.border_ahead, border, alpha=-1)
 
 
 class _Operators:
@@ -235,6 +259,8 @@ class _Operators:
             self.stencil = _BrickGradient(el.bricks)
         else:
             self.stencil = _SparseGradient(el) if el.grid_shape is None else _GridGradient(el.grid_shape)
+        # The iteration's differences: the bricks' cells that are no element left unmasked (no step there).
+        self.stepped_grad = self.stencil.differences if el.bricks is not None else self.stencil.apply
 
     def grad(self, x, out=None):
         """``out``: an (L, 3, E) buffer the result may be written into."""
@@ -276,6 +302,11 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     # Diagonal preconditioning (Pock-Chambolle, alpha = 1); the element volumes cancel in the steps of
     # lambda and y (every y^ij enters the two constraints of labels i and j: tau_y = 1/2).
     sigma = (1.0 / (el.g.abs().sum(1) + (L - 1))).T[None].contiguous()
+    if el.bricks is not None:
+        # The brick cells that are no element hold no jumps and duals: 0 from the start and, with no
+        # step, kept 0 (:class:`_BrickGradient`).
+        live = ops.stencil.elements.to(sigma.dtype)
+        sigma, y, lam = sigma * live, y * live, lam * live
     tau_acc = torch.zeros(V, device=dev)
     tau_acc.index_add_(0, el.idx.reshape(-1), (el.vol[:, None] * el.g.abs().sum(2)).reshape(-1))
     tau = 1.0 / tau_acc.clamp_min(1e-12)
@@ -291,7 +322,7 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     gap, energy = float("inf"), float("inf")
     it = 0
     while it < max_iterations:
-        lam.addcmul_(sigma, ops.residual_(ops.grad(x_bar, out=r), y_bar))
+        lam.addcmul_(sigma, ops.residual_(ops.stepped_grad(x_bar, out=r), y_bar))
         v = ops.grad_adjoint(lam, weight, out=a, plus=rho_t)
         x_new = project_simplex(torch.addcmul(x, tau, v, value=-1, out=x_new), out=x_new)
         if el.fixed is not None:      # Dirichlet: the fixed vertices keep their x

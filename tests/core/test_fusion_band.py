@@ -9,7 +9,7 @@ from hifi3d.core import InputError  # noqa: E402
 from hifi3d.core.fusion import FusionSettings, fuse  # noqa: E402
 from hifi3d.core.fusion.grid import (band_elements, brick_elements, coarse_shape, grid_elements,  # noqa: E402
                                      prolong_state, prolong_to_bricks)
-from hifi3d.core.fusion.solver import SolverState, solve  # noqa: E402
+from hifi3d.core.fusion.solver import SolverState, _BrickGradient, _SparseGradient, solve  # noqa: E402
 from hifi3d.core.fusion.wulff import URBAN_PRIORS, ShapeBank, pair_shapes, redundant_pairs  # noqa: E402
 from hifi3d.core.synth.primitive_views import box_on_ground  # noqa: E402
 
@@ -90,6 +90,28 @@ def test_the_band_in_bricks_is_the_sparse_band_solve(size):
     assert (sliced.state.x[live] - sparse.state.x[at_vertex]).abs().max() < 2e-6
     assert (sliced.state.y[:, :, at] - sparse.state.y).abs().max() < 2e-6
     assert sliced.energy == pytest.approx(sparse.energy, rel=1e-5) and sliced.gap == pytest.approx(sparse.gap, abs=1e-6)
+
+
+@pytest.mark.parametrize("size", [3, 4])
+def test_the_brick_differences_are_the_sparse_stencil(size):
+    """The bricks' flat differences with their last layer redone are the sparse stencil's (masked: at every
+    cell; unmasked, as the iteration takes them: at every element, its border zero), and so is the adjoint
+    of a field that is 0 off the elements; the lattice's border (13 x 11 x 10, bricks overhanging it)
+    included, where an element's missing difference may hold a dual."""
+    shape = (13, 11, 10)
+    z = np.indices(shape)[2].reshape(-1)
+    free = torch.tensor(np.flatnonzero(((z >= 2) & (z <= 5)) | (np.arange(z.size) % 17 == 0)))
+    el, _, _ = brick_elements(shape, free, size)
+    bricks, sparse = _BrickGradient(el.bricks), _SparseGradient(el)
+    g = torch.Generator().manual_seed(3)
+    x = torch.rand(5, el.n, generator=g)
+    w = torch.randn(5, 3, el.n, generator=g) * bricks.elements
+    plus = torch.randn(5, el.n, generator=g)
+    assert len(bricks.border) > 0 and not bricks.elements.all()
+    expected = sparse.apply(x)
+    assert torch.allclose(bricks.apply(x), expected, atol=1e-6)
+    assert torch.allclose(bricks.differences(x)[:, :, bricks.elements], expected[:, :, bricks.elements], atol=1e-6)
+    assert torch.allclose(bricks.adjoint(w, plus=plus), sparse.adjoint(w, plus=plus), atol=1e-6)
 
 
 def test_a_partial_prolongation_is_the_full_one_at_those_cells(rng):

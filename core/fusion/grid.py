@@ -64,6 +64,14 @@ def _unravel(cells: torch.Tensor, shape):
     return cells // (shape[1] * shape[2]), (cells // shape[2]) % shape[1], cells % shape[2]
 
 
+def _marked(ids: torch.Tensor, n: int) -> torch.Tensor:
+    """The distinct ids in [0, n), sorted: marked on a lattice of n flags (torch.unique sorts them, several
+    times slower for millions)."""
+    mark = torch.zeros(n, dtype=torch.bool, device=ids.device)
+    mark[ids] = True
+    return torch.nonzero(mark)[:, 0]
+
+
 def prolong_state(state: SolverState, shape, vertices=None, elements=None) -> SolverState:
     """A solver state on ``shape`` from one on :func:`coarse_shape` (shape): x and lambda copied to
     the 8 children; the jumps y kept on the children whose forward difference crosses a block face
@@ -75,9 +83,10 @@ def prolong_state(state: SolverState, shape, vertices=None, elements=None) -> So
     elements = every if elements is None else elements
     x = state.x[parent_cells(shape, vertices)]
     at = parent_cells(shape, elements)
-    lam = state.lam[:, :, at]
+    # gathered along the last axis of a 2-D view: 2x faster than indexing the 3-D field
+    gather = lambda f: f.reshape(-1, f.shape[2]).index_select(1, at).view(*f.shape[:2], -1)
     crossing = torch.stack([c % 2 == 1 for c in _unravel(elements, shape)]).to(state.y.dtype)
-    return SolverState(x, state.y[:, :, at] * crossing, lam)
+    return SolverState(x, gather(state.y).mul_(crossing), gather(state.lam))
 
 
 def _band_stencil(shape, free: torch.Tensor):
@@ -85,7 +94,7 @@ def _band_stencil(shape, free: torch.Tensor):
     -z neighbours), their (cells, 4) stencils and which of the 3 differences each has."""
     strides = (shape[1] * shape[2], shape[2], 1)
     ijk = _unravel(free, shape)
-    cells = torch.unique(torch.cat([free, *(free[ijk[a] > 0] - strides[a] for a in range(3))]))
+    cells = _marked(torch.cat([free, *(free[ijk[a] > 0] - strides[a] for a in range(3))]), int(np.prod(shape)))
     cijk = _unravel(cells, shape)
     has = [cijk[axis] < shape[axis] - 1 for axis in range(3)]
     stencil = torch.stack([cells] + [torch.where(has[a], cells + strides[a], cells) for a in range(3)], 1)
@@ -119,10 +128,10 @@ def brick_elements(shape, free: torch.Tensor, size: int = 4) -> Tuple[Elements, 
     that are the band's elements, in the band's element order."""
     dev, n = free.device, int(np.prod(shape))
     cells, stencil, _ = _band_stencil(shape, free)
-    vertices = torch.unique(stencil)
+    vertices = _marked(stencil.reshape(-1), n)
     counts = tuple(-(-int(m) // size) for m in shape)
     bijk = torch.stack(_unravel(vertices, shape), 1) // size
-    bricks = torch.unique((bijk[:, 0] * counts[1] + bijk[:, 1]) * counts[2] + bijk[:, 2])
+    bricks = _marked((bijk[:, 0] * counts[1] + bijk[:, 1]) * counts[2] + bijk[:, 2], int(np.prod(counts)))
     brick_of = torch.full((int(np.prod(counts)),), -1, dtype=torch.long, device=dev)
     brick_of[bricks] = torch.arange(len(bricks), device=dev)
     origin = torch.stack(_unravel(bricks, counts), 1) * size                    # (B, 3)
@@ -172,11 +181,10 @@ def brick_elements(shape, free: torch.Tensor, size: int = 4) -> Tuple[Elements, 
 def prolong_to_bricks(state: SolverState, shape, gid: torch.Tensor, at: torch.Tensor) -> SolverState:
     """:func:`prolong_state` onto the brick cells of :func:`brick_elements` (``gid``, ``at`` as it
     returns them): x at every brick cell, the jumps and duals at the band's elements, 0 elsewhere."""
-    part = prolong_state(state, shape, gid, gid[at])
-    y = torch.zeros(*part.y.shape[:2], len(gid), device=gid.device, dtype=part.y.dtype)
-    lam = torch.zeros(*part.lam.shape[:2], len(gid), device=gid.device, dtype=part.lam.dtype)
-    y[:, :, at], lam[:, :, at] = part.y, part.lam
-    return SolverState(part.x, y, lam)
+    part = prolong_state(state, shape, gid, gid)
+    element = torch.zeros(len(gid), device=gid.device, dtype=part.y.dtype)
+    element[at] = 1
+    return SolverState(part.x, part.y.mul_(element), part.lam.mul_(element))
 
 
 def _kuhn_offsets():

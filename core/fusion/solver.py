@@ -6,8 +6,8 @@ barycentric gradients; the voxel grid fills it with forward-difference stencils 
 +x, +y, +z neighbours, g = (-1,-1,-1), e_x, e_y, e_z; zero rows at the border = Neumann). So grid
 and FEM run this one function. A grid also gives its ``grid_shape``: its stencil is then applied
 by slicing (forward differences and their adjoint), equal to the sparse product to round-off.
-A narrow band laid out in ``bricks`` of cells (:class:`Bricks`) is applied by slicing inside the
-bricks, the last layer's differences reaching into the neighbouring brick by one gather per axis.
+A narrow band laid out in ``bricks`` of cells (:class:`Bricks`) is applied by shifts of its flat
+field, the bricks' last layer's differences reaching into the neighbouring brick by one gather per axis.
 Elements may mark ``fixed`` vertices (a narrow band's neighbours outside it): their x stays at the
 initial state's value, and the dual bound takes that value there instead of the simplex minimum.
 
@@ -105,9 +105,10 @@ def incidence(n_labels: int, order, device) -> torch.Tensor:
     return M
 
 
-def project_simplex(v: torch.Tensor, out: Optional[torch.Tensor] = None) -> torch.Tensor:
+def project_simplex(v: torch.Tensor, out: Optional[torch.Tensor] = None,
+                    keep: Optional[torch.Tensor] = None) -> torch.Tensor:
     """Euclidean projection of each column (labels along dim 0) onto the probability simplex (into
-    ``out``, which may be ``v``).
+    ``out``, which may be ``v``); the columns ``keep`` marks (non-negative) come back as they are.
 
     The projection is (v - theta)_+ with theta = max_k (u_1 + ... + u_k - 1) / k over the values u
     sorted in decreasing order (that mean rises while u_k lies above it, then falls). The few labels
@@ -123,6 +124,8 @@ def project_simplex(v: torch.Tensor, out: Optional[torch.Tensor] = None) -> torc
     theta = total.clone()
     for k in range(1, n):
         theta = torch.maximum(theta, total.add_(u[k]) / (k + 1))
+    if keep is not None:      # one flag per column: a pass over theta instead of torch.where over the field
+        theta.masked_fill_(keep, 0)
     return torch.sub(v, theta, out=out).clamp_(min=0)
 
 
@@ -198,8 +201,9 @@ class _BrickGradient:
     there would need the last layer taken back out: one pass more) and scatters the last layer to
     the next brick (one index_add_ per axis; each brick has one next brick).
 
-    In the iteration the mask costs two passes over the dual field; most of its zeros lie on the
-    brick cells that are no element, whose duals the solver keeps at 0 by a zero step size. So
+    Masking would cost the iteration a pass over its differences and one over the duals; most of the
+    mask's zeros lie on the brick cells that are no element, whose jumps and duals the solver keeps
+    at 0 by a zero step size there. So
     :meth:`differences` zeroes only the few masked differences of elements (the lattice's border,
     ``border``), and :meth:`adjoint` takes w zero on the cells that are no element and takes the
     border's terms back out; :meth:`apply` is the masked operator."""
@@ -310,6 +314,8 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     tau_acc = torch.zeros(V, device=dev)
     tau_acc.index_add_(0, el.idx.reshape(-1), (el.vol[:, None] * el.g.abs().sum(2)).reshape(-1))
     tau = 1.0 / tau_acc.clamp_min(1e-12)
+    if el.fixed is not None:      # Dirichlet: no step, and the projection keeps the fixed vertices' x
+        tau.masked_fill_(el.fixed, 0)
     tau_y = 0.5
     # Unit volumes (the grid) weigh nothing: lambda enters the adjoint as it is.
     weight = None if bool((el.vol == 1).all()) else el.vol
@@ -324,9 +330,7 @@ def solve(el: Elements, rho: torch.Tensor, shapes: ShapeBank, max_iterations: in
     while it < max_iterations:
         lam.addcmul_(sigma, ops.residual_(ops.stepped_grad(x_bar, out=r), y_bar))
         v = ops.grad_adjoint(lam, weight, out=a, plus=rho_t)
-        x_new = project_simplex(torch.addcmul(x, tau, v, value=-1, out=x_new), out=x_new)
-        if el.fixed is not None:      # Dirichlet: the fixed vertices keep their x
-            torch.where(el.fixed, x, x_new, out=x_new)
+        x_new = project_simplex(torch.addcmul(x, tau, v, value=-1, out=x_new), out=x_new, keep=el.fixed)
         shapes.prox_(ops.dual_step(y, lam, tau_y, out=y_new), tau_y)
         torch.lerp(x, x_new, 2.0, out=x_bar)
         torch.lerp(y, y_new, 2.0, out=y_bar)

@@ -7,9 +7,10 @@ right sigma predicts the others best. The estimate holds views out in turn, on a
 texture where many views see detail, at about two texels per photo pixel and 4×4 samples per
 pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture: at 1 % of
 the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45).
-Where the views share too few pixels there (small views of an object seen from around, whose
-kernels must stay on the surface), it solves on a window four times as wide and tests blurs up to
-NARROW_BLUR only, whose kernels reach less far.
+Where the views share too few pixels there (small views of an object seen from around), it solves
+on windows two and four times as wide; pixels whose kernel reaches off the object count, with the
+photo's background on the data side (see formation). Where no background shows beside the object,
+kernels must stay on the surface, and the last window tests blurs up to NARROW_BLUR only.
 On generated relief patches at x4 (8 views, 8-bit-like noise, 49 cases of 0 to 2 px) it was within
 0.1 px in 46; smooth fbm noise textures read up to 0.24 px for an unblurred camera. Cycles' default
 pixel filter (a Blackman-Harris window, about as wide as box ⊛ Gaussian 0.3) is tried too and kept
@@ -26,18 +27,21 @@ import scipy.sparse as sp
 
 from ..errors import InputError
 from ..types import Camera, TriMesh, View
-from .formation import (MAX_BLUR, MAX_WINDOW, BlackmanHarris, SparseChain, StackedOperator, ViewOperator, blur_reach,
-                        cell_matrix, kernel_matrices, multiplied_out, rasterize_view, texel_coords, usable_pixels)
+from .formation import (MAX_BLUR, MAX_WINDOW, BlackmanHarris, SparseChain, StackedOperator, ViewOperator, background,
+                        blur_reach, cell_matrix, kernel_matrices, multiplied_out, off_surface, rasterize_view,
+                        texel_coords, usable_pixels)
 
 Blur = Union[str, float, BlackmanHarris]   # "auto", sigma in LR pixels (0 = the pixel's box alone), or a window
 FORMS = ("auto, box or gaussian:SIGMA (SIGMA in photo pixels, 0 to {:g}), or blackman-harris:WIDTH (Cycles' "
          "filter width in photo pixels, above 0 up to {:g}; Cycles renders with 1.5)").format(MAX_BLUR, MAX_WINDOW)
 WINDOW = 64                   # texels per side of the window the estimate solves for
 # (texels per side of the window, the widest sigma tested) in turn, until enough held-out pixels score.
-# Small views of a sphere (49² pixels, x4, 8 Cycles views) share none on the first; on the second
-# they read Blackman-Harris 1.5 as Gaussian 0.28 / 0.35 (0.30 is as wide) and the box as 0.10.
+# Small views of a sphere (49² pixels, x4, 8 Cycles views, lens blur 1 px + JPEG 85, spread of
+# Gaussian 1.04) score too few on the first; on the second or third they read 0.97 and 1.13. Where
+# the photos show no background beside the object, only kernels that stay on the surface count,
+# and the last tests narrow ones.
 NARROW_BLUR = 0.6
-ATTEMPTS = ((WINDOW, MAX_BLUR), (4 * WINDOW, NARROW_BLUR))
+ATTEMPTS = ((WINDOW, MAX_BLUR), (2 * WINDOW, MAX_BLUR), (4 * WINDOW, MAX_BLUR), (4 * WINDOW, NARROW_BLUR))
 MU = 3e-4                     # smoothness weight relative to the mean coverage
 CG_ITERATIONS = 150           # at most, per solve
 CG_TOLERANCE = 2e-3           # relative residual where a solve stops
@@ -130,13 +134,21 @@ _LEVELS = ((SAMPLES, 1.0), (SAMPLES // 2, MAX_BLUR))
 @dataclass
 class _Probe:
     """One view's pixels inside the window: per cell size, the cells of the widest blur it serves
-    and their texel taps."""
+    and their texel taps; the radiance behind the surface, for kernels that reach off it."""
 
     pixels: np.ndarray
     width: int
     cells: dict                # cells per pixel -> (cell indices, cells × window texels CSR)
     y: np.ndarray
     c: np.ndarray
+    hit: np.ndarray            # the crop's samples on the surface (SAMPLES per pixel and axis)
+    behind: np.ndarray         # (crop H, W, 3) background radiance
+
+    def data(self, blur) -> np.ndarray:
+        """The photo less what the background adds through the kernel of ``blur``."""
+        if self.hit.all():
+            return self.y
+        return self.y - off_surface(self.behind, self.hit, SAMPLES, _cells(blur), blur)[self.pixels]
 
     def operator(self, blur):
         p = _cells(blur)
@@ -171,7 +183,8 @@ def _window_cells(mesh, ras, pixels, grid, p: int, sigma: float, size: int, wind
 
 def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray, widest: float) -> Optional[_Probe]:
     """The view cropped to where the window's faces project, its pixels whose kernel of the
-    ``widest`` sigma tested stays on the surface and reads only window texels."""
+    ``widest`` sigma tested reads only window texels, on the surface or the background
+    (:func:`~.formation.usable_pixels`)."""
     cam = view.camera
     xy, z = cam.project(mesh.vertices[np.unique(mesh.faces[faces])])
     xy = xy[z > 0]
@@ -199,7 +212,7 @@ def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray, wide
         used = kernel_matrices(pixels, crop.width, p, sigma)[2]
         cells[p] = (used, S[np.searchsorted(every, used)])
     image = np.asarray(view.image[lo[1]:hi[1], lo[0]:hi[0], :3], np.float32)
-    return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c)
+    return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c, ras.hit, background(image, ras.hit, SAMPLES))
 
 
 def _window(mesh: TriMesh, size: int, detail: np.ndarray, seen: np.ndarray, side: int):
@@ -273,8 +286,7 @@ class _Folds:
         self.solved = [dict() for _ in self.folds]     # per fold: blur -> reconstruction
         # Unit noise goes through the same solves: see ``error``.
         rng = np.random.default_rng(0)
-        self.data = [np.concatenate([p.y, rng.standard_normal((len(p.y), NOISE_SAMPLES), np.float32)], 1)
-                     for p in probes]
+        self.noise = [rng.standard_normal((len(p.y), NOISE_SAMPLES), np.float32) for p in probes]
         # The held-out pixels scored are the same for every sigma (else the error jumps as they change):
         # those whose widest kernel reads only texels the other views cover well.
         widest = [multiplied_out(SparseChain(p.operator(widest))) for p in probes]
@@ -285,7 +297,9 @@ class _Folds:
             cover = train.adjoint(train.c)[:, 0]
             known = (cover > 0.3 * np.median(cover[cover > 0])).astype(np.float32)
             held_op = _Stack([probes[h] for h in held], [widest[h] for h in held])
-            self.good.append(held_op.forward(known[:, None])[:, 0] > 0.999)
+            # A row reaching off the surface sums to its on-surface share.
+            rows = held_op.forward(np.stack([known, np.ones_like(known)], 1))
+            self.good.append(rows[:, 0] > 0.999 * rows[:, 1])
         self.scored = sum(int(g.sum()) for g in self.good)
 
     def _solve(self, op: _Stack, data: np.ndarray, mu: float, x: np.ndarray) -> np.ndarray:
@@ -322,6 +336,7 @@ class _Folds:
         # Multiplied out where smaller: at about two texels per pixel the narrow kernels' products are
         # a third of their factors, and each sigma's solves apply them hundreds of times.
         chains = [multiplied_out(SparseChain(p.operator(sigma))) for p in self.probes]
+        data = [np.concatenate([p.data(sigma), noise], 1) for p, noise in zip(self.probes, self.noise)]
         everything = _Stack(self.probes, chains)
         omega = everything.adjoint(everything.c)[:, 0]
         mu = MU * float(omega[omega > 0].mean())
@@ -333,12 +348,12 @@ class _Folds:
             # error does not depend on the order in which sigmas are tried.
             near = min(self.solved[k], key=lambda s: abs(blur_sigma(s) - blur_sigma(sigma)), default=None)
             x0 = np.zeros((self.smooth.shape[0], 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
-            t = self._solve(op, np.concatenate([self.data[i] for i in train]), mu, x0)
+            t = self._solve(op, np.concatenate([data[i] for i in train]), mu, x0)
             self.solved[k][sigma] = t
             held_op = _Stack([self.probes[h] for h in held], [chains[h] for h in held])
             good = self.good[k]
             predicted = held_op.forward(t)[good]
-            r = predicted[:, :3] - np.concatenate([self.probes[h].y for h in held])[good]
+            r = predicted[:, :3] - np.concatenate([data[h][:, :3] for h in held])[good]
             c = held_op.c[good]
             err += float((c * r * r).sum())
             noise += 3 / NOISE_SAMPLES * float((c * predicted[:, 3:] ** 2).sum())

@@ -36,6 +36,15 @@ DEPTH_JUMP = 0.01
 # them lost 1.3 dB at silhouettes, and 1.1-1.6 dB where the depth-jump test fires along the smooth
 # silhouettes of bumpy spheres), but the first to mix in another surface when a pose is off.
 EDGE_WEIGHT = 0.5
+# A blurred pixel whose kernel reaches partly off the surface keeps its row when at least this share
+# of the kernel's weight falls on the surface; the photo's background stands in for the rest. On
+# 8 Cycles views of bumpy spheres about 49 px across in 50 px photos (x4, lens blur 1 px + JPEG 85,
+# told Gaussian 1.04) the variational rose from 18.91 to 20.05 dB, level with a solver that knows
+# the black world behind (20.00).
+MIN_SHARE = 0.5
+# Photo pixels between the surface and the nearest pixel that tells the background: objects that
+# nearly fill their photos leave no background 6 px away from them, 3 px is past most of a 1 px blur.
+BACKGROUND_GAP = 3
 BLUR_SUPPORT = 2.5        # the Gaussian is cut at this many sigmas (1 % of its mass per side)
 MAX_BLUR = 2.0            # LR pixels: the widest camera blur modelled
 MAX_WINDOW = 3.0          # LR pixels: the widest Blackman-Harris filter width modelled
@@ -209,15 +218,18 @@ class SparseChain:
         return SparseChain([eye] * (n - len(self.factors)) + self.factors)
 
 
-def multiplied_out(chain: SparseChain):
+def multiplied_out(chain: SparseChain, prune: float = 0.0):
     """The chain with its factors multiplied together from the right while each product holds no
     more non-zeros than the two factors it replaces (one CSR matrix when all are). A pixel's kernel
     reads overlapping cells whose samples share texels, so at narrow blurs the products are smaller
     (σ 0.35 at about 2 texels per pixel: 12.6M non-zeros against 44M), and each factor saved is a
-    sparse product and an intermediate vector less per application; wide kernels stay factored."""
+    sparse product and an intermediate vector less per application; wide kernels stay factored.
+    ``prune``: the whole product is :func:`pruned` to it before it is weighed against its factors."""
     factors = list(chain.factors)
     while len(factors) > 1:
         product = factors[-2] @ factors[-1]
+        if prune and len(factors) == 2:
+            product = pruned(product.tocsr(), prune)
         if product.nnz > factors[-2].nnz + factors[-1].nnz:
             break
         factors[-2:] = [product.tocsr()]
@@ -278,7 +290,8 @@ class ViewOperator:
 
 
 def cell_matrix(mesh: TriMesh, ras, cells: np.ndarray, grid: tuple, m: int, size: int) -> sp.csr_matrix:
-    """Rows = ``cells`` (flat indices into the cell ``grid``), each the mean of its m×m samples' bilinear taps.
+    """Rows = ``cells`` (flat indices into the cell ``grid``), each the mean of its m×m samples' bilinear taps
+    (a sample off the surface adds none).
 
     The samples' taps are gathered cell by cell into CSR directly (no COO sort); the mean over a
     cell's samples is a sparse product, which sums their shared texels faster than sorting the rows."""
@@ -288,11 +301,15 @@ def cell_matrix(mesh: TriMesh, ras, cells: np.ndarray, grid: tuple, m: int, size
     samples = (corner[:, None] + (i[:, None] * (Wc * m) + i).reshape(-1)).reshape(-1)
     face = ras.face.reshape(-1)[samples]
     b = ras.bary.reshape(-1, 3)[samples]
-    uv = np.einsum("ij,ijk->ik", b, mesh.uv[face])
+    missed = face < 0          # off the surface: the sample reads no texel (the background is on the data side)
+    uv = np.einsum("ij,ijk->ik", b, mesh.uv[np.maximum(face, 0)])
     x, yv = texel_coords(uv, size)
     cols, wts = bilinear_taps(x, yv, size)
+    wts[missed] = 0.0
     taps = sp.csr_matrix((wts.reshape(-1), cols.reshape(-1), np.arange(len(samples) + 1) * 4),
                          shape=(len(samples), size * size), dtype=np.float32)
+    if missed.any():
+        taps.eliminate_zeros()
     if m == 1:
         taps.sum_duplicates()       # a sample's taps coincide only where they are clamped at the border
         return taps
@@ -349,27 +366,86 @@ def kernel_matrices(pixels: np.ndarray, W: int, p: int, blur):
     return Ky, Kx, cells
 
 
+def kernel_sums(cells: np.ndarray, p: int, blur) -> np.ndarray:
+    """Each LR pixel's kernel-weighted sum of a (H·p, W·p, …) grid of per-cell values (nothing beyond the frame)."""
+    H, W = cells.shape[0] // p, cells.shape[1] // p
+    if is_box(blur):
+        return cells.reshape(H, p, W, p, *cells.shape[2:]).mean(axis=(1, 3))
+    first, w = blur_kernel(blur, p)
+    for axis, n in ((1, W), (0, H)):
+        pad = [(0, 0)] * cells.ndim
+        pad[axis] = (-first, len(w))
+        padded = np.moveaxis(np.pad(cells, pad), axis, 0)
+        cells = np.moveaxis(sum(wk * padded[k:k + p * n:p] for k, wk in enumerate(w)), 0, axis)
+    return cells
+
+
+def _hit_fraction(hit: np.ndarray, q: int, p: int) -> np.ndarray:
+    """Per cell 1/p of an LR pixel wide: the share of its samples (``hit``, the q×q raster's) on the surface."""
+    m = q // p
+    return hit.reshape(hit.shape[0] // m, m, hit.shape[1] // m, m).mean(axis=(1, 3), dtype=np.float32)
+
+
+def background_pixels(hit: np.ndarray, q: int) -> np.ndarray:
+    """LR pixels that see only the background: none of their samples within BACKGROUND_GAP pixels hits
+    the surface (nor lies beyond the frame)."""
+    H, W = hit.shape[0] // q, hit.shape[1] // q
+    near = hit.reshape(H, q, W, q).any(axis=(1, 3))
+    return binary_erosion(~near, structure=np.ones((2 * BACKGROUND_GAP + 1,) * 2, bool), border_value=0)
+
+
+def background(image: np.ndarray, hit: np.ndarray, q: int) -> np.ndarray:
+    """(H, W, 3) radiance behind the surface: the photo where it sees only the background, filled in
+    toward the silhouettes (push-pull; zero where no pixel sees the background)."""
+    from .layout import push_pull        # layout builds on this module
+
+    far = background_pixels(hit, q)
+    image = np.asarray(image[..., :3], np.float32)
+    return push_pull(np.where(far[..., None], image, 0.0).astype(np.float32), far)
+
+
+def off_surface(behind: np.ndarray, hit: np.ndarray, q: int, p: int, blur) -> np.ndarray:
+    """(H·W, 3): what the background ``behind`` adds to each LR pixel through the parts of its kernel
+    (on cells 1/p of a pixel wide) that miss the surface; the rows of ``A`` hold the rest."""
+    missed = 1.0 - _hit_fraction(hit, q, p)
+    cells = missed[..., None] * np.repeat(np.repeat(behind, p, 0), p, 1)
+    return kernel_sums(cells, p, blur).reshape(-1, 3)
+
+
 def usable_pixels(mesh: TriMesh, camera: Camera, ras, q: int, blur=0.0):
-    """(flat pixel indices, confidence c) of the LR pixels that get a row, from the q×q raster ``ras``
-    (the reach of a ``blur`` kernel must stay on the surface; it may cross an occlusion edge, which
-    the samples resolve)."""
+    """(flat pixel indices, confidence c) of the LR pixels that get a row, from the q×q raster ``ras``.
+
+    The box needs every sample on the surface. A blurred pixel needs MIN_SHARE of its kernel's weight
+    on the surface (and its kernel inside the frame), where the photo tells the background (else the
+    whole kernel must stay on the surface); the background is moved to the data side, and the row
+    weighs by its on-surface share, so that a wrong background costs little. A kernel may cross an
+    occlusion edge, which the samples resolve."""
     H, W = camera.height, camera.width
-    surface = ras.hit.reshape(H, q, W, q).all(axis=(1, 3))
+    hit = ras.hit.reshape(H, q, W, q)
+    surface = hit.all(axis=(1, 3))
     valid = surface.copy()
     edge = surface & ~binary_erosion(surface & ~_depth_jumps(ras.depth, q), iterations=1, border_value=0)
+    share = np.ones((H, W), np.float32)
     reach = blur_reach(blur)
-    if reach:
+    if reach and background_pixels(ras.hit, q).any():
+        p = cells_per_pixel(blur, q)
+        share = np.minimum(kernel_sums(_hit_fraction(ras.hit, q, p), p, blur), 1.0)
+        framed = np.zeros((H, W), bool)
+        framed[reach:H - reach, reach:W - reach] = True
+        valid = framed & hit.any(axis=(1, 3)) & (share >= MIN_SHARE)
+    elif reach:
         valid &= binary_erosion(surface, structure=np.ones((2 * reach + 1,) * 2, bool), border_value=0)
 
     # Viewing angle per face (normal against the ray to its centroid; faces are small next to
-    # their distance), averaged over each LR pixel's samples.
+    # their distance), averaged over each LR pixel's samples on the surface.
     nf = mesh.face_normals()
     rays = mesh.vertices.astype(np.float64)[mesh.faces].mean(1) - camera.center
     rays /= np.maximum(np.linalg.norm(rays, axis=1, keepdims=True), 1e-30)
     face_cos = np.append(np.abs(np.einsum("ij,ij->i", nf, rays)), 0.0).astype(np.float32)
-    cos_lr = face_cos[ras.face.reshape(-1)].reshape(H, q, W, q).mean(axis=(1, 3))   # face −1 reads the appended 0
+    cos_sum = face_cos[ras.face.reshape(-1)].reshape(H, q, W, q).sum(axis=(1, 3))   # face −1 reads the appended 0
+    cos_lr = cos_sum / np.maximum(hit.sum(axis=(1, 3)), 1)
     weight = np.where(cos_lr >= np.cos(np.radians(GRAZING_DEG)), cos_lr ** WEIGHT_EXPONENT, 0.0)
-    weight = np.where(edge, weight * EDGE_WEIGHT, weight)
+    weight = np.where(edge | ~surface, weight * EDGE_WEIGHT, weight) * share
     pixels = np.flatnonzero(valid & (weight > 0))
     return pixels, weight.reshape(-1)[pixels].astype(np.float32)
 
@@ -387,14 +463,18 @@ def build_view_operator(mesh: TriMesh, camera: Camera, size: int, q: int,
         # The products run over the texels the view reads, numbered compactly: their accumulators
         # are then a fraction of the texture's size (a quarter faster at 2048²).
         texels, S = _used_columns(cell_matrix(mesh, ras, cells, (H * p, W * p), q // p, size))
-        A = multiplied_out(SparseChain([Ky, Kx, S]))
+        A = multiplied_out(SparseChain([Ky, Kx, S]), PRUNE)
         if isinstance(A, SparseChain):
             A = SparseChain(A.factors[:-1] + [_with_columns(A.factors[-1], texels, size * size)])
         else:
-            A = _with_columns(pruned(A, PRUNE), texels, size * size)
+            A = _with_columns(A, texels, size * size)
     else:
         A = cell_matrix(mesh, ras, pixels, (H, W), q, size)
-    y = None if image is None else np.asarray(image, np.float32).reshape(-1, image.shape[-1])[pixels, :3]
+    y = None
+    if image is not None:
+        y = np.asarray(image, np.float32).reshape(-1, image.shape[-1])[pixels, :3]
+        if not is_box(blur) and not ras.hit.all():
+            y = y - off_surface(background(image, ras.hit, q), ras.hit, q, p, blur)[pixels]
     return ViewOperator(A, pixels, weight, (H, W), y)
 
 
@@ -502,16 +582,7 @@ def render_view(mesh: TriMesh, camera: Camera, texture: np.ndarray, q: int, blur
     flat = texture.reshape(-1, texture.shape[-1])
     out = np.zeros((face.size, texture.shape[-1]), np.float32)
     out[hit] = np.einsum("ij,ijk->ik", wts, flat[cols])
-    if is_box(blur):
-        return out.reshape(H, q, W, q, -1).mean(axis=(1, 3))
-    first, w = blur_kernel(blur, q)
-    img = out.reshape(H * q, W * q, -1)
-    for axis, n in ((1, W), (0, H)):
-        pad = [(0, 0)] * img.ndim
-        pad[axis] = (-first, len(w))
-        padded = np.moveaxis(np.pad(img, pad), axis, 0)
-        img = np.moveaxis(sum(wk * padded[k:k + q * n:q] for k, wk in enumerate(w)), 0, axis)
-    return img.astype(np.float32)
+    return kernel_sums(out.reshape(H * q, W * q, -1), q, blur).astype(np.float32)
 
 
 def _area(p: np.ndarray) -> np.ndarray:

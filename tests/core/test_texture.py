@@ -510,6 +510,67 @@ def test_blurred_operator_predicts_blurred_photos(rng, sigma):
     y = rng.random(op.A.shape[0]).astype(np.float32)
     assert abs(float((op.A @ x) @ y) - float(x @ (op.A.T @ y))) <= 1e-5 * np.linalg.norm(op.A @ x) * np.linalg.norm(y)
 
+def _framed_camera(texels: int, scale: int, eye=(0.0, 0.0, 2.0), margin: int = 16) -> Camera:
+    """Looks at the unit quad from ``eye``, one pixel for ``scale`` texels, ``margin`` pixels of background around it."""
+    w = texels // scale + 2 * margin
+    f = 2.0 * texels / scale
+    return Camera(np.array([[f, 0, (w - 1) / 2], [0, f, (w - 1) / 2], [0, 0, 1]]),
+                  look_at(np.array(eye), np.zeros(3), up=(0, 1, 0)), w, w)
+
+
+@pytest.mark.parametrize("blur", [1.0, "window"])
+def test_kernels_reaching_off_the_silhouette_keep_rows_that_predict_the_photo(blur):
+    """Pixels whose kernel reaches partly off the surface keep a row (the background on the data
+    side); in front of a black world the truth through them predicts the photo as well as inside."""
+    from hifi3d.core.texture.formation import MIN_SHARE, BlackmanHarris, blur_reach
+
+    blur = BlackmanHarris(1.5) if blur == "window" else blur
+    size, scale = 64, 4
+    gt = procedural_texture(size, 6, "bricks")
+    mesh, cam = quad(), _framed_camera(size, scale)
+    photo = render_view(mesh, cam, gt, 8, blur=blur)
+    op = build_view_operator(mesh, cam, size, 4, photo, blur=blur)
+    share = op.A @ np.ones(size * size, np.float32)
+    ring = share < 0.99
+    # Every pixel on the 16-pixel quad, not only those the kernel's reach keeps off its silhouette.
+    assert len(op.pixels) >= 0.95 * 16 ** 2 > (16 - 2 * blur_reach(blur)) ** 2 + 40
+    assert share.min() >= MIN_SHARE - 1e-4
+    err = np.abs(op.A @ gt.reshape(-1, 3) - op.y).mean(1)
+    assert err[ring].mean() < 2e-3 and err[ring].mean() < 2 * err[~ring].mean() + 5e-4
+    # Their rows weigh by the share on the surface.
+    assert op.weight[ring].max() <= np.median(op.weight[~ring]) * share[ring].max() + 1e-6
+
+
+def test_a_textured_background_behind_the_silhouette_costs_little():
+    """A bright textured plane behind the quad, seen with parallax: the background read from the
+    photos stands in for it, and the bake loses little against the same views on a black world."""
+    size, scale, s2 = 64, 4, 128
+    gt = procedural_texture(size, 8, "bricks")
+    behind = 0.3 + 0.7 * procedural_texture(s2, 9, "text")
+    # One texture for both: the quad's in the top-left quarter (its edge texels repeated once, so that
+    # bilinear taps clamp as on its own), the plane's in the bottom-right quarter.
+    both = np.zeros((2 * size, 2 * size, 3), np.float32)
+    both[:size, :size] = gt
+    both[size, :size], both[:size, size] = gt[-1], gt[:, -1]
+    both[size + 2:, size + 2:] = behind[:size - 2, :size - 2]
+    q = quad()
+    plane = np.array([[-2, -2, -0.6], [2, -2, -0.6], [2, 2, -0.6], [-2, 2, -0.6]], np.float32)
+    lo = (size + 2.5) / (2 * size)
+    plane_uv = np.array([[lo, 0.5 - 2.5 / (2 * size)], [0.999, 0.5 - 2.5 / (2 * size)], [0.999, 0.001],
+                         [lo, 0.001]], np.float32)
+    scene = TriMesh(np.concatenate([q.vertices, plane]), np.concatenate([q.faces, q.faces + 4]),
+                    np.concatenate([q.uv * 0.5 + [0, 0.5], plane_uv[q.faces]]))
+    eyes = [(0, 0, 2), (0.15, 0, 2), (0, 0.15, 2), (-0.1, -0.12, 2)]
+    settings = TextureSettings(blur=1.0, register=False)
+    scores = []
+    for world in (q, scene):
+        views = [View(str(i), c, image=render_view(world, c, both if world is scene else gt, 8, blur=1.0))
+                 for i, c in enumerate(_framed_camera(size, scale, eye) for eye in eyes)]
+        scores.append(psnr(super_resolve(q, views, size, "variational", settings).texture, gt,
+                           np.ones((size, size), bool)))
+    assert scores[1] > scores[0] - 0.1, scores      # measured: 0.013 dB
+
+
 
 @pytest.mark.parametrize("span", [50, 10 ** 9])
 def test_unique_inverse_matches_numpy(rng, span):
@@ -567,8 +628,10 @@ def _summed_operator(mesh, cam, size, q, blur):
     sample = (rows * cam.width * q + cols).reshape(-1)
     weight = np.broadcast_to((np.outer(w, w) / m ** 2)[:, :, None, None].astype(np.float64),
                              (len(pixels), len(w), len(w), m, m)).reshape(-1)
-    uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3)[sample], mesh.uv[ras.face.reshape(-1)[sample]])
+    face = ras.face.reshape(-1)[sample]
+    uv = np.einsum("ij,ijk->ik", ras.bary.reshape(-1, 3)[sample], mesh.uv[np.maximum(face, 0)])
     tap_cols, tap_weights = bilinear_taps(*texel_coords(uv, size), size)
+    tap_weights[face < 0] = 0.0        # a sample off the surface reads the background, not the texture
     row = np.repeat(np.arange(len(sample)) // (len(w) ** 2 * m * m), 4)       # 4 taps per sample
     A = sp.csr_matrix(((weight[:, None] * tap_weights).reshape(-1), (row, tap_cols.reshape(-1))),
                       shape=(len(pixels), size * size))
@@ -577,24 +640,28 @@ def _summed_operator(mesh, cam, size, q, blur):
     return pixels, A
 
 
-@pytest.mark.parametrize("q, blur", [(4, 0.5), (4, 1.2), (4, 0.0), (2, 0.0), (4, "window")])
-def test_operator_build_is_the_plain_sum_of_its_taps(q, blur):
+@pytest.mark.parametrize("q, blur, distance", [(4, 0.5, 1.2), (4, 1.2, 1.2), (4, 0.0, 1.2), (2, 0.0, 1.2),
+                                               (4, "window", 1.2), (4, 0.5, 2.0), (4, 1.2, 2.0)])
+def test_operator_build_is_the_plain_sum_of_its_taps(q, blur, distance):
     """The fast build (CSR without COO sorts, products over compact texels, pruning after them) gives
-    the plainly summed operator of an unwrapped sphere with seams: the same non-zeros, values to 1e-6."""
+    the plainly summed operator of an unwrapped sphere with seams: the same non-zeros, values to 1e-6.
+    From 2.0 the sphere leaves background around it, and kernels reach off its silhouette."""
     import scipy.sparse as sp
 
     from hifi3d.core.texture.formation import BlackmanHarris, SparseChain, is_box, pruned
 
     blur = BlackmanHarris(1.5) if blur == "window" else blur
-    mesh, size, w = xatlas_unwrap(_lat_long_sphere(), 256, padding=4), 256, 40
-    f = (w / 2) / np.tan(np.arcsin(1 / 2.4) * 1.05)
+    mesh, size, w = xatlas_unwrap(_lat_long_sphere(), 256, padding=4), 256, 40 if distance < 2 else 60
+    f = 20 / np.tan(np.arcsin(1 / 2.4) * 1.05)
     cam = Camera(np.array([[f, 0, (w - 1) / 2], [0, f, (w - 1) / 2], [0, 0, 1]]),
-                 look_at(np.array([0.3, -0.4, 1.1]) / np.linalg.norm([0.3, -0.4, 1.1]) * 1.2, np.zeros(3),
+                 look_at(np.array([0.3, -0.4, 1.1]) / np.linalg.norm([0.3, -0.4, 1.1]) * distance, np.zeros(3),
                          up=(0, 0, 1)), w, w)
     op = build_view_operator(mesh, cam, size, q, blur=blur)
     pixels, expected = _summed_operator(mesh, cam, size, q, blur)
     np.testing.assert_array_equal(op.pixels, pixels)
-    assert len(pixels) > 300
+    assert len(pixels) > (300 if distance < 2 else 150)
+    if distance >= 2 and not is_box(blur):
+        assert (np.asarray(expected.sum(1)).ravel() < 0.99).sum() > 20     # rows reaching off the silhouette
     chain = isinstance(op.A, SparseChain)
     if not chain and not is_box(blur):
         expected = pruned(expected)

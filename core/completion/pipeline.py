@@ -47,6 +47,8 @@ so fine levels refine what coarse levels found. Connected regions of fewer than
 never moved, removed or reordered. The default levels start at r = 0.2: its cells (0.025 of the
 diagonal) place points only roughly, but its snap and enclosure span a hole several finer
 neighbourhoods wide, and the finer levels then refine what it found (``_merge_levels``).
+Last, ``closure_rounds`` rounds of a screened Poisson membrane through the input and the fill add
+its samples next to the fill, where the rings stopped short of a wide hole's middle (``closure``).
 """
 from __future__ import annotations
 
@@ -65,7 +67,7 @@ from ..errors import InputError
 from ..memory import check_memory
 from ..progress import as_progress
 from ..types import coordinate_dtype
-from . import borders, denoise, descriptor, surface_fit
+from . import borders, closure, denoise, descriptor, surface_fit
 
 WEIGHTS = Path(__file__).parent / "weights" / "kaplan_unet.pt"
 MIN_POINTS = 100
@@ -119,6 +121,7 @@ class CompletionSettings:
     max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
     min_hole_points: int = 15            # a connected region of fewer new points is a sampling gap, not a hole
     input_drift: float = 1.0             # cells a point may lie off the input's own surface fitted at its hole's scale (0: no test)
+    closure_rounds: int = 2              # rounds of the Poisson membrane across what the fill left open in a hole (``closure``; 0: none)
     max_noise: float = 0.2               # noise level (``denoise.noise_level``, spacings) above which the completion works on a denoised copy (0: never)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
@@ -202,7 +205,7 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
         else np.zeros((0, 3), np.float32)
     border_tree = cKDTree(open_border) if len(open_border) else None
     added = []                                   # per level: new points (normalised)
-    filling = progress.sub(0.03, 1.0)           # after the checks and the border search, never back
+    filling = progress.sub(0.03, 0.9)           # after the checks and the border search, never back
     for li, (radius, passes) in enumerate(levels):
         level_progress = filling.sub(li / len(levels), (li + 1) / len(levels))
         coarser = np.concatenate(added) if added else np.zeros((0, 3), np.float32)
@@ -211,6 +214,10 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     fill_spacing = max(spacing, max(radius for radius, _ in levels) / (2 * cfg.grid))
     new = _drop_small_regions(new, HOLE_LINK * fill_spacing, settings.min_hole_points)
+    if settings.closure_rounds and len(new):
+        new = np.concatenate([new, closure.closing_points(cloud, new, input_tree, spacing, border_tree,
+                                                          settings.border_gap, settings.closure_rounds,
+                                                          progress.sub(0.9, 1.0))])
     progress(1.0, f"added {len(new):,} points" if len(new) else "nothing needed filling: no holes found")
     dtype = coordinate_dtype(original)        # float64 in, float64 out: the input stays bit-exact
     out = np.concatenate([original.astype(dtype, copy=False), (new.astype(np.float64) * diag + centre).astype(dtype)])

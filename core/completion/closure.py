@@ -1,0 +1,54 @@
+"""Closing the middle of a wide hole that the rings of fill have not reached.
+
+The network's fill grows into a hole ring by ring from its rim, and in the middle of a wide
+occlusion shadow it stops short: the descriptors there see too little surface to predict it, and
+the snap finds no observed sheet to lock on. A screened Poisson surface through the input and the
+fill spans that middle as a smooth membrane. Its samples are taken only next to the fill (so
+nothing is added where KAPLAN found no hole: open borders, sampling gaps, holeless clouds) and
+only where the completion's own tests allow: away from open borders, and not floating above the
+plane of the nearest input points. Each round grows from the last round's points.
+"""
+from __future__ import annotations
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from ..synth.shapes import sample_surface
+from . import descriptor, surface_fit
+from .meshing import poisson_mesh
+
+DEPTH = 7             # the membrane's octree depth: cells of 1/128 of the diagonal, finer gained nothing
+REACH = 0.04          # of the diagonal: how far from the fill (or the last round) a sample may be added
+GAP = 2.0             # sampling spacings: samples nearer to a point already there add nothing
+MAX_HEIGHT = 2.5      # ``surface_fit.floating``'s bound for the membrane's samples
+SAMPLES = 4           # surface samples per point of the cloud, before the voxel fusion at one spacing
+# The membrane needs no finer support than its cells: a dense cloud is voxel-subsampled to this.
+SUPPORT_SPACING = 1.0 / 512
+
+
+def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spacing: float,
+                   border_tree, border_gap: float, rounds: int, progress=None) -> np.ndarray:
+    """The points that ``rounds`` of the membrane add next to ``new`` (all normalised to the diagonal)."""
+    added = []
+    frontier = new
+    points = np.concatenate([cloud, new])
+    rng = np.random.default_rng(0)
+    for r in range(rounds):
+        if len(frontier) == 0:
+            break
+        if progress is not None:
+            progress(r / rounds, f"closing the middle of the holes (round {r + 1}/{rounds})")
+        support = points[descriptor.voxel_subsample(points, max(spacing, SUPPORT_SPACING))]
+        samples, _ = sample_surface(poisson_mesh(support, depth=DEPTH), SAMPLES * len(support), rng)
+        samples = samples[cKDTree(frontier).query(samples, distance_upper_bound=REACH)[0] < REACH]
+        samples = samples[cKDTree(points).query(samples)[0] > GAP * spacing]
+        if len(samples):
+            samples = samples[descriptor.voxel_subsample(samples, spacing)]
+        if len(samples) and border_tree is not None:
+            samples = samples[border_tree.query(samples)[0] > input_tree.query(samples)[0] + border_gap * spacing]
+        if len(samples):
+            samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
+        added.append(samples)
+        points = np.concatenate([points, samples])
+        frontier = samples
+    return np.concatenate(added).astype(np.float32) if added else np.zeros((0, 3), np.float32)

@@ -1,0 +1,50 @@
+"""The closure's membrane fills the middle of a wide hole next to the fill, on the surface, and never
+past an open border."""
+import numpy as np
+from scipy.spatial import cKDTree
+
+from hifi3d.core.completion import CompletionSettings, borders
+from hifi3d.core.completion.closure import closing_points
+from hifi3d.core.completion.pipeline import point_spacing
+
+RADIUS = 0.35          # a sphere whose bounding box has a diagonal of about 1.2
+
+
+def _sphere(rng, count=20_000):
+    p = rng.normal(size=(count, 3))
+    return (RADIUS * p / np.linalg.norm(p, axis=1, keepdims=True)).astype(np.float32)
+
+
+def _run(cloud, new):
+    tree = cKDTree(cloud)
+    spacing = point_spacing(cloud, tree)
+    border = borders.open_border_points(cloud, spacing, CompletionSettings().hole_reach)
+    return closing_points(cloud, new, tree, spacing, cKDTree(border) if len(border) else None,
+                          CompletionSettings().border_gap, rounds=2)
+
+
+def test_a_wide_holes_middle_is_closed_on_the_surface():
+    """A cap 0.17 wide is missing; the fill has reached only a ring inside its rim."""
+    points = _sphere(np.random.default_rng(7))
+    polar = np.degrees(np.arccos(points[:, 2] / RADIUS))
+    cloud, ring = points[polar > 14], points[(polar > 10) & (polar <= 14)]
+    added = _run(cloud, ring)
+    middle = np.degrees(np.arccos(np.clip(added[:, 2] / np.linalg.norm(added, axis=1), -1, 1)))
+    assert len(added) > 50
+    assert np.all(middle < 10)                                          # only where nothing was
+    assert np.abs(np.linalg.norm(added, axis=1) - RADIUS).max() < 0.015  # on the sphere (1.5 % of the diagonal)
+    truth = points[polar <= 10]
+    assert np.mean(cKDTree(np.concatenate([ring, added])).query(truth)[0] < 0.01) > 0.75
+
+
+def test_nothing_is_added_past_an_open_border():
+    """A hemisphere (a range scan's one side): the fill along its open rim must not be continued."""
+    points = _sphere(np.random.default_rng(8))
+    cloud = points[points[:, 2] > 0.02]
+    rim = points[(points[:, 2] > 0) & (points[:, 2] <= 0.02)]
+    assert len(_run(cloud, rim)) == 0
+
+
+def test_no_fill_adds_nothing():
+    points = _sphere(np.random.default_rng(9))
+    assert len(_run(points, np.zeros((0, 3), np.float32))) == 0

@@ -12,7 +12,9 @@ sensor's filter), or the Blackman-Harris window Cycles weighs its samples by (it
 filter), shared by all views. ``A_i = K_y K_x S_i`` then: ``S_i`` averages the samples of cells
 1/p of an LR pixel wide, and the separable kernel ``K`` weighs each cell by the integral of the
 kernel over it. Cells are as fine as the samples (p = q) while the Gaussian is narrow
-and coarser once it is wide; pixels whose kernel reaches off the surface get no row. The chain is
+and coarser once it is wide. A pixel whose kernel reaches partly off the surface keeps its row over
+the cells on it: the photo's background, read where it shows alone, stands in for the rest on the
+data side (``y_i − Σ_off k b``), and the row weighs by its share on the surface. The chain is
 multiplied out where the product is the smaller, and its product drops the texels too faint to matter.
 """
 from __future__ import annotations

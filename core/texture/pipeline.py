@@ -36,6 +36,11 @@ TV_WEIGHT = {2: 4e-3, 4: 1e-2}
 # against 33.96 for TV alone (1 view: 30.54 at 40, 30.65 at 120; TV 29.96): the x2 network's
 # estimate is a better start than a finished result, so x2 runs the variational solver's full count.
 POLISH_ITERATIONS = {2: 300, 4: 40}
+# The polish's own λ per scale. At x4 it starts from the network's estimate and stops early, so a
+# weaker TV keeps more of the network's detail while the data term removes what the photos refute:
+# on held-out generated bumpy spheres (8 Cycles views, box / Blackman-Harris) 3e-3 gives +0.3 to
+# +0.5 dB over the variational's 1e-2. x2 runs the variational solver's full count at its λ.
+POLISH_TV_WEIGHT = {2: TV_WEIGHT[2], 4: 3e-3}
 
 
 @dataclass
@@ -48,6 +53,7 @@ class TextureSettings:
     iterations: int = 300               # variational primal-dual cap
     polish_iterations: Optional[int] = None  # learned: TV iterations warm-started at the network's output
     #                                           (None: POLISH_ITERATIONS of the scale)
+    polish_tv_weight: Optional[float] = None  # learned: the polish's λ, as tv_weight (None: POLISH_TV_WEIGHT)
     tolerance: float = 1e-4
     weights_dir: Optional[str] = None   # folder with mvsr_x{2,4}.pt (default: the shipped weights)
     tile: int = 1024                    # texels per tile for the learned branches
@@ -250,8 +256,8 @@ def _learned(model, t_lr, mask_lr, mask, views, tile, sip_only=False):
         return model.refine(t_sip, views, mask, tile=tile)
 
 
-def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, iterations, device, progress):
-    """The variational energy (spec §3) from ``t0``; λ relative to the mean coverage of observed texels."""
+def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, weight, iterations, device, progress):
+    """The variational energy (spec §3) from ``t0``; λ = ``weight`` times the mean coverage of observed texels."""
     import torch
 
     from .variational import ChartGradient, solve_tv
@@ -264,7 +270,6 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, scale, ite
         seams = torch.from_numpy(agreeing_seams(layout.seams, estimate, layout.inside)).to(device)
     D = ChartGradient(torch.from_numpy(layout.same_chart_right())[None, None].to(device),
                       torch.from_numpy(layout.same_chart_down())[None, None].to(device), seams)
-    weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
     lam = weight * float(omega[observed].mean())
     with torch.inference_mode():
         # In the default layout: its slicing and per-texel reductions over RGB run no faster channels-last.
@@ -338,8 +343,9 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
         texture = _to_image(_bicubic(t_lr, size))
     elif method == "variational":
         t0 = push_pull(stacked.back_project().reshape(size, size, 3), observed.reshape(size, size))
+        weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
         texture = _to_image(_solve_tv(_torch_views(stacked, size, device), omega, observed, layout, t0, settings,
-                                      scale, settings.iterations, device, progress.sub(0.5, 0.98)))
+                                      weight, settings.iterations, device, progress.sub(0.5, 0.98)))
     else:
         import torch
 
@@ -358,7 +364,8 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
             # prior has filled in detail, so the polish keeps that detail and removes what is
             # inconsistent with the photos: +0.3 to +0.6 dB over either alone on held-out content.
             progress(0.85, "learned super-resolution: variational polish")
-            t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, scale, polish, device,
+            weight = POLISH_TV_WEIGHT[scale] if settings.polish_tv_weight is None else settings.polish_tv_weight
+            t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, weight, polish, device,
                           progress.sub(0.85, 0.98))
         texture = _to_image(t)
     progress(0.98, "padding charts")

@@ -37,7 +37,7 @@ from hifi3d.core.texture import TextureSettings, super_resolve  # noqa: E402
 from hifi3d.core.texture.blur import blur_setting  # noqa: E402
 from hifi3d.core.texture.formation import render_view  # noqa: E402
 from hifi3d.core.texture.layout import uv_layout, xatlas_unwrap  # noqa: E402
-from hifi3d.core.texture.pipeline import WEIGHTS_DIR, native_scale  # noqa: E402
+from hifi3d.core.texture.pipeline import TV_WEIGHT, WEIGHTS_DIR, native_scale  # noqa: E402
 from hifi3d.core.training.texture_scenes import PATCH_UP, PATCH_UP_FALLBACK, relief_patch  # noqa: E402
 from hifi3d.core.types import Camera, TriMesh, View, look_at  # noqa: E402
 
@@ -382,7 +382,9 @@ def reference_table(seeds=(20002, 20004), conditions=REFERENCE_CONDITIONS, n_vie
 
     rows = []
     settings_of = {"blend+bicubic": ("blend", {}), "variational, seams uncoupled": ("variational", {"seams": False}),
-                   "variational": ("variational", {}), "learned": ("learned", {"weights_dir": WEIGHTS})}
+                   "variational": ("variational", {}), "learned": ("learned", {"weights_dir": WEIGHTS}),
+                   "learned, polish at the variational's λ": ("learned", {"weights_dir": WEIGHTS,
+                                                                         "polish_tv_weight": TV_WEIGHT[scale]})}
     for seed in seeds:
         rng = np.random.default_rng(seed)
         mesh = xatlas_unwrap(bumpy_sphere(rng), TEXELS, padding=8)
@@ -444,7 +446,8 @@ def main():
     p.add_argument("--conditions", nargs="+", choices=("a", "b", "c"), default=["a", "b", "c"],
                    help="--reference: which of (a) box, (b) Blackman-Harris, (c) (b) + lens blur + JPEG")
     p.add_argument("--methods", nargs="+", help="--reference: only these rows (reference, blend+bicubic, "
-                                                "'variational, seams uncoupled', variational, learned)")
+                                                "'variational, seams uncoupled', variational, learned, "
+                                                "\"learned, polish at the variational's λ\")")
     p.add_argument("--seeds", type=int, nargs="+", default=[20002, 20004], help="--reference: scene seeds")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--views", type=int, nargs="+", default=[1, 8, 16])

@@ -212,7 +212,8 @@ def _probe(mesh: TriMesh, view: View, size: int, window, faces: np.ndarray, wide
         used = kernel_matrices(pixels, crop.width, p, sigma)[2]
         cells[p] = (used, S[np.searchsorted(every, used)])
     image = np.asarray(view.image[lo[1]:hi[1], lo[0]:hi[0], :3], np.float32)
-    return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c, ras.hit, background(image, ras.hit, SAMPLES))
+    return _Probe(pixels, crop.width, cells, image.reshape(-1, 3)[pixels], c, ras.hit,
+                  background(image, ras.hit, SAMPLES))
 
 
 def _window(mesh: TriMesh, size: int, detail: np.ndarray, seen: np.ndarray, side: int):

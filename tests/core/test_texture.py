@@ -511,7 +511,8 @@ def test_blurred_operator_predicts_blurred_photos(rng, sigma):
     assert abs(float((op.A @ x) @ y) - float(x @ (op.A.T @ y))) <= 1e-5 * np.linalg.norm(op.A @ x) * np.linalg.norm(y)
 
 def _framed_camera(texels: int, scale: int, eye=(0.0, 0.0, 2.0), margin: int = 16) -> Camera:
-    """Looks at the unit quad from ``eye``, one pixel for ``scale`` texels, ``margin`` pixels of background around it."""
+    """Looks at the unit quad from ``eye``, one pixel for ``scale`` texels, with ``margin`` pixels of
+    background around it."""
     w = texels // scale + 2 * margin
     f = 2.0 * texels / scale
     return Camera(np.array([[f, 0, (w - 1) / 2], [0, f, (w - 1) / 2], [0, 0, 1]]),

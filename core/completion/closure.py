@@ -5,8 +5,9 @@ occlusion shadow it stops short: the descriptors there see too little surface to
 the snap finds no observed sheet to lock on. A screened Poisson surface through the input and the
 fill spans that middle as a smooth membrane. Its samples are taken only next to the fill (so
 nothing is added where KAPLAN found no hole: open borders, sampling gaps, holeless clouds) and
-only where the completion's own tests allow: away from open borders, and not floating above the
-plane of the nearest input points. Each round grows from the last round's points.
+only where the completion's own tests allow: away from open borders, not floating above the
+plane of the nearest input points, and not off the input's own quadric across the hole where the
+input is a smooth sheet there. Each round grows from the last round's points.
 """
 from __future__ import annotations
 
@@ -21,6 +22,15 @@ DEPTH = 7             # the membrane's octree depth: cells of 1/128 of the diago
 REACH = 0.04          # of the diagonal: how far from the fill (or the last round) a sample may be added
 GAP = 2.0             # sampling spacings: samples nearer to a point already there add nothing
 MAX_HEIGHT = 2.5      # ``surface_fit.floating``'s bound for the membrane's samples
+# Where the input is a smooth sheet across the hole, a sample may lie this many cells (an eighth of
+# the fit radius, which spans twice its distance from the input) off that sheet's quadric: the
+# membrane bulges out of a wide round hole (0.02 of the diagonal on a sphere's cap 0.24 wide).
+MAX_DRIFT = 1.5
+FIT_RADII = (0.025, 0.3)   # of the diagonal: the narrowest and widest fit, in steps of 1.5x
+# The membrane follows the noise of a scan: on the generated validation shapes at a noise of 0.1 %
+# of the diagonal (a level of 0.11-0.16 spacings) its samples raised stray from 0.014 to 0.036,
+# while noise-free clouds read at most 0.045. Noisier clouds are not closed.
+MAX_NOISE = 0.08
 SAMPLES = 4           # surface samples per point of the cloud, before the voxel fusion at one spacing
 # The membrane needs no finer support than its cells: a dense cloud is voxel-subsampled to this.
 SUPPORT_SPACING = 1.0 / 512
@@ -38,7 +48,7 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
             break
         if progress is not None:
             progress(r / rounds, f"closing the middle of the holes (round {r + 1}/{rounds})")
-        support = points[descriptor.voxel_subsample(points, max(spacing, SUPPORT_SPACING))]
+        support = points[descriptor.voxel_subsample(points, SUPPORT_SPACING)]
         samples, _ = sample_surface(poisson_mesh(support, depth=DEPTH), SAMPLES * len(support), rng)
         samples = samples[cKDTree(frontier).query(samples, distance_upper_bound=REACH)[0] < REACH]
         samples = samples[cKDTree(points).query(samples)[0] > GAP * spacing]
@@ -48,7 +58,28 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
             samples = samples[border_tree.query(samples)[0] > input_tree.query(samples)[0] + border_gap * spacing]
         if len(samples):
             samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
+        if len(samples):
+            samples = samples[_near_input_quadric(samples, input_tree)]
         added.append(samples)
         points = np.concatenate([points, samples])
         frontier = samples
     return np.concatenate(added).astype(np.float32) if added else np.zeros((0, 3), np.float32)
+
+
+def _near_input_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
+    """(M,) bool: samples within ``MAX_DRIFT`` cells of the input's quadric fitted across the hole,
+    or where the input is no smooth sheet at that scale (an edge, a thin part: nothing to test)."""
+    points = tree.data
+    span = np.clip(2 * tree.query(samples)[0], *FIT_RADII)
+    step = np.ceil(np.log(span / FIT_RADII[0]) / np.log(1.5)).astype(np.int64)
+    keep = np.ones(len(samples), bool)
+    for k in np.unique(step):
+        at = np.flatnonzero(step == k)
+        radius = FIT_RADII[0] * 1.5 ** k
+        cell = radius / 8
+        near = cKDTree(samples[at]).query(points, distance_upper_bound=radius)[0] < radius
+        normals = surface_fit.pca_normals(points, tree, where=near)
+        snapped, smooth, _ = surface_fit.project(samples[at], points, normals, tree, radius, max_shift=np.inf,
+                                                 band=2 * cell, max_residual=0.5 * cell, max_offset=np.inf)
+        keep[at] = ~smooth | (np.linalg.norm(snapped - samples[at], axis=1) <= MAX_DRIFT * cell)
+    return keep

@@ -47,8 +47,9 @@ so fine levels refine what coarse levels found. Connected regions of fewer than
 never moved, removed or reordered. The default levels start at r = 0.2: its cells (0.025 of the
 diagonal) place points only roughly, but its snap and enclosure span a hole several finer
 neighbourhoods wide, and the finer levels then refine what it found (``_merge_levels``).
-Last, ``closure_rounds`` rounds of a screened Poisson membrane through the input and the fill add
-its samples next to the fill, where the rings stopped short of a wide hole's middle (``closure``).
+Last, on clouds no noisier than ``closure.MAX_NOISE``, ``closure_rounds`` rounds of a screened
+Poisson membrane through the input and the fill add its samples next to the fill, where the rings
+stopped short of a wide hole's middle (``closure``).
 """
 from __future__ import annotations
 
@@ -192,7 +193,8 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     cloud = ((original - centre) / diag).astype(np.float32)
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
-    if settings.max_noise and denoise.noise_level(cloud, input_tree, spacing) > settings.max_noise:
+    noise = denoise.noise_level(cloud, input_tree, spacing)
+    if settings.max_noise and noise > settings.max_noise:
         progress(0.01, "denoising a working copy of the scan")
         cloud = denoise.denoised(cloud, input_tree, spacing)
         input_tree = cKDTree(cloud)
@@ -214,7 +216,7 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     fill_spacing = max(spacing, max(radius for radius, _ in levels) / (2 * cfg.grid))
     new = _drop_small_regions(new, HOLE_LINK * fill_spacing, settings.min_hole_points)
-    if settings.closure_rounds and len(new):
+    if settings.closure_rounds and len(new) and noise <= closure.MAX_NOISE:
         new = np.concatenate([new, closure.closing_points(cloud, new, input_tree, spacing, border_tree,
                                                           settings.border_gap, settings.closure_rounds,
                                                           progress.sub(0.9, 1.0))])

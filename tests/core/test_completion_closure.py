@@ -48,3 +48,28 @@ def test_nothing_is_added_past_an_open_border():
 def test_no_fill_adds_nothing():
     points = _sphere(np.random.default_rng(9))
     assert len(_run(points, np.zeros((0, 3), np.float32))) == 0
+
+
+def test_noisy_scans_are_not_closed(monkeypatch):
+    """The gate sits between a clean scan's noise level and that of 0.3 spacings (0.1 % of the diagonal
+    at 20k points), and a scan above it never reaches the membrane."""
+    from hifi3d.core.completion import closure, complete, denoise
+    from hifi3d.core.completion import pipeline as completion_pipeline
+    from hifi3d.core.synth import shapes
+    from hifi3d.core.training import completion_eval
+
+    rng = np.random.default_rng(42)
+    observed, *_ = completion_eval.holed_sample(shapes.random_shape(rng, "superquadric"), rng, points=8_000,
+                                                hole_count=2, radius_range=(0.06, 0.08))
+    sigma = 0.3 * point_spacing(observed, cKDTree(observed))      # 0.1 % of the diagonal at 20k points
+    noisy = (observed + rng.normal(scale=sigma, size=observed.shape)).astype(np.float32)
+
+    def level(cloud):
+        tree = cKDTree(cloud)
+        return denoise.noise_level(cloud, tree, point_spacing(cloud, tree))
+
+    assert level(observed) < closure.MAX_NOISE < level(noisy)
+    calls = []
+    monkeypatch.setattr(completion_pipeline.closure, "closing_points", lambda *a, **k: calls.append(1) or a[1][:0])
+    assert complete(noisy)[1].any() and not calls
+    assert complete(observed)[1].any() and calls

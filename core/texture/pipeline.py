@@ -15,7 +15,7 @@ from ..memory import check_memory
 from ..progress import as_progress
 from ..types import TriMesh, View
 from .agreement import check_agreement
-from .blur import Blur, BlurEstimate, check_blur, estimate_blur
+from .blur import Blur, BlurEstimate, blur_sigma, check_blur, estimate_blur
 from .formation import (StackedOperator, best_footprint, build_view_operator, face_footprints, observed_texels,
                         operator_nnz_estimate)
 from .layout import UVLayout, agreeing_seams, push_pull, uv_layout, xatlas_unwrap
@@ -36,11 +36,14 @@ TV_WEIGHT = {2: 4e-3, 4: 1e-2}
 # against 33.96 for TV alone (1 view: 30.54 at 40, 30.65 at 120; TV 29.96): the x2 network's
 # estimate is a better start than a finished result, so x2 runs the variational solver's full count.
 POLISH_ITERATIONS = {2: 300, 4: 40}
-# The polish's own λ per scale. At x4 it starts from the network's estimate and stops early, so a
-# weaker TV keeps more of the network's detail while the data term removes what the photos refute:
-# on held-out generated bumpy spheres (8 Cycles views, box / Blackman-Harris) 3e-3 gives +0.3 to
-# +0.5 dB over the variational's 1e-2. x2 runs the variational solver's full count at its λ.
+# The polish's own λ per scale for sharp photos (a camera blur up to POLISH_SHARP_BLUR px). At x4 it
+# starts from the network's estimate and stops early, so a weaker TV keeps more of the network's
+# detail while the data term removes what the photos refute: on held-out generated bumpy spheres
+# (8 Cycles views, box / Blackman-Harris) 3e-3 gives +0.3 to +0.5 dB over the variational's 1e-2.
+# Blurrier photos refute less of it, so they keep the variational's λ. x2 runs the variational
+# solver's full count at its λ.
 POLISH_TV_WEIGHT = {2: TV_WEIGHT[2], 4: 3e-3}
+POLISH_SHARP_BLUR = 0.5
 
 
 @dataclass
@@ -53,7 +56,8 @@ class TextureSettings:
     iterations: int = 300               # variational primal-dual cap
     polish_iterations: Optional[int] = None  # learned: TV iterations warm-started at the network's output
     #                                           (None: POLISH_ITERATIONS of the scale)
-    polish_tv_weight: Optional[float] = None  # learned: the polish's λ, as tv_weight (None: POLISH_TV_WEIGHT)
+    polish_tv_weight: Optional[float] = None  # learned: the polish's λ, as tv_weight (None: POLISH_TV_WEIGHT
+    #                                           up to a camera blur of POLISH_SHARP_BLUR px, the variational's above)
     tolerance: float = 1e-4
     weights_dir: Optional[str] = None   # folder with mvsr_x{2,4}.pt (default: the shipped weights)
     tile: int = 1024                    # texels per tile for the learned branches
@@ -276,6 +280,15 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, weight, it
         return solve_tv(views, t0.to(device).contiguous(), D, lam, iterations, settings.tolerance, progress)
 
 
+def _polish_weight(settings: TextureSettings, scale: int, blur) -> float:
+    """The learned polish's λ: its own setting, else POLISH_TV_WEIGHT for sharp photos, else the variational's."""
+    if settings.polish_tv_weight is not None:
+        return settings.polish_tv_weight
+    if blur_sigma(blur) <= POLISH_SHARP_BLUR:
+        return POLISH_TV_WEIGHT[scale]
+    return TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
+
+
 def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], method: str = "learned",
                   settings: Optional[TextureSettings] = None, progress=None, sip_only: bool = False) -> TextureResult:
     """Bake an ``size``² texture of ``mesh`` from calibrated ``views`` (photos in linear RGB).
@@ -364,7 +377,7 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
             # prior has filled in detail, so the polish keeps that detail and removes what is
             # inconsistent with the photos: +0.3 to +0.6 dB over either alone on held-out content.
             progress(0.85, "learned super-resolution: variational polish")
-            weight = POLISH_TV_WEIGHT[scale] if settings.polish_tv_weight is None else settings.polish_tv_weight
+            weight = _polish_weight(settings, scale, estimate.sigma)
             t = _solve_tv(tv, omega, observed, layout, t.clamp(0.0, 1.0), settings, weight, polish, device,
                           progress.sub(0.85, 0.98))
         texture = _to_image(t)

@@ -54,10 +54,14 @@ def test_the_polish_uses_its_own_tv_weight(patch, monkeypatch):
                                                                    tv_weight=0.05))
     super_resolve(mesh, small, TEXELS, "learned", TextureSettings(scale=4, blur=0.0, polish_iterations=1,
                                                                    polish_tv_weight=0.02))
+    super_resolve(mesh, small, TEXELS, "learned", TextureSettings(scale=4, blur=1.0, polish_iterations=1))
     super_resolve(mesh, small, TEXELS, "variational", TextureSettings(scale=4, blur=0.0, iterations=1))
-    assert weights == [pipeline.POLISH_TV_WEIGHT[4], pipeline.POLISH_TV_WEIGHT[4], 0.02, pipeline.TV_WEIGHT[4]]
-    # At x4 the polish stops early from the network's estimate, and a weaker TV keeps its detail.
+    assert weights == [pipeline.POLISH_TV_WEIGHT[4], pipeline.POLISH_TV_WEIGHT[4], 0.02, pipeline.TV_WEIGHT[4],
+                       pipeline.TV_WEIGHT[4]]
+    # At x4 the polish stops early from the network's estimate, and a weaker TV keeps its detail;
+    # Cycles' default window (a Gaussian of 0.3 px) counts as sharp.
     assert pipeline.POLISH_TV_WEIGHT[4] < pipeline.TV_WEIGHT[4]
+    assert 0.3 < pipeline.POLISH_SHARP_BLUR < 1.0
 
 
 def test_learned_beats_the_variational_and_the_polish_at_the_variationals_weight(patch):

@@ -18,7 +18,7 @@ from ..synth.shapes import sample_surface
 from . import descriptor, surface_fit
 from .meshing import poisson_mesh
 
-DEPTH = 7             # the membrane's octree depth: cells of 1/128 of the diagonal, finer gained nothing
+DEPTH = 6             # the membrane's octree depth: cells of 1/64 of the diagonal (7: the same recall and stray, 3x the time)
 REACH = 0.04          # of the diagonal: how far from the fill (or the last round) a sample may be added
 GAP = 2.0             # sampling spacings: samples nearer to a point already there add nothing
 MAX_HEIGHT = 2.5      # ``surface_fit.floating``'s bound for the membrane's samples

@@ -122,7 +122,7 @@ class CompletionSettings:
     max_float: float = 1.5               # height above the plane of the nearest input points (x their spread; 0: no test)
     min_hole_points: int = 15            # a connected region of fewer new points is a sampling gap, not a hole
     input_drift: float = 1.0             # cells a point may lie off the input's own surface fitted at its hole's scale (0: no test)
-    closure_rounds: int = 2              # rounds of the Poisson membrane across what the fill left open in a hole (``closure``; 0: none)
+    closure_rounds: int = 1              # rounds of the Poisson membrane across what the fill left open in a hole (``closure``; 0: none)
     max_noise: float = 0.2               # noise level (``denoise.noise_level``, spacings) above which the completion works on a denoised copy (0: never)
     batch_size: int = 256
     weights: str = str(WEIGHTS)

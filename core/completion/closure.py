@@ -69,7 +69,6 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
 def _near_input_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
     """(M,) bool: samples within ``MAX_DRIFT`` cells of the input's quadric fitted across the hole,
     or where the input is no smooth sheet at that scale (an edge, a thin part: nothing to test)."""
-    points = tree.data
     span = np.clip(2 * tree.query(samples)[0], *FIT_RADII)
     step = np.ceil(np.log(span / FIT_RADII[0]) / np.log(1.5)).astype(np.int64)
     keep = np.ones(len(samples), bool)
@@ -77,9 +76,12 @@ def _near_input_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
         at = np.flatnonzero(step == k)
         radius = FIT_RADII[0] * 1.5 ** k
         cell = radius / 8
+        # a fit needs no finer input than a quarter cell: a dense cloud's fits would hold millions
+        points = tree.data[descriptor.voxel_subsample(tree.data, max(cell / 4, SUPPORT_SPACING))]
+        tree_k = cKDTree(points)
         near = cKDTree(samples[at]).query(points, distance_upper_bound=radius)[0] < radius
-        normals = surface_fit.pca_normals(points, tree, where=near)
-        snapped, smooth, _ = surface_fit.project(samples[at], points, normals, tree, radius, max_shift=np.inf,
+        normals = surface_fit.pca_normals(points, tree_k, where=near)
+        snapped, smooth, _ = surface_fit.project(samples[at], points, normals, tree_k, radius, max_shift=np.inf,
                                                  band=2 * cell, max_residual=0.5 * cell, max_offset=np.inf)
         keep[at] = ~smooth | (np.linalg.norm(snapped - samples[at], axis=1) <= MAX_DRIFT * cell)
     return keep

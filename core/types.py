@@ -280,6 +280,18 @@ class TriMesh:
         return self.vertices.min(0), self.vertices.max(0)
 
 
+def sample_surface(mesh: TriMesh, count: int, rng: np.random.Generator):
+    """``count`` area-uniform surface samples (float32) and their unit face normals."""
+    areas = mesh.face_areas()
+    faces = rng.choice(len(areas), size=count, p=areas / areas.sum())
+    a, b = rng.random((2, count, 1))
+    flip = (a + b) > 1
+    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
+    tri = mesh.vertices.astype(np.float64)[mesh.faces[faces]]
+    points = tri[:, 0] + a * (tri[:, 1] - tri[:, 0]) + b * (tri[:, 2] - tri[:, 0])
+    return points.astype(np.float32), mesh.face_normals()[faces].astype(np.float32)
+
+
 @dataclass
 class SemanticMesh(TriMesh):
     """A mesh whose faces carry a class (``face_labels`` indexes ``class_names``; 0 = free is never used)."""

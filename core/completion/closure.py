@@ -14,7 +14,7 @@ from __future__ import annotations
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..synth.shapes import sample_surface
+from ..types import sample_surface
 from . import descriptor, surface_fit
 from .meshing import poisson_mesh
 

@@ -19,7 +19,7 @@ from scipy.spatial import cKDTree
 from scipy.spatial.transform import Rotation
 from skimage.measure import marching_cubes
 
-from ..types import TriMesh
+from ..types import TriMesh, sample_surface  # noqa: F401  (the generators' callers sample through here)
 
 TRAIN_FAMILIES = ("cad", "furniture", "airplane", "revolution", "sweep", "blob", "superquadric", "shell")
 HELD_OUT_FAMILIES = ("torus_knot",)
@@ -273,18 +273,6 @@ def random_shape(rng: np.random.Generator, family: str | None = None) -> TriMesh
         mesh = _mesh_sdf(_BUILDERS[family](rng))
     rotated = TriMesh(mesh.vertices @ _random_rotation(rng).T, mesh.faces)
     return normalise_mesh(rotated)
-
-
-def sample_surface(mesh: TriMesh, count: int, rng: np.random.Generator):
-    """``count`` area-uniform surface samples (float32) and their unit face normals."""
-    areas = mesh.face_areas()
-    faces = rng.choice(len(areas), size=count, p=areas / areas.sum())
-    a, b = rng.random((2, count, 1))
-    flip = (a + b) > 1
-    a, b = np.where(flip, 1 - a, a), np.where(flip, 1 - b, b)
-    tri = mesh.vertices.astype(np.float64)[mesh.faces[faces]]
-    points = tri[:, 0] + a * (tri[:, 1] - tri[:, 0]) + b * (tri[:, 2] - tri[:, 0])
-    return points.astype(np.float32), mesh.face_normals()[faces].astype(np.float32)
 
 
 # -- Blender-like primitives, deformed at random (validation shapes no training set has seen) -------

@@ -280,13 +280,18 @@ def _solve_tv(views, omega, observed, layout: UVLayout, t0, settings, weight, it
         return solve_tv(views, t0.to(device).contiguous(), D, lam, iterations, settings.tolerance, progress)
 
 
+def _tv_weight(settings: TextureSettings, scale: int) -> float:
+    """The variational's λ: its setting, else TV_WEIGHT of the scale."""
+    return TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
+
+
 def _polish_weight(settings: TextureSettings, scale: int, blur) -> float:
     """The learned polish's λ: its own setting, else POLISH_TV_WEIGHT for sharp photos, else the variational's."""
     if settings.polish_tv_weight is not None:
         return settings.polish_tv_weight
     if blur_sigma(blur) <= POLISH_SHARP_BLUR:
         return POLISH_TV_WEIGHT[scale]
-    return TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
+    return _tv_weight(settings, scale)
 
 
 def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], method: str = "learned",
@@ -356,9 +361,8 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
         texture = _to_image(_bicubic(t_lr, size))
     elif method == "variational":
         t0 = push_pull(stacked.back_project().reshape(size, size, 3), observed.reshape(size, size))
-        weight = TV_WEIGHT[scale] if settings.tv_weight is None else settings.tv_weight
         texture = _to_image(_solve_tv(_torch_views(stacked, size, device), omega, observed, layout, t0, settings,
-                                      weight, settings.iterations, device, progress.sub(0.5, 0.98)))
+                                      _tv_weight(settings, scale), settings.iterations, device, progress.sub(0.5, 0.98)))
     else:
         import torch
 

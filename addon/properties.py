@@ -26,14 +26,16 @@ class HIFI3D_PG_fusion(bpy.types.PropertyGroup):
                          description="Where the depth maps and cameras come from")
     folder: StringProperty(name="Folder", subtype='DIR_PATH',
                            description="Views folder or COLMAP workspace to fuse (Source 'Views Folder' or 'COLMAP')")
-    discretisation: EnumProperty(name="Discretisation", default='grid',
+    discretisation: EnumProperty(name="Discretisation", default='auto',
                                  description="How the volume is divided into unknowns", items=(
+        ('auto', "Auto", "Adaptive Band where the voxel grid would hold more cells than the measured crossover of "
+                         "their times, Voxel Grid otherwise and wherever the band cannot run (the default)"),
         ('band', "Adaptive Band", "Voxel grid on cells twice as large, then the finest cells solved only in the "
                                   "band where a surface can be (far fewer unknowns at fine cell sizes)"),
         ('fem', "Adaptive FEM", "P1 finite elements on an adaptive tetrahedral mesh (slightly more accurate "
                                 "class borders, but several times slower than the grid unless most of the "
                                 "volume is far from surfaces)"),
-        ('grid', "Voxel Grid", "Regular voxel grid with finite differences (the fast default)")))
+        ('grid', "Voxel Grid", "Regular voxel grid with finite differences (fastest on small scenes)")))
     max_elements: IntProperty(name="Element Budget", default=400_000, min=1000,
                               description="Upper bound on tetrahedra / voxels (memory and time grow with it)")
     iterations: IntProperty(name="Iterations", default=0, min=0,

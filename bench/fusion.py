@@ -1,7 +1,7 @@
 """Semantic fusion benchmark: voxel grid, narrow band and adaptive FEM vs Open3D TSDF + per-face label voting.
 
     .venv/bin/python bench/fusion.py [--city DIR ...] [--seeds 23 24] [--no-fem] [--no-scaling]
-        [--finer] [--band] [--crop 0.125] [--cache DIR] [--floor-only]
+        [--finer] [--band] [--crop 0.125] [--cache DIR] [--floor-only] [--crossover ROUNDS]
 
 DIR is what tools/make_city_views.py writes (views/, views_clean/, ground_truth.ply/.json); without
 --city the script renders one city per seed (MEDIUM, 32 views, 320x240, 0.5 % depth noise, 1 %
@@ -11,7 +11,8 @@ view labels (face_labels.view_labels, what ``fuse`` applies by default); TSDF at
 1x and 2x the views' pixel footprint and at the grid's cell size, each row with ratios to the best
 TSDF. ``--finer`` adds the automatic, 2x finer and pixel-footprint cell sizes on the central
 ``--crop`` of the focus box, extrapolated to the full city; ``--band`` the narrow band against the
-grid at those three sizes on the crop and on the full city (:func:`band_table`). Every method runs in its own child
+grid at those three sizes on the crop and on the full city (:func:`band_table`); ``--crossover`` only the
+band against the grid by cell count (:func:`crossover_table`). Every method runs in its own child
 process; its peak memory is that process's peak during the method. ``--cache`` keeps the fused
 grid/FEM meshes, so a rerun only relabels and scores. Then a scaling table and the solver
 iteration time against the machine's memory-bandwidth floor.
@@ -118,6 +119,22 @@ def _crop(lo, hi, share):
         return lo, hi
     mid, half = (lo + hi) / 2, (hi - lo) / 2 * np.r_[np.sqrt(share), np.sqrt(share), 1.0]
     return mid - half, mid + half
+
+
+def _auto_pick(city, viewset, cell_size, crop):
+    """(what discretisation 'auto' runs, the grid's cells) on the domain a child fuses at ``cell_size`` (0 =
+    automatic) on the central ``crop`` of the focus box: decided from the domain alone, before any data term."""
+    import torch
+
+    from hifi3d.core.fusion import FusionSettings
+    from hifi3d.core.fusion.pipeline import FusionProblem
+
+    meta = json.loads((city / "ground_truth.json").read_text())
+    lo, hi = _crop(*(np.asarray(b, float) for b in meta["focus_bounds"]), crop)
+    bounds = (lo.tolist(), hi.tolist()) if crop < 1 else None
+    problem = FusionProblem(viewset, FusionSettings(discretisation="auto", cell_size=cell_size or None, bounds=bounds),
+                            torch.device("cpu"))
+    return problem.info["discretisation"], int(np.prod(problem.size))
 
 
 def _fused(args, viewset, lo, hi):
@@ -495,8 +512,8 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
     grid_full, grid_views = rows["grid (defaults), volume labels"], rows["grid (defaults), view labels"]
     grid_full = {**grid_full, "views": {k: grid_views[k] for k in grid_views if "@" in k}}
     auto_h = grid_full["cell_size"]
-    sizes = {"automatic": auto_h, "2x finer": auto_h / 2,
-             "pixel footprint": pixel_footprint(read_scene(city / "views"))}
+    viewset = read_scene(city / "views")
+    sizes = {"automatic": auto_h, "2x finer": auto_h / 2, "pixel footprint": pixel_footprint(viewset)}
     runs = {(m, name): _child(city, m, cell_size=h, crop=crop) for name, h in sizes.items() for m in ("grid", "band")}
     table, pairs = {}, {}
     for (m, name), r in runs.items():
@@ -512,7 +529,9 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
         else:
             grid = _child(city, "grid", cell_size=sizes[name])
             table.update(_label_rows(f"grid {name}: full city", dict(grid)))
-        pairs[name + " (full city)"] = {"band": band, "grid": grid}
+        pairs[name + " (full city)"] = {"band": band, "grid": grid, "crop": 1.0, "h": sizes[name]}
+    for name, h in sizes.items():
+        pairs[name + " (crop)"].update(crop=crop, h=h)
     print(f"\n{city.name}: narrow band against the grid, on the central {crop:g} of the focus box and on the full city "
           "(volume-label seconds are the fusion's, view-label ones include the labelling):")
     print("| method | " + " | ".join(COLUMNS) + " |")
@@ -520,8 +539,8 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
     for name, r in table.items():
         print(f"| {name} | " + " | ".join(_cell(r, c) for c in COLUMNS) + " |")
     print("\n| band / grid at the same h_min | h_min | unknowns | seconds | F@0.5 % - grid | sem@0.5 % - grid | "
-          "sem@1 % - grid | iterations band / grid: finest (coarser) |")
-    print("|---|---|---|---|---|---|---|---|")
+          "sem@1 % - grid | iterations band / grid: finest (coarser) | auto picks |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for name, p in pairs.items():
         b, g = p["band"], p["grid"]
         seconds = (b["seconds"] + b["label_seconds"]) / (g["seconds"] + g["label_seconds"])
@@ -531,9 +550,56 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
                 return "-"
             return f"{b['views'][k] - g['views'][k]:+.3f} ({b[k] - g[k]:+.3f})"
         steps = " / ".join(f"{r['iterations']} ({r.get('coarse_iterations') or 0})" for r in (b, g))
+        pick, cells = _auto_pick(city, viewset, p["h"], p["crop"])
         print(f"| {name} | {_fmt(b['h_min'])} | {b['unknowns'] / g['unknowns']:.3f} | {seconds:.2f} | "
-              f"{diff('f@0.5')} | {diff('sem@0.5')} | {diff('sem@1.0')} | {steps} |")
+              f"{diff('f@0.5')} | {diff('sem@0.5')} | {diff('sem@1.0')} | {steps} | {pick} ({cells:,} cells) |")
     _print_stages({f"{m} {name}": p[m] for name, p in pairs.items() if "full city" in name for m in ("band", "grid")})
+
+
+CROSSOVER_CROPS = (0.125, 0.25, 0.5, 1.0)
+
+
+def crossover_table(city: pathlib.Path, rounds: int):
+    """Where the band starts to beat the grid, by the grid's cell count: both at the automatic cell size on
+    the central 1/8, 1/4 and 1/2 of the focus box and on the whole city (crop 1: the automatic domain),
+    and at the pixel footprint on the central 1/8; ``rounds`` runs of each, the order alternating (grid,
+    band, then band, grid) so that the shared machine's drift hits both; medians of the wall seconds
+    (fusion and view labels) and of the CPU seconds. The last column is what discretisation 'auto' runs
+    on that domain (domain.BAND_FROM_CELLS, set from this table)."""
+    from hifi3d.core.fusion import FusionSettings
+    from hifi3d.core.fusion.domain import pixel_footprint
+    from hifi3d.core.fusion.pipeline import FusionProblem
+    from hifi3d.core.io import read_scene
+
+    import torch
+
+    viewset = read_scene(city / "views")
+    auto_h = FusionProblem(viewset, FusionSettings(discretisation="grid"), torch.device("cpu")).h
+    domains = {f"automatic, crop {c:g}": (auto_h, c) for c in CROSSOVER_CROPS}
+    domains["pixel footprint, crop 0.125"] = (pixel_footprint(viewset), 0.125)
+    runs = {name: {"grid": [], "band": []} for name in domains}
+    for k in range(rounds):
+        for name, (h, crop) in domains.items():
+            for m in (("grid", "band") if k % 2 == 0 else ("band", "grid")):
+                runs[name][m].append(_child(city, m, cell_size=h, crop=crop))
+
+    def wall(r):
+        return r["seconds"] + r["label_seconds"]
+
+    def cpu(r):
+        return sum(r["stage_cpu_seconds"].values())
+    print(f"\n{city.name}: band against grid by the grid's cell count ({rounds} runs each, alternating; medians; "
+          "seconds with the view labels; scores with the view labels):")
+    print("| domain | h_min | grid cells | band elements | grid s | band s | band / grid s | grid CPU s | band CPU s | "
+          "band / grid CPU | F@0.5 % grid / band | sem@1 % grid / band | auto picks |")
+    print("|---" * 13 + "|")
+    for name, (h, crop) in domains.items():
+        g, b = runs[name]["grid"], runs[name]["band"]
+        gw, bw, gc, bc = (float(np.median([f(r) for r in rs])) for f, rs in ((wall, g), (wall, b), (cpu, g), (cpu, b)))
+        scores = " | ".join(f"{g[0]['views'][k]:.3f} / {b[0]['views'][k]:.3f}" for k in ("f@0.5", "sem@1.0"))
+        pick, _ = _auto_pick(city, viewset, h, crop)
+        print(f"| {name} | {g[0]['h_min']:.3f} | {g[0]['elements']:,} | {b[0]['elements']:,} | {gw:.1f} | {bw:.1f} | "
+              f"{bw / gw:.2f} | {gc:.1f} | {bc:.1f} | {bc / gc:.2f} | {scores} | {pick} |")
 
 
 STAGES = ("data term", "coarser solves", "finest solve", "band set-up", "extraction", "smoothing", "decimation", "other")
@@ -575,6 +641,8 @@ def main(argv=None):
     p.add_argument("--band", action="store_true",
                    help="also the narrow band against the grid at the automatic, 2x finer and pixel-footprint sizes")
     p.add_argument("--floor-only", action="store_true", help="only the solver iteration against the bandwidth floor")
+    p.add_argument("--crossover", type=int, default=0, metavar="ROUNDS",
+                   help="only the band against the grid by cell count (crossover_table), ROUNDS runs of each")
     p.add_argument("--worker", choices=("band", "fem", "grid", "tsdf"), help=argparse.SUPPRESS)
     p.add_argument("--cell-size", type=float, default=0.0, help=argparse.SUPPRESS)
     p.add_argument("--views", type=int, help=argparse.SUPPRESS)
@@ -601,6 +669,10 @@ def main(argv=None):
 
     print(f"machine: {os.cpu_count()} CPU cores, {os.sysconf('SC_PHYS_PAGES') * os.sysconf('SC_PAGE_SIZE') / 2**30:.1f} "
           f"GiB RAM, torch {torch.__version__}, {os.environ.get('HIFI3D_BENCH_THREADS', '2')} threads per method")
+    if args.crossover:
+        for city in cities:
+            crossover_table(city, args.crossover)
+        return 0
     for city in cities:
         t_city = time.perf_counter()
         print(f"\n{city.name}: the metric's ceiling: {json.dumps(ceiling(city))}")

@@ -160,9 +160,11 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("scene_dir", help="views folder (views.json) or COLMAP dense workspace")
     f.add_argument("--output", required=True, help="output .ply (face property 'label'); a .json with "
                                                    "statistics is written beside it")
-    f.add_argument("--discretisation", choices=("band", "fem", "grid"), default="grid",
+    f.add_argument("--discretisation", choices=("auto", "band", "fem", "grid"), default="grid",
                    help="grid: every cell; band: the grid on cells twice as large, then the finest cells only "
-                        "where a surface can be; fem: adaptive tetrahedra")
+                        "where a surface can be; fem: adaptive tetrahedra; auto: band where the grid at the cell "
+                        "size would hold more cells than the measured crossover of their times, grid otherwise "
+                        "and wherever band cannot run (OUT.json names the one that ran)")
     f.add_argument("--cell-size", type=float, default=None, metavar="METRES",
                    help="finest cell or element size h_min (default: automatic, from the element target and "
                         "the views' pixel footprint)")

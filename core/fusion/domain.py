@@ -18,6 +18,11 @@ AUTO_RESOLUTION = 300_000
 # ... and at most this many, margins included: a capture with a far horizon (ground seen to hundreds
 # of metres) otherwise fills the domain far beyond it; a city's automatic grid has about 1.35x.
 AUTO_MAX_CELLS = 450_000
+# Discretisation 'auto' takes the narrow band above this many grid cells at h_min: the crossover of
+# the band's and the grid's wall time (view labels included, one thread) on the benchmark cities and
+# an unseen one (docs/benchmarks.md "Narrow band"); below it the band's coarse solve costs more than
+# the fine cells it saves.
+BAND_FROM_CELLS = 60_000
 
 
 def estimated_up(viewset: ViewSet):
@@ -121,7 +126,7 @@ def cell_size(extent: np.ndarray, footprint: float, settings) -> float:
     here, before anything is allocated, with the size that fits."""
     chosen = settings.chosen_cell_size
     h = chosen or float(np.cbrt(np.prod(extent) / (settings.resolution or AUTO_RESOLUTION)))
-    budget = settings.max_elements if settings.discretisation == "grid" else None
+    budget = settings.max_elements if settings.discretisation in ("auto", "grid") else None
     if chosen is None and settings.resolution is None:
         # Automatic: finer cells than the data resolve (about two pixel footprints, §8) only cost time.
         h = max(h, settings.min_cell_footprints * footprint)
@@ -133,6 +138,22 @@ def cell_size(extent: np.ndarray, footprint: float, settings) -> float:
         raise InputError(f"{asked} gives {cells:,.0f} grid cells, over max_elements ({budget:,}); a cell_size of "
                          f"{round_up(fit)} m or more fits, or raise max_elements")
     return h
+
+
+def automatic_discretisation(settings, cells: int, tile: bool, fits: bool) -> Tuple[str, str]:
+    """What discretisation 'auto' runs on a domain whose grid at h_min has ``cells`` cells, and why:
+    'band' above BAND_FROM_CELLS, else 'grid'; 'grid' too wherever the band cannot run (non-metric
+    priors, ``tile``: one tile of a larger job's lattice) and where the grid does not ``fit`` in
+    memory as one solve (tiled, or refused with the size that fits, as the grid is)."""
+    if settings.prior_model != "metric":
+        return "grid", "non-metric priors need the grid"
+    if tile:
+        return "grid", "a tile is solved on the grid"
+    if not fits:
+        return "grid", f"{cells:,} grid cells do not fit in memory as one solve"
+    if cells > BAND_FROM_CELLS:
+        return "band", f"{cells:,} grid cells, over {BAND_FROM_CELLS:,}"
+    return "grid", f"{cells:,} grid cells, at most {BAND_FROM_CELLS:,}"
 
 
 def domain_cells(extent: np.ndarray, h: float, margin: float) -> np.ndarray:

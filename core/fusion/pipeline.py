@@ -3,6 +3,7 @@ from __future__ import annotations
 
 import time
 from contextlib import contextmanager
+from dataclasses import replace
 from functools import cached_property
 from typing import Optional
 
@@ -18,8 +19,8 @@ from ..types import SemanticMesh, ViewSet
 from . import fem, nonmetric, solver
 from .solver import SolverState
 from .data_term import sample_costs, view_evidence
-from .domain import (Lattice, aligned_floor, cell_size, domain_cells, fitting_size, grid_cell_size,
-                     observed_bounds, pixel_footprint, round_up, solving_frame, to_local)
+from .domain import (Lattice, aligned_floor, automatic_discretisation, cell_size, domain_cells, fitting_size,
+                     grid_cell_size, observed_bounds, pixel_footprint, round_up, solving_frame, to_local)
 from .extraction import decimate, label_by_orientation, marching_tetrahedra, smooth
 from .face_labels import view_labels
 from .grid import (brick_elements, coarse_costs, coarse_shape, extract_grid, grid_elements, parent_cells,
@@ -44,9 +45,9 @@ def fuse(viewset: ViewSet, settings: Optional[FusionSettings] = None, progress=N
     start, cpu = time.perf_counter(), time.process_time()
     with PeakMemory() as peak:
         problem = FusionProblem(viewset, settings, device)
-        if settings.discretisation == "grid":
+        if problem.settings.discretisation == "grid":
             mesh = problem.solve_grid(progress)
-        elif settings.discretisation == "band":
+        elif problem.settings.discretisation == "band":
             mesh = problem.solve_band(progress)
         else:
             mesh = problem.solve_fem(progress)
@@ -169,7 +170,7 @@ class FusionProblem:
         # aligned floor, a shift of 0.1 cells, so its refinement is too sensitive to that phase yet.
         fem_offset = 0.5 * (settings.discretisation == "fem")
         self.origin = lo - (settings.margin_cells + fem_offset) * h
-        if settings.discretisation in ("grid", "band"):
+        if settings.discretisation != "fem":
             self.origin[2] = aligned_floor(self.origin[2], h, self.surface[:, 2])
         self.size = np.ceil((hi - self.origin) / h + settings.margin_cells + fem_offset)
         if lattice is not None:     # the job's own cells: its margins and floor alignment are already in
@@ -179,8 +180,15 @@ class FusionProblem:
         self.shapes = ShapeBank(shapes, device, skip=skip)
         self.P = len(self.shapes.order)
         self.floor = floor_class(self.labels, self.surface, scores) if lattice is None else lattice.floor
+        choice = {}
+        if settings.discretisation == "auto":
+            cells = int(np.prod(self.size))
+            fits = self.state_bytes(cells, cells) <= usable_bytes()
+            resolved, why = automatic_discretisation(settings, cells, lattice is not None, fits)
+            self.settings = settings = replace(settings, discretisation=resolved)
+            choice = {"discretisation_choice": f"automatic: {why}"}
         # The domain is that of the solving frame (axis-aligned there), placed at the world origin.
-        self.info = {"discretisation": settings.discretisation, "cell_size": round(h, 6),
+        self.info = {"discretisation": settings.discretisation, **choice, "cell_size": round(h, 6),
                      "pixel_footprint": round(footprint, 6),
                      "domain_min": (self.world_origin + self.origin).round(4).tolist(),
                      "domain_max": (self.world_origin + self.origin + self.size * h).round(4).tolist(),

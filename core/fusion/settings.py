@@ -9,7 +9,7 @@ from ..errors import InputError
 from .data_term import DataTermParameters
 from .wulff import URBAN_PRIORS, WulffShape
 
-DISCRETISATIONS = ("band", "fem", "grid")
+DISCRETISATIONS = ("auto", "band", "fem", "grid")
 PRIOR_MODELS = ("metric", "non-metric")
 LABEL_SOURCES = ("views", "volume")
 
@@ -41,7 +41,10 @@ class FusionSettings:
     2^``band_levels`` times as large, then each finer level solved only in the band where a surface
     can be: cells whose prolonged solution is fractional (largest share under ``band_share``), at a
     label change, or where the views' mean signed distance changes sign, dilated by ``band_cells``
-    cells; the cells outside keep the coarser solution).
+    cells; the cells outside keep the coarser solution) or 'auto': the band where the grid at h_min would
+    hold more than ``domain.BAND_FROM_CELLS`` cells, the grid below that and wherever the band cannot
+    run (non-metric priors, a tile of a larger job, a grid that does not fit in memory as one solve);
+    decided from the domain's cell count before any data term (``domain.automatic_discretisation``).
     """
     discretisation: str = "grid"
     max_elements: Optional[int] = None
@@ -80,7 +83,7 @@ class FusionSettings:
     def validate(self):
         if self.discretisation not in DISCRETISATIONS:
             raise InputError(f"discretisation must be one of {DISCRETISATIONS}, got '{self.discretisation}'")
-        if self.discretisation == "band":
+        if self.discretisation in ("auto", "band"):
             if not 1 <= self.band_levels <= 3:
                 raise InputError(f"band_levels is the number of coarser levels under the band, 1 to 3, got "
                                  f"{self.band_levels}")
@@ -90,7 +93,7 @@ class FusionSettings:
             if not 0.5 < self.band_share <= 1.0:
                 raise InputError(f"band_share is the largest label share under which a cell is fractional, in "
                                  f"(0.5, 1], got {self.band_share}")
-            if self.prior_model != "metric":
+            if self.discretisation == "band" and self.prior_model != "metric":
                 raise InputError("discretisation 'band' needs prior_model 'metric' (its warm start carries the "
                                  "jump fields); use discretisation 'grid' for non-metric priors")
         if self.prior_model not in PRIOR_MODELS:

@@ -42,6 +42,15 @@ def test_fuse_folder_creates_a_labelled_object(scene, views_folder):
     assert np.median(z[labels == 3]) > 1.3 and np.median(z[labels == 1]) < 0.3
 
 
+def test_auto_runs_the_grid_on_a_small_scene_and_names_it(scene, views_folder):
+    assert scene.hifi3d.fusion.discretisation == 'auto'
+    before = set(bpy.data.objects.keys())
+    assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), resolution=3000,
+                                     iterations=60) == {'FINISHED'}
+    (name,) = set(bpy.data.objects.keys()) - before
+    assert name == "Fused (grid)"
+
+
 def test_bad_sources_report_errors_and_change_nothing(scene, tmp_path):
     before = _counts()
     with pytest.raises(RuntimeError, match="no views.json"):
@@ -109,7 +118,7 @@ def test_panel_defaults_reach_the_core_as_its_automatic_choices(scene, views_fol
     (settings,) = core_settings
     assert settings.resolution is None and settings.cell_size is None and settings.iterations is None  # automatic
     assert (settings.discretisation, settings.max_elements, settings.prior_model, settings.decimation) == \
-        ("grid", 400_000, "metric", 1.0)
+        ("auto", 400_000, "metric", 1.0)
 
 
 def test_script_keywords_reach_the_core_under_its_names(scene, views_folder, core_settings):

@@ -17,13 +17,13 @@ FAST = dict(discretisation='grid', resolution=3000, iterations=60)
 
 @pytest.fixture
 def tile_calls(hifi3d_addon, monkeypatch):
-    """The (tiles, runner) each run hands to the core; the run stops there, as a cancel would."""
+    """The (tiles, runner, discretisation) each run hands to the core; the run stops there, as a cancel would."""
     tile_job = importlib.import_module(f"{ADDON}.core.fusion.tile_job")
     cancelled = sys.modules[f"{ADDON}.core.errors"].Cancelled
     seen = []
 
     def fuse_tiles(viewset, source, settings, tiles, overlap, runner, progress):
-        seen.append((tiles, type(runner).__name__))
+        seen.append((tiles, type(runner).__name__, settings.discretisation))
         raise cancelled("stopped by the test")
 
     monkeypatch.setattr(tile_job, "fuse_tiles", fuse_tiles)
@@ -34,7 +34,8 @@ def test_tiles_and_workers_reach_the_core(scene, views_folder, tile_calls):
     assert scene.hifi3d.fusion.tiles == 'AUTO' and scene.hifi3d.fusion.workers == 0
     for keywords in ({}, dict(tiles='OFF'), dict(tiles='GRID', tiles_x=3, tiles_y=2)):
         assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), **keywords) == {'CANCELLED'}
-    assert tile_calls == [("auto", "InProcess"), ("1x1", "InProcess"), ("3x2", "InProcess")]
+    # Auto (the default) is decided by the core, except for a split asked for: tiles share the grid's lattice.
+    assert tile_calls == [("auto", "InProcess", "auto"), ("1x1", "InProcess", "auto"), ("3x2", "InProcess", "grid")]
 
 
 def _mesh_of(obj):

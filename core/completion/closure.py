@@ -7,7 +7,9 @@ fill spans that middle as a smooth membrane. Its samples are taken only next to 
 nothing is added where KAPLAN found no hole: open borders, sampling gaps, holeless clouds) and
 only where the completion's own tests allow: away from open borders, not floating above the
 plane of the nearest input points, and not off the input's own quadric across the hole where the
-input is a smooth sheet there. Each round grows from the last round's points.
+input is a smooth sheet there. Where the open part lies by creases between flat or gently bent
+faces, which the membrane rounds off, the faces' own extensions close it instead, sharp
+(``facets``). Each round grows from the last round's points.
 """
 from __future__ import annotations
 
@@ -15,7 +17,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from ..types import sample_surface
-from . import descriptor, surface_fit
+from . import descriptor, facets, surface_fit
 from .meshing import poisson_mesh
 
 DEPTH = 6             # the membrane's octree depth: cells of 1/64 of the diagonal (7: the same recall and stray, 3x the time)
@@ -51,19 +53,32 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
         support = points[descriptor.voxel_subsample(points, SUPPORT_SPACING)]
         samples, _ = sample_surface(poisson_mesh(support, depth=DEPTH), SAMPLES * len(support), rng)
         samples = samples[cKDTree(frontier).query(samples, distance_upper_bound=REACH)[0] < REACH]
-        samples = samples[cKDTree(points).query(samples)[0] > GAP * spacing]
-        if len(samples):
-            samples = samples[descriptor.voxel_subsample(samples, spacing)]
-        if len(samples) and border_tree is not None:
-            samples = samples[border_tree.query(samples)[0] > input_tree.query(samples)[0] + border_gap * spacing]
+        open_part = _open(samples, points, input_tree, spacing, border_tree, border_gap)
+        sharp = _open(facets.facet_points(open_part, points, cKDTree(points), spacing) if len(open_part) else open_part,
+                      points, input_tree, spacing, border_tree, border_gap)
+        samples = open_part
+        if len(samples) and len(sharp):
+            samples = samples[cKDTree(sharp).query(samples)[0] > GAP * spacing]
         if len(samples):
             samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
         if len(samples):
             samples = samples[_near_input_quadric(samples, input_tree)]
+        samples = np.concatenate([sharp, samples])
         added.append(samples)
         points = np.concatenate([points, samples])
         frontier = samples
     return np.concatenate(added).astype(np.float32) if added else np.zeros((0, 3), np.float32)
+
+
+def _open(samples, points, input_tree, spacing, border_tree, border_gap):
+    """The samples, one spacing apart, that lie in what is still open (more than ``GAP`` spacings
+    from ``points``) and away from open borders."""
+    samples = samples[cKDTree(points).query(samples)[0] > GAP * spacing] if len(samples) else samples
+    if len(samples):
+        samples = samples[descriptor.voxel_subsample(samples, spacing)]
+    if len(samples) and border_tree is not None:
+        samples = samples[border_tree.query(samples)[0] > input_tree.query(samples)[0] + border_gap * spacing]
+    return samples
 
 
 def _near_input_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:

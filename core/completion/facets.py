@@ -4,10 +4,10 @@ Where a hole spans a crease between flat or gently bent faces (a box's edge or c
 top and side), the closure's membrane rounds it, and its samples are then dropped by the closure's
 tests. Around the part of a hole left open, the input and the fill split into facets: smooth
 patches grown over neighbours of similar normal and stopped by the creases between them. Each
-facet that a gentle quadric explains to a fraction of a spacing is extended under the
-open samples nearest to it, and kept only on the side of every other facet where the facet's own
-points lie, so two extensions stop at their intersection and the edge comes back sharp. Round
-shapes grow no facet that passes, so they are left to the membrane.
+facet that a gentle quadric explains to a fraction of a spacing is extended under the open
+samples nearest to it, and kept only on the side of every other facet where the facet's own
+points lie, so two extensions stop at their intersection and the edge comes back sharp. Parts
+that curve tighter (tubes, rounded ends) grow no facet that passes and are left to the membrane.
 """
 from __future__ import annotations
 

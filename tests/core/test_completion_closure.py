@@ -37,6 +37,26 @@ def test_a_wide_holes_middle_is_closed_on_the_surface():
     assert np.mean(cKDTree(np.concatenate([ring, added])).query(truth)[0] < 0.01) > 0.75
 
 
+def test_a_hole_over_a_box_edge_is_closed_sharp():
+    """A ball hole over the middle of a cube's edge: the membrane rounds the edge, the faces' own
+    extensions rebuild it (without them a third of the hole stays open and samples sit up to 0.7
+    spacings inside the edge)."""
+    half = 0.5 / np.sqrt(3)
+    rng = np.random.default_rng(5)
+    points = rng.uniform(-half, half, size=(20_000, 3))
+    points[np.arange(20_000), rng.integers(0, 3, 20_000)] = np.where(rng.random(20_000) < 0.5, -half, half)
+    to_edge = np.linalg.norm(points - [half, half, 0], axis=1)
+    cloud, ring = points[to_edge > 0.12].astype(np.float32), points[(to_edge > 0.08) & (to_edge <= 0.12)].astype(np.float32)
+    tree = cKDTree(cloud)
+    spacing = point_spacing(cloud, tree)
+    added = closing_points(cloud, ring, tree, spacing, None, CompletionSettings().border_gap, rounds=1)
+    q = np.abs(added) - half
+    off_box = np.abs(np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0))
+    assert np.quantile(off_box, 0.9) < 0.1 * spacing
+    truth = points[to_edge <= 0.08]
+    assert np.mean(cKDTree(np.concatenate([ring, added])).query(truth)[0] < 0.01) > 0.8
+
+
 def test_nothing_is_added_past_an_open_border():
     """A hemisphere (a range scan's one side): the fill along its open rim must not be continued."""
     points = _sphere(np.random.default_rng(8))

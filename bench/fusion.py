@@ -556,16 +556,18 @@ def band_table(city: pathlib.Path, rows: dict, crop: float):
     _print_stages({f"{m} {name}": p[m] for name, p in pairs.items() if "full city" in name for m in ("band", "grid")})
 
 
-CROSSOVER_CROPS = (0.125, 0.25, 0.5, 1.0)
+CROSSOVER_CROPS = (0.125, 0.25, 0.5, 0.75, 1.0)        # at the automatic cell size
+CROSSOVER_FOOTPRINT_CROPS = (0.0625, 0.125)            # at the pixel footprint
 
 
 def crossover_table(city: pathlib.Path, rounds: int):
     """Where the band starts to beat the grid, by the grid's cell count: both at the automatic cell size on
-    the central 1/8, 1/4 and 1/2 of the focus box and on the whole city (crop 1: the automatic domain),
-    and at the pixel footprint on the central 1/8; ``rounds`` runs of each, the order alternating (grid,
-    band, then band, grid) so that the shared machine's drift hits both; medians of the wall seconds
-    (fusion and view labels) and of the CPU seconds. The last column is what discretisation 'auto' runs
-    on that domain (domain.BAND_FROM_CELLS, set from this table)."""
+    central parts of the focus box (CROSSOVER_CROPS; crop 1 is the whole city's automatic domain) and
+    at the pixel footprint on smaller ones; ``rounds`` runs of each, the order alternating (grid, band,
+    then band, grid) so that the shared machine's drift hits both; medians of the wall seconds (fusion
+    and view labels) and of the CPU seconds, band / grid as the median of each round's ratio with its
+    range. The last column is what discretisation 'auto' runs on that domain (domain.BAND_FROM_CELLS,
+    set from this table)."""
     from hifi3d.core.fusion import FusionSettings
     from hifi3d.core.fusion.domain import pixel_footprint
     from hifi3d.core.fusion.pipeline import FusionProblem
@@ -576,7 +578,7 @@ def crossover_table(city: pathlib.Path, rounds: int):
     viewset = read_scene(city / "views")
     auto_h = FusionProblem(viewset, FusionSettings(discretisation="grid"), torch.device("cpu")).h
     domains = {f"automatic, crop {c:g}": (auto_h, c) for c in CROSSOVER_CROPS}
-    domains["pixel footprint, crop 0.125"] = (pixel_footprint(viewset), 0.125)
+    domains.update({f"pixel footprint, crop {c:g}": (pixel_footprint(viewset), c) for c in CROSSOVER_FOOTPRINT_CROPS})
     runs = {name: {"grid": [], "band": []} for name in domains}
     for k in range(rounds):
         for name, (h, crop) in domains.items():
@@ -595,11 +597,15 @@ def crossover_table(city: pathlib.Path, rounds: int):
     print("|---" * 13 + "|")
     for name, (h, crop) in domains.items():
         g, b = runs[name]["grid"], runs[name]["band"]
-        gw, bw, gc, bc = (float(np.median([f(r) for r in rs])) for f, rs in ((wall, g), (wall, b), (cpu, g), (cpu, b)))
-        scores = " | ".join(f"{g[0]['views'][k]:.3f} / {b[0]['views'][k]:.3f}" for k in ("f@0.5", "sem@1.0"))
+        cells = []
+        for f in (wall, cpu):
+            ratios = [f(y) / f(x) for x, y in zip(g, b)]
+            cells += [f"{np.median([f(r) for r in g]):.1f}", f"{np.median([f(r) for r in b]):.1f}",
+                      f"{np.median(ratios):.2f} ({min(ratios):.2f}-{max(ratios):.2f})"]
+        scores = [f"{g[0]['views'][k]:.3f} / {b[0]['views'][k]:.3f}" for k in ("f@0.5", "sem@1.0")]
         pick, _ = _auto_pick(city, viewset, h, crop)
-        print(f"| {name} | {g[0]['h_min']:.3f} | {g[0]['elements']:,} | {b[0]['elements']:,} | {gw:.1f} | {bw:.1f} | "
-              f"{bw / gw:.2f} | {gc:.1f} | {bc:.1f} | {bc / gc:.2f} | {scores} | {pick} |")
+        print(f"| {name} | {g[0]['h_min']:.3f} | {g[0]['elements']:,} | {b[0]['elements']:,} | " +
+              " | ".join(cells + scores) + f" | {pick} |")
 
 
 STAGES = ("data term", "coarser solves", "finest solve", "band set-up", "extraction", "smoothing", "decimation", "other")

@@ -18,11 +18,11 @@ AUTO_RESOLUTION = 300_000
 # ... and at most this many, margins included: a capture with a far horizon (ground seen to hundreds
 # of metres) otherwise fills the domain far beyond it; a city's automatic grid has about 1.35x.
 AUTO_MAX_CELLS = 450_000
-# Discretisation 'auto' takes the narrow band above this many grid cells at h_min: the crossover of
-# the band's and the grid's wall time (view labels included, one thread) on the benchmark cities and
-# an unseen one (docs/benchmarks.md "Narrow band"); below it the band's coarse solve costs more than
-# the fine cells it saves.
-BAND_FROM_CELLS = 60_000
+# Discretisation 'auto' takes the narrow band above this many grid cells at h_min (bench/fusion.py
+# --crossover, docs/benchmarks.md "Narrow band"): from 126k cells up the band takes 0.5-0.8 of the
+# grid's time, or ties where it holds over half the cells; below, it ties within the run-to-run spread
+# or loses (1.06x at 100k cells) and either takes seconds.
+BAND_FROM_CELLS = 120_000
 
 
 def estimated_up(viewset: ViewSet):

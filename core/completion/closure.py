@@ -9,7 +9,8 @@ only where the completion's own tests allow: away from open borders, not floatin
 plane of the nearest input points, and not off the input's own quadric across the hole where the
 input is a smooth sheet there. Where the open part lies by creases between flat or gently bent
 faces, which the membrane rounds off, the faces' own extensions close it instead, sharp
-(``facets``). Each round grows from the last round's points.
+(``facets``). Each round solves one membrane and takes its samples in steps, each within reach
+of the last step's points; a further round solves a new membrane through them.
 """
 from __future__ import annotations
 
@@ -21,7 +22,10 @@ from . import descriptor, facets, surface_fit
 from .meshing import poisson_mesh
 
 DEPTH = 6             # the membrane's octree depth: cells of 1/64 of the diagonal (7: the same recall and stray, 3x the time)
-REACH = 0.04          # of the diagonal: how far from the fill (or the last round) a sample may be added
+REACH = 0.04          # of the diagonal: how far from the fill (or the last step) a sample may be added
+# Steps per round that grow from the last step's samples on the same membrane (its samples lie on
+# the membrane a second Poisson solve would give): revolution's recall 0.72 -> 0.85 at 3 steps.
+GROWTH = 3
 GAP = 2.0             # sampling spacings: samples nearer to a point already there add nothing
 MAX_HEIGHT = 2.5      # ``surface_fit.floating``'s bound for the membrane's samples
 # Where the input is a smooth sheet across the hole, a sample may lie this many cells (an eighth of
@@ -51,23 +55,38 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
         if progress is not None:
             progress(r / rounds, f"closing the middle of the holes (round {r + 1}/{rounds})")
         support = points[descriptor.voxel_subsample(points, SUPPORT_SPACING)]
-        samples, _ = sample_surface(poisson_mesh(support, depth=DEPTH), SAMPLES * len(support), rng)
-        samples = samples[cKDTree(frontier).query(samples, distance_upper_bound=REACH)[0] < REACH]
-        open_part = _open(samples, points, input_tree, spacing, border_tree, border_gap)
-        sharp = _open(facets.facet_points(open_part, points, cKDTree(points), spacing) if len(open_part) else open_part,
-                      points, input_tree, spacing, border_tree, border_gap)
-        samples = open_part
-        if len(samples) and len(sharp):
-            samples = samples[cKDTree(sharp).query(samples)[0] > GAP * spacing]
-        if len(samples):
-            samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
-        if len(samples):
-            samples = samples[_near_input_quadric(samples, input_tree)]
-        samples = np.concatenate([sharp, samples])
-        added.append(samples)
-        points = np.concatenate([points, samples])
-        frontier = samples
+        membrane, _ = sample_surface(poisson_mesh(support, depth=DEPTH), SAMPLES * len(support), rng)
+        grown = []
+        for step in range(GROWTH):
+            samples = _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap, step == 0)
+            if not len(samples):
+                break
+            grown.append(samples)
+            points = np.concatenate([points, samples])
+            frontier = samples
+        added += grown
+        frontier = np.concatenate(grown) if grown else frontier[:0]
     return np.concatenate(added).astype(np.float32) if added else np.zeros((0, 3), np.float32)
+
+
+def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap, sharp_edges: bool):
+    """The membrane's samples that close the open part of a hole within ``REACH`` of ``frontier``,
+    and with ``sharp_edges`` the facets' extensions by its creases instead of the membrane's
+    rounding. Only the first step takes the facets: further out from the fill's rim a facet's
+    extension past an edge finds no neighbour to stop it (on the generated cube they raised stray
+    from 0 to 0.024)."""
+    samples = membrane[cKDTree(frontier).query(membrane, distance_upper_bound=REACH)[0] < REACH]
+    open_part = _open(samples, points, input_tree, spacing, border_tree, border_gap)
+    if not len(open_part):
+        return open_part
+    sharp = _open(facets.facet_points(open_part, points, cKDTree(points), spacing), points, input_tree, spacing,
+                  border_tree, border_gap) if sharp_edges else open_part[:0]
+    samples = open_part[cKDTree(sharp).query(open_part)[0] > GAP * spacing] if len(sharp) else open_part
+    if len(samples):
+        samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
+    if len(samples):
+        samples = samples[_near_input_quadric(samples, input_tree)]
+    return np.concatenate([sharp, samples])
 
 
 def _open(samples, points, input_tree, spacing, border_tree, border_gap):

@@ -183,7 +183,8 @@ class FusionProblem:
         choice = {}
         if settings.discretisation == "auto":
             cells = int(np.prod(self.size))
-            fits = self.state_bytes(cells, cells) <= usable_bytes()
+            # the band's worst case: bricks over every cell, and its finest solution besides
+            fits = self.state_bytes(cells, cells) + self._band_solution_bytes(cells) <= usable_bytes()
             resolved, why = automatic_discretisation(settings, cells, lattice is not None, fits)
             self.settings = settings = replace(settings, discretisation=resolved)
             choice = {"discretisation_choice": f"automatic: {why}"}
@@ -244,6 +245,11 @@ class FusionProblem:
             return solver.state_bytes(n_vertices, n_elements, self.L, self.P,
                                       sliced=self.settings.discretisation != "fem")
         return nonmetric.state_bytes(n_vertices, n_elements, self.L, self.P)
+
+    def _band_solution_bytes(self, cells: int) -> int:
+        """The band's finest-lattice solution besides its solver state: x, its copy for extraction and
+        the padded volume (float32)."""
+        return 3 * 4 * self.L * cells
 
     def _check_memory(self, n_vertices, n_elements):
         """The solver's state estimate, refused over the memory with the cell size that fits: exact for
@@ -378,9 +384,8 @@ class FusionProblem:
             shapes.append(coarse_shape(shapes[-1]))
         n_fine, top = int(np.prod(shapes[0])), len(shapes) - 1
         n_top = int(np.prod(shapes[top]))
-        # Refused before any work: the coarsest grid's state and the finest lattice's solution (x, its
-        # copy for extraction and the padded volume).
-        fine_bytes = 3 * 4 * self.L * n_fine
+        # Refused before any work: the coarsest grid's state and the finest lattice's solution.
+        fine_bytes = self._band_solution_bytes(n_fine)
         est = solver.state_bytes(n_top, n_top, self.L, self.P, sliced=True) + fine_bytes
         fit = round_up(self.h * float(np.cbrt(max(est / usable_bytes(), 1.0))))
         check_memory(est, f"semantic fusion ({n_top:,} coarse cells, {n_fine:,} finest cells, {self.L} labels)",

@@ -160,7 +160,7 @@ def build_parser() -> argparse.ArgumentParser:
     f.add_argument("scene_dir", help="views folder (views.json) or COLMAP dense workspace")
     f.add_argument("--output", required=True, help="output .ply (face property 'label'); a .json with "
                                                    "statistics is written beside it")
-    f.add_argument("--discretisation", choices=("auto", "band", "fem", "grid"), default="grid",
+    f.add_argument("--discretisation", choices=("auto", "band", "fem", "grid"), default="auto",
                    help="grid: every cell; band: the grid on cells twice as large, then the finest cells only "
                         "where a surface can be; fem: adaptive tetrahedra; auto: band where the grid at the cell "
                         "size would hold more cells than the measured crossover of their times, grid otherwise "

@@ -8,7 +8,6 @@ not fit in memory; with Workers, on a local Dask cluster whose pending tiles Esc
 ``hifi3d_class`` (index into the class names) and the material of their class. Nothing existing is
 modified; a failure or cancel removes whatever apply created (JobOperator).
 """
-import dataclasses
 import shutil
 import tempfile
 from dataclasses import dataclass
@@ -110,16 +109,10 @@ def compute_fuse(inputs: FuseInputs, progress):
     from ..core.cluster import tile_runner
     from ..core.fusion.tile_job import DEFAULT_OVERLAP, fuse_tiles
 
-    settings, split = inputs.settings, inputs.tiles not in ("auto", "1x1")
-    if split and settings.discretisation == "auto":       # tiles share one lattice: the grid's
-        settings = dataclasses.replace(settings, discretisation="grid")
     try:
         with tile_runner(inputs.workers) as runner:
-            mesh = fuse_tiles(_read_source(inputs), inputs.folder, settings, inputs.tiles, DEFAULT_OVERLAP, runner,
-                              progress)
-        if settings is not inputs.settings:
-            mesh.info["discretisation_choice"] = "automatic: tiles are solved on the grid"
-        return mesh
+            return fuse_tiles(_read_source(inputs), inputs.folder, inputs.settings, inputs.tiles, DEFAULT_OVERLAP,
+                              runner, progress)
     finally:
         if inputs.temporary:
             shutil.rmtree(inputs.folder, ignore_errors=True)

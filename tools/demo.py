@@ -3,7 +3,7 @@
     bash tools/demo.sh [--out out/demo] [--quick]
 
 1. Semantic fusion: a procedural city block is rendered from aerial cameras (Render Views) and
-   fused into a semantic mesh (Fuse Depth Maps, voxel grid: the default discretisation).
+   fused into a semantic mesh (Fuse Depth Maps on the voxel grid, which Auto picks for a scene this small).
 2. Completion: a statue-like real scan (the Stanford bunny that ships with pymeshlab, evaluation
    data the network never saw) with holes from occlusion is completed (Complete Point Cloud).
 3. Texture: a sphere with a generated texture, photographed by low-resolution cameras, gets a x4
@@ -119,7 +119,7 @@ class Demo:
         say(f"fusion: building a procedural city block with {n_views} aerial cameras")
         city_objs, _ = self.new_objects(lambda: bpy.ops.hifi3d.add_procedural_city(
             seed=self.args.seed, size='SMALL', n_views=n_views, width=240, height=180))
-        say("fusion: rendering depth + classes and fusing them (voxel grid, the default)")
+        say("fusion: rendering depth + classes and fusing them (voxel grid)")
         fused, seconds = self.new_objects(lambda: bpy.ops.hifi3d.fuse_depth(source='SCENE', discretisation='grid'))
         mesh_obj = next(o for o in fused if o.type == 'MESH')
         depsgraph = bpy.context.evaluated_depsgraph_get()

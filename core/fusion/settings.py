@@ -46,7 +46,7 @@ class FusionSettings:
     run (non-metric priors, a tile of a larger job, a grid that does not fit in memory as one solve);
     decided from the domain's cell count before any data term (``domain.automatic_discretisation``).
     """
-    discretisation: str = "grid"
+    discretisation: str = "auto"
     max_elements: Optional[int] = None
     iterations: Optional[int] = None
     device: str = "cpu"

@@ -247,9 +247,13 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
     progress = as_progress(progress)
     if not isinstance(overlap, int) or overlap < 1:
         raise InputError(f"tile_overlap must be a whole number of cells, at least 1, got {overlap!r}")
-    if counts == "auto" and settings.discretisation != "grid":
+    chosen = {}
+    if settings.discretisation == "auto" and counts not in ("auto", (1, 1)):
+        settings = dataclasses.replace(settings, discretisation="grid")     # tiles share the grid's lattice
+        chosen = {"discretisation_choice": "automatic: tiles are solved on the grid"}
+    if counts == "auto" and settings.discretisation not in ("auto", "grid"):
         counts = (1, 1)
-    if counts != (1, 1) and settings.discretisation != "grid":
+    if counts not in ("auto", (1, 1)) and settings.discretisation != "grid":
         raise InputError(f"tiles need discretisation 'grid' (the FEM's adaptive mesh has no shared lattice), got "
                          f"'{settings.discretisation}'; set tiles to 1x1 or discretisation to 'grid'")
     start = time.perf_counter()
@@ -260,8 +264,9 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
             problem = FusionProblem(viewset, settings, torch_device(settings.device))
         except InputError:
             counts = (1, 1)
-        else:
-            counts = choose_tiles(problem, overlap, runner.memory_per_worker() or usable_bytes())
+        else:       # 'auto' has resolved to the band only where the grid fits as one solve
+            counts = (choose_tiles(problem, overlap, runner.memory_per_worker() or usable_bytes())
+                      if problem.settings.discretisation == "grid" else (1, 1))
     elif counts != (1, 1):
         # Asked for tiles, the element budget applies to each tile (and the memory guard to each worker).
         problem = FusionProblem(viewset, dataclasses.replace(settings, max_elements=None),
@@ -301,6 +306,6 @@ def fuse_tiles(viewset: ViewSet, source, settings: Optional[FusionSettings] = No
     mesh.info.update(undecided_fraction=round(undecided / cells, 5), tiles=list(counts), overlap_cells=overlap,
                      per_tile_seconds=[s.seconds for s in stats], per_tile_peak_mb=[s.peak_mb for s in stats],
                      per_tile_views=[s.views for s in stats], seconds=round(time.perf_counter() - start, 3),
-                     peak_memory_mb=max(s.peak_mb for s in stats))
+                     peak_memory_mb=max(s.peak_mb for s in stats), **chosen)
     progress(1.0, "fusion done")
     return mesh

@@ -34,8 +34,8 @@ def test_tiles_and_workers_reach_the_core(scene, views_folder, tile_calls):
     assert scene.hifi3d.fusion.tiles == 'AUTO' and scene.hifi3d.fusion.workers == 0
     for keywords in ({}, dict(tiles='OFF'), dict(tiles='GRID', tiles_x=3, tiles_y=2)):
         assert bpy.ops.hifi3d.fuse_depth(source='FOLDER', folder=str(views_folder), **keywords) == {'CANCELLED'}
-    # Auto (the default) is decided by the core, except for a split asked for: tiles share the grid's lattice.
-    assert tile_calls == [("auto", "InProcess", "auto"), ("1x1", "InProcess", "auto"), ("3x2", "InProcess", "grid")]
+    # Auto (the default) is decided by the core, a split asked for included (tiles share the grid's lattice).
+    assert tile_calls == [("auto", "InProcess", "auto"), ("1x1", "InProcess", "auto"), ("3x2", "InProcess", "auto")]
 
 
 def _mesh_of(obj):

@@ -67,3 +67,14 @@ def test_out_json_names_the_discretisation_that_ran(box_views, tmp_path, monkeyp
     info = json.loads(out.with_suffix(".json").read_text())
     assert info["discretisation"] == "band" and info["discretisation_choice"].startswith("automatic: ")
     assert info["levels"][0]["cells"] < info["levels"][1]["cells"]          # the band's coarse grid, then its band
+
+
+def test_a_split_asked_for_solves_its_tiles_on_the_grid(box_views, tmp_path, monkeypatch):
+    from hifi3d.core.fusion.tile_job import fuse_tiles
+
+    write_views_folder(tmp_path / "box", box_views)
+    monkeypatch.setattr(domain, "BAND_FROM_CELLS", 1000)      # one solve would take the band
+    settings = FusionSettings(discretisation="auto", bounds=BOUNDS, resolution=4000, iterations=20, labels="volume")
+    mesh = fuse_tiles(box_views, tmp_path / "box", settings, "2x1")
+    assert mesh.info["tiles"] == [2, 1] and mesh.info["discretisation"] == "grid"
+    assert mesh.info["discretisation_choice"] == "automatic: tiles are solved on the grid"

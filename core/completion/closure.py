@@ -76,10 +76,11 @@ def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_
     extension past an edge finds no neighbour to stop it (on the generated cube they raised stray
     from 0 to 0.024)."""
     samples = membrane[cKDTree(frontier).query(membrane, distance_upper_bound=REACH)[0] < REACH]
-    open_part = _open(samples, points, input_tree, spacing, border_tree, border_gap)
+    points_tree = cKDTree(points)
+    open_part = _open(samples, points_tree, input_tree, spacing, border_tree, border_gap)
     if not len(open_part):
         return open_part
-    sharp = _open(facets.facet_points(open_part, points, cKDTree(points), spacing), points, input_tree, spacing,
+    sharp = _open(facets.facet_points(open_part, points, points_tree, spacing), points_tree, input_tree, spacing,
                   border_tree, border_gap) if sharp_edges else open_part[:0]
     samples = open_part[cKDTree(sharp).query(open_part)[0] > GAP * spacing] if len(sharp) else open_part
     if len(samples):
@@ -89,10 +90,10 @@ def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_
     return np.concatenate([sharp, samples])
 
 
-def _open(samples, points, input_tree, spacing, border_tree, border_gap):
+def _open(samples, points_tree, input_tree, spacing, border_tree, border_gap):
     """The samples, one spacing apart, that lie in what is still open (more than ``GAP`` spacings
-    from ``points``) and away from open borders."""
-    samples = samples[cKDTree(points).query(samples)[0] > GAP * spacing] if len(samples) else samples
+    from the points of ``points_tree``) and away from open borders."""
+    samples = samples[points_tree.query(samples)[0] > GAP * spacing] if len(samples) else samples
     if len(samples):
         samples = samples[descriptor.voxel_subsample(samples, spacing)]
     if len(samples) and border_tree is not None:

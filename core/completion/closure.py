@@ -80,14 +80,22 @@ def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_
     open_part = _open(samples, points_tree, input_tree, spacing, border_tree, border_gap)
     if not len(open_part):
         return open_part
-    sharp = _open(facets.facet_points(open_part, points, points_tree, spacing), points_tree, input_tree, spacing,
-                  border_tree, border_gap) if sharp_edges else open_part[:0]
+    sharp = _open(_facet_points(open_part, points, spacing), points_tree, input_tree, spacing, border_tree,
+                  border_gap) if sharp_edges else open_part[:0]
     samples = open_part[cKDTree(sharp).query(open_part)[0] > GAP * spacing] if len(sharp) else open_part
     if len(samples):
         samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
     if len(samples):
         samples = samples[_near_input_quadric(samples, input_tree)]
     return np.concatenate([sharp, samples])
+
+
+def _facet_points(open_part, points, spacing):
+    """``facets.facet_points`` on the points voxel-subsampled like the membrane's support, at that
+    support's spacing where the cloud is denser: the facets need no finer support or samples than
+    the membrane."""
+    support = points[descriptor.voxel_subsample(points, SUPPORT_SPACING)]
+    return facets.facet_points(open_part, support, cKDTree(support), max(spacing, SUPPORT_SPACING))
 
 
 def _open(samples, points_tree, input_tree, spacing, border_tree, border_gap):
@@ -104,6 +112,13 @@ def _open(samples, points_tree, input_tree, spacing, border_tree, border_gap):
 def _near_input_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
     """(M,) bool: samples within ``MAX_DRIFT`` cells of the input's quadric fitted across the hole,
     or where the input is no smooth sheet at that scale (an edge, a thin part: nothing to test)."""
+    # one sample per cell of the finest fit speaks for all in it: a dense cloud's closure has dozens
+    _, first, inverse = np.unique(descriptor.voxel_keys(samples, FIT_RADII[0] / 8), return_index=True,
+                                  return_inverse=True)
+    return _near_quadric(samples[first], tree)[inverse.ravel()]
+
+
+def _near_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
     span = np.clip(2 * tree.query(samples)[0], *FIT_RADII)
     step = np.ceil(np.log(span / FIT_RADII[0]) / np.log(1.5)).astype(np.int64)
     keep = np.ones(len(samples), bool)

@@ -17,7 +17,6 @@ height.
 """
 from __future__ import annotations
 
-import itertools
 
 import numpy as np
 from scipy.spatial import cKDTree
@@ -33,12 +32,10 @@ def _neighbour_chunks(candidates, tree, points, radius, chunk):
     Flat (point, query) pairs within ``radius`` keep the per-candidate fits vectorised."""
     for s in range(0, len(candidates), chunk):
         x = candidates[s:s + chunk].astype(np.float64)
-        lists = tree.query_ball_point(x, radius, workers=-1, return_sorted=False)
-        lengths = np.fromiter((len(v) for v in lists), np.int64, count=len(x))
-        if lengths.sum() == 0:
+        pairs = cKDTree(x).sparse_distance_matrix(tree, radius, output_type="ndarray")
+        if len(pairs) == 0:
             continue
-        idx = np.fromiter(itertools.chain.from_iterable(lists), np.int64, count=int(lengths.sum()))
-        ci = np.repeat(np.arange(len(x)), lengths)
+        ci, idx = pairs["i"].astype(np.int64), pairs["j"].astype(np.int64)
         yield s, x, idx, ci, points[idx].astype(np.float64) - x[ci]
 
 
@@ -178,10 +175,12 @@ def enclosed(candidates: np.ndarray, normals: np.ndarray, points: np.ndarray, tr
         t1, t2 = _tangent_frame(n)
         height = np.abs(np.einsum("ec,ec->e", rel, n[ci]))
         in_belt = height <= belt * np.linalg.norm(rel, axis=1)
+        ci, rel = ci[in_belt], rel[in_belt]
         angle = np.arctan2(np.einsum("ec,ec->e", rel, t2[ci]), np.einsum("ec,ec->e", rel, t1[ci]))
         sector = np.minimum(((angle + np.pi) / (2 * np.pi) * SECTORS).astype(np.int64), SECTORS - 1)
-        occupied = np.unique(ci[in_belt] * SECTORS + sector[in_belt]) // SECTORS
-        result[s:s + chunk] = np.bincount(occupied, minlength=m) >= min_sectors
+        occupied = np.zeros((m, SECTORS), bool)
+        occupied[ci, sector] = True
+        result[s:s + chunk] = occupied.sum(1) >= min_sectors
     return result
 
 

@@ -5,9 +5,8 @@ the pixel's box, or, given, the Blackman-Harris window Cycles renders with by de
 the same surface at other scales and angles can: a texture reconstructed from some views with the
 right sigma predicts the others best. The estimate holds views out in turn, on a window of the
 texture where many views see detail, at about two texels per photo pixel and 4×4 samples per
-pixel, with a weak smoothness term only (a strong prior absorbs blur into the texture: at 1 % of
-the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45), and
-again with a ten times stronger one, which noisy photos need (see MUS); the wider read is kept.
+pixel, with a weak smoothness term only (a stronger prior absorbs blur into the texture: at 1 % of
+the coverage a first version read 0.15 px for 0.3 and 1.15 for 1.5, at 0.03 % 0.30 and 1.45).
 Where the views share too few pixels there (small views of an object seen from around), it solves
 on windows two and four times as wide; pixels whose kernel reaches off the object count, with the
 photo's background on the data side (see formation). Where no background shows beside the object,
@@ -43,12 +42,7 @@ WINDOW = 64                   # texels per side of the window the estimate solve
 # and the last tests narrow ones.
 NARROW_BLUR = 0.6
 ATTEMPTS = ((WINDOW, MAX_BLUR), (2 * WINDOW, MAX_BLUR), (4 * WINDOW, MAX_BLUR), (4 * WINDOW, NARROW_BLUR))
-# Smoothness weights relative to the mean coverage. Each way the estimate fails reads low: a weak
-# prior lets strong photo noise pull it down (a sphere in 8 Cycles views at 16 samples, whose window
-# is as wide as box ⊛ Gaussian 0.3: 0.15 at 3e-4, 0.28 at 3e-3), a strong one absorbs blur into the
-# texture (relief patches at 0.3: 0.19-0.25 at 3e-3, 0.26-0.29 at 3e-4). The estimate searches
-# under both and keeps the wider read.
-MUS = (3e-4, 3e-3)
+MU = 3e-4                     # smoothness weight relative to the mean coverage
 CG_ITERATIONS = 150           # at most, per solve
 CG_TOLERANCE = 2e-3           # relative residual where a solve stops
 FOLDS = 4
@@ -290,7 +284,7 @@ class _Folds:
         self.probes, self.smooth = probes, _compact(probes, side)
         n = len(probes)
         self.folds = [list(range(k, n, min(FOLDS, n))) for k in range(min(FOLDS, n))]
-        self.solved = [dict() for _ in self.folds]     # per fold: (mu, blur) -> reconstruction
+        self.solved = [dict() for _ in self.folds]     # per fold: blur -> reconstruction
         # Unit noise goes through the same solves: see ``error``.
         rng = np.random.default_rng(0)
         self.noise = [rng.standard_normal((len(p.y), NOISE_SAMPLES), np.float32) for p in probes]
@@ -333,7 +327,7 @@ class _Folds:
             rz = rz_new
         return x
 
-    def error(self, sigma, mu: float) -> float:
+    def error(self, sigma) -> float:
         """The held-out prediction error over what noise alone would leave: the error is the
         texture's misfit plus the photos' noise σn² times (1 + u), u being what the reconstruction
         carries of the others' noise into the prediction; u shrinks as sigma grows (a wider kernel
@@ -346,18 +340,17 @@ class _Folds:
         data = [np.concatenate([p.data(sigma), noise], 1) for p, noise in zip(self.probes, self.noise)]
         everything = _Stack(self.probes, chains)
         omega = everything.adjoint(everything.c)[:, 0]
-        mu_coverage = mu * float(omega[omega > 0].mean())
+        mu = MU * float(omega[omega > 0].mean())
         err = weight = noise = 0.0
         for k, held in enumerate(self.folds):
             train = [i for i in range(len(chains)) if i not in held]
             op = _Stack([self.probes[i] for i in train], [chains[i] for i in train])
             # Warm-started at the nearest sigma solved so far, and solved to a tolerance, so that the
             # error does not depend on the order in which sigmas are tried.
-            near = min((key for key in self.solved[k] if key[0] == mu),
-                       key=lambda key: abs(blur_sigma(key[1]) - blur_sigma(sigma)), default=None)
+            near = min(self.solved[k], key=lambda s: abs(blur_sigma(s) - blur_sigma(sigma)), default=None)
             x0 = np.zeros((self.smooth.shape[0], 3 + NOISE_SAMPLES), np.float32) if near is None else self.solved[k][near]
-            t = self._solve(op, np.concatenate([data[i] for i in train]), mu_coverage, x0)
-            self.solved[k][mu, sigma] = t
+            t = self._solve(op, np.concatenate([data[i] for i in train]), mu, x0)
+            self.solved[k][sigma] = t
             held_op = _Stack([self.probes[h] for h in held], [chains[h] for h in held])
             good = self.good[k]
             predicted = held_op.forward(t)[good]
@@ -401,25 +394,14 @@ def estimate_blur(mesh: TriMesh, views: List[View], size: int, detail: np.ndarra
     else:
         return BlurEstimate(0.0, "box: too few views see the same detail to estimate the blur")
     coarse = tuple(s * widest / MAX_BLUR for s in COARSE)
-    searches = [_search(folds, coarse, mu, progress, k / len(MUS)) for k, mu in enumerate(MUS)]
-    blur, scores = max(searches, key=lambda found: blur_sigma(found[0]))
-    how = "estimated" if widest == MAX_BLUR else \
-        f"estimated among blurs up to {widest:g} px (the views share too few pixels for wider kernels)"
-    return BlurEstimate(blur, how, scores)
-
-
-def _search(folds: _Folds, coarse: tuple, mu: float, progress, start: float):
-    """The blur of least hold-out error under smoothness ``mu`` (a golden-section search about the
-    best of ``coarse``, then Cycles' window as a candidate), and every error tried relative to it."""
     tried = {}
 
     def error(sigma):
         sigma = round(float(sigma), 4)
         if sigma not in tried:
             if progress is not None:
-                done = start + min(len(tried) / 12, 1.0) / len(MUS)
-                progress(0.2 + 0.8 * done, f"estimating the camera blur: sigma {sigma:.2f}")
-            tried[sigma] = folds.error(sigma, mu)
+                progress(0.2 + 0.8 * min(len(tried) / 12, 1.0), f"estimating the camera blur: sigma {sigma:.2f}")
+            tried[sigma] = folds.error(sigma)
         return tried[sigma]
 
     k = int(np.argmin([error(s) for s in coarse]))
@@ -435,7 +417,9 @@ def _search(folds: _Folds, coarse: tuple, mu: float, progress, start: float):
             d = a + golden * (b - a)
     best = min(tried, key=tried.get)
     # Cycles renders through its window, which no box ⊛ Gaussian matches: it is a candidate too.
-    window = folds.error(CYCLES_FILTER, mu)
+    window = folds.error(CYCLES_FILTER)
     lowest = min(tried[best], window)
     scores = sorted((s, e / lowest) for s, e in tried.items()) + [(CYCLES_FILTER, window / lowest)]
-    return (CYCLES_FILTER if window < tried[best] else float(best)), scores
+    how = "estimated" if widest == MAX_BLUR else \
+        f"estimated among blurs up to {widest:g} px (the views share too few pixels for wider kernels)"
+    return BlurEstimate(CYCLES_FILTER if window < tried[best] else float(best), how, scores)

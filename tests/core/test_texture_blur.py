@@ -30,20 +30,3 @@ def test_estimate_recovers_a_known_sigma():
     estimate = _estimate(8422, sigma)
     assert estimate.how == "estimated" and abs(estimate.sigma - sigma) <= 0.15
     assert min(e for _, e in estimate.tried) == 1.0 and len(estimate.tried) <= 15
-
-
-def test_the_estimate_keeps_the_wider_read_of_its_two_smoothness_weights(monkeypatch):
-    """Both ways the search fails read low (noise under the weak prior, blur absorbed by the strong one)."""
-    from hifi3d.core.texture import blur
-
-    for reads, wider in (((0.15, 0.28), 0.28), ((blur.CYCLES_FILTER, 0.2), blur.CYCLES_FILTER)):
-        by_mu = dict(zip(blur.MUS, reads))
-        searched = []
-
-        def search(folds, coarse, mu, progress, start):
-            searched.append(mu)
-            return by_mu[mu], [(by_mu[mu], 1.0)]
-
-        monkeypatch.setattr(blur, "_search", search)
-        estimate = _estimate(8422, 0.3)
-        assert searched == list(blur.MUS) and estimate.sigma == wider and estimate.tried == [(wider, 1.0)]

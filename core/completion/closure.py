@@ -58,7 +58,8 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
         membrane, _ = sample_surface(poisson_mesh(support, depth=DEPTH), SAMPLES * len(support), rng)
         grown = []
         for step in range(GROWTH):
-            samples = _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap, step == 0)
+            samples = _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap,
+                             support if step == 0 else None)
             if not len(samples):
                 break
             grown.append(samples)
@@ -69,10 +70,10 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
     return np.concatenate(added).astype(np.float32) if added else np.zeros((0, 3), np.float32)
 
 
-def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap, sharp_edges: bool):
+def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap, facet_support):
     """The membrane's samples that close the open part of a hole within ``REACH`` of ``frontier``,
-    and with ``sharp_edges`` the facets' extensions by its creases instead of the membrane's
-    rounding. Only the first step takes the facets: further out from the fill's rim a facet's
+    and given ``facet_support`` (the round's membrane support) the facets' extensions by its creases
+    instead of the membrane's rounding. Only the first step takes the facets: further out from the fill's rim a facet's
     extension past an edge finds no neighbour to stop it (on the generated cube they raised stray
     from 0 to 0.024)."""
     samples = membrane[cKDTree(frontier).query(membrane, distance_upper_bound=REACH)[0] < REACH]
@@ -80,8 +81,8 @@ def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_
     open_part = _open(samples, points_tree, input_tree, spacing, border_tree, border_gap)
     if not len(open_part):
         return open_part
-    sharp = _open(_facet_points(open_part, points, spacing), points_tree, input_tree, spacing, border_tree,
-                  border_gap) if sharp_edges else open_part[:0]
+    sharp = _open(_facet_points(open_part, facet_support, spacing), points_tree, input_tree, spacing, border_tree,
+                  border_gap) if facet_support is not None else open_part[:0]
     samples = open_part[cKDTree(sharp).query(open_part)[0] > GAP * spacing] if len(sharp) else open_part
     if len(samples):
         samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
@@ -90,11 +91,9 @@ def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_
     return np.concatenate([sharp, samples])
 
 
-def _facet_points(open_part, points, spacing):
-    """``facets.facet_points`` on the points voxel-subsampled like the membrane's support, at that
-    support's spacing where the cloud is denser: the facets need no finer support or samples than
-    the membrane."""
-    support = points[descriptor.voxel_subsample(points, SUPPORT_SPACING)]
+def _facet_points(open_part, support, spacing):
+    """``facets.facet_points`` on the membrane's voxel-subsampled support, at that support's spacing
+    where the cloud is denser: the facets need no finer support or samples than the membrane."""
     return facets.facet_points(open_part, support, cKDTree(support), max(spacing, SUPPORT_SPACING))
 
 

@@ -180,7 +180,8 @@ def _register(mesh, views, size, left_out, progress):
     """Views aligned to each other on a ``size``² prediction (twice the blend's resolution: on a grid
     as coarse as the pixels, interpolation pulls the shifts to whole texels by ~0.1 px); those
     matching nothing near their pose join ``left_out``. Returns (views, shift per aligned view)."""
-    aligned, report = register_views(views, lambda vs, p: build_operators(mesh, vs, size, 2, p), progress=progress)
+    aligned, report = register_views(mesh, views, lambda vs, p, blur: build_operators(mesh, vs, size, 2, p, blur),
+                                     progress=progress)
     for name, a in report.items():
         if a.hopeless:
             left_out[name] = f"its photo does not match the other views: {a.why}"

@@ -1,11 +1,19 @@
 """Per-view sub-pixel alignment of the photos against what the other views predict.
 
-Real poses (SfM, a tracked rig) are off by a fraction of a pixel to a few pixels, and a
+Real cameras (SfM, a tracked rig) are off by a fraction of a pixel to a few pixels, and a
 super-resolution solve that trusts them averages misaligned detail into blur. Each view is
 predicted from all the *other* views' blend (leave-one-out, so a view never aligns to itself),
-and a 2D shift plus a gain and offset is fitted, robustly, to map its photo onto that prediction.
-The shift goes into the camera's principal point, which is exact for a small rotation of a
-distant camera and the first-order correction otherwise.
+and a 2D shift, a scale about the principal point, a gain and an offset are fitted, robustly, to
+map its photo onto that prediction. The shift goes into the principal point (exact for a small
+rotation of a distant camera, the first-order correction otherwise); the views of one camera
+(identical K) share its focal length, which takes the median of their scales.
+
+Inside the object a focal error shared by all views is hardly seen: the other views err the same
+way, and the blend's blur pulls the scale (a magnified photo looks blurrier; on a generated cube
+with exact cameras, targets blurred by 1 and 2 texels read −0.36 % and −0.60 %). The outline sees
+it: the comparison reaches over the mesh's silhouette, where the prediction is the photo's own
+background (filled in from the pixels away from the surface) and the photo shows the object
+wherever the camera is off. Rounds repeat on the corrected cameras while a focal length moves.
 """
 from __future__ import annotations
 
@@ -13,13 +21,26 @@ from dataclasses import dataclass, replace
 from typing import Callable, Dict, List, Tuple
 
 import numpy as np
-from scipy.ndimage import map_coordinates
+from scipy.ndimage import binary_dilation, map_coordinates
 
 from ..progress import as_progress
-from ..types import View
-from .formation import ViewOperator
+from ..types import TriMesh, View
+from .formation import BACKGROUND_GAP, ViewOperator, rasterize_view
 
 SEARCH_PX = 4           # integer search radius before the sub-pixel refinement, in photo pixels
+ROUNDS = 4              # at most this many alignment rounds
+# The rounds stop once no camera's focal length moves by more than this (exact cameras: after one).
+FOCAL_TOLERANCE = 1e-3
+MAX_FOCAL_ERROR = 0.05  # a camera whose views read a focal error beyond ±5 % keeps its focal length
+# A Gaussian this narrow leaves the pixel's box, but its operator gives the pixels half on the
+# surface a row (the photo's background stands in for the rest), so the comparison reaches the outline.
+OUTLINE_BLUR = 0.05
+OUTLINE_PX = 2          # photo pixels beyond the silhouette compared with the background
+# Their weight, relative to a typical row's. A blurred photo spreads the object over them, which the
+# sharp outline does not model: on the SfM bench's cameras (true image error, RMS px) 0.5 / 0.2 / 0.1
+# leave the sphere 0.335 / 0.246 / 0.262 (from 0.205) with a lens blur of 1 px, the cone 0.232 / 0.177 / 0.211.
+OUTLINE_WEIGHT = 0.2
+_ITERATIONS = 60
 _MIN_KNOWN = 0.99       # a pixel is compared only where the other views observe all of its texels
 _MIN_PIXELS = 64
 _MIN_OTHERS = 3
@@ -31,6 +52,8 @@ class Alignment:
     gain: float
     pixels: int                     # pixels compared
     why: str = ""                   # why the view was not aligned ("" when it was)
+    scale: float = 0.0              # the view's own read of its image's scale about the principal point, − 1
+    focal_scale: float = 1.0        # its camera's focal length was multiplied by this (shared per camera)
 
     @property
     def converged(self) -> bool:
@@ -47,22 +70,25 @@ def _grey(a: np.ndarray) -> np.ndarray:
 
 
 def _leave_one_out(ops: List[ViewOperator]):
-    """Per view and summed over all: the blend's numerator, denominator and views seeing each texel."""
+    """Per view and summed over all: the blend's numerator, denominator and views seeing each texel,
+    from the rows wholly on the surface (a row over the outline holds the photo's background too)."""
     parts = []
     for o in ops:
-        cy = o.weight[:, None] * o.y
-        den = np.asarray(o.A.T @ o.weight)
-        parts.append((np.asarray(o.A.T @ cy), den, (den > 0).astype(np.float32)))
+        w = o.weight * (np.asarray(o.A @ np.ones(o.A.shape[1], np.float32)) >= _MIN_KNOWN)
+        den = np.asarray(o.A.T @ w)
+        parts.append((np.asarray(o.A.T @ (w[:, None] * o.y)), den, (den > 0).astype(np.float32)))
     return parts, *(sum(p[k] for p in parts) for k in range(3))
 
 
-def _fit(photo: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarray, weight: np.ndarray):
-    """Robust Gauss-Newton for y(x + d)·a + b ≈ target: integer search, then sub-pixel refinement."""
-    grey = _grey(photo)
+def _fit(grey: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarray, weight: np.ndarray,
+         centre: np.ndarray, with_scale: bool = True):
+    """Robust Gauss-Newton for y(x + d + s (x − centre))·a + b ≈ target: an integer search for the
+    shift, then the sub-pixel shift and (``with_scale``) the scale s together. Returns (d, s, a, why)."""
     gy, gx = np.gradient(grey)
+    u, v = cols - centre[0], rows - centre[1]
 
-    def sample(img, d):
-        return map_coordinates(img, [rows + d[1], cols + d[0]], order=1, mode="nearest")
+    def sample(img, d, s=0.0):
+        return map_coordinates(img, [rows + d[1] + s * v, cols + d[0] + s * u], order=1, mode="nearest")
 
     def ncc(d):
         s = sample(grey, d)
@@ -74,82 +100,132 @@ def _fit(photo: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarr
     d = np.array(max(scores, key=scores.get), np.float64)
     far = f"no match within {SEARCH_PX} px of its pose"
     if np.abs(d).max() >= SEARCH_PX:
-        return d, 1.0, far
-    a, b = 1.0, 0.0
-    for _ in range(30):
-        s, sx, sy = sample(grey, d), sample(gx, d), sample(gy, d)
+        return d, 0.0, 1.0, far
+    scale, a, b = 0.0, 1.0, 0.0
+    for _ in range(_ITERATIONS):
+        s, sx, sy = sample(grey, d, scale), sample(gx, d, scale), sample(gy, d, scale)
         r = a * s + b - target
-        scale = 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-6
-        w = weight * np.minimum(1.0, 1.345 * scale / np.maximum(np.abs(r), 1e-12))     # Huber
-        J = np.stack([a * sx, a * sy, s, np.ones_like(s)], axis=1)
-        H = (J * w[:, None]).T @ J
-        if np.linalg.cond(H) > 1e10:
-            return d, a, "too little texture to align on"
+        spread = 1.4826 * np.median(np.abs(r - np.median(r))) + 1e-6
+        w = weight * np.minimum(1.0, 1.345 * spread / np.maximum(np.abs(r), 1e-12))     # Huber
+        J = np.stack([a * sx, a * sy, a * (sx * u + sy * v) * with_scale, s, np.ones_like(s)], axis=1)
+        H = (J * w[:, None]).T @ J + np.diag([0.0, 0.0, 0.0 if with_scale else 1.0, 0.0, 0.0])
+        if np.linalg.cond(H) > 1e12:
+            return d, 0.0, a, "too little texture to align on"
         step = -np.linalg.solve(H, (J * w[:, None]).T @ r)
         d += step[:2]
-        a, b = a + step[2], b + step[3]
+        scale += step[2]
+        a, b = a + step[3], b + step[4]
         if np.abs(d).max() > SEARCH_PX:
-            return d, a, far
-        if np.abs(step[:2]).max() < 1e-3:
-            return d, a, ""
-    return d, a, "the alignment did not converge"
+            return d, 0.0, a, far
+        if np.abs(step[:2]).max() < 1e-3 and abs(step[2]) < 2e-5:
+            return d, scale, a, ""
+    return d, 0.0, a, "the alignment did not converge"
 
 
-def _shifted(view: View, d) -> View:
-    K = view.camera.K.copy()
-    K[0, 2] += d[0]
-    K[1, 2] += d[1]
-    return replace(view, camera=replace(view.camera, K=K))
+def _outline(photo: np.ndarray, hit: np.ndarray):
+    """(flat pixels, grey background) of the band OUTLINE_PX wide just beyond the silhouette (``hit``:
+    the pixel centres on the surface), where the photo shows the background: filled in from the
+    pixels more than BACKGROUND_GAP from the surface."""
+    from .layout import push_pull        # layout builds on formation, as this module does
+
+    near = binary_dilation(hit, iterations=1)
+    band = binary_dilation(near, iterations=OUTLINE_PX) & ~near
+    edge = OUTLINE_PX + 1                # the fit samples the photo up to the search radius away
+    band[:edge], band[-edge:], band[:, :edge], band[:, -edge:] = False, False, False, False
+    far = ~binary_dilation(hit, iterations=BACKGROUND_GAP + 1)
+    behind = push_pull(np.where(far[..., None], photo, 0.0).astype(np.float32), far)
+    pixels = np.flatnonzero(band)
+    return pixels, _grey(behind.reshape(-1, 3)[pixels])
 
 
-def align_views(views: List[View], ops: List[ViewOperator]) -> Dict[str, Alignment]:
-    """Each view's shift onto the others' prediction (``ops``: their operators, with photos, for any
-    texture size). The shifts' mean is removed: the photos fix the views relative to each other, and
-    the cameras as given are the best guess of where they sit together."""
+def align_views(views: List[View], ops: List[ViewOperator], hits: List[np.ndarray],
+                with_scale: bool = True) -> Dict[str, Alignment]:
+    """Each view's shift and (``with_scale``) scale onto the others' prediction (``ops``: their
+    operators, with photos, for any texture size; ``hits``: per view, its pixel centres on the surface)."""
     parts, num, den, seen = _leave_one_out(ops)
     report = {}
-    for view, op, (own_num, own_den, own_seen) in zip(views, ops, parts):
+    for view, op, hit, (own_num, own_den, own_seen) in zip(views, ops, hits, parts):
         den_other = den - own_den
         # Compared only where several others agree, so that no single misaligned view sets the target.
         known = (den_other > 1e-6 * max(float(den.max()), 1e-30)) & (seen - own_seen >= min(_MIN_OTHERS, len(views) - 1))
         t = np.where(known[:, None], (num - own_num) / np.maximum(den_other, 1e-30)[:, None], 0.0)
         A = op.A
-        ones = np.ones(A.shape[1], np.float32)
-        use = np.asarray(A @ known.astype(np.float32)) >= _MIN_KNOWN * np.asarray(A @ ones)
+        use = np.asarray(A @ known.astype(np.float32)) >= _MIN_KNOWN * np.asarray(A @ np.ones(A.shape[1], np.float32))
         if use.sum() < _MIN_PIXELS:
             report[view.name] = Alignment((0.0, 0.0), 1.0, int(use.sum()), "too little overlap with the other views")
             continue
-        target = _grey(np.asarray(A @ t))[use]
-        rows, cols = np.divmod(op.pixels[use], op.shape[1])
-        d, gain, why = _fit(view.image, rows.astype(np.float64), cols.astype(np.float64), target,
-                            op.weight[use].astype(np.float64))
+        photo = np.asarray(view.image, np.float32)[..., :3]
+        # A row over the outline reads the photo's background beside the surface (photo − y there).
+        predicted = np.asarray(A @ t) + photo.reshape(-1, 3)[op.pixels] - op.y
+        band, behind = _outline(photo, hit)
+        pixels = np.concatenate([op.pixels[use], band])
+        target = np.concatenate([_grey(predicted[use]), behind])
+        weight = op.weight[use].astype(np.float64)
+        weight = np.concatenate([weight, np.full(len(band), OUTLINE_WEIGHT * float(np.median(weight)))])
+        rows, cols = np.divmod(pixels, op.shape[1])
+        d, scale, gain, why = _fit(_grey(photo), rows.astype(np.float64), cols.astype(np.float64), target, weight,
+                                   view.camera.K[:2, 2], with_scale)
         report[view.name] = Alignment((0.0, 0.0) if why else (float(d[0]), float(d[1])), float(gain),
-                                      int(use.sum()), why)
-    moved = [a.shift for a in report.values() if a.converged]
-    if moved:
-        mean = np.mean(moved, axis=0)
-        for a in report.values():
-            if a.converged:
-                a.shift = (a.shift[0] - float(mean[0]), a.shift[1] - float(mean[1]))
+                                      int(len(pixels)), why, float(scale))
     return report
 
 
-def register_views(views: List[View], build_ops: Callable[[List[View], object], List[ViewOperator]], rounds: int = 1,
-                   progress=None) -> Tuple[List[View], Dict[str, Alignment]]:
-    """``views`` with aligned cameras after ``rounds`` of :func:`align_views`, each on operators that
-    ``build_ops(views, progress)`` makes for the cameras of the round before (the prediction sharpens
-    as they align). One round by default: later ones drift by ~0.03 px a round on exact cameras."""
+def camera_groups(views: List[View]) -> List[int]:
+    """Per view, the index of its camera: views with the same K and photo size share one (a COLMAP
+    camera id becomes one K for all of its images; a views folder's photos from one camera too)."""
+    keys: Dict[bytes, int] = {}
+    return [keys.setdefault(np.round(v.camera.K, 9).tobytes() + np.array([v.camera.width, v.camera.height]).tobytes(),
+                            len(keys)) for v in views]
+
+
+def _focal_scales(report: Dict[str, Alignment], groups: Dict[str, int]) -> np.ndarray:
+    """Per camera: the median of its aligned views' scales (1 + s); 1 where none aligned, or beyond
+    MAX_FOCAL_ERROR."""
+    out = np.ones(max(groups.values()) + 1)
+    for g in set(groups.values()):
+        reads = [a.scale for name, a in report.items() if groups[name] == g and a.converged]
+        if reads and abs(float(np.median(reads))) <= MAX_FOCAL_ERROR:
+            out[g] = 1.0 + float(np.median(reads))
+    return out
+
+
+def _corrected(view: View, d, focal_scale: float) -> View:
+    """``view`` with its focal length times ``focal_scale`` and its principal point moved by ``d``."""
+    K = view.camera.K.copy()
+    K[:2, :2] *= focal_scale
+    K[:2, 2] += d
+    return replace(view, camera=replace(view.camera, K=K))
+
+
+def register_views(mesh: TriMesh, views: List[View],
+                   build_ops: Callable[[List[View], object, float], List[ViewOperator]],
+                   rounds: int = ROUNDS, progress=None) -> Tuple[List[View], Dict[str, Alignment]]:
+    """``views`` with aligned cameras: up to ``rounds`` of :func:`align_views`, each on the operators
+    that ``build_ops(views, progress, blur)`` makes for the cameras of the round before (the prediction
+    sharpens as they align). Each round moves every principal point by its view's shift and scales
+    each camera's focal length by its views' median scale; the rounds end once no focal length moves
+    by FOCAL_TOLERANCE (at least two rounds). A view that matches nothing near its pose leaves the
+    later rounds."""
     progress = as_progress(progress)
+    groups = dict(zip((v.name for v in views), camera_groups(views)))
     total = {v.name: np.zeros(2) for v in views}
+    focal = np.ones(max(groups.values()) + 1)
     report: Dict[str, Alignment] = {}
     current = list(views)
     for k in range(rounds):
-        ops = build_ops(current, progress.sub(k / rounds, (k + 0.8) / rounds))
-        progress((k + 0.8) / rounds, f"aligning the views (round {k + 1}/{rounds})")
-        report = align_views(current, ops)
-        for v in views:
-            total[v.name] += report[v.name].shift
-        current = [_shifted(v, total[v.name]) for v in views]
+        ops = build_ops(current, progress.sub(k / rounds, (k + 0.8) / rounds), OUTLINE_BLUR)
+        progress((k + 0.8) / rounds, f"aligning the views (round {k + 1})")
+        # The first round only shifts: against views still off by pixels, a scale reads their blur.
+        aligned = align_views(current, ops, [rasterize_view(mesh, v.camera)[0].hit for v in current], k > 0)
+        report.update(aligned)
+        step = _focal_scales(aligned, groups)
+        focal *= step
+        for v in current:
+            total[v.name] += aligned[v.name].shift
+        current = [_corrected(v, total[v.name], focal[groups[v.name]]) for v in views if not report[v.name].hopeless]
+        if (k > 0 and np.abs(step - 1.0).max() < FOCAL_TOLERANCE) or len(current) < 2:
+            break
     for name, a in report.items():
         a.shift = (float(total[name][0]), float(total[name][1]))
-    return current, report
+        a.focal_scale = float(focal[groups[name]])
+    return [_corrected(v, total[v.name], focal[groups[v.name]]) for v in views], report

@@ -32,6 +32,9 @@ ROUNDS = 4              # at most this many alignment rounds
 # The rounds stop once no camera's focal length moves by more than this (exact cameras: after one).
 FOCAL_TOLERANCE = 1e-3
 MAX_FOCAL_ERROR = 0.05  # a camera whose views read a focal error beyond ±5 % keeps its focal length
+# Below this the reads are noise: exact cameras of small, nearly flat patches (8 views of ~65 px)
+# read -0.25 % and +0.11 %, which cost the variational 0.46 dB; SfM's focal errors are ~1 %.
+MIN_FOCAL_CHANGE = 3e-3
 # A Gaussian this narrow leaves the pixel's box, but its operator gives the pixels half on the
 # surface a row (the photo's background stands in for the rest), so the comparison reaches the outline.
 OUTLINE_BLUR = 0.05
@@ -203,9 +206,9 @@ def register_views(mesh: TriMesh, views: List[View],
     """``views`` with aligned cameras: up to ``rounds`` of :func:`align_views`, each on the operators
     that ``build_ops(views, progress, blur)`` makes for the cameras of the round before (the prediction
     sharpens as they align). Each round moves every principal point by its view's shift and scales
-    each camera's focal length by its views' median scale; the rounds end once no focal length moves
-    by FOCAL_TOLERANCE (at least two rounds). A view that matches nothing near its pose leaves the
-    later rounds."""
+    each camera's focal length by its views' median scale (once that is MIN_FOCAL_CHANGE from the
+    given one); the rounds end once no focal length moves by FOCAL_TOLERANCE (at least two rounds).
+    A view that matches nothing near its pose leaves the later rounds."""
     progress = as_progress(progress)
     groups = dict(zip((v.name for v in views), camera_groups(views)))
     total = {v.name: np.zeros(2) for v in views}
@@ -218,8 +221,11 @@ def register_views(mesh: TriMesh, views: List[View],
         # The first round only shifts: against views still off by pixels, a scale reads their blur.
         aligned = align_views(current, ops, [rasterize_view(mesh, v.camera)[0].hit for v in current], k > 0)
         report.update(aligned)
-        step = _focal_scales(aligned, groups)
-        focal *= step
+        # A camera's focal length moves once its reads add up to MIN_FOCAL_CHANGE from the given one.
+        proposed = focal * _focal_scales(aligned, groups)
+        moved = np.abs(proposed - 1.0) >= MIN_FOCAL_CHANGE
+        step = np.where(moved, proposed / focal, 1.0)
+        focal = np.where(moved, proposed, focal)
         for v in current:
             total[v.name] += aligned[v.name].shift
         current = [_corrected(v, total[v.name], focal[groups[v.name]]) for v in views if not report[v.name].hopeless]

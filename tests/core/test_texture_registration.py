@@ -113,7 +113,9 @@ def test_a_focal_error_shared_by_all_views_is_recovered_and_exact_cameras_read_n
     mesh, views = _cube_views()
     assert camera_groups(views) == [0] * len(views)
     exact, report = register_views(mesh, views, _build(mesh, 192))
-    assert abs(report["v0"].focal_scale - 1) < 1e-3, report["v0"].focal_scale     # the blur's bias stays out
+    reads = np.array([a.scale for a in report.values()])       # each view's own scale, before the median
+    assert abs(np.median(reads)) < 5e-4 and np.abs(reads).max() < 2e-3, reads     # the blur's bias stays out
+    assert report["v0"].focal_scale == 1.0
     assert _image_error(mesh, views, exact) < 0.05
     for error in (0.01, -0.01):
         bad = _focal_error(views, error)

@@ -1,6 +1,6 @@
 """Hole-filling benchmark: KAPLAN vs screened Poisson as a hole filler, on clouds nothing was tuned on.
 
-    nice -n 10 python bench/completion.py [--validation 16] [--noisy 6] [--depths 7,8,9]
+    nice -n 10 python bench/completion.py [--validation 16] [--noisy 6] [--depths 7,8,9] [--sections 1,2,3,4]
 
 Printed in this order (every choice is made on the generated sets; the evaluation meshes come last
 and are reported only after that):
@@ -164,7 +164,10 @@ def main(argv=None):
     p.add_argument("--noisy", type=int, default=6, help="validation shapes for the noise rows")
     p.add_argument("--depths", default="7,8,9", help="screened Poisson octree depths to sweep")
     p.add_argument("--threads", type=int, default=2)
+    p.add_argument("--sections", default="1,2,3,4",
+                   help="sections to print; without 1, Poisson runs at the last of --depths, unswept")
     args = p.parse_args(argv)
+    sections = {int(s) for s in args.sections.split(",")}
     import torch
 
     torch.set_num_threads(args.threads)
@@ -172,38 +175,46 @@ def main(argv=None):
     cases = list(completion_eval.validation_cases(args.validation))
 
     # 1. generated validation, with the Poisson depth sweep
-    sweep, rows = {}, compare(cases, settings, 0)
-    for depth in (int(d) for d in args.depths.split(",")):
-        for case in cases:
-            result, _ = timed(poisson_fill, case.observed, depth)
-            m = metrics(case, result)
-            sweep.setdefault(depth, []).append(m)
-            rows.append((case.name, f"poisson d{depth}", m, ""))
-    print("### Screened Poisson depth sweep (generated validation, mean)\n")
-    print("| depth | " + " | ".join(COLUMNS) + " |\n|" + "---|" * (len(COLUMNS) + 1))
-    for depth, ms in sweep.items():
-        print(f"| {depth} | " + " | ".join(fmt(float(np.mean([m[c] for m in ms]))) for c in COLUMNS) + " |")
-    best = max(sweep, key=lambda d: np.mean([m["f1@0.5%"] for m in sweep[d]]))
-    print(f"\nbest depth by F1@0.5 %: {best}")
-    table("1. Generated validation", [r for r in rows if r[1] in ("kaplan", f"poisson d{best}")])
+    rows, best = [], int(args.depths.split(",")[-1])
+    if 1 in sections:
+        sweep, rows = {}, compare(cases, settings, 0)
+        for depth in (int(d) for d in args.depths.split(",")):
+            for case in cases:
+                result, _ = timed(poisson_fill, case.observed, depth)
+                m = metrics(case, result)
+                sweep.setdefault(depth, []).append(m)
+                rows.append((case.name, f"poisson d{depth}", m, ""))
+        print("### Screened Poisson depth sweep (generated validation, mean)\n")
+        print("| depth | " + " | ".join(COLUMNS) + " |\n|" + "---|" * (len(COLUMNS) + 1))
+        for depth, ms in sweep.items():
+            print(f"| {depth} | " + " | ".join(fmt(float(np.mean([m[c] for m in ms]))) for c in COLUMNS) + " |")
+        best = max(sweep, key=lambda d: np.mean([m["f1@0.5%"] for m in sweep[d]]))
+        print(f"\nbest depth by F1@0.5 %: {best}")
+        table("1. Generated validation", [r for r in rows if r[1] in ("kaplan", f"poisson d{best}")])
+    else:
+        print(f"\nscreened Poisson at depth {best} (not swept: section 1 not run)")
 
     # 2. noise (sigma 0: the validation rows of the same shapes)
-    first = {c.name for c in cases[:args.noisy]}
-    table(f"2. Noise sigma = 0 ({args.noisy} validation shapes)",
-          [r for r in rows if r[0] in first and r[1] in ("kaplan", f"poisson d{best}")])
-    for sigma in (0.001, 0.0025):
-        noisy = list(completion_eval.validation_cases(args.noisy, noise=sigma))
-        table(f"2. Noise sigma = {100 * sigma:g} % of the diagonal ({args.noisy} validation shapes)",
-              compare(noisy, settings, best))
+    if 2 in sections:
+        first = {c.name for c in cases[:args.noisy]}
+        clean = [r for r in rows if r[0] in first and r[1] in ("kaplan", f"poisson d{best}")] if rows \
+            else compare(cases[:args.noisy], settings, best)
+        table(f"2. Noise sigma = 0 ({args.noisy} validation shapes)", clean)
+        for sigma in (0.001, 0.0025):
+            noisy = list(completion_eval.validation_cases(args.noisy, noise=sigma))
+            table(f"2. Noise sigma = {100 * sigma:g} % of the diagonal ({args.noisy} validation shapes)",
+                  compare(noisy, settings, best))
 
     # 3. open scans, clouds without holes, sparse clouds
-    table("3a. Open range scans (generated)", compare(completion_eval.open_scan_cases(), settings, best),
-          extra=("fringe",))
-    table("3b. No holes (generated)", compare(completion_eval.no_hole_cases(), settings, 0), extra=("new_share",))
-    table("3c. Low-poly vertices (generated, 2.8k points)", compare(completion_eval.sparse_cases(), settings, best))
+    if 3 in sections:
+        table("3a. Open range scans (generated)", compare(completion_eval.open_scan_cases(), settings, best),
+              extra=("fringe",))
+        table("3b. No holes (generated)", compare(completion_eval.no_hole_cases(), settings, 0), extra=("new_share",))
+        table("3c. Low-poly vertices (generated, 2.8k points)", compare(completion_eval.sparse_cases(), settings, best))
 
     # 4. evaluation meshes, reported after every choice above was made
-    table("4. Evaluation meshes (never used to choose anything)", compare(evaluation_cases(), settings, best))
+    if 4 in sections:
+        table("4. Evaluation meshes (never used to choose anything)", compare(evaluation_cases(), settings, best))
     print("\nLengths in units of the bounding-box diagonal; F1/Chamfer-L1 against 16,384 surface samples; "
           "new-point precision against 200k samples; stray = new points > 0.02 from every removed sample; "
           f"torch threads = {args.threads}.")

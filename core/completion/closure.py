@@ -32,10 +32,11 @@ MAX_HEIGHT = 2.5      # ``surface_fit.floating``'s bound for the membrane's samp
 # the fit radius, which spans twice its distance from the input) off that sheet's quadric: the
 # membrane bulges out of a wide round hole (0.02 of the diagonal on a sphere's cap 0.24 wide).
 MAX_DRIFT = 1.5
+DENOISED_DRIFT = 1.0  # cells: ``MAX_DRIFT`` on a denoised copy
 FIT_RADII = (0.025, 0.3)   # of the diagonal: the narrowest and widest fit, in steps of 1.5x
 # The membrane follows the noise of a scan: on the generated validation shapes at a noise of 0.1 %
 # of the diagonal (a level of 0.11-0.16 spacings) its samples raised stray from 0.014 to 0.036,
-# while noise-free clouds read at most 0.045. Noisier clouds are not closed.
+# while noise-free clouds read at most 0.045. Noisier clouds are closed only on their denoised copy.
 MAX_NOISE = 0.08
 SAMPLES = 4           # surface samples per point of the cloud, before the voxel fusion at one spacing
 # The membrane needs no finer support than its cells: a dense cloud is voxel-subsampled to this.
@@ -43,8 +44,12 @@ SUPPORT_SPACING = 1.0 / 512
 
 
 def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spacing: float,
-                   border_tree, border_gap: float, rounds: int, progress=None) -> np.ndarray:
-    """The points that ``rounds`` of the membrane add next to ``new`` (all normalised to the diagonal)."""
+                   border_tree, border_gap: float, rounds: int, progress=None, denoised: bool = False) -> np.ndarray:
+    """The points that ``rounds`` of the membrane add next to ``new`` (all normalised to the diagonal).
+
+    On a ``denoised`` copy of a noisy scan the facets are left out and the membrane's samples keep
+    nearer the input's quadric (``DENOISED_DRIFT``): the fill's remaining scatter splits faces into
+    fragments whose extensions no neighbour bounds, and the membrane deep in a hole strays farther."""
     added = []
     frontier = new
     points = np.concatenate([cloud, new])
@@ -59,7 +64,8 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
         grown = []
         for step in range(GROWTH):
             samples = _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap,
-                             support if step == 0 else None)
+                             support if step == 0 and not denoised else None,
+                             DENOISED_DRIFT if denoised else MAX_DRIFT)
             if not len(samples):
                 break
             grown.append(samples)
@@ -70,7 +76,7 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
     return np.concatenate(added).astype(np.float32) if added else np.zeros((0, 3), np.float32)
 
 
-def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap, facet_support):
+def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_gap, facet_support, max_drift):
     """The membrane's samples that close the open part of a hole within ``REACH`` of ``frontier``,
     and given ``facet_support`` (the round's membrane support) the facets' extensions by its creases
     instead of the membrane's rounding. Only the first step takes the facets: further out from the fill's rim a facet's
@@ -87,7 +93,7 @@ def _grown(membrane, frontier, points, input_tree, spacing, border_tree, border_
     if len(samples):
         samples = samples[~surface_fit.floating(samples, input_tree.data, input_tree, MAX_HEIGHT)]
     if len(samples):
-        samples = samples[_near_input_quadric(samples, input_tree)]
+        samples = samples[_near_input_quadric(samples, input_tree, max_drift)]
     return np.concatenate([sharp, samples])
 
 
@@ -108,16 +114,16 @@ def _open(samples, points_tree, input_tree, spacing, border_tree, border_gap):
     return samples
 
 
-def _near_input_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
-    """(M,) bool: samples within ``MAX_DRIFT`` cells of the input's quadric fitted across the hole,
+def _near_input_quadric(samples: np.ndarray, tree: cKDTree, max_drift: float) -> np.ndarray:
+    """(M,) bool: samples within ``max_drift`` cells of the input's quadric fitted across the hole,
     or where the input is no smooth sheet at that scale (an edge, a thin part: nothing to test)."""
     # one sample per cell of the finest fit speaks for all in it: a dense cloud's closure has dozens
     _, first, inverse = np.unique(descriptor.voxel_keys(samples, FIT_RADII[0] / 8), return_index=True,
                                   return_inverse=True)
-    return _near_quadric(samples[first], tree)[inverse.ravel()]
+    return _near_quadric(samples[first], tree, max_drift)[inverse.ravel()]
 
 
-def _near_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
+def _near_quadric(samples: np.ndarray, tree: cKDTree, max_drift: float) -> np.ndarray:
     span = np.clip(2 * tree.query(samples)[0], *FIT_RADII)
     step = np.ceil(np.log(span / FIT_RADII[0]) / np.log(1.5)).astype(np.int64)
     keep = np.ones(len(samples), bool)
@@ -132,5 +138,5 @@ def _near_quadric(samples: np.ndarray, tree: cKDTree) -> np.ndarray:
         normals = surface_fit.pca_normals(points, tree_k, where=near)
         snapped, smooth, _ = surface_fit.project(samples[at], points, normals, tree_k, radius, max_shift=np.inf,
                                                  band=2 * cell, max_residual=0.5 * cell, max_offset=np.inf)
-        keep[at] = ~smooth | (np.linalg.norm(snapped - samples[at], axis=1) <= MAX_DRIFT * cell)
+        keep[at] = ~smooth | (np.linalg.norm(snapped - samples[at], axis=1) <= max_drift * cell)
     return keep

@@ -1,9 +1,11 @@
 """Coarse-to-fine KAPLAN completion: add points only where the network sees missing surface.
 
-A noisy scan (``denoise.noise_level`` above ``max_noise`` spacings) is first replaced by a working
-copy moved onto its local surface (``denoise``); descriptors, network, filters and the new points all
-come from that copy, and the output keeps the input's own points. Below that level the copy costs
-more than it buys (at a noise of 0.1 % of the diagonal it raised stray on the generated validation).
+A noisy scan (``denoise.noise_level`` above ``max_noise`` spacings, just above a clean scan's level)
+is first replaced by a working copy moved onto its local surface (``denoise``); descriptors, network,
+filters and the new points all come from that copy, and the output keeps the input's own points.
+On the copy the drift test is tighter (``denoised_drift``: ring by ring its fill drifts farther off
+the surface) and the closure runs without the facets (``closure``); with the closure, the copy
+brings the generated validation's recall at a noise of 0.1 % of the diagonal from 0.69 to 0.81.
 
 Per level (radius r, coarse to fine) and pass:
 
@@ -47,16 +49,16 @@ so fine levels refine what coarse levels found. Connected regions of fewer than
 never moved, removed or reordered. The default levels start at r = 0.2: its cells (0.025 of the
 diagonal) place points only roughly, but its snap and enclosure span a hole several finer
 neighbourhoods wide, and the finer levels then refine what it found (``_merge_levels``).
-Last, on clouds no noisier than ``closure.MAX_NOISE``, ``closure_rounds`` rounds of a screened
-Poisson membrane through the input and the fill add its samples next to the fill, where the rings
-stopped short of a wide hole's middle (``closure``).
+Last, on clean clouds (no noisier than ``closure.MAX_NOISE``) and denoised copies, ``closure_rounds``
+rounds of a screened Poisson membrane through the input and the fill add its samples next to the
+fill, where the rings stopped short of a wide hole's middle (``closure``).
 """
 from __future__ import annotations
 
 import functools
 import json
 import warnings
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -123,7 +125,8 @@ class CompletionSettings:
     min_hole_points: int = 15            # a connected region of fewer new points is a sampling gap, not a hole
     input_drift: float = 1.0             # cells a point may lie off the input's own surface fitted at its hole's scale (0: no test)
     closure_rounds: int = 1              # rounds of the Poisson membrane across what the fill left open in a hole (``closure``; 0: none)
-    max_noise: float = 0.2               # noise level (``denoise.noise_level``, spacings) above which the completion works on a denoised copy (0: never)
+    max_noise: float = 0.08              # noise level (``denoise.noise_level``, spacings) above which the completion works on a denoised copy (0: never)
+    denoised_drift: float = 0.6          # ``input_drift`` on a denoised copy, whose rings drift farther off the surface
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -194,11 +197,14 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
     noise = denoise.noise_level(cloud, input_tree, spacing)
-    if settings.max_noise and noise > settings.max_noise:
+    denoised = bool(settings.max_noise) and noise > settings.max_noise
+    if denoised:
         progress(0.01, "denoising a working copy of the scan")
         cloud = denoise.denoised(cloud, input_tree, spacing)
         input_tree = cKDTree(cloud)
         spacing = point_spacing(cloud, input_tree)
+        if settings.input_drift:
+            settings = replace(settings, input_drift=settings.denoised_drift)
 
     levels = _levels(settings, cfg, spacing)
     _check_density(settings, cfg, spacing, count, progress)
@@ -216,10 +222,10 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     new = _merge_levels(added, [radius for radius, _ in levels], cfg)
     fill_spacing = max(spacing, max(radius for radius, _ in levels) / (2 * cfg.grid))
     new = _drop_small_regions(new, HOLE_LINK * fill_spacing, settings.min_hole_points)
-    if settings.closure_rounds and len(new) and noise <= closure.MAX_NOISE:
+    if settings.closure_rounds and len(new) and (denoised or noise <= closure.MAX_NOISE):
         new = np.concatenate([new, closure.closing_points(cloud, new, input_tree, spacing, border_tree,
                                                           settings.border_gap, settings.closure_rounds,
-                                                          progress.sub(0.9, 1.0))])
+                                                          progress.sub(0.9, 1.0), denoised=denoised)])
     progress(1.0, f"added {len(new):,} points" if len(new) else "nothing needed filling: no holes found")
     dtype = coordinate_dtype(original)        # float64 in, float64 out: the input stays bit-exact
     out = np.concatenate([original.astype(dtype, copy=False), (new.astype(np.float64) * diag + centre).astype(dtype)])

@@ -1,5 +1,5 @@
 """The closure's membrane fills the middle of a wide hole next to the fill, on the surface, and never
-past an open border."""
+past an open border; on a noisy scan it closes the denoised copy."""
 import numpy as np
 from scipy.spatial import cKDTree
 
@@ -70,26 +70,46 @@ def test_no_fill_adds_nothing():
     assert len(_run(points, np.zeros((0, 3), np.float32))) == 0
 
 
-def test_noisy_scans_are_not_closed(monkeypatch):
-    """The gate sits between a clean scan's noise level and that of 0.3 spacings (0.1 % of the diagonal
-    at 20k points), and a scan above it never reaches the membrane."""
-    from hifi3d.core.completion import closure, complete, denoise
-    from hifi3d.core.completion import pipeline as completion_pipeline
+def _noisy_superquadric(points, hole_radius):
+    """A generated superquadric (a seed no validation uses) with one ball hole, and 0.25 % of its
+    diagonal of Gaussian noise: (noisy observed, removed, gt, dense)."""
     from hifi3d.core.synth import shapes
     from hifi3d.core.training import completion_eval
 
     rng = np.random.default_rng(42)
-    observed, *_ = completion_eval.holed_sample(shapes.random_shape(rng, "superquadric"), rng, points=8_000,
-                                                hole_count=2, radius_range=(0.06, 0.08))
-    sigma = 0.3 * point_spacing(observed, cKDTree(observed))      # 0.1 % of the diagonal at 20k points
-    noisy = (observed + rng.normal(scale=sigma, size=observed.shape)).astype(np.float32)
+    observed, removed, gt, dense = completion_eval.holed_sample(shapes.random_shape(rng, "superquadric"), rng,
+                                                                points=points, hole_count=1, radius_range=hole_radius)
+    return (observed + rng.normal(scale=0.0025, size=observed.shape)).astype(np.float32), removed, gt, dense
+
+
+def test_a_raw_noisy_scan_is_not_closed(monkeypatch):
+    """The membrane's gate sits between a clean scan's noise level and that of 0.1 % of the diagonal
+    (0.2 spacings at 5k points here): a noisy scan reaches the closure only through its denoised copy."""
+    from hifi3d.core.completion import closure, complete, denoise
+    from hifi3d.core.completion import pipeline as completion_pipeline
+
+    noisy, *_ = _noisy_superquadric(5_000, (0.06, 0.08))
 
     def level(cloud):
         tree = cKDTree(cloud)
         return denoise.noise_level(cloud, tree, point_spacing(cloud, tree))
 
-    assert level(observed) < closure.MAX_NOISE < level(noisy)
+    assert closure.MAX_NOISE < level(noisy)
     calls = []
-    monkeypatch.setattr(completion_pipeline.closure, "closing_points", lambda *a, **k: calls.append(1) or a[1][:0])
-    assert complete(noisy)[1].any() and not calls
-    assert complete(observed)[1].any() and calls
+    monkeypatch.setattr(completion_pipeline.closure, "closing_points", lambda *a, **k: calls.append(k) or a[1][:0])
+    assert complete(noisy, CompletionSettings(max_noise=0))[1].any() and not calls
+    assert complete(noisy)[1].any() and calls == [dict(denoised=True)]
+
+
+def test_a_noisy_scans_wide_hole_is_closed_without_strays():
+    """On the denoised copy the membrane closes what the rings left open (measured at 12k points:
+    recall 0.711 without the closure, 0.799 with it; stray 0 either way)."""
+    from hifi3d.core.completion import complete
+    from hifi3d.core.training import completion_eval
+
+    noisy, removed, gt, dense = _noisy_superquadric(12_000, (0.12, 0.14))
+    points, is_new = complete(noisy)
+    metrics = completion_eval.hole_metrics(points, is_new, removed, gt, dense)
+    assert metrics["hole_recall@1%"] > 0.77
+    assert metrics["stray"] <= 0.01
+    assert metrics["new_precision@1%"] > 0.9

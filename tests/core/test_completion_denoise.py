@@ -28,12 +28,12 @@ def _level(cloud):
 
 
 def test_the_noise_level_tells_a_noisy_scan_from_a_clean_one(cad_scan):
-    # measured 0.016 clean, 0.110 at 0.15 spacings of noise, 0.255 at 0.5
+    # measured 0.016 clean, 0.110 at 0.15 spacings of noise (0.1 % of the diagonal), 0.255 at 0.5
     scan, _, spacing = cad_scan
     threshold = CompletionSettings().max_noise
-    assert _level(scan) < threshold / 4
-    assert _level(_noisy(scan, 0.15 * spacing)) < threshold
-    assert _level(_noisy(scan, 0.5 * spacing)) > threshold
+    assert _level(scan) < threshold / 2
+    assert _level(_noisy(scan, 0.15 * spacing)) > threshold
+    assert _level(_noisy(scan, 0.5 * spacing)) > 2 * _level(_noisy(scan, 0.15 * spacing))
 
 
 def test_the_denoised_copy_lies_nearer_the_surface_and_keeps_creases(cad_scan):

@@ -18,7 +18,7 @@ wherever the camera is off. Rounds repeat on the corrected cameras while a focal
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Callable, Dict, List, Tuple
+from typing import Callable, Dict, List, Optional, Tuple
 
 import numpy as np
 from scipy.ndimage import binary_dilation, map_coordinates
@@ -29,7 +29,7 @@ from .formation import BACKGROUND_GAP, ViewOperator, rasterize_view
 
 SEARCH_PX = 4           # integer search radius before the sub-pixel refinement, in photo pixels
 ROUNDS = 4              # at most this many alignment rounds
-# The rounds stop once no camera's focal length moves by more than this (exact cameras: after one).
+# The rounds stop once no camera's focal length moves by more than this (exact cameras: after two).
 FOCAL_TOLERANCE = 1e-3
 MAX_FOCAL_ERROR = 0.05  # a camera whose views read a focal error beyond ±5 % keeps its focal length
 # Below this the reads are noise: exact cameras of small, nearly flat patches (8 views of ~65 px)
@@ -44,6 +44,7 @@ OUTLINE_PX = 2          # photo pixels beyond the silhouette compared with the b
 # leave the sphere 0.335 / 0.246 / 0.262 (from 0.205) with a lens blur of 1 px, the cone 0.232 / 0.177 / 0.211.
 OUTLINE_WEIGHT = 0.2
 _ITERATIONS = 60
+_MAX_PIXELS = 40_000    # pixels compared per view at most
 _MIN_KNOWN = 0.99       # a pixel is compared only where the other views observe all of its texels
 _MIN_PIXELS = 64
 _MIN_OTHERS = 3
@@ -84,9 +85,11 @@ def _leave_one_out(ops: List[ViewOperator]):
 
 
 def _fit(grey: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarray, weight: np.ndarray,
-         centre: np.ndarray, with_scale: bool = True):
-    """Robust Gauss-Newton for y(x + d + s (x − centre))·a + b ≈ target: an integer search for the
-    shift, then the sub-pixel shift and (``with_scale``) the scale s together. Returns (d, s, a, why)."""
+         centre: np.ndarray, search: bool):
+    """Robust Gauss-Newton for y(x + d + s (x − centre))·a + b ≈ target: with ``search``, an integer
+    search for the shift, then the sub-pixel shift alone; else the shift and the scale s from d = 0.
+    Returns (d, s, a, why)."""
+    with_scale = not search
     gy, gx = np.gradient(grey)
     u, v = cols - centre[0], rows - centre[1]
 
@@ -98,12 +101,14 @@ def _fit(grey: np.ndarray, rows: np.ndarray, cols: np.ndarray, target: np.ndarra
         s, t = s - np.average(s, weights=weight), target - np.average(target, weights=weight)
         return np.sum(weight * s * t) / np.sqrt(np.sum(weight * s * s) * np.sum(weight * t * t) + 1e-20)
 
-    scores = {(dx, dy): ncc((dx, dy)) for dx in range(-SEARCH_PX, SEARCH_PX + 1)
-              for dy in range(-SEARCH_PX, SEARCH_PX + 1)}
-    d = np.array(max(scores, key=scores.get), np.float64)
     far = f"no match within {SEARCH_PX} px of its pose"
-    if np.abs(d).max() >= SEARCH_PX:
-        return d, 0.0, 1.0, far
+    d = np.zeros(2)
+    if search:
+        scores = {(dx, dy): ncc((dx, dy)) for dx in range(-SEARCH_PX, SEARCH_PX + 1)
+                  for dy in range(-SEARCH_PX, SEARCH_PX + 1)}
+        d = np.array(max(scores, key=scores.get), np.float64)
+        if np.abs(d).max() >= SEARCH_PX:
+            return d, 0.0, 1.0, far
     scale, a, b = 0.0, 1.0, 0.0
     for _ in range(_ITERATIONS):
         s, sx, sy = sample(grey, d, scale), sample(gx, d, scale), sample(gy, d, scale)
@@ -141,13 +146,15 @@ def _outline(photo: np.ndarray, hit: np.ndarray):
     return pixels, _grey(behind.reshape(-1, 3)[pixels])
 
 
-def align_views(views: List[View], ops: List[ViewOperator], hits: List[np.ndarray],
-                with_scale: bool = True) -> Dict[str, Alignment]:
-    """Each view's shift and (``with_scale``) scale onto the others' prediction (``ops``: their
-    operators, with photos, for any texture size; ``hits``: per view, its pixel centres on the surface)."""
+def align_views(views: List[View], ops: List[ViewOperator], hits: Optional[List[np.ndarray]] = None
+                ) -> Dict[str, Alignment]:
+    """Each view's shift onto the others' prediction (``ops``: their operators, with photos, for any
+    texture size), searched for first, less the shifts' mean; with ``hits`` (per view, its pixel
+    centres on the surface) its scale too, from where the cameras are, and over the outline, which
+    tells the shifts' common part as well."""
     parts, num, den, seen = _leave_one_out(ops)
     report = {}
-    for view, op, hit, (own_num, own_den, own_seen) in zip(views, ops, hits, parts):
+    for i, (view, op, (own_num, own_den, own_seen)) in enumerate(zip(views, ops, parts)):
         den_other = den - own_den
         # Compared only where several others agree, so that no single misaligned view sets the target.
         known = (den_other > 1e-6 * max(float(den.max()), 1e-30)) & (seen - own_seen >= min(_MIN_OTHERS, len(views) - 1))
@@ -160,16 +167,27 @@ def align_views(views: List[View], ops: List[ViewOperator], hits: List[np.ndarra
         photo = np.asarray(view.image, np.float32)[..., :3]
         # A row over the outline reads the photo's background beside the surface (photo − y there).
         predicted = np.asarray(A @ t) + photo.reshape(-1, 3)[op.pixels] - op.y
-        band, behind = _outline(photo, hit)
-        pixels = np.concatenate([op.pixels[use], band])
-        target = np.concatenate([_grey(predicted[use]), behind])
-        weight = op.weight[use].astype(np.float64)
-        weight = np.concatenate([weight, np.full(len(band), OUTLINE_WEIGHT * float(np.median(weight)))])
+        pixels, target, weight = op.pixels[use], _grey(predicted[use]), op.weight[use].astype(np.float64)
+        if hits is not None:
+            band, behind = _outline(photo, hits[i])
+            pixels, target = np.concatenate([pixels, band]), np.concatenate([target, behind])
+            weight = np.concatenate([weight, np.full(len(band), OUTLINE_WEIGHT * float(np.median(weight)))])
+        if len(pixels) > _MAX_PIXELS:     # evenly thinned: enough for a few parameters, and bounded in time
+            keep = np.linspace(0, len(pixels) - 1, _MAX_PIXELS).astype(np.int64)
+            pixels, target, weight = pixels[keep], target[keep], weight[keep]
         rows, cols = np.divmod(pixels, op.shape[1])
         d, scale, gain, why = _fit(_grey(photo), rows.astype(np.float64), cols.astype(np.float64), target, weight,
-                                   view.camera.K[:2, 2], with_scale)
+                                   view.camera.K[:2, 2], hits is None)
         report[view.name] = Alignment((0.0, 0.0) if why else (float(d[0]), float(d[1])), float(gain),
                                       int(len(pixels)), why, float(scale))
+    moved = [a.shift for a in report.values() if a.converged]
+    if hits is None and moved:
+        # Inside the silhouettes a shift common to all views is hardly seen (on a flat target not at all):
+        # the cameras as given are the best guess of where the views sit together.
+        mean = np.mean(moved, axis=0)
+        for a in report.values():
+            if a.converged:
+                a.shift = (a.shift[0] - float(mean[0]), a.shift[1] - float(mean[1]))
     return report
 
 
@@ -216,10 +234,11 @@ def register_views(mesh: TriMesh, views: List[View],
     report: Dict[str, Alignment] = {}
     current = list(views)
     for k in range(rounds):
-        ops = build_ops(current, progress.sub(k / rounds, (k + 0.8) / rounds), OUTLINE_BLUR)
+        # The first round only shifts, inside the silhouettes: against views still off by pixels, a
+        # scale reads their blur, and an outline is yet to be found.
+        ops = build_ops(current, progress.sub(k / rounds, (k + 0.8) / rounds), OUTLINE_BLUR if k else 0.0)
         progress((k + 0.8) / rounds, f"aligning the views (round {k + 1})")
-        # The first round only shifts: against views still off by pixels, a scale reads their blur.
-        aligned = align_views(current, ops, [rasterize_view(mesh, v.camera)[0].hit for v in current], k > 0)
+        aligned = align_views(current, ops, [rasterize_view(mesh, v.camera)[0].hit for v in current] if k else None)
         report.update(aligned)
         # A camera's focal length moves once its reads add up to MIN_FOCAL_CHANGE from the given one.
         proposed = focal * _focal_scales(aligned, groups)

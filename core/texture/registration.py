@@ -18,7 +18,7 @@ wherever the camera is off. Rounds repeat on the corrected cameras while a focal
 from __future__ import annotations
 
 from dataclasses import dataclass, replace
-from typing import Callable, Dict, List, Optional, Tuple
+from typing import Callable, Dict, List, Tuple
 
 import numpy as np
 from scipy.ndimage import binary_dilation, map_coordinates
@@ -39,9 +39,9 @@ MIN_FOCAL_CHANGE = 3e-3
 # surface a row (the photo's background stands in for the rest), so the comparison reaches the outline.
 OUTLINE_BLUR = 0.05
 OUTLINE_PX = 2          # photo pixels beyond the silhouette compared with the background
-# Their weight, relative to a typical row's. A blurred photo spreads the object over them, which the
-# sharp outline does not model: on the SfM bench's cameras (true image error, RMS px) 0.5 / 0.2 / 0.1
-# leave the sphere 0.335 / 0.246 / 0.262 (from 0.205) with a lens blur of 1 px, the cone 0.232 / 0.177 / 0.211.
+# Their weight, relative to a typical row's: a blurred photo spreads the object over them, which the
+# sharp outline does not model (with a 1 px lens blur, 0.5 left the SfM bench's sphere cameras 0.09 px
+# further from the truth than 0.2, and 0.1 the cone's 0.03 px).
 OUTLINE_WEIGHT = 0.2
 _ITERATIONS = 60
 _MAX_PIXELS = 40_000    # pixels compared per view at most
@@ -146,12 +146,11 @@ def _outline(photo: np.ndarray, hit: np.ndarray):
     return pixels, _grey(behind.reshape(-1, 3)[pixels])
 
 
-def align_views(views: List[View], ops: List[ViewOperator], hits: Optional[List[np.ndarray]] = None
+def align_views(views: List[View], ops: List[ViewOperator], hits: List[np.ndarray], search: bool = True
                 ) -> Dict[str, Alignment]:
     """Each view's shift onto the others' prediction (``ops``: their operators, with photos, for any
-    texture size), searched for first, less the shifts' mean; with ``hits`` (per view, its pixel
-    centres on the surface) its scale too, from where the cameras are, and over the outline, which
-    tells the shifts' common part as well."""
+    texture size; ``hits``: per view, its pixel centres on the surface), over the outline: with
+    ``search`` searched for first, else with the scale, from where the cameras are."""
     parts, num, den, seen = _leave_one_out(ops)
     report = {}
     for i, (view, op, (own_num, own_den, own_seen)) in enumerate(zip(views, ops, parts)):
@@ -167,27 +166,19 @@ def align_views(views: List[View], ops: List[ViewOperator], hits: Optional[List[
         photo = np.asarray(view.image, np.float32)[..., :3]
         # A row over the outline reads the photo's background beside the surface (photo − y there).
         predicted = np.asarray(A @ t) + photo.reshape(-1, 3)[op.pixels] - op.y
-        pixels, target, weight = op.pixels[use], _grey(predicted[use]), op.weight[use].astype(np.float64)
-        if hits is not None:
-            band, behind = _outline(photo, hits[i])
-            pixels, target = np.concatenate([pixels, band]), np.concatenate([target, behind])
-            weight = np.concatenate([weight, np.full(len(band), OUTLINE_WEIGHT * float(np.median(weight)))])
+        band, behind = _outline(photo, hits[i])
+        pixels = np.concatenate([op.pixels[use], band])
+        target = np.concatenate([_grey(predicted[use]), behind])
+        weight = op.weight[use].astype(np.float64)
+        weight = np.concatenate([weight, np.full(len(band), OUTLINE_WEIGHT * float(np.median(weight)))])
         if len(pixels) > _MAX_PIXELS:     # evenly thinned: enough for a few parameters, and bounded in time
             keep = np.linspace(0, len(pixels) - 1, _MAX_PIXELS).astype(np.int64)
             pixels, target, weight = pixels[keep], target[keep], weight[keep]
         rows, cols = np.divmod(pixels, op.shape[1])
         d, scale, gain, why = _fit(_grey(photo), rows.astype(np.float64), cols.astype(np.float64), target, weight,
-                                   view.camera.K[:2, 2], hits is None)
+                                   view.camera.K[:2, 2], search)
         report[view.name] = Alignment((0.0, 0.0) if why else (float(d[0]), float(d[1])), float(gain),
                                       int(len(pixels)), why, float(scale))
-    moved = [a.shift for a in report.values() if a.converged]
-    if hits is None and moved:
-        # Inside the silhouettes a shift common to all views is hardly seen (on a flat target not at all):
-        # the cameras as given are the best guess of where the views sit together.
-        mean = np.mean(moved, axis=0)
-        for a in report.values():
-            if a.converged:
-                a.shift = (a.shift[0] - float(mean[0]), a.shift[1] - float(mean[1]))
     return report
 
 
@@ -234,11 +225,10 @@ def register_views(mesh: TriMesh, views: List[View],
     report: Dict[str, Alignment] = {}
     current = list(views)
     for k in range(rounds):
-        # The first round only shifts, inside the silhouettes: against views still off by pixels, a
-        # scale reads their blur, and an outline is yet to be found.
-        ops = build_ops(current, progress.sub(k / rounds, (k + 0.8) / rounds), OUTLINE_BLUR if k else 0.0)
+        ops = build_ops(current, progress.sub(k / rounds, (k + 0.8) / rounds), OUTLINE_BLUR)
         progress((k + 0.8) / rounds, f"aligning the views (round {k + 1})")
-        aligned = align_views(current, ops, [rasterize_view(mesh, v.camera)[0].hit for v in current] if k else None)
+        # The first round searches and only shifts: against views still off by pixels, a scale reads their blur.
+        aligned = align_views(current, ops, [rasterize_view(mesh, v.camera)[0].hit for v in current], k == 0)
         report.update(aligned)
         # A camera's focal length moves once its reads add up to MIN_FOCAL_CHANGE from the given one.
         proposed = focal * _focal_scales(aligned, groups)

@@ -32,7 +32,9 @@ MAX_HEIGHT = 2.5      # ``surface_fit.floating``'s bound for the membrane's samp
 # the fit radius, which spans twice its distance from the input) off that sheet's quadric: the
 # membrane bulges out of a wide round hole (0.02 of the diagonal on a sphere's cap 0.24 wide).
 MAX_DRIFT = 1.5
-DENOISED_DRIFT = 1.0  # cells: ``MAX_DRIFT`` on a denoised copy
+# On a denoised copy the membrane deep in a wide hole strays farther (at a noise of 0.25 % of the
+# diagonal, 1.5 cells let the generated blob's stray reach 0.029, 1 cell keeps it at 0.008).
+DENOISED_DRIFT = 1.0
 FIT_RADII = (0.025, 0.3)   # of the diagonal: the narrowest and widest fit, in steps of 1.5x
 # The membrane follows the noise of a scan: on the generated validation shapes at a noise of 0.1 %
 # of the diagonal (a level of 0.11-0.16 spacings) its samples raised stray from 0.014 to 0.036,
@@ -49,7 +51,8 @@ def closing_points(cloud: np.ndarray, new: np.ndarray, input_tree: cKDTree, spac
 
     On a ``denoised`` copy of a noisy scan the facets are left out and the membrane's samples keep
     nearer the input's quadric (``DENOISED_DRIFT``): the fill's remaining scatter splits faces into
-    fragments whose extensions no neighbour bounds, and the membrane deep in a hole strays farther."""
+    fragments whose extensions no neighbour bounds (at a noise of 0.25 % of the diagonal they raised
+    the generated airplane's stray from 0.012 to 0.066)."""
     added = []
     frontier = new
     points = np.concatenate([cloud, new])

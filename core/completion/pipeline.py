@@ -4,8 +4,9 @@ A noisy scan (``denoise.noise_level`` above ``max_noise`` spacings, just above a
 is first replaced by a working copy moved onto its local surface (``denoise``); descriptors, network,
 filters and the new points all come from that copy, and the output keeps the input's own points.
 On the copy the drift test is tighter (``denoised_drift``: ring by ring its fill drifts farther off
-the surface) and the closure runs without the facets (``closure``); with the closure, the copy
-brings the generated validation's recall at a noise of 0.1 % of the diagonal from 0.69 to 0.81.
+the surface) and the closure runs without the facets (``closure``). With the closure, the copy
+brings the generated validation's recall at a noise of 0.1 % of the diagonal from 0.69 (the noisy
+input, unclosed) to 0.79, and at 0.25 % from 0.71 (the copy, unclosed) to 0.76.
 
 Per level (radius r, coarse to fine) and pass:
 
@@ -126,7 +127,7 @@ class CompletionSettings:
     input_drift: float = 1.0             # cells a point may lie off the input's own surface fitted at its hole's scale (0: no test)
     closure_rounds: int = 1              # rounds of the Poisson membrane across what the fill left open in a hole (``closure``; 0: none)
     max_noise: float = 0.08              # noise level (``denoise.noise_level``, spacings) above which the completion works on a denoised copy (0: never)
-    denoised_drift: float = 0.6          # ``input_drift`` on a denoised copy, whose rings drift farther off the surface
+    denoised_drift: float = 0.6          # ``input_drift`` on a denoised copy, whose rings drift farther off the surface (0.5: a cube's stray 0.008 -> 0.037)
     batch_size: int = 256
     weights: str = str(WEIGHTS)
 
@@ -197,7 +198,10 @@ def complete(points, settings: CompletionSettings | None = None, progress=None):
     input_tree = cKDTree(cloud)
     spacing = point_spacing(cloud, input_tree)
     noise = denoise.noise_level(cloud, input_tree, spacing)
-    denoised = bool(settings.max_noise) and noise > settings.max_noise
+    # a cloud too sparse for the default levels is not denoised: at its spacing a coarse surface's own
+    # bend reads as noise (low-poly vertices: 0.10-0.17), and the copy smooths its detail away (a
+    # low-poly furniture's vertices got 809 new points instead of 144, all stray)
+    denoised = bool(settings.max_noise) and noise > settings.max_noise and spacing <= _dense_spacing(settings, cfg)
     if denoised:
         progress(0.01, "denoising a working copy of the scan")
         cloud = denoise.denoised(cloud, input_tree, spacing)
@@ -269,6 +273,11 @@ def _finer_radius(settings) -> float:
     return sorted(settings.radii)[-2] if len(settings.radii) > 1 else settings.radii[0]
 
 
+def _dense_spacing(settings, cfg) -> float:
+    """The widest sampling spacing at which more than one level runs (the default levels)."""
+    return 2 * _finer_radius(settings) / cfg.grid / settings.min_cell
+
+
 def _check_density(settings, cfg, spacing, count, progress):
     """Refuse a cloud too sparse for every trained radius; warn, with the density that works, when
     it is too sparse for the default levels (it runs one coarse level, which misses holes on thin
@@ -280,7 +289,7 @@ def _check_density(settings, cfg, spacing, count, progress):
                          f"diagonal apart, while the descriptor's coarsest cells ({coarsest_cell:.3g}) need spacings "
                          f"under {coarsest_cell / SPARSEST:.3g}, about {needed:,.0f} points on this surface; sample "
                          "the surface more densely (for a mesh, sample its faces, not its vertices)")
-    works = 2 * _finer_radius(settings) / cfg.grid / settings.min_cell       # the spacing at which more than one level runs
+    works = _dense_spacing(settings, cfg)
     if spacing > works:
         needed = count * (spacing / works) ** 2
         message = (f"the point cloud is sparse for completion ({count:,} points about {spacing:.3g} of its diagonal "

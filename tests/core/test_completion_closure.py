@@ -83,12 +83,12 @@ def _noisy_superquadric(points, hole_radius):
 
 
 def test_a_raw_noisy_scan_is_not_closed(monkeypatch):
-    """The membrane's gate sits between a clean scan's noise level and that of 0.1 % of the diagonal
-    (0.2 spacings at 5k points here): a noisy scan reaches the closure only through its denoised copy."""
+    """The membrane's gate sits between a clean scan's noise level and that of 0.25 % of the diagonal
+    (0.3 spacings at 12k points here): a noisy scan reaches the closure only through its denoised copy."""
     from hifi3d.core.completion import closure, complete, denoise
     from hifi3d.core.completion import pipeline as completion_pipeline
 
-    noisy, *_ = _noisy_superquadric(5_000, (0.06, 0.08))
+    noisy, *_ = _noisy_superquadric(12_000, (0.12, 0.14))
 
     def level(cloud):
         tree = cKDTree(cloud)

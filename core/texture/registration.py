@@ -150,9 +150,10 @@ def align_views(views: List[View], ops: List[ViewOperator], hits: List[np.ndarra
                 ) -> Dict[str, Alignment]:
     """Each view's shift onto the others' prediction (``ops``: their operators, with photos, for any
     texture size; ``hits``: per view, its pixel centres on the surface), over the outline: with
-    ``search`` searched for first, else with the scale, from where the cameras are."""
+    ``search`` searched for first, else with the scale, from where the cameras are. Where the views
+    show too little outline, the shifts' mean is removed."""
     parts, num, den, seen = _leave_one_out(ops)
-    report = {}
+    report, outline = {}, 0
     for i, (view, op, (own_num, own_den, own_seen)) in enumerate(zip(views, ops, parts)):
         den_other = den - own_den
         # Compared only where several others agree, so that no single misaligned view sets the target.
@@ -179,6 +180,15 @@ def align_views(views: List[View], ops: List[ViewOperator], hits: List[np.ndarra
                                    view.camera.K[:2, 2], search)
         report[view.name] = Alignment((0.0, 0.0) if why else (float(d[0]), float(d[1])), float(gain),
                                       int(len(pixels)), why, float(scale))
+        outline += len(band)
+    moved = [a.shift for a in report.values() if a.converged]
+    if moved and outline < _MIN_PIXELS * len(views):
+        # Without an outline a shift common to all views is hardly seen (on a flat target not at all):
+        # the cameras as given are the best guess of where the views sit together.
+        mean = np.mean(moved, axis=0)
+        for a in report.values():
+            if a.converged:
+                a.shift = (a.shift[0] - float(mean[0]), a.shift[1] - float(mean[1]))
     return report
 
 

@@ -139,11 +139,14 @@ def _cmd_texture(args, progress) -> None:
         print(f"hifi3d texture: warning: view '{name}' left out: {why}", file=sys.stderr)
     if not args.quiet:
         print(f"hifi3d texture: camera blur: {describe_blur(result.blur)} ({result.blur_how})", file=sys.stderr)
+        if result.focal_change:
+            print(f"hifi3d texture: focal length corrected by {100 * result.focal_change:+.2f} % (the views' alignment)", file=sys.stderr)
     shifts = {name: [round(d, 3) for d in shift] for name, shift in result.shifts.items()}
     stats = {"method": result.method, "size": size, "scale": round(result.scale, 3),
              "blur_sigma": round(blur_sigma(result.blur), 3),
              "blur_setting": blur_setting(result.blur), "blur": result.blur_how, "views": len(photos) - len(result.left_out),
-             "views_left_out": result.left_out, "view_shifts_px": shifts, "seconds": round(result.seconds, 2)}
+             "views_left_out": result.left_out, "view_shifts_px": shifts,
+             "view_focal_scales": {name: round(f, 5) for name, f in result.focal_scales.items()}, "seconds": round(result.seconds, 2)}
     with atomic_writes(args.output, _statistics(args)) as (png_tmp, json_tmp):
         io.write_texture_png(png_tmp, result.texture)
         io.write_json(json_tmp, stats)

@@ -192,6 +192,8 @@ def apply_bake(context, result) -> str:
     left_out = f"; views left out: {', '.join(res.left_out)}" if res.left_out else ""
     if res.shifts:
         blur += f", views aligned by up to {max(np.hypot(*s) for s in res.shifts.values()):.2f} px"
+    if res.focal_change:
+        blur += f", focal length corrected by {100 * res.focal_change:+.2f} %"
     return (f"baked a {inputs.size}x{inputs.size} texture ({res.method}, x{res.scale:.1f}{blur}, "
             f"{res.observed.mean():.0%} observed) into image '{image.name}'{left_out}")
 

@@ -87,6 +87,12 @@ class TextureResult:
     blur_how: str = "given"     # "given", "estimated", or why it was not estimated (then box)
     left_out: Dict[str, str] = field(default_factory=dict)   # views left out: name -> why
     shifts: Dict[str, tuple] = field(default_factory=dict)   # aligned views: name -> (dx, dy) photo pixels
+    focal_scales: Dict[str, float] = field(default_factory=dict)   # aligned views whose camera's focal length moved
+
+    @property
+    def focal_change(self) -> float:
+        """The largest relative focal-length correction the alignment made (0: none), for reports."""
+        return max((f - 1.0 for f in self.focal_scales.values()), key=abs, default=0.0)
 
 
 def check_mesh(mesh: TriMesh) -> None:
@@ -179,14 +185,17 @@ def build_operators(mesh: TriMesh, views: List[View], size: int, q: int, progres
 def _register(mesh, views, size, left_out, progress):
     """Views aligned to each other on a ``size``² prediction (twice the blend's resolution: on a grid
     as coarse as the pixels, interpolation pulls the shifts to whole texels by ~0.1 px); those
-    matching nothing near their pose join ``left_out``. Returns (views, shift per aligned view)."""
+    matching nothing near their pose join ``left_out``. Returns (views, shift per aligned view, focal
+    scale per aligned view whose camera's focal length moved)."""
     aligned, report = register_views(mesh, views, lambda vs, p, blur: build_operators(mesh, vs, size, 2, p, blur),
                                      progress=progress)
     for name, a in report.items():
         if a.hopeless:
             left_out[name] = f"its photo does not match the other views: {a.why}"
     kept = [v for v in aligned if v.name not in left_out]
-    return kept, {name: a.shift for name, a in report.items() if a.converged and name not in left_out}
+    done = {name: a for name, a in report.items() if a.converged and name not in left_out}
+    return (kept, {name: a.shift for name, a in done.items()},
+            {name: a.focal_scale for name, a in done.items() if a.focal_scale != 1.0})
 
 
 def _lr_blend(mesh, views, size_lr, progress):
@@ -340,9 +349,9 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
         raise InputError(f"texture scale {scale} is not supported; use 2 or 4")
 
     size_lr = max(4, int(round(size / scale)))
-    shifts = {}
+    shifts, focal_scales = {}, {}
     if settings.register and len(views) > 1:
-        views, shifts = _register(mesh, views, min(size, 2 * size_lr), left_out, progress.sub(0.05, 0.1))
+        views, shifts, focal_scales = _register(mesh, views, min(size, 2 * size_lr), left_out, progress.sub(0.05, 0.1))
     t_lr, seen, detail = _lr_blend(mesh, views, size_lr, progress.sub(0.1, 0.2))
     if method == "blend":
         estimate = BlurEstimate(0.0, "not used: the blend averages the photos")
@@ -392,4 +401,4 @@ def super_resolve(mesh: TriMesh, views: List[View], size: Union[int, str], metho
                          coverage=omega.reshape(size, size), footprint=footprint.reshape(size, size),
                          uv=mesh.uv, unwrapped=unwrapped, scale=eff, method=method,
                          seconds=time.perf_counter() - start, blur=estimate.sigma, blur_how=estimate.how,
-                         left_out=left_out, shifts=shifts)
+                         left_out=left_out, shifts=shifts, focal_scales=focal_scales)

@@ -139,3 +139,13 @@ def test_the_bake_aligns_jittered_views_and_leaves_out_a_photo_of_something_else
     kept = [i for i in range(len(views)) if i != 4]
     residual = errors[kept] + np.array([result.shifts[f"v{i}"] for i in kept])
     assert np.abs(residual - residual.mean(0)).max() < 0.25, residual
+
+
+def test_the_bake_reports_the_focal_correction():
+    from hifi3d.core.texture import super_resolve
+
+    mesh, views = _cube_views()
+    result = super_resolve(mesh, _focal_error(views, 0.01), 256, "blend")
+    assert set(result.focal_scales) == {v.name for v in views}
+    assert abs((1 + 0.01) * (1 + result.focal_change) - 1) < 0.004, result.focal_change
+    assert super_resolve(mesh, views, 256, "blend").focal_scales == {}

@@ -62,6 +62,7 @@ def test_cli_size_auto_bakes_at_x4_and_records_the_size(tmp_path, capfd):
     assert "size: 160x160 (automatic" in capfd.readouterr().err
     stats = json.loads(out.with_suffix(".json").read_text())
     assert stats["size"] == 160 and stats["view_shifts_px"] == {}     # one view: nothing to align to
+    assert stats["view_focal_scales"] == {}
     from hifi3d.core.io.images import read_image
     assert read_image(out).shape[:2] == (160, 160)
 
